@@ -1,0 +1,181 @@
+"""Inverse kinematics (Fig 4): numerical Levenberg-Marquardt with a redundancy rule, and a
+closed-form fast path for the same rule.
+
+Four joints for a 3-D foot position leave one redundant degree of freedom. The robot config picks
+the rule that removes it:
+
+- ``foot_angle``: the last link keeps a set angle to the body's xy plane
+  (``θ2 + θ3 + θ4 = foot_angle`` in the leg plane). This makes the problem square (4 equations,
+  4 unknowns) with a unique knee-up/knee-down branch, solved exactly by :func:`solve_ik_closed_form`.
+- ``nominal``: the joint vector closest to the nominal stance among those reaching the target
+  (damped least squares on the position with a null-space pull towards ``q_nominal``).
+
+Shapes: targets ``(..., 6, 3)`` in B, joint angles ``(..., 6, 4)``, residual and reachable ``(..., 6)``.
+Gradients flow through the numerical solver by **unrolled** differentiation of its fixed number
+of iterations (``lax.scan``), and through the closed form analytically. Unreachable or singular
+targets never give NaN: they are flagged ``reachable = False``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .kinematics import foot_positions, joint_thetas, leg_frames
+from .robot import Robot
+
+__all__ = ["IKResult", "solve_ik", "solve_ik_closed_form", "solve_ik_numerical", "analytic_jacobian"]
+
+
+class IKResult(NamedTuple):
+    """``q (..., 6, 4)`` joint angles, ``residual (..., 6)`` foot error in m, ``reachable (..., 6)``."""
+
+    q: jax.Array
+    residual: jax.Array
+    reachable: jax.Array
+
+
+def _wrap(x):
+    return jnp.arctan2(jnp.sin(x), jnp.cos(x))
+
+
+def _within_limits(robot: Robot, q, tol):
+    return jnp.all((q >= robot.q_min - tol) & (q <= robot.q_max + tol), axis=-1)
+
+
+def _finish(robot: Robot, q, target, extra_ok=True):
+    """Residual, reachable flag, and NaN-free output for a candidate solution."""
+    q = jnp.where(jnp.isfinite(q), q, robot.q_nominal)
+    res = jnp.linalg.norm(foot_positions(robot, q) - target, axis=-1)
+    tol = robot.ik_tolerance
+    lim_tol = jnp.asarray(1e-9, q.dtype) if q.dtype == jnp.float64 else jnp.asarray(1e-5, q.dtype)
+    ok = (res <= tol) & _within_limits(robot, q, lim_tol) & extra_ok & jnp.isfinite(res)
+    return IKResult(q, jnp.where(jnp.isfinite(res), res, jnp.inf), ok)
+
+
+def solve_ik_closed_form(robot: Robot, feet_body) -> IKResult:
+    """Closed-form IK for the ``foot_angle`` rule on legs with ``alpha = [±π/2, 0, 0, 0]``.
+
+    ``feet_body (..., 6, 3)`` → :class:`IKResult`. The knee branch is the nominal stance's.
+    Angles are wrapped to within π of the nominal stance.
+    """
+    p = jnp.asarray(feet_body)
+    dtype = p.dtype
+    eps = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-6, dtype)
+    d, a = robot.dh_d.astype(dtype), robot.dh_a.astype(dtype)
+    sig = jnp.sign(jnp.sin(robot.dh_alpha[:, 0])).astype(dtype)  # (6,)
+    rel = p - robot.base_pos.astype(dtype)
+    lateral = d[:, 1] + d[:, 2] + d[:, 3]
+    rho2 = rel[..., 0] ** 2 + rel[..., 1] ** 2
+    radial2 = rho2 - lateral**2
+    radial = jnp.sqrt(jnp.maximum(radial2, eps))  # a1 + x in the leg plane
+    th1 = jnp.arctan2(rel[..., 1], rel[..., 0]) - jnp.arctan2(-sig * lateral, radial)
+    X = radial - a[:, 0]
+    Y = sig * (rel[..., 2] - d[:, 0])
+    phi = sig * robot.foot_angle.astype(dtype)
+    Xw = X - a[:, 3] * jnp.cos(phi)
+    Yw = Y - a[:, 3] * jnp.sin(phi)
+    c3 = (Xw**2 + Yw**2 - a[:, 1] ** 2 - a[:, 2] ** 2) / (2 * a[:, 1] * a[:, 2])
+    geom_ok = (jnp.abs(c3) <= 1) & (radial2 > 0)
+    c3c = jnp.clip(c3, -1 + eps, 1 - eps)
+    th_nom = joint_thetas(robot, robot.q_nominal)
+    knee = jnp.where(jnp.sin(th_nom[:, 2]) < 0, -1.0, 1.0).astype(dtype)
+    th3 = knee * jnp.arccos(c3c)
+    th2 = jnp.arctan2(Yw, Xw) - jnp.arctan2(a[:, 2] * jnp.sin(th3), a[:, 1] + a[:, 2] * jnp.cos(th3))
+    th4 = phi - th2 - th3
+    theta = jnp.stack([th1, th2, th3, th4], -1)
+    q_raw = theta - (joint_thetas(robot, jnp.zeros_like(robot.q_nominal))).astype(dtype)
+    qn = robot.q_nominal.astype(dtype)
+    q = qn + _wrap(q_raw - qn)
+    return _finish(robot, q, p, geom_ok)
+
+
+def analytic_jacobian(robot: Robot, q):
+    """Geometric Jacobian of each foot, ``(..., 6, 3, 4)``: column k = z_{k-1} × (p_foot − o_{k-1})."""
+    F = leg_frames(robot, q)
+    z = F[..., :4, :3, 2]  # axes of joints 1-4: z of frames 0-3
+    o = F[..., :4, :3, 3]
+    pf = F[..., 4, :3, 3]
+    return jnp.swapaxes(jnp.cross(z, pf[..., None, :] - o), -1, -2)
+
+
+def _constraint(robot: Robot, q):
+    """Foot-angle rule residual ``(..., 6)`` in the leg plane."""
+    theta = joint_thetas(robot, q)
+    sig = jnp.sign(jnp.sin(robot.dh_alpha[:, 0]))
+    return _wrap(theta[..., 1] + theta[..., 2] + theta[..., 3] - sig * robot.foot_angle)
+
+
+def solve_ik_numerical(robot: Robot, feet_body, q_init=None, iterations: int | None = None) -> IKResult:
+    """Levenberg-Marquardt IK (Fig 4: iterate on the Jacobian until the foot reaches the target).
+
+    ``feet_body (..., 6, 3)``; ``q_init (..., 6, 4)`` warm start (default: the nominal stance).
+    A fixed number of iterations (``robot.ik_iterations``) with accept/reject damping updates and
+    projection onto the joint limits; differentiable by unrolling.
+    """
+    p = jnp.asarray(feet_body)
+    dtype = p.dtype
+    q0 = jnp.broadcast_to(robot.q_nominal.astype(dtype), p.shape[:-1] + (4,)) if q_init is None \
+        else jnp.broadcast_to(jnp.asarray(q_init, dtype), p.shape[:-1] + (4,))
+    n_iter = robot.ik_iterations if iterations is None else iterations
+    lam0 = jnp.broadcast_to(robot.ik_damping.astype(dtype), p.shape[:-1])
+    eye4 = jnp.eye(4, dtype=dtype)
+    qmin, qmax = robot.q_min.astype(dtype), robot.q_max.astype(dtype)
+    angle_row = jnp.asarray([0.0, 1.0, 1.0, 1.0], dtype)
+    nominal = robot.ik_rule == "nominal"
+
+    def residual(q):
+        e = foot_positions(robot, q) - p
+        if nominal:
+            return e
+        return jnp.concatenate([e, _constraint(robot, q)[..., None]], -1)
+
+    def cost(r):
+        return jnp.sum(r * r, -1)
+
+    def step(carry, _):
+        q, lam = carry
+        r = residual(q)
+        J = analytic_jacobian(robot, q)  # (..., 6, 3, 4)
+        if nominal:
+            JJt = J @ jnp.swapaxes(J, -1, -2) + lam[..., None, None] * jnp.eye(3, dtype=dtype)
+            dq_task = -jnp.swapaxes(J, -1, -2) @ jnp.linalg.solve(JJt, r[..., None])
+            pinv = jnp.swapaxes(J, -1, -2) @ jnp.linalg.inv(JJt)
+            null = eye4 - pinv @ J
+            dq = dq_task[..., 0] + robot.ik_nominal_weight * jnp.einsum(
+                "...ij,...j->...i", null, robot.q_nominal - q)
+        else:
+            Ja = jnp.concatenate([J, jnp.broadcast_to(angle_row, J.shape[:-2] + (1, 4))], -2)
+            JtJ = jnp.swapaxes(Ja, -1, -2) @ Ja + lam[..., None, None] * eye4
+            g = jnp.einsum("...ji,...j->...i", Ja, r)
+            dq = -jnp.linalg.solve(JtJ, g[..., None])[..., 0]
+        dq = jnp.where(jnp.isfinite(dq), dq, 0.0)
+        q_new = jnp.clip(q + dq, qmin, qmax)
+        better = cost(residual(q_new)) < cost(r)
+        q = jnp.where(better[..., None], q_new, q)
+        lam = jnp.clip(jnp.where(better, lam / 3.0, lam * 4.0), 1e-12, 1e6)
+        return (q, lam), None
+
+    (q, _), _ = jax.lax.scan(step, (jnp.clip(q0, qmin, qmax), lam0), None, length=n_iter)
+    return _finish(robot, q, p)
+
+
+def solve_ik(robot: Robot, feet_body, q_init=None, method: str = "numerical") -> IKResult:
+    """IK for all six legs: feet in B ``(..., 6, 3)`` → :class:`IKResult` (``q (..., 6, 4)``).
+
+    ``method``: ``"numerical"`` (Levenberg-Marquardt, any DH structure and rule, warm-startable
+    with ``q_init``), ``"closed_form"`` (the fast path; rule ``foot_angle`` only) or ``"auto"``
+    (closed form where the robot admits it).
+    """
+    if method == "auto":
+        method = "closed_form" if robot.closed_form else "numerical"
+    if method == "closed_form":
+        if not robot.closed_form:
+            raise ValueError(f"robot {robot.name!r}: closed-form IK needs rule 'foot_angle' and "
+                             "DH alpha = [±pi/2, 0, 0, 0]; use method='numerical'")
+        return solve_ik_closed_form(robot, feet_body)
+    if method == "numerical":
+        return solve_ik_numerical(robot, feet_body, q_init)
+    raise ValueError(f"method = {method!r}: expected 'numerical', 'closed_form' or 'auto'")

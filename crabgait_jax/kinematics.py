@@ -1,0 +1,154 @@
+"""Leg kinematics of the paper's eq 1-3: DH link transforms, leg and whole-robot FK, Jacobians.
+
+All functions broadcast over any leading batch shape: joint angles ``q`` are ``(..., 6, 4)``,
+feet ``(..., 6, 3)``, link frames ``(..., 6, 5, 4, 4)``. They are pure and ``jit``/``vmap``/
+``grad``-able in float32 and float64.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .robot import Robot
+
+__all__ = [
+    "dh_transform",
+    "base_transform",
+    "joint_thetas",
+    "leg_frames",
+    "forward_kinematics",
+    "foot_positions",
+    "leg_jacobian",
+    "link_coms",
+    "robot_com",
+]
+
+
+def dh_transform(theta, d, a, alpha):
+    """Eq 3: the Denavit-Hartenberg link transform ``(..., 4, 4)``.
+
+    ``[[cθ, -cα sθ, sα sθ, a cθ], [sθ, cα cθ, -sα cθ, a sθ], [0, sα, cα, d], [0, 0, 0, 1]]``
+    (the paper prints α where ``a`` belongs in the last column; the digest settles it).
+    """
+    theta, d, a, alpha = jnp.broadcast_arrays(theta, d, a, alpha)
+    ct, st, ca, sa = jnp.cos(theta), jnp.sin(theta), jnp.cos(alpha), jnp.sin(alpha)
+    z, o = jnp.zeros_like(theta), jnp.ones_like(theta)
+    rows = [
+        jnp.stack([ct, -ca * st, sa * st, a * ct], -1),
+        jnp.stack([st, ca * ct, -sa * ct, a * st], -1),
+        jnp.stack([z, sa, ca, d], -1),
+        jnp.stack([z, z, z, o], -1),
+    ]
+    return jnp.stack(rows, -2)
+
+
+def base_transform(base_pos):
+    """Eq 2: ``B_T_i0 = [[I, B_p_i0], [0, 1]]`` for base positions ``(..., 3)`` → ``(..., 4, 4)``."""
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=base_pos.dtype), base_pos.shape[:-1] + (3, 3))
+    top = jnp.concatenate([eye, base_pos[..., :, None]], -1)
+    bottom = jnp.broadcast_to(jnp.asarray([0, 0, 0, 1], base_pos.dtype), base_pos.shape[:-1] + (4,))
+    return jnp.concatenate([top, bottom[..., None, :]], -2)
+
+
+def joint_thetas(robot: Robot, q):
+    """DH θ of every joint ``(..., 6, 4)``: joint angle + DH offset, plus the base yaw on joint 1."""
+    yaw = jnp.zeros_like(robot.dh_theta).at[:, 0].set(robot.base_yaw)
+    return q + robot.dh_theta + yaw
+
+
+def leg_frames(robot: Robot, q):
+    """Eq 1, every frame of every leg in B: ``(..., 6, 5, 4, 4)`` = base i0, then after joints 1-4.
+
+    Frame 4 is the foot tip i4: ``B_T_i4 = B_T_i0 · A_i1 · A_i2 · A_i3 · A_i4``.
+    """
+    q = jnp.asarray(q)
+    theta = joint_thetas(robot, q)
+    A = dh_transform(theta, robot.dh_d, robot.dh_a, robot.dh_alpha)  # (..., 6, 4, 4, 4)
+    T = jnp.broadcast_to(base_transform(robot.base_pos).astype(A.dtype), q.shape[:-1] + (4, 4))
+    frames = [T]
+    for k in range(4):
+        T = T @ A[..., k, :, :]
+        frames.append(T)
+    return jnp.stack(frames, -3)
+
+
+def foot_positions(robot: Robot, q):
+    """Feet in B ``(..., 6, 3)`` by the fused DH chain (position-only, no 4x4 products).
+
+    Same result as ``leg_frames(robot, q)[..., 4, :3, 3]`` with a third of the arithmetic: the
+    chain is carried as a rotation (3x3) and a position (3) and the last rotation is skipped.
+    """
+    q = jnp.asarray(q)
+    theta = joint_thetas(robot, q)
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    ca, sa = jnp.cos(robot.dh_alpha), jnp.sin(robot.dh_alpha)
+    d, a = robot.dh_d, robot.dh_a
+    # R, p after joint k: p += R @ [a cθ, a sθ, d]; R = R @ Rz(θ) Rx(α)
+    p = jnp.broadcast_to(robot.base_pos.astype(ct.dtype), q.shape[:-1] + (3,))
+    R = None
+    for k in range(4):
+        c, s = ct[..., k], st[..., k]
+        local = jnp.stack([a[:, k] * c, a[:, k] * s, jnp.broadcast_to(d[:, k], c.shape)], -1)
+        Rk = jnp.stack([
+            jnp.stack([c, -ca[:, k] * s, sa[:, k] * s], -1),
+            jnp.stack([s, ca[:, k] * c, -sa[:, k] * c], -1),
+            jnp.stack([jnp.zeros_like(c), jnp.broadcast_to(sa[:, k], c.shape),
+                       jnp.broadcast_to(ca[:, k], c.shape)], -1),
+        ], -2)
+        if R is None:
+            p = p + local
+            R = Rk
+        else:
+            p = p + jnp.einsum("...ij,...j->...i", R, local)
+            if k < 3:
+                R = R @ Rk
+    return p
+
+
+def forward_kinematics(robot: Robot, q, backend: str = "jax"):
+    """Feet in the body frame B ``(..., 6, 3)`` from joint angles ``q (..., 6, 4)``.
+
+    ``backend="jax"`` (default): the DH chain of eq 1-3 in pure JAX. ``backend="mjx"``: MuJoCo
+    MJX's ``kinematics`` on the model exported by :func:`crabgait_jax.to_mjcf`.
+    """
+    if backend == "jax":
+        return foot_positions(robot, q)
+    if backend == "mjx":
+        from .mjcf import mjx_forward_kinematics
+
+        return mjx_forward_kinematics(robot, q)
+    raise ValueError(f"backend = {backend!r}: expected 'jax' or 'mjx'")
+
+
+def _single_leg_fk(robot: Robot, leg: int):
+    def f(q4):
+        qs = jnp.zeros((6, 4), q4.dtype).at[leg].set(q4)
+        return foot_positions(robot, qs)[leg]
+
+    return f
+
+
+def leg_jacobian(robot: Robot, q):
+    """d foot / d q per leg, by ``jax.jacfwd``: ``(..., 6, 3, 4)``."""
+    q = jnp.asarray(q)
+
+    def per_sample(q64):  # (6, 4) -> (6, 3, 4)
+        return jnp.stack([jax.jacfwd(_single_leg_fk(robot, i))(q64[i]) for i in range(6)])
+
+    flat = q.reshape((-1, 6, 4))
+    return jax.vmap(per_sample)(flat).reshape(q.shape[:-2] + (6, 3, 4))
+
+
+def link_coms(robot: Robot, q):
+    """Centre of mass of every link in B: ``(..., 6, 4, 3)`` (link k's COM given in DH frame k)."""
+    F = leg_frames(robot, q)[..., 1:, :, :]  # (..., 6, 4, 4, 4)
+    return jnp.einsum("...ij,...j->...i", F[..., :3, :3], robot.link_com) + F[..., :3, 3]
+
+
+def robot_com(robot: Robot, q):
+    """Whole-robot centre of mass in B ``(..., 3)``: body plus the 24 link masses."""
+    c = link_coms(robot, q)
+    m = robot.link_mass
+    total = robot.body_mass + jnp.sum(m)
+    return (robot.body_mass * robot.body_com + jnp.einsum("...lkj,lk->...j", c, m)) / total

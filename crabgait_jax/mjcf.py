@@ -115,13 +115,23 @@ def to_mjcf(robot: Robot) -> str:
 _MJX_CACHE: dict = {}
 
 
+def _import_mjx():
+    """``mujoco.mjx``, imported with its stdout chatter (optional warp backend) swallowed."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    return mjx
+
+
 def mjx_model(robot: Robot):
     """(mujoco.MjModel, mjx.Model, qpos addresses (24,), foot site ids (6,)) for a concrete robot."""
     key = robot.fingerprint()
     if key not in _MJX_CACHE:
         import mujoco
-        from mujoco import mjx
 
+        mjx = _import_mjx()
         m = mujoco.MjModel.from_xml_string(to_mjcf(robot))
         qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in joint_names()])
         sids = np.array([m.site(n).id for n in site_names()])
@@ -131,8 +141,7 @@ def mjx_model(robot: Robot):
 
 def mjx_forward_kinematics(robot: Robot, q):
     """Feet in B ``(..., 6, 3)`` by ``mujoco.mjx.kinematics`` on :func:`to_mjcf`'s model."""
-    from mujoco import mjx
-
+    mjx = _import_mjx()
     _, mx, qadr, sids = mjx_model(robot)
     q = jnp.asarray(q)
     flat = q.reshape((-1, NUM_LEGS * NUM_JOINTS))

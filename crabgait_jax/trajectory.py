@@ -1,0 +1,256 @@
+"""Gait trajectories (eq 6-11): cosine profiles, straight / omni-directional / rotation cycles.
+
+Reading of the paper (see DIGEST.md): every phase lasts T; one cycle moves every foot and the body
+by one stride (and turns the body by ``turn`` about its own z axis), so the mean speed is
+``|stride| / (len(S) · T)``. Feet on the ground are fixed in G; a swinging foot follows eq 6 from its
+last position ``P_last`` to its target (``n = 1`` for x, y; ``n = 2`` for z, peaking at the lift
+height at T/2); the body follows eq 6 with ``n = 1`` in x, y, yaw and ``n = 0`` in z. Discontinuous
+gaits move the body only in their body phases, continuous gaits in every phase.
+
+Foot excursions are centred on the nominal stance: in the steady-state cycle each foot is seen
+from the body at its nominal position half-way through its stance. Targets for rotation follow
+eq 10 (feet rotated about the body centre by the body's turn).
+
+The sample grid of a cycle is static: ``samples_per_phase`` samples at ``u = j / n`` of each phase,
+so all cosine profiles are constants and the trajectory is a cheap, differentiable function of the
+continuous :class:`GaitParams`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache, partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .gaits import Schedule
+from .ik import solve_ik
+from .kinematics import foot_positions
+from .posture import body_pose_vector, cosine_blend, feet_in_body
+from .robot import Robot
+
+__all__ = [
+    "GaitParams", "gait_params", "Trajectory", "CycleTables", "cycle_tables",
+    "nominal_footprint", "gait_trajectory", "cycle_kinematics", "joint_speeds_periodic",
+    "mean_speed", "solve_trajectory_ik",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class GaitParams:
+    """Continuous gait parameters (a pytree; every leaf may carry leading batch dims).
+
+    ``stride (..., 2)`` m per cycle in the heading frame (x forward, y left); ``turn (...)`` rad
+    per cycle; ``period (...)`` T, s per phase; ``lift (...)`` m; ``body_height (...)`` m of the
+    walking frame above ground; ``posture (..., 6)`` held offset roll, pitch, yaw (rad), x, y,
+    z (m) about the rotation frame R; ``centre (..., 3)`` origin of R in B (m).
+    """
+
+    stride: jax.Array
+    turn: jax.Array
+    period: jax.Array
+    lift: jax.Array
+    body_height: jax.Array
+    posture: jax.Array
+    centre: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    GaitParams, data_fields=["stride", "turn", "period", "lift", "body_height", "posture", "centre"],
+    meta_fields=[])
+
+
+def gait_params(stride=(0.3, 0.0), turn=0.0, period=2.0, lift=0.2, body_height=0.6,
+                posture=(0.0,) * 6, centre=(0.0, 0.0, 0.0), dtype=None) -> GaitParams:
+    """Build :class:`GaitParams` from Python or array values (defaults: the paper's T = 2 s)."""
+    dt = dtype or jnp.result_type(float)
+    f = lambda x: jnp.asarray(x, dt)  # noqa: E731
+    return GaitParams(f(stride), f(turn), f(period), f(lift), f(body_height), f(posture), f(centre))
+
+
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+    """Samples of a gait. K samples; batch dims lead every field.
+
+    ``t (..., K)`` s; ``phase (K,)`` 0-based index into S (−1: posture phase);
+    ``contact (K, 6)`` bool; ``feet_ground (..., K, 6, 3)`` G; ``feet_body (..., K, 6, 3)`` B;
+    ``body_pose (..., K, 6)`` x, y, z, roll, pitch, yaw in G; ``q (..., K, 6, 4)``;
+    ``reachable (..., K, 6)``; ``residual (..., K, 6)`` IK error in m.
+    """
+
+    t: jax.Array
+    phase: jax.Array
+    contact: jax.Array
+    feet_ground: jax.Array
+    feet_body: jax.Array
+    body_pose: jax.Array
+    q: jax.Array
+    reachable: jax.Array
+    residual: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    Trajectory, data_fields=[f.name for f in dataclasses.fields(Trajectory)], meta_fields=[])
+
+
+@dataclasses.dataclass(frozen=True)
+class CycleTables:
+    """Static NumPy tables of one cycle sampled at ``n`` samples per phase (K = P · n).
+
+    ``u (K,)`` phase progress t/T; ``phase (K,)``; ``beta (K,)`` body progress (0 → 1 over the
+    cycle); ``sigma (K, 6)`` swing progress of each foot (0 before, eq 6 during, 1 after);
+    ``lift (K, 6)`` eq 6 z shape with n = 2 while swinging; ``contact (K, 6)``; ``beta_mid (6,)`` body
+    progress at the middle of each foot's stance (may be negative: the previous cycle).
+    """
+
+    u: np.ndarray
+    phase: np.ndarray
+    beta: np.ndarray
+    sigma: np.ndarray
+    lift: np.ndarray
+    contact: np.ndarray
+    beta_mid: np.ndarray
+
+
+@lru_cache(maxsize=256)
+def cycle_tables(schedule: Schedule, n: int) -> CycleTables:
+    P = schedule.num_phases
+    swing, frac = schedule.swing, schedule.body_fraction
+    u = np.tile(np.arange(n) / n, P)
+    phase = np.repeat(np.arange(P), n)
+    h1 = 0.5 * (1 - np.cos(np.pi * u))
+    h2 = 0.5 * (1 - np.cos(2 * np.pi * u))
+    start = np.concatenate([[0.0], np.cumsum(frac)[:-1]])
+    beta = start[phase] + frac[phase] * h1
+    sp = schedule.swing_phase  # (6,)
+    sigma = np.where(phase[:, None] < sp, 0.0, np.where(phase[:, None] > sp, 1.0, h1[:, None]))
+    in_swing = swing[phase]
+    lift = np.where(in_swing, h2[:, None], 0.0)
+    b_start = start[sp]
+    b_end = start[sp] + frac[sp]
+    beta_mid = (b_start + b_end - 1.0) / 2.0
+    return CycleTables(u, phase, beta, sigma, lift, ~in_swing, beta_mid)
+
+
+def nominal_footprint(robot: Robot):
+    """Nominal feet in the walking frame ``(6, 3)``: x, y of the nominal stance, z = 0 (ground)."""
+    f = foot_positions(robot, robot.q_nominal)
+    return f.at[:, 2].set(0.0)
+
+
+def _displace(beta, stride, turn, x):
+    """D(β): the body's motion after a fraction β of the cycle, applied to points ``x (..., 3)``."""
+    a = beta * turn
+    c, s = jnp.cos(a), jnp.sin(a)
+    xr = c * x[..., 0] - s * x[..., 1] + beta * stride[..., 0]
+    yr = s * x[..., 0] + c * x[..., 1] + beta * stride[..., 1]
+    return jnp.stack([xr, yr, x[..., 2]], -1)
+
+
+def _to_ground(walk_xy, walk_yaw, x):
+    c, s = jnp.cos(walk_yaw), jnp.sin(walk_yaw)
+    return jnp.stack([walk_xy[..., 0] + c * x[..., 0] - s * x[..., 1],
+                      walk_xy[..., 1] + s * x[..., 0] + c * x[..., 1], x[..., 2]], -1)
+
+
+def steady_state_start(robot: Robot, schedule: Schedule, params: GaitParams, n: int = 1):
+    """Feet in G ``(6, 3)`` at the start of a steady-state cycle (walking frame at the origin)."""
+    tabs = cycle_tables(schedule, n)
+    nom = nominal_footprint(robot).astype(params.period.dtype)
+    beta_mid = jnp.asarray(tabs.beta_mid, params.period.dtype)
+    return _displace(beta_mid, params.stride, params.turn, nom)
+
+
+def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: int,
+                     walk_xy=None, walk_yaw=None, feet_start=None):
+    """One cycle of feet and body, before IK (single parameter set; ``vmap`` for batches).
+
+    Starts from the walking pose (``walk_xy (2,)``, ``walk_yaw ()``, default the origin) with the
+    feet at ``feet_start (6, 3)`` in G (default: the steady state). Returns ``dict`` with
+    ``feet_ground (K, 6, 3)``, ``feet_body (K, 6, 3)``, ``body_pose (K, 6)``, ``t (K,)`` (from 0)
+    and the end state ``walk_xy``, ``walk_yaw``, ``feet`` (the feet after the cycle, ``P_last``).
+    """
+    dt = params.period.dtype
+    tabs = cycle_tables(schedule, n)
+    walk_xy = jnp.zeros(2, dt) if walk_xy is None else walk_xy
+    walk_yaw = jnp.zeros((), dt) if walk_yaw is None else walk_yaw
+    nom = nominal_footprint(robot).astype(dt)
+    beta_mid = jnp.asarray(tabs.beta_mid, dt)
+    post_h = _displace(jnp.ones((), dt), params.stride, params.turn,
+                       _displace(beta_mid, params.stride, params.turn, nom))
+    post = _to_ground(walk_xy, walk_yaw, post_h)
+    if feet_start is None:
+        feet_start = _to_ground(walk_xy, walk_yaw, _displace(beta_mid, params.stride,
+                                                             params.turn, nom))
+    sigma = jnp.asarray(tabs.sigma, dt)[..., None]  # (K, 6, 1)
+    feet = feet_start + sigma * (post - feet_start)  # eq 6, n = 1 in x, y (chord for rotation)
+    feet = feet.at[..., 2].set(params.lift * jnp.asarray(tabs.lift, dt))  # eq 6, n = 2 in z
+    beta = jnp.asarray(tabs.beta, dt)
+    # body: eq 6 with n = 1 in x, y and yaw (eq 10 about its own z axis), n = 0 in z
+    c, s = jnp.cos(walk_yaw), jnp.sin(walk_yaw)
+    bx = beta * params.stride[0]
+    by = beta * params.stride[1]
+    wxy = jnp.stack([walk_xy[0] + c * bx - s * by, walk_xy[1] + s * bx + c * by], -1)
+    wyaw = walk_yaw + beta * params.turn
+    K = beta.shape[0]
+    h = jnp.broadcast_to(params.body_height, (K,))
+    post_k = jnp.broadcast_to(params.posture, (K, 6))
+    cen_k = jnp.broadcast_to(params.centre, (K, 3))
+    feet_b = feet_in_body(feet, wxy, wyaw, h, post_k, cen_k)
+    pose = body_pose_vector(wxy, wyaw, h, post_k, cen_k)
+    t = jnp.asarray(tabs.u + tabs.phase, dt) * params.period
+    end_xy = jnp.stack([walk_xy[0] + c * params.stride[0] - s * params.stride[1],
+                        walk_xy[1] + s * params.stride[0] + c * params.stride[1]])
+    return dict(feet_ground=feet, feet_body=feet_b, body_pose=pose, t=t, walk_xy=end_xy,
+                walk_yaw=walk_yaw + params.turn, feet=post)
+
+
+def solve_trajectory_ik(robot: Robot, feet_body, method: str = "auto", q_init=None):
+    """IK at every sample ``feet_body (K, 6, 3)``; the numerical solver is warm-started along time."""
+    if method == "auto":
+        method = "closed_form" if robot.closed_form else "numerical"
+    if method == "closed_form":
+        return solve_ik(robot, feet_body, method="closed_form")
+    q0 = robot.q_nominal.astype(feet_body.dtype) if q_init is None else q_init
+
+    def step(q_prev, target):
+        r = solve_ik(robot, target, q_init=q_prev, method="numerical")
+        return r.q, r
+
+    _, res = jax.lax.scan(step, q0, feet_body)
+    return res
+
+
+@partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "ik"))
+def gait_trajectory(robot: Robot, schedule: Schedule, params: GaitParams,
+                    samples_per_phase: int = 16, ik: str = "auto") -> Trajectory:
+    """One steady-state cycle of a gait for one parameter set (``jax.vmap`` it over ``params``).
+
+    ``schedule`` (static) is the gait × motion; ``params`` a :class:`GaitParams` of scalars.
+    Returns a :class:`Trajectory` with K = ``len(S) · samples_per_phase`` samples.
+    """
+    tabs = cycle_tables(schedule, samples_per_phase)
+    kin = cycle_kinematics(robot, schedule, params, samples_per_phase)
+    res = solve_trajectory_ik(robot, kin["feet_body"], ik)
+    return Trajectory(t=kin["t"], phase=jnp.asarray(tabs.phase), contact=jnp.asarray(tabs.contact),
+                      feet_ground=kin["feet_ground"], feet_body=kin["feet_body"],
+                      body_pose=kin["body_pose"], q=res.q, reachable=res.reachable,
+                      residual=res.residual)
+
+
+def joint_speeds_periodic(q, period, samples_per_phase: int):
+    """Joint speeds of a periodic cycle by central differences ``(..., K, 6, 4)`` in rad/s.
+
+    The steady-state cycle is periodic in the body frame, so sample K wraps to sample 0.
+    """
+    dt = period / samples_per_phase
+    dq = jnp.roll(q, -1, axis=-3) - jnp.roll(q, 1, axis=-3)
+    dq = jnp.arctan2(jnp.sin(dq), jnp.cos(dq))
+    return dq / (2.0 * jnp.asarray(dt)[..., None, None, None])
+
+
+def mean_speed(schedule: Schedule, params: GaitParams):
+    """``|stride| / (len(S) · T)`` in m/s ``(...)``."""
+    return jnp.linalg.norm(params.stride, axis=-1) / (schedule.num_phases * params.period)

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from .kinematics import foot_positions, joint_thetas, leg_frames
+from ._batching import batched
 from .robot import Robot
 
 __all__ = ["IKResult", "solve_ik", "solve_ik_closed_form", "solve_ik_numerical", "analytic_jacobian"]
@@ -42,17 +43,22 @@ def _wrap(x):
 
 
 def _within_limits(robot: Robot, q, tol):
-    return jnp.all((q >= robot.q_min - tol) & (q <= robot.q_max + tol), axis=-1)
+    return jnp.all((q >= (robot.q_min - tol).astype(q.dtype)) & (q <= (robot.q_max + tol).astype(q.dtype)), axis=-1)
 
 
 def _finish(robot: Robot, q, target, extra_ok=True):
     """Residual, reachable flag, and NaN-free output for a candidate solution."""
-    q = jnp.where(jnp.isfinite(q), q, robot.q_nominal)
+    q = jnp.where(jnp.isfinite(q), q, robot.q_nominal.astype(q.dtype))
     res = jnp.linalg.norm(foot_positions(robot, q) - target, axis=-1)
     tol = robot.ik_tolerance
     lim_tol = jnp.asarray(1e-9, q.dtype) if q.dtype == jnp.float64 else jnp.asarray(1e-5, q.dtype)
     ok = (res <= tol) & _within_limits(robot, q, lim_tol) & extra_ok & jnp.isfinite(res)
     return IKResult(q, jnp.where(jnp.isfinite(res), res, jnp.inf), ok)
+
+
+@batched("(6,3)->(6,4),(6),(6)")
+def _closed_form(robot: Robot, p):
+    return tuple(_closed_form_core(robot, p))
 
 
 def solve_ik_closed_form(robot: Robot, feet_body) -> IKResult:
@@ -61,7 +67,10 @@ def solve_ik_closed_form(robot: Robot, feet_body) -> IKResult:
     ``feet_body (..., 6, 3)`` → :class:`IKResult`. The knee branch is the nominal stance's.
     Angles are wrapped to within π of the nominal stance.
     """
-    p = jnp.asarray(feet_body)
+    return IKResult(*_closed_form(robot, feet_body))
+
+
+def _closed_form_core(robot: Robot, p) -> IKResult:
     dtype = p.dtype
     eps = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-6, dtype)
     d, a = robot.dh_d.astype(dtype), robot.dh_a.astype(dtype)
@@ -92,13 +101,14 @@ def solve_ik_closed_form(robot: Robot, feet_body) -> IKResult:
     return _finish(robot, q, p, geom_ok)
 
 
+@batched("(6,4)->(6,3,4)")
 def analytic_jacobian(robot: Robot, q):
     """Geometric Jacobian of each foot, ``(..., 6, 3, 4)``: column k = z_{k-1} × (p_foot − o_{k-1})."""
     F = leg_frames(robot, q)
-    z = F[..., :4, :3, 2]  # axes of joints 1-4: z of frames 0-3
-    o = F[..., :4, :3, 3]
-    pf = F[..., 4, :3, 3]
-    return jnp.swapaxes(jnp.cross(z, pf[..., None, :] - o), -1, -2)
+    z = F[:, :4, :3, 2]  # axes of joints 1-4: z of frames 0-3
+    o = F[:, :4, :3, 3]
+    pf = F[:, 4, :3, 3]
+    return jnp.swapaxes(jnp.cross(z, pf[:, None, :] - o), -1, -2)
 
 
 def _constraint(robot: Robot, q):
@@ -116,10 +126,16 @@ def solve_ik_numerical(robot: Robot, feet_body, q_init=None, iterations: int | N
     projection onto the joint limits; differentiable by unrolling.
     """
     p = jnp.asarray(feet_body)
-    dtype = p.dtype
-    q0 = jnp.broadcast_to(robot.q_nominal.astype(dtype), p.shape[:-1] + (4,)) if q_init is None \
-        else jnp.broadcast_to(jnp.asarray(q_init, dtype), p.shape[:-1] + (4,))
+    q0 = robot.q_nominal if q_init is None else q_init
+    q0 = jnp.broadcast_to(jnp.asarray(q0, p.dtype), p.shape[:-1] + (4,))
     n_iter = robot.ik_iterations if iterations is None else iterations
+    core = jnp.vectorize(lambda pp, qq: tuple(_lm_core(robot, pp, qq, n_iter)),
+                         signature="(6,3),(6,4)->(6,4),(6),(6)")
+    return IKResult(*core(p, q0))
+
+
+def _lm_core(robot: Robot, p, q0, n_iter: int) -> IKResult:
+    dtype = p.dtype
     lam0 = jnp.broadcast_to(robot.ik_damping.astype(dtype), p.shape[:-1])
     eye4 = jnp.eye(4, dtype=dtype)
     qmin, qmax = robot.q_min.astype(dtype), robot.q_max.astype(dtype)
@@ -140,21 +156,21 @@ def solve_ik_numerical(robot: Robot, feet_body, q_init=None, iterations: int | N
         r = residual(q)
         J = analytic_jacobian(robot, q)  # (..., 6, 3, 4)
         if nominal:
-            JJt = J @ jnp.swapaxes(J, -1, -2) + lam[..., None, None] * jnp.eye(3, dtype=dtype)
+            JJt = J @ jnp.swapaxes(J, -1, -2) + lam[:, None, None] * jnp.eye(3, dtype=dtype)[None]
             dq_task = -jnp.swapaxes(J, -1, -2) @ jnp.linalg.solve(JJt, r[..., None])
             pinv = jnp.swapaxes(J, -1, -2) @ jnp.linalg.inv(JJt)
-            null = eye4 - pinv @ J
+            null = eye4[None] - pinv @ J
             dq = dq_task[..., 0] + robot.ik_nominal_weight * jnp.einsum(
-                "...ij,...j->...i", null, robot.q_nominal - q)
+                "lij,lj->li", null, robot.q_nominal.astype(dtype) - q)
         else:
-            Ja = jnp.concatenate([J, jnp.broadcast_to(angle_row, J.shape[:-2] + (1, 4))], -2)
-            JtJ = jnp.swapaxes(Ja, -1, -2) @ Ja + lam[..., None, None] * eye4
-            g = jnp.einsum("...ji,...j->...i", Ja, r)
+            Ja = jnp.concatenate([J, jnp.broadcast_to(angle_row, (6, 1, 4))], -2)
+            JtJ = jnp.swapaxes(Ja, -1, -2) @ Ja + lam[:, None, None] * eye4[None]
+            g = jnp.einsum("lji,lj->li", Ja, r)
             dq = -jnp.linalg.solve(JtJ, g[..., None])[..., 0]
         dq = jnp.where(jnp.isfinite(dq), dq, 0.0)
         q_new = jnp.clip(q + dq, qmin, qmax)
         better = cost(residual(q_new)) < cost(r)
-        q = jnp.where(better[..., None], q_new, q)
+        q = jnp.where(better[:, None], q_new, q)
         lam = jnp.clip(jnp.where(better, lam / 3.0, lam * 4.0), 1e-12, 1e6)
         return (q, lam), None
 

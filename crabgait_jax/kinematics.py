@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._batching import batched
 from .robot import Robot
 
 __all__ = [
@@ -53,19 +54,20 @@ def base_transform(base_pos):
 
 def joint_thetas(robot: Robot, q):
     """DH θ of every joint ``(..., 6, 4)``: joint angle + DH offset, plus the base yaw on joint 1."""
-    yaw = jnp.zeros_like(robot.dh_theta).at[:, 0].set(robot.base_yaw)
-    return q + robot.dh_theta + yaw
+    off = robot.dh_theta.at[:, 0].add(robot.base_yaw)
+    return q + off.astype(q.dtype)
 
 
+@batched("(6,4)->(6,5,4,4)")
 def leg_frames(robot: Robot, q):
     """Eq 1, every frame of every leg in B: ``(..., 6, 5, 4, 4)`` = base i0, then after joints 1-4.
 
     Frame 4 is the foot tip i4: ``B_T_i4 = B_T_i0 · A_i1 · A_i2 · A_i3 · A_i4``.
     """
-    q = jnp.asarray(q)
     theta = joint_thetas(robot, q)
-    A = dh_transform(theta, robot.dh_d, robot.dh_a, robot.dh_alpha)  # (..., 6, 4, 4, 4)
-    T = jnp.broadcast_to(base_transform(robot.base_pos).astype(A.dtype), q.shape[:-1] + (4, 4))
+    A = dh_transform(theta, robot.dh_d.astype(q.dtype), robot.dh_a.astype(q.dtype),
+                     robot.dh_alpha.astype(q.dtype))  # (6, 4, 4, 4)
+    T = base_transform(robot.base_pos).astype(A.dtype)
     frames = [T]
     for k in range(4):
         T = T @ A[..., k, :, :]
@@ -73,19 +75,20 @@ def leg_frames(robot: Robot, q):
     return jnp.stack(frames, -3)
 
 
+@batched("(6,4)->(6,3)")
 def foot_positions(robot: Robot, q):
     """Feet in B ``(..., 6, 3)`` by the fused DH chain (position-only, no 4x4 products).
 
     Same result as ``leg_frames(robot, q)[..., 4, :3, 3]`` with a third of the arithmetic: the
     chain is carried as a rotation (3x3) and a position (3) and the last rotation is skipped.
     """
-    q = jnp.asarray(q)
     theta = joint_thetas(robot, q)
     ct, st = jnp.cos(theta), jnp.sin(theta)
-    ca, sa = jnp.cos(robot.dh_alpha), jnp.sin(robot.dh_alpha)
-    d, a = robot.dh_d, robot.dh_a
+    dt = q.dtype
+    ca, sa = jnp.cos(robot.dh_alpha).astype(dt), jnp.sin(robot.dh_alpha).astype(dt)
+    d, a = robot.dh_d.astype(dt), robot.dh_a.astype(dt)
     # R, p after joint k: p += R @ [a cθ, a sθ, d]; R = R @ Rz(θ) Rx(α)
-    p = jnp.broadcast_to(robot.base_pos.astype(ct.dtype), q.shape[:-1] + (3,))
+    p = robot.base_pos.astype(dt)
     R = None
     for k in range(4):
         c, s = ct[..., k], st[..., k]
@@ -129,26 +132,23 @@ def _single_leg_fk(robot: Robot, leg: int):
     return f
 
 
+@batched("(6,4)->(6,3,4)")
 def leg_jacobian(robot: Robot, q):
     """d foot / d q per leg, by ``jax.jacfwd``: ``(..., 6, 3, 4)``."""
-    q = jnp.asarray(q)
-
-    def per_sample(q64):  # (6, 4) -> (6, 3, 4)
-        return jnp.stack([jax.jacfwd(_single_leg_fk(robot, i))(q64[i]) for i in range(6)])
-
-    flat = q.reshape((-1, 6, 4))
-    return jax.vmap(per_sample)(flat).reshape(q.shape[:-2] + (6, 3, 4))
+    return jnp.stack([jax.jacfwd(_single_leg_fk(robot, i))(q[i]) for i in range(6)])
 
 
+@batched("(6,4)->(6,4,3)")
 def link_coms(robot: Robot, q):
     """Centre of mass of every link in B: ``(..., 6, 4, 3)`` (link k's COM given in DH frame k)."""
-    F = leg_frames(robot, q)[..., 1:, :, :]  # (..., 6, 4, 4, 4)
-    return jnp.einsum("...ij,...j->...i", F[..., :3, :3], robot.link_com) + F[..., :3, 3]
+    F = leg_frames(robot, q)[:, 1:]  # (6, 4, 4, 4)
+    return jnp.einsum("lkij,lkj->lki", F[..., :3, :3], robot.link_com.astype(q.dtype)) + F[..., :3, 3]
 
 
+@batched("(6,4)->(3)")
 def robot_com(robot: Robot, q):
     """Whole-robot centre of mass in B ``(..., 3)``: body plus the 24 link masses."""
     c = link_coms(robot, q)
-    m = robot.link_mass
+    m = robot.link_mass.astype(q.dtype)
     total = robot.body_mass + jnp.sum(m)
-    return (robot.body_mass * robot.body_com + jnp.einsum("...lkj,lk->...j", c, m)) / total
+    return (robot.body_mass * robot.body_com + jnp.einsum("lkj,lk->j", c, m)) / total

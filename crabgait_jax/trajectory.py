@@ -185,7 +185,7 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
         feet_start = _to_ground(walk_xy, walk_yaw, _displace(beta_mid, params.stride,
                                                              params.turn, nom))
     sigma = jnp.asarray(tabs.sigma, dt)[..., None]  # (K, 6, 1)
-    feet = feet_start + sigma * (post - feet_start)  # eq 6, n = 1 in x, y (chord for rotation)
+    feet = feet_start[None] + sigma * (post - feet_start)[None]  # eq 6, n = 1 in x, y (chord for rotation)
     feet = feet.at[..., 2].set(params.lift * jnp.asarray(tabs.lift, dt))  # eq 6, n = 2 in z
     beta = jnp.asarray(tabs.beta, dt)
     # body: eq 6 with n = 1 in x, y and yaw (eq 10 about its own z axis), n = 0 in z

@@ -1,0 +1,131 @@
+"""Non-contact loads on the submerged robot: gravity, buoyancy and current drag.
+
+- Gravity ``−m g`` at the whole-robot centre of mass (body + 24 links).
+- Buoyancy ``ρ g V`` at the centre of buoyancy (hull volume at ``body.centre_of_buoyancy``, each
+  link's volume at its centre of mass).
+- Current drag ``½ ρ C_d A |v| v``: a uniform horizontal current of given speed and direction
+  (where the water flows to, rad from +x of G counter-clockwise) with a power-law boundary-layer
+  profile ``v(z) = v_ref (z / z_ref)^p`` above the sea floor. The hull's projected area depends on
+  its attitude (a box: ``Σ_k |n_k · v̂| A_k``) and it acts at the configured centre of pressure; each
+  leg link is a cylinder in cross-flow (``½ ρ C_d D L |v⊥| v⊥``) at its mid-point. Crouching lowers
+  the hull into slower water; pitching changes the area the current sees.
+
+Shapes: joint angles ``(..., 6, 4)``, body pose ``(..., 6)``; results ``(..., 3)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._batching import batched
+from .kinematics import leg_frames
+from .robot import Robot
+from .spatial import rpy_matrix
+
+__all__ = ["Current", "current", "Loads", "net_load", "current_at_height", "body_frame"]
+
+_MIN_HEIGHT = 0.02  # m: the profile is evaluated no lower than this above the floor
+
+
+@dataclasses.dataclass(frozen=True)
+class Current:
+    """A uniform current: ``speed (...)`` m/s at the reference height, ``direction (...)`` rad
+    (where the water flows to, from +x of G, counter-clockwise)."""
+
+    speed: jax.Array
+    direction: jax.Array
+
+
+jax.tree_util.register_dataclass(Current, data_fields=["speed", "direction"], meta_fields=[])
+
+
+def current(speed=0.0, direction=0.0, dtype=None) -> Current:
+    dt = dtype or jnp.result_type(float)
+    return Current(jnp.asarray(speed, dt), jnp.asarray(direction, dt))
+
+
+class Loads(NamedTuple):
+    """Net non-contact load in G: ``force (..., 3)`` N, ``moment (..., 3)`` N m about G's origin,
+    ``com (..., 3)`` the centre of mass, and the parts (``gravity``, ``buoyancy``, ``drag`` forces)."""
+
+    force: jax.Array
+    moment: jax.Array
+    com: jax.Array
+    gravity: jax.Array
+    buoyancy: jax.Array
+    drag: jax.Array
+
+
+def body_frame(body_pose):
+    """(R ``(..., 3, 3)``, p ``(..., 3)``) of ``body_pose (..., 6)`` = x, y, z, roll, pitch, yaw."""
+    return rpy_matrix(body_pose[..., 3], body_pose[..., 4], body_pose[..., 5]), body_pose[..., :3]
+
+
+def current_at_height(robot: Robot, cur: Current, z):
+    """Current velocity ``(..., 3)`` in G at heights ``z (...)`` above the floor (power-law profile)."""
+    zc = jnp.maximum(z, _MIN_HEIGHT)
+    s = cur.speed * (zc / robot.current_ref_height) ** robot.current_exponent
+    return jnp.stack([s * jnp.cos(cur.direction), s * jnp.sin(cur.direction), jnp.zeros_like(s)], -1)
+
+
+def _drag(rho, cd, area, v):
+    speed = jnp.sqrt(jnp.sum(v * v, -1, keepdims=True) + 1e-24)
+    return 0.5 * rho * cd * area[..., None] * speed * v
+
+
+def net_load(robot: Robot, q, body_pose, cur: Current) -> Loads:
+    """Gravity + buoyancy + drag on the robot at joint angles ``q (..., 6, 4)`` and pose ``(..., 6)``.
+
+    ``cur`` leaves broadcast against the batch dims of ``body_pose``.
+    """
+    return Loads(*_net_load(robot, q, body_pose, cur.speed, cur.direction))
+
+
+@batched("(6,4),(6),(),()->(3),(3),(3),(3),(3),(3)")
+def _net_load(robot: Robot, q, body_pose, speed, direction):
+    dt = q.dtype
+    cur = Current(speed, direction)
+    R, p = body_frame(body_pose)
+    to_g = lambda x: x @ R.T + p[None, :]  # noqa: E731  (n, 3) in B -> G
+    F = leg_frames(robot, q)  # (6, 5, 4, 4) in B
+    link_R, link_o = F[:, 1:, :3, :3], F[:, 1:, :3, 3]  # frames after joints 1-4
+    com_links_b = jnp.einsum("lkij,lkj->lki", link_R, robot.link_com.astype(dt)) + link_o
+    com_links = to_g(com_links_b.reshape(24, 3))
+    body_com = to_g(robot.body_com.astype(dt)[None, :])[0]
+    m_links = robot.link_mass.astype(dt).reshape(24)
+    m_tot = robot.body_mass + jnp.sum(m_links)
+    com = (robot.body_mass * body_com + m_links @ com_links) / m_tot
+    g, rho = robot.gravity, robot.water_density
+    zero = jnp.zeros((), dt)
+    f_grav = jnp.stack([zero, zero, -m_tot * g])
+    v_links = robot.link_volume.astype(dt).reshape(24)
+    v_tot = robot.body_volume + jnp.sum(v_links)
+    body_cob = to_g(robot.body_cob.astype(dt)[None, :])[0]
+    cob = (robot.body_volume * body_cob + v_links @ com_links) / jnp.maximum(v_tot, 1e-12)
+    f_buoy = jnp.stack([zero, zero, rho * g * v_tot])
+    # hull drag: projected box area along the flow, at the centre of pressure
+    cop = to_g(robot.body_cop.astype(dt)[None, :])[0]
+    v_body = current_at_height(robot, cur, cop[2])
+    vhat = v_body / jnp.sqrt(jnp.sum(v_body**2) + 1e-24)
+    L, W, H = robot.body_size[0], robot.body_size[1], robot.body_size[2]
+    face = jnp.stack([W * H, L * H, L * W]).astype(dt)  # areas normal to body x, y, z
+    area = jnp.sum(jnp.abs(R.T @ vhat) * face)
+    f_body = _drag(rho, robot.body_cd, area, v_body)
+    # leg drag: cylinders in cross-flow at link mid-points
+    ends = to_g(F[:, :, :3, 3].reshape(30, 3)).reshape(6, 5, 3)
+    seg = ends[:, 1:] - ends[:, :-1]  # (6, 4, 3)
+    mid = 0.5 * (ends[:, 1:] + ends[:, :-1])
+    length = jnp.sqrt(jnp.sum(seg**2, -1) + 1e-24)
+    e = seg / length[..., None]
+    v_leg = current_at_height(robot, Current(jnp.broadcast_to(speed, (6, 4)),
+                                             jnp.broadcast_to(direction, (6, 4))), mid[..., 2])
+    v_perp = v_leg - jnp.sum(v_leg * e, -1, keepdims=True) * e
+    f_leg = _drag(rho, robot.leg_cd, robot.leg_diameter * length, v_perp)  # (6, 4, 3)
+    force = f_grav + f_buoy + f_body + jnp.sum(f_leg, (0, 1))
+    moment = (jnp.cross(com, f_grav) + jnp.cross(cob, f_buoy) + jnp.cross(cop, f_body)
+              + jnp.sum(jnp.cross(mid, f_leg), (0, 1)))
+    return force, moment, com, f_grav, f_buoy, f_body + jnp.sum(f_leg, (0, 1))

@@ -1,0 +1,444 @@
+"""``crabgait``: the command-line front end — the only module that parses flags and prints.
+
+Bad input of any kind ends with one line on stderr naming the field and the value, exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError
+
+EXIT_BAD_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own errors: one line, exit 2
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _floats(text: str, n: int | None, flag: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"{flag} = {text!r}: expected {n or 'some'} comma-separated numbers") from None
+    if n is not None and len(vals) != n:
+        raise ConfigError(f"{flag} = {text!r}: expected {n} comma-separated numbers, got {len(vals)}")
+    if not all(math.isfinite(v) for v in vals):
+        raise ConfigError(f"{flag} = {text!r}: numbers must be finite")
+    return vals
+
+
+def _positive(x: float, flag: str, strict=True) -> float:
+    if not math.isfinite(x) or (x <= 0 if strict else x < 0):
+        raise ConfigError(f"{flag} = {x!r}: expected a {'positive' if strict else 'non-negative'} finite number")
+    return x
+
+
+def _setup_jax(x64: bool):
+    os.environ.setdefault("JAX_PLATFORMS", os.environ.get("CRABGAIT_PLATFORM", "cpu"))
+    import jax
+
+    jax.config.update("jax_enable_x64", bool(x64))
+    return jax
+
+
+def _version_text() -> str:
+    from .provenance import git_revision, versions
+
+    v = versions()
+    lines = [f"crabgait_jax {v.get('crabgait_jax')} (git {git_revision()})"]
+    lines += [f"  {k} {val}" for k, val in v.items() if k != "crabgait_jax"]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------
+# demo: the kinematics demo
+# ------------------------------------------------------------------------------------------
+
+def cmd_demo(args) -> int:
+    jax = _setup_jax(True)
+    import jax.numpy as jnp
+
+    from . import forward_kinematics, load_robot, solve_ik, to_mjcf
+    from .provenance import to_json
+
+    robot = load_robot(args.robot)
+    t0 = time.perf_counter()
+    feet = np.asarray(forward_kinematics(robot, robot.q_nominal))
+    print(f"robot {robot.name}: {len(robot.leg_names)} legs x 4 joints, "
+          f"{float(robot.total_mass):.1f} kg in air, displaced volume {float(robot.total_volume):.3f} m^3")
+    print("nominal stance feet in B [m]:")
+    for i, n in enumerate(robot.leg_names):
+        print(f"  leg {i + 1} ({n}): x={feet[i, 0]:+.4f} y={feet[i, 1]:+.4f} z={feet[i, 2]:+.4f}")
+    rng = np.random.default_rng(0)
+    q = rng.uniform(np.asarray(robot.q_min) + 0.05, np.asarray(robot.q_max) - 0.05, (256, 6, 4))
+    q[..., 3] = np.asarray(robot.foot_angle)[None, :] - q[..., 1] - q[..., 2]  # on the rule's manifold
+    ok = np.all((q >= np.asarray(robot.q_min)) & (q <= np.asarray(robot.q_max)), axis=(1, 2))
+    q = jnp.asarray(q[ok])
+    f = forward_kinematics(robot, q)
+    res = solve_ik(robot, f)
+    err = float(jnp.max(jnp.linalg.norm(forward_kinematics(robot, res.q) - f, axis=-1)))
+    rate = float(jnp.mean(res.reachable))
+    print(f"IK round trip q -> FK -> IK -> FK on {q.shape[0]} random stances: max foot error "
+          f"{err:.2e} m, reachable {100 * rate:.1f} %")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    xml = to_mjcf(robot)
+    (out / f"{robot.name}.xml").write_text(xml)
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_string(xml)
+    print(f"MJCF: {out / (robot.name + '.xml')} ({m.njnt} joints, {m.nsite} foot sites, "
+          f"{float(np.sum(m.body_mass)):.1f} kg)")
+    summary = {"feet_nominal": feet, "ik_round_trip_max_error_m": err, "ik_reachable": rate,
+               "mjcf": str(out / f"{robot.name}.xml"), "seconds": time.perf_counter() - t0}
+    (out / "demo.json").write_text(to_json(summary))
+    return 0
+
+
+def cmd_export_mjcf(args) -> int:
+    _setup_jax(True)
+    from . import load_robot, to_mjcf
+
+    robot = load_robot(args.robot)
+    xml = to_mjcf(robot)
+    import mujoco
+
+    mujoco.MjModel.from_xml_string(xml)  # refuse to write a model MuJoCo cannot load
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(xml)
+    print(f"wrote {out}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------
+# schedule
+# ------------------------------------------------------------------------------------------
+
+def cmd_schedule(args) -> int:
+    from .gaits import get_schedule
+
+    period = _positive(args.period, "--period")
+    s = get_schedule(args.gait, args.motion, args.gaits)
+    js = s.to_json(period)
+    if args.json:
+        print(json.dumps(js))
+        return 0
+    print(f"gait {s.gait} ({js['type']}), {s.motion}: L_pair = {js['L_pair']}, S = {js['S']}")
+    print(f"{s.num_phases} phases x T = {period:g} s -> cycle {js['cycle_time']:g} s")
+    for i, ph in enumerate(js["phases"]):
+        what = f"swing legs {ph['swing']}" if ph["swing"] else "all feet down"
+        body = f", body moves {ph['body_fraction'] * 100:.0f} % of the stride" if ph["body"] else ""
+        print(f"  phase {i + 1}: S = {s.S[i]}: {what}{body}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------
+# simulate
+# ------------------------------------------------------------------------------------------
+
+def _run_from_flags(args):
+    from .gaits import MOTIONS, get_schedule
+    from .run import Segment
+    from .trajectory import gait_params
+
+    period = _positive(args.period, "--period")
+    lift = _positive(args.lift, "--lift")
+    height = _positive(args.body_height, "--body-height")
+    stride = _floats(args.stride, 2, "--stride")
+    if not math.isfinite(args.turn):
+        raise ConfigError(f"--turn = {args.turn!r}: expected a finite number (deg per cycle)")
+    hold = _floats(args.hold_posture, 6, "--hold-posture")
+    hold = [math.radians(v) for v in hold[:3]] + hold[3:]
+    centre = _floats(args.centre, 3, "--centre")
+    base = dict(stride=stride, turn=math.radians(args.turn), period=period, lift=lift,
+                body_height=height, posture=hold, centre=centre)
+    if args.posture:
+        segs = []
+        for text in args.posture:
+            v = _floats(text, 6, "--posture")
+            post = [math.radians(x) for x in v[:3]] + v[3:]
+            segs.append(Segment("posture", gait_params(**{**base, "posture": post})))
+        return segs, period
+    if not args.gait:
+        raise ConfigError("--gait: required (or --posture for a posture-only run, or --config)")
+    if args.cycles < 1:
+        raise ConfigError(f"--cycles = {args.cycles}: expected at least 1")
+    segs = []
+    entries = [(args.gait, args.cycles, args.motion)]
+    for text in args.then or []:
+        parts = text.split(":")
+        if len(parts) not in (2, 3):
+            raise ConfigError(f"--then = {text!r}: expected GAIT:CYCLES or GAIT:CYCLES:MOTION")
+        try:
+            n = int(parts[1])
+        except ValueError:
+            raise ConfigError(f"--then = {text!r}: cycles {parts[1]!r} is not an integer") from None
+        if n < 1:
+            raise ConfigError(f"--then = {text!r}: expected at least 1 cycle")
+        motion = parts[2] if len(parts) == 3 else "straight"
+        if motion not in MOTIONS:
+            raise ConfigError(f"--then = {text!r}: motion {motion!r} is not one of {list(MOTIONS)}")
+        entries.append((parts[0], n, motion))
+    for g, n, motion in entries:
+        get_schedule(g, motion, args.gaits)  # validates the name
+        # straight segments walk the stride without turning; rotation segments turn in place
+        prm = {**base, "turn": 0.0} if motion == "straight" else {**base, "stride": [0.0, 0.0]}
+        segs.append(Segment("walk", gait_params(**prm), g, motion, n))
+    return segs, period
+
+
+def _run_from_config(path, args):
+    from .config import MISSING, Ctx, read_toml
+    from .gaits import MOTIONS, get_schedule
+    from .params import canonical_name, check_value, known_names, to_model
+    from .run import Segment
+
+    raw = read_toml(path)
+    ctx = Ctx(Path(path).name)
+    ctx.table(raw, required=("segments",), optional=("robot", "samples_per_phase", "dt", "defaults",
+                                                     "current", "gaits"))
+    values = {}
+
+    def read_values(c: Ctx, tbl: dict, allowed_extra=()):
+        out = {}
+        for k, v in tbl.items():
+            if k in allowed_extra:
+                continue
+            if k == "stride" and isinstance(v, list):
+                xy = c.sub(k).vector(v, 2)
+                out["stride"] = math.hypot(*xy)
+                out["stride_direction"] = math.atan2(xy[1], xy[0])
+                continue
+            cn = canonical_name(k)
+            if cn is None:
+                c.sub(k).fail(v, f"unknown parameter (expected one of {known_names()})")
+            name, factor = cn
+            out[name] = check_value(c.sub(k), name, c.sub(k).number(v) * factor)
+        return out
+
+    if "defaults" in raw:
+        values.update(read_values(ctx.sub("defaults"), ctx.sub("defaults").table(raw["defaults"],
+                                                                              optional=list(raw["defaults"]))))
+    if "current" in raw:
+        values.update(read_values(ctx.sub("current"), raw["current"]))
+    segs_raw = raw["segments"]
+    if not isinstance(segs_raw, list) or not segs_raw:
+        ctx.sub("segments").fail(segs_raw, "expected a non-empty array of [[segments]] tables")
+    segs = []
+    for i, s in enumerate(segs_raw):
+        sc = ctx.sub("segments").sub(i + 1)
+        if not isinstance(s, dict):
+            sc.fail(s, "expected a table")
+        kind = sc.sub("kind").string(s.get("kind", "walk"), ("walk", "posture"))
+        v = {**values, **read_values(sc, s, allowed_extra=("kind", "gait", "motion", "cycles"))}
+        gp, cur = to_model(v)
+        if kind == "posture":
+            segs.append(Segment("posture", gp))
+            continue
+        if "gait" not in s:
+            sc.sub("gait").fail(MISSING, "missing required field")
+        motion = sc.sub("motion").string(s.get("motion", "straight"), MOTIONS)
+        cycles = sc.sub("cycles").integer(s.get("cycles", 1), lo=1)
+        try:
+            get_schedule(s["gait"], motion, args.gaits)
+        except ConfigError as e:
+            sc.sub("gait").fail(s["gait"], str(e).split(": ", 1)[-1])
+        segs.append(Segment("walk", gp, s["gait"], motion, cycles))
+    spp = raw.get("samples_per_phase")
+    dt = raw.get("dt")
+    if spp is not None:
+        spp = ctx.sub("samples_per_phase").integer(spp, lo=1, hi=10000)
+    elif dt is not None:
+        dt = ctx.sub("dt").number(dt, positive=True)
+    robot = raw.get("robot", args.robot)
+    _, cur0 = to_model(values)
+    return segs, float(segs[0].params.period), spp, dt, robot, cur0, raw
+
+
+def cmd_simulate(args) -> int:
+    _setup_jax(True)
+    import jax.numpy as jnp
+
+    from . import load_robot
+    from .loads import Current
+    from .provenance import provenance, to_json
+    from .run import simulate_run, unreachable_report
+
+    cfg_raw = None
+    robot_name = args.robot
+    cur = None
+    spp = None
+    dt = args.dt
+    if args.config:
+        segs, period, spp, dt_cfg, robot_name, cur, cfg_raw = _run_from_config(args.config, args)
+        dt = dt if dt is not None else dt_cfg
+    else:
+        segs, period = _run_from_flags(args)
+    if args.current is not None:
+        sp, dr = _floats(args.current, 2, "--current")
+        _positive(sp, "--current speed", strict=False)
+        cur = Current(jnp.asarray(sp), jnp.asarray(math.radians(dr)))
+    if spp is None:
+        if dt is None:
+            spp = 16
+        else:
+            _positive(dt, "--dt")
+            if dt > period:
+                raise ConfigError(f"--dt = {dt!r}: longer than the period T = {period!r} s")
+            spp = max(1, int(round(period / dt)))
+    robot = load_robot(robot_name)
+    t0 = time.perf_counter()
+    res = simulate_run(robot, segs, spp, cur, gaits_path=args.gaits)
+    wall = time.perf_counter() - t0
+    bad = unreachable_report(robot, res, limit=0)
+    for line in bad:
+        print(f"crabgait simulate: {line}", file=sys.stderr)
+    if bad and not args.allow_unreachable:
+        print("crabgait simulate: unreachable poses (no file written; --allow-unreachable writes it "
+              "anyway)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    config = {"robot": robot_name, "robot_fingerprint": robot.fingerprint(),
+              "samples_per_phase": spp, "argv": sys.argv[1:], "run_config": cfg_raw,
+              "segments": [{"kind": s.kind, "gait": s.gait, "motion": s.motion, "cycles": s.cycles,
+                            "params": {k: np.asarray(v).tolist() for k, v in vars(s.params).items()}}
+                           for s in segs],
+              "current": None if cur is None else {"speed": float(cur.speed),
+                                                    "direction_rad": float(cur.direction)}}
+    a = res.arrays
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {k: a[k] for k in ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_ground",
+                                 "body_pose", "q", "reachable", "ik_residual", "com_ground", "ssm",
+                                 "ssm_fluid", "nesm", "force_angle", "longitudinal")}
+    payload["gait_names"] = np.array(res.gait_names)
+    payload["leg_names"] = np.array(robot.leg_names)
+    payload["meta"] = np.array(to_json(provenance(config)))
+    tmp = out.with_name(out.name + ".tmp.npz")
+    np.savez(tmp, **payload)
+    os.replace(tmp, out)
+    print(f"wrote {out}: {len(a['t'])} samples over {a['t'][-1]:.2f} s ({wall:.2f} s wall); "
+          f"min ssm {np.min(a['ssm']):.3f} m, min ssm_fluid {np.min(a['ssm_fluid']):.3f} m, "
+          f"min nesm {np.min(a['nesm']):.3f} m, min force angle {np.degrees(np.min(a['force_angle'])):.1f} deg")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    _setup_jax(True)
+    from . import load_robot
+    from .plots import plot_run
+
+    path = Path(args.run)
+    if not path.exists():
+        raise ConfigError(f"{path}: no such file")
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays.get("meta", "{}")))
+    robot_name = args.robot or (meta.get("config") or {}).get("robot") or "cr200"
+    robot = load_robot(robot_name)
+    paths = plot_run(robot, arrays, [str(x) for x in arrays["gait_names"]], args.out,
+                     animate=not args.no_animation)
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="crabgait", description="Static gaits of the subsea hexapod Crabster (CR200): "
+                "kinematics, gaits, stability margins, sweeps, tuning, benchmarks.")
+    p.add_argument("--version", action="store_true", help="print package and dependency versions")
+    sub = p.add_subparsers(dest="cmd", parser_class=_Parser, metavar="COMMAND")
+
+    d = sub.add_parser("demo", help="kinematics demo: FK of the nominal stance, IK round trip, MJCF export")
+    d.add_argument("--robot", default="cr200")
+    d.add_argument("--out", default="results/demo")
+    d.set_defaults(func=cmd_demo)
+
+    e = sub.add_parser("export-mjcf", help="write the robot as a MuJoCo MJCF model")
+    e.add_argument("--robot", default="cr200")
+    e.add_argument("--out", default="cr200.xml")
+    e.set_defaults(func=cmd_export_mjcf)
+
+    s = sub.add_parser("schedule", help="print a gait's expanded cycle")
+    s.add_argument("gait")
+    s.add_argument("--motion", default="straight", choices=["straight", "rotation"])
+    s.add_argument("--json", action="store_true", help="print exactly one JSON object")
+    s.add_argument("--period", type=float, default=2.0, help="phase time T [s] (default 2)")
+    s.add_argument("--gaits", default=None, help="gaits TOML (default configs/gaits.toml)")
+    s.set_defaults(func=cmd_schedule)
+
+    m = sub.add_parser("simulate", help="simulate a run (segments of gaits, posture) to .npz")
+    m.add_argument("--config", help="run TOML with [[segments]] (see configs/runs/)")
+    m.add_argument("--robot", default="cr200")
+    m.add_argument("--gaits", default=None)
+    m.add_argument("--gait")
+    m.add_argument("--motion", default="straight", choices=["straight", "rotation"])
+    m.add_argument("--cycles", type=int, default=1)
+    m.add_argument("--then", action="append", metavar="G:N[:MOTION]",
+                   help="a further segment (repeatable), e.g. 4c:1 or 3c:2:rotation")
+    m.add_argument("--stride", default="0.3,0.0", metavar="X,Y", help="m per cycle (default 0.3,0)")
+    m.add_argument("--turn", type=float, default=15.0, metavar="DEG",
+                   help="turn per cycle of rotation segments [deg] (default 15); straight segments do not turn")
+    m.add_argument("--period", type=float, default=2.0, metavar="T", help="phase time [s]")
+    m.add_argument("--lift", type=float, default=0.2, metavar="H", help="foot lift [m]")
+    m.add_argument("--body-height", type=float, default=0.6, metavar="Z", help="body height [m]")
+    m.add_argument("--hold-posture", default="0,0,0,0,0,0", metavar="R,P,Y,X,Y,Z",
+                   help="posture held while walking (deg, m)")
+    m.add_argument("--posture", action="append", metavar="R,P,Y,X,Y,Z",
+                   help="posture-only run: move to this posture (deg, m) over one period; repeatable")
+    m.add_argument("--centre", default="0,0,0", metavar="X,Y,Z", help="rotation centre R in B [m]")
+    m.add_argument("--current", default=None, metavar="SPEED,DIR_DEG",
+                   help="current speed [m/s] and direction it flows to [deg from +x, CCW]")
+    m.add_argument("--dt", type=float, default=None, help="sample interval [s] (default T/16)")
+    m.add_argument("--out", default="run.npz")
+    m.add_argument("--allow-unreachable", action="store_true")
+    m.set_defaults(func=cmd_simulate)
+
+    pl = sub.add_parser("plot", help="plot a run .npz: gait diagram, joint 2, stick figures, GIF")
+    pl.add_argument("run")
+    pl.add_argument("--out", default="plots")
+    pl.add_argument("--robot", default=None)
+    pl.add_argument("--no-animation", action="store_true")
+    pl.set_defaults(func=cmd_plot)
+
+    for register in _EXTRA:
+        register(sub)
+    return p
+
+
+_EXTRA: list = []
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        print(_version_text())
+        return 0
+    if not getattr(args, "cmd", None):
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as e:
+        print(f"crabgait {args.cmd}: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"crabgait {args.cmd}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""Pictures (matplotlib, headless): gait diagrams (Fig 3, 7), joint-2 traces (Fig 11), stick
+figures (Fig 6, 8, 9), animations, margin traces, heatmaps and Pareto fronts.
+
+Only this module and the CLI write files; every function takes arrays and returns paths.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .robot import LEG_NAMES  # noqa: E402
+
+__all__ = ["gait_diagram", "joint_traces", "stick_figure", "animate_run", "margin_traces",
+           "plot_run", "heatmap", "pareto", "world_frames"]
+
+_COLORS = plt.get_cmap("tab10").colors
+
+
+def _segments_of(mask):
+    """Runs of True in a 1-D bool array as (start, stop) index pairs."""
+    m = np.concatenate([[False], mask, [False]]).astype(int)
+    d = np.diff(m)
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def gait_diagram(ax, t, contact, gait=None, gait_names=None, title="Gait diagram"):
+    """Legs (rows, L1 top) × time with a bar wherever the leg swings, like the paper's Fig 3 / 7."""
+    t = np.asarray(t)
+    dt = np.median(np.diff(t)) if t.size > 1 else 1.0
+    for leg in range(6):
+        for a, b in _segments_of(~np.asarray(contact)[:, leg]):
+            t1 = t[b] if b < t.size else t[-1] + dt
+            ax.barh(leg, t1 - t[a], left=t[a], height=0.6, color=_COLORS[leg % 10])
+    ax.set_yticks(range(6), [f"{i + 1} ({n})" for i, n in enumerate(LEG_NAMES)])
+    ax.invert_yaxis()
+    ax.set_xlabel("t [s]")
+    ax.set_title(title)
+    ax.set_xlim(t[0], t[-1])
+    ax.grid(axis="x", alpha=0.3)
+    if gait is not None and gait_names is not None:
+        g = np.asarray(gait)
+        changes = np.flatnonzero(np.diff(g) != 0) + 1
+        starts = np.concatenate([[0], changes])
+        for s in starts:
+            if g[s] >= 0:
+                ax.axvline(t[s], color="k", lw=0.8, ls="--")
+                ax.text(t[s], -0.7, f" {gait_names[g[s]]}", fontsize=8, va="bottom")
+
+
+def joint_traces(ax, t, q, joint=1, title=None):
+    """Angle of ``joint`` (0-based; 1 = joint 2) of each leg in degrees over time (Fig 11)."""
+    for leg in range(6):
+        ax.plot(t, np.degrees(np.asarray(q)[:, leg, joint]), label=f"{leg + 1} ({LEG_NAMES[leg]})",
+                color=_COLORS[leg % 10])
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(f"joint {joint + 1} [deg]")
+    ax.set_title(title or f"Joint {joint + 1} of each leg")
+    ax.legend(ncol=3, fontsize=7)
+    ax.grid(alpha=0.3)
+
+
+def world_frames(robot, q, body_pose):
+    """Leg frame origins in G ``(K, 6, 5, 3)`` and the hull corners ``(K, 8, 3)``."""
+    import jax.numpy as jnp
+
+    from .kinematics import leg_frames
+    from .spatial import rpy_matrix
+
+    q = jnp.asarray(q)
+    pose = jnp.asarray(body_pose, q.dtype)
+    F = np.asarray(leg_frames(robot, q))[..., :3, 3]  # (K, 6, 5, 3) in B
+    R = np.asarray(rpy_matrix(pose[:, 3], pose[:, 4], pose[:, 5]))
+    p = np.asarray(pose[:, :3])
+    legs = np.einsum("kij,klnj->klni", R, F) + p[:, None, None, :]
+    L, W, H = np.asarray(robot.body_size) / 2
+    corners = np.array([[sx * L, sy * W, sz * H] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    hull = np.einsum("kij,nj->kni", R, corners) + p[:, None, :]
+    return legs, hull
+
+
+_HULL_EDGES = [(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
+
+
+def stick_figure(ax, legs_k, hull_k, contact_k=None, view="top", com=None, support=True):
+    """One sample of the robot: top (x-y) or side (x-z) view, support polygon in the top view."""
+    i, j = (0, 1) if view == "top" else (0, 2)
+    for a, b in _HULL_EDGES:
+        ax.plot(hull_k[[a, b], i], hull_k[[a, b], j], color="0.3", lw=1)
+    for leg in range(6):
+        ax.plot(legs_k[leg, :, i], legs_k[leg, :, j], "-o", ms=2, color=_COLORS[leg % 10], lw=2)
+    if view == "top" and contact_k is not None and support:
+        feet = legs_k[:, -1, :2][np.asarray(contact_k)]
+        if len(feet) >= 3:
+            c = feet.mean(0)
+            order = np.argsort(np.arctan2(feet[:, 1] - c[1], feet[:, 0] - c[0]))
+            poly = feet[order]
+            ax.fill(poly[:, 0], poly[:, 1], alpha=0.12, color="tab:green")
+    if com is not None:
+        ax.plot(com[i], com[j], "kx", ms=8)
+    if view == "side":
+        ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]" if view == "top" else "z [m]")
+
+
+def margin_traces(ax, t, arrays):
+    for name in ("ssm", "ssm_fluid", "nesm", "longitudinal"):
+        if name in arrays:
+            ax.plot(t, arrays[name], label=name)
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("margin [m]")
+    ax.set_title("Stability margins")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+
+def animate_run(robot, arrays, path, fps=8, max_frames=60):
+    """An animated GIF of the run: top and side views side by side."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    K = len(arrays["t"])
+    idx = np.unique(np.linspace(0, K - 1, min(K, max_frames)).astype(int))
+    legs, hull = world_frames(robot, arrays["q"][idx], arrays["body_pose"][idx])
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 4), dpi=72)
+    lo = np.min(legs[..., :2], axis=(0, 1, 2)) - 0.3
+    hi = np.max(legs[..., :2], axis=(0, 1, 2)) + 0.3
+    zmax = max(float(np.max(hull[..., 2])), float(np.max(legs[..., 2]))) + 0.2
+
+    def draw(f):
+        a1.cla()
+        a2.cla()
+        k = idx[f]
+        com = arrays["com_ground"][k] if "com_ground" in arrays else None
+        stick_figure(a1, legs[f], hull[f], arrays["contact"][k], "top", com)
+        stick_figure(a2, legs[f], hull[f], None, "side", com)
+        a1.set_xlim(lo[0], hi[0])
+        a1.set_ylim(lo[1], hi[1])
+        a2.set_xlim(lo[0], hi[0])
+        a2.set_ylim(-0.1, zmax)
+        a1.set_title(f"top, t = {arrays['t'][k]:.2f} s")
+        a2.set_title("side")
+
+    anim = FuncAnimation(fig, draw, frames=len(idx))
+    anim.save(path, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return path
+
+
+def plot_run(robot, arrays, gait_names, out_dir, animate=True) -> list[Path]:
+    """Every picture of a run into ``out_dir``; returns the paths written."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    t = arrays["t"]
+    fig, ax = plt.subplots(figsize=(10, 3.5))
+    gait_diagram(ax, t, arrays["contact"], arrays.get("gait"), gait_names)
+    fig.tight_layout()
+    paths.append(out / "gait_diagram.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(10, 4))
+    joint_traces(ax, t, arrays["q"], 1, "Joint 2 of each leg (Fig 11)")
+    fig.tight_layout()
+    paths.append(out / "joint2.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    if "ssm" in arrays:
+        fig, ax = plt.subplots(figsize=(10, 3.5))
+        margin_traces(ax, t, arrays)
+        fig.tight_layout()
+        paths.append(out / "margins.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+
+    K = len(t)
+    picks = np.unique(np.linspace(0, K - 1, 4).astype(int))
+    legs, hull = world_frames(robot, arrays["q"][picks], arrays["body_pose"][picks])
+    fig, axes = plt.subplots(2, len(picks), figsize=(4 * len(picks), 7))
+    axes = np.atleast_2d(axes)
+    for c, k in enumerate(picks):
+        com = arrays["com_ground"][k] if "com_ground" in arrays else None
+        stick_figure(axes[0, c], legs[c], hull[c], arrays["contact"][k], "top", com)
+        axes[0, c].set_title(f"top, t = {t[k]:.2f} s")
+        stick_figure(axes[1, c], legs[c], hull[c], None, "side", com)
+        axes[1, c].set_title("side")
+    fig.tight_layout()
+    paths.append(out / "stick_figures.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    if animate:
+        paths.append(Path(animate_run(robot, arrays, out / "run.gif")))
+    return paths
+
+
+def heatmap(path, x, y, z, xlabel, ylabel, title, mask=None, cmap="viridis", zlabel=""):
+    """A heatmap of ``z (ny, nx)`` over grid vectors ``x (nx,)`` and ``y (ny,)``; ``mask`` cells grey."""
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    zz = np.ma.array(z, mask=None if mask is None else ~np.asarray(mask, bool))
+    cm = plt.get_cmap(cmap).copy()
+    cm.set_bad("0.8")
+    m = ax.pcolormesh(x, y, zz, shading="nearest", cmap=cm)
+    fig.colorbar(m, ax=ax, label=zlabel)
+    try:
+        if np.ma.count(zz) > 3 and len(x) > 1 and len(y) > 1:
+            ax.contour(x, y, np.asarray(z), levels=[0.0], colors="r", linewidths=1)
+    except (ValueError, TypeError):
+        pass
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def pareto_front(speed, margin):
+    """Indices of the non-dominated points (max speed, max margin), sorted by speed."""
+    order = np.argsort(-np.asarray(speed), kind="stable")
+    best = -np.inf
+    keep = []
+    for i in order:
+        if margin[i] > best:
+            keep.append(i)
+            best = margin[i]
+    return np.array(sorted(keep, key=lambda i: speed[i]), int)
+
+
+def pareto(path, groups, xlabel="mean speed [m/s]", ylabel="ssm_fluid_min [m]", title="Speed vs margin"):
+    """``groups``: {label: (speed, margin)} of feasible points; one front per label."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for c, (label, (s, m)) in enumerate(groups.items()):
+        s, m = np.asarray(s), np.asarray(m)
+        if s.size == 0:
+            continue
+        ax.scatter(s, m, s=4, alpha=0.15, color=_COLORS[c % 10])
+        idx = pareto_front(s, m)
+        ax.plot(s[idx], m[idx], "-o", ms=3, color=_COLORS[c % 10], label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,189 @@
+"""Runs: lists of segments with transitions through the shared control variables (Fig 5, 7).
+
+Every gait shares the state ``(φ, χ, ψ, body position, P_last)``: the held posture, the walking
+pose and the foot positions reached last. A segment starts where the previous one ended, so any
+gait may follow any other at a cycle boundary and body pose, feet and joint angles are continuous.
+When a segment asks for another posture, body height or rotation centre than the state holds, a
+posture phase of one period T (all feet down, eq 6 blend, eq 16) is inserted first.
+
+The first walking segment starts in its steady state; a run that starts with a posture segment
+starts from the nominal stance. Sample times are uniform within each segment (``samples_per_phase``
+per phase) and the run ends with one sample at its final time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .gaits import Schedule, get_schedule, gait_names
+from .loads import Current
+from .pipeline import motion_direction, sample_margins
+from .posture import body_pose_vector, cosine_blend, feet_in_body
+from .robot import Robot
+from .trajectory import (GaitParams, cycle_kinematics, cycle_tables, nominal_footprint,
+                         solve_trajectory_ik)
+
+__all__ = ["Segment", "RunResult", "simulate_run", "unreachable_report"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Segment:
+    """One segment of a run. ``kind``: ``"walk"`` (``cycles`` cycles of ``gait``/``motion``) or
+    ``"posture"`` (one period T from the current posture to ``params.posture`` about
+    ``params.centre``, all feet down). ``params`` holds scalar :class:`GaitParams`."""
+
+    kind: str
+    params: GaitParams
+    gait: str = ""
+    motion: str = "straight"
+    cycles: int = 1
+
+
+@dataclasses.dataclass
+class RunResult:
+    """Samples of a run as NumPy arrays (K samples); see :func:`simulate_run`."""
+
+    arrays: dict
+    gait_names: list
+    segments: list
+
+    def __getitem__(self, k):
+        return self.arrays[k]
+
+
+@partial(jax.jit, static_argnames=("schedule", "n"))
+def _walk_cycle(robot, schedule: Schedule, params, n, walk_xy, walk_yaw, feet):
+    return cycle_kinematics(robot, schedule, params, n, walk_xy, walk_yaw, feet)
+
+
+@partial(jax.jit, static_argnames=("n",))
+def _posture_phase(n, period, walk_xy, walk_yaw, h0, h1, p0, p1, c0, c1, feet):
+    """One posture phase: every component blends with eq 6 (n = 1) from state 0 to 1 over T."""
+    u = jnp.arange(n, dtype=period.dtype) / n
+    w = cosine_blend(u)
+    h = h0 + w * (h1 - h0)
+    post = p0[None] + w[:, None] * (p1 - p0)[None]
+    cen = c0[None] + w[:, None] * (c1 - c0)[None]
+    xy = jnp.broadcast_to(walk_xy, (n, 2))
+    yaw = jnp.broadcast_to(walk_yaw, (n,))
+    fg = jnp.broadcast_to(feet, (n, 6, 3))
+    return dict(feet_ground=fg, feet_body=feet_in_body(fg, xy, yaw, h, post, cen),
+                body_pose=body_pose_vector(xy, yaw, h, post, cen), t=u * period)
+
+
+def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int = 16,
+                 cur: Current | None = None, ik: str = "auto", gaits_path=None) -> RunResult:
+    """Simulate a run. Returns :class:`RunResult` with arrays ``t (K,)``, ``gait (K,)`` (index into
+    ``gait_names``, −1 for posture phases), ``segment (K,)``, ``phase (K,)`` (−1 posture),
+    ``contact (K, 6)``, ``feet_body``/``feet_ground (K, 6, 3)``, ``body_pose (K, 6)``,
+    ``q (K, 6, 4)``, ``reachable``/``ik_residual (K, 6)``, ``com_ground (K, 3)`` and the margins
+    ``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal (K,)``.
+    """
+    if not segments:
+        raise ValueError("a run needs at least one segment")
+    names = gait_names(gaits_path)
+    n = samples_per_phase
+    dtype = segments[0].params.period.dtype
+    cur = cur or Current(jnp.zeros((), dtype), jnp.zeros((), dtype))
+    first = segments[0]
+    p0 = first.params
+    state = dict(xy=jnp.zeros(2, dtype), yaw=jnp.zeros((), dtype), h=p0.body_height,
+                 posture=p0.posture if first.kind == "walk" else jnp.zeros(6, dtype),
+                 centre=p0.centre)
+    if first.kind == "walk":
+        kin0 = _walk_cycle(robot, get_schedule(first.gait, first.motion, gaits_path), p0, n,
+                           state["xy"], state["yaw"], None)
+        state["feet"] = kin0["feet_ground"][0].at[:, 2].set(0.0)
+    else:
+        state["feet"] = nominal_footprint(robot).astype(dtype)
+
+    chunks, t0 = [], 0.0
+    dirs = []
+
+    def emit(kin, gait_idx, seg_idx, phase, contact, direction):
+        nonlocal t0
+        k = kin["t"].shape[0]
+        chunks.append(dict(t=np.asarray(kin["t"]) + t0, gait=np.full(k, gait_idx),
+                           segment=np.full(k, seg_idx), phase=phase, contact=contact,
+                           feet_ground=np.asarray(kin["feet_ground"]),
+                           feet_body=np.asarray(kin["feet_body"]),
+                           body_pose=np.asarray(kin["body_pose"])))
+        dirs.append(np.broadcast_to(np.asarray(direction), (k, 2)))
+
+    def posture_to(seg_idx, prm):
+        nonlocal t0
+        kin = _posture_phase(n, prm.period, state["xy"], state["yaw"], state["h"], prm.body_height,
+                             state["posture"], prm.posture,
+                             state["centre"], prm.centre, state["feet"])
+        heading = np.array([np.cos(float(state["yaw"])), np.sin(float(state["yaw"]))])
+        emit(kin, -1, seg_idx, np.full(n, -1), np.ones((n, 6), bool), heading)
+        t0 += float(prm.period)
+        state.update(h=prm.body_height, posture=prm.posture, centre=prm.centre)
+
+    for si, seg in enumerate(segments):
+        prm = seg.params
+        if seg.kind == "posture":
+            posture_to(si, prm)
+            continue
+        if seg.kind != "walk":
+            raise ValueError(f"segments[{si + 1}].kind = {seg.kind!r}: expected 'walk' or 'posture'")
+        changed = any(not np.allclose(np.asarray(state[k]), np.asarray(v), atol=1e-12)
+                      for k, v in (("h", prm.body_height), ("posture", prm.posture),
+                                   ("centre", prm.centre)))
+        if changed:
+            posture_to(si, prm)
+        sched = get_schedule(seg.gait, seg.motion, gaits_path)
+        tabs = cycle_tables(sched, n)
+        gi = names.index(seg.gait)
+        for _ in range(seg.cycles):
+            kin = _walk_cycle(robot, sched, prm, n, state["xy"], state["yaw"], state["feet"])
+            direction = np.asarray(motion_direction(prm, kin["body_pose"][:, 5] - prm.posture[2]))
+            emit(kin, gi, si, tabs.phase.copy(), tabs.contact.copy(), direction)
+            t0 += float(prm.period) * sched.num_phases
+            state.update(xy=kin["walk_xy"], yaw=kin["walk_yaw"], feet=kin["feet"])
+
+    # the final sample: every foot down, the state reached
+    end = _posture_phase(1, jnp.asarray(1.0, dtype), state["xy"], state["yaw"], state["h"], state["h"],
+                         state["posture"], state["posture"], state["centre"], state["centre"],
+                         state["feet"])
+    emit(end, chunks[-1]["gait"][-1], len(segments) - 1, np.full(1, chunks[-1]["phase"][-1]),
+         np.ones((1, 6), bool), dirs[-1][-1])
+
+    arr = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    res = solve_trajectory_ik(robot, jnp.asarray(arr["feet_body"]), ik)
+    arr["q"] = np.asarray(res.q)
+    arr["reachable"] = np.asarray(res.reachable)
+    arr["ik_residual"] = np.asarray(res.residual)
+    m = _margins(robot, jnp.asarray(arr["q"]), jnp.asarray(arr["body_pose"]),
+                 jnp.asarray(arr["feet_ground"]), jnp.asarray(arr["contact"]), cur,
+                 jnp.asarray(np.concatenate(dirs)))
+    arr.update({k: np.asarray(v) for k, v in m.items()})
+    return RunResult(arr, names, segments)
+
+
+@jax.jit
+def _margins(robot, q, pose, feet, contact, cur, direction):
+    K = q.shape[0]
+    c = Current(jnp.broadcast_to(cur.speed, (K,)), jnp.broadcast_to(cur.direction, (K,)))
+    return sample_margins(robot, q, pose, feet, contact, c, direction)
+
+
+def unreachable_report(robot: Robot, result: RunResult, limit: int = 3) -> list[str]:
+    """Human lines naming leg and time for every unreachable sample group (first ``limit``)."""
+    reach = result["reachable"]
+    bad = np.argwhere(~reach)
+    lines = []
+    for leg in range(6):
+        ks = bad[bad[:, 1] == leg, 0]
+        if ks.size:
+            k = ks[0]
+            lines.append(f"leg {leg + 1} ({robot.leg_names[leg]}) unreachable at t = "
+                         f"{result['t'][k]:.3f} s (and {ks.size - 1} more samples); IK residual "
+                         f"{result['ik_residual'][k, leg]:.3g} m, target in B "
+                         f"{np.round(result['feet_body'][k, leg], 3).tolist()}")
+    return lines[:limit] if limit else lines

@@ -418,7 +418,48 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_EXTRA: list = []
+def cmd_sweep(args) -> int:
+    from .sweep import format_best_table, load_sweep_config, run_sweep
+
+    cfg = load_sweep_config(args.config)
+    _setup_distributed()
+    _setup_jax(cfg.dtype == "float64")
+    progress = None if not args.quiet else False
+    if os.environ.get("CI"):
+        progress = False
+    print(f"sweep {cfg.file}: {cfg.total} parameter sets ({len(cfg.gaits)} gaits x {cfg.per_gait}), "
+          f"chunks of {cfg.chunk_size}, {cfg.dtype} -> {args.out}", flush=True)
+    summary = run_sweep(cfg, args.out, overwrite=args.overwrite, progress=progress)
+    comp = sum(summary["compile_s"].values())
+    print(f"done: {summary['computed_chunks']} of {summary['chunks']} chunks computed "
+          f"({summary['chunks'] - summary['computed_chunks']} resumed), compile {comp:.1f} s, "
+          f"run {summary['run_s']:.1f} s, wall {summary['wall_s']:.1f} s on {summary['devices']} device(s)")
+    print(format_best_table(summary))
+    print(f"wrote {Path(args.out) / 'results.npz'}, summary.json, heatmaps/, pareto.png")
+    return 0
+
+
+def _setup_distributed():
+    """Multi-host: CRABGAIT_COORDINATOR=host:port, CRABGAIT_NUM_PROCESSES, CRABGAIT_PROCESS_ID."""
+    coord = os.environ.get("CRABGAIT_COORDINATOR")
+    if coord:
+        import jax
+
+        jax.distributed.initialize(coordinator_address=coord,
+                                   num_processes=int(os.environ["CRABGAIT_NUM_PROCESSES"]),
+                                   process_id=int(os.environ["CRABGAIT_PROCESS_ID"]))
+
+
+def _register_sweep(sub):
+    w = sub.add_parser("sweep", help="run (or resume) a parameter sweep: margins, heatmaps, Pareto fronts")
+    w.add_argument("config", help="sweep TOML, or a shipped name (default, smoke)")
+    w.add_argument("--out", required=True, help="results folder (resumes what is there)")
+    w.add_argument("--overwrite", action="store_true", help="replace a sweep of another config in --out")
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.set_defaults(func=cmd_sweep)
+
+
+_EXTRA: list = [_register_sweep]
 
 
 def main(argv=None) -> int:

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from ._batching import batched
 from .robot import Robot
+from .spatial import mm, mv
 
 __all__ = [
     "dh_transform",
@@ -70,7 +71,7 @@ def leg_frames(robot: Robot, q):
     T = base_transform(robot.base_pos).astype(A.dtype)
     frames = [T]
     for k in range(4):
-        T = T @ A[..., k, :, :]
+        T = mm(T, A[:, k])
         frames.append(T)
     return jnp.stack(frames, -3)
 
@@ -103,9 +104,9 @@ def foot_positions(robot: Robot, q):
             p = p + local
             R = Rk
         else:
-            p = p + jnp.einsum("...ij,...j->...i", R, local)
+            p = p + mv(R, local)
             if k < 3:
-                R = R @ Rk
+                R = mm(R, Rk)
     return p
 
 
@@ -142,7 +143,7 @@ def leg_jacobian(robot: Robot, q):
 def link_coms(robot: Robot, q):
     """Centre of mass of every link in B: ``(..., 6, 4, 3)`` (link k's COM given in DH frame k)."""
     F = leg_frames(robot, q)[:, 1:]  # (6, 4, 4, 4)
-    return jnp.einsum("lkij,lkj->lki", F[..., :3, :3], robot.link_com.astype(q.dtype)) + F[..., :3, 3]
+    return mv(F[..., :3, :3], robot.link_com.astype(q.dtype)) + F[..., :3, 3]
 
 
 @batched("(6,4)->(3)")
@@ -151,4 +152,4 @@ def robot_com(robot: Robot, q):
     c = link_coms(robot, q)
     m = robot.link_mass.astype(q.dtype)
     total = robot.body_mass + jnp.sum(m)
-    return (robot.body_mass * robot.body_com + jnp.einsum("lkj,lk->j", c, m)) / total
+    return (robot.body_mass * robot.body_com + jnp.sum(c * m[..., None], axis=(0, 1))) / total

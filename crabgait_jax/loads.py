@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from ._batching import batched
 from .kinematics import leg_frames
 from .robot import Robot
-from .spatial import rpy_matrix
+from .spatial import mm, mtv, mv, rpy_matrix
 
 __all__ = ["Current", "current", "Loads", "net_load", "current_at_height", "body_frame"]
 
@@ -90,22 +90,22 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     dt = q.dtype
     cur = Current(speed, direction)
     R, p = body_frame(body_pose)
-    to_g = lambda x: x @ R.T + p[None, :]  # noqa: E731  (n, 3) in B -> G
+    to_g = lambda x: mv(R[None], x) + p[None, :]  # noqa: E731  (n, 3) in B -> G
     F = leg_frames(robot, q)  # (6, 5, 4, 4) in B
     link_R, link_o = F[:, 1:, :3, :3], F[:, 1:, :3, 3]  # frames after joints 1-4
-    com_links_b = jnp.einsum("lkij,lkj->lki", link_R, robot.link_com.astype(dt)) + link_o
+    com_links_b = mv(link_R, robot.link_com.astype(dt)) + link_o
     com_links = to_g(com_links_b.reshape(24, 3))
     body_com = to_g(robot.body_com.astype(dt)[None, :])[0]
     m_links = robot.link_mass.astype(dt).reshape(24)
     m_tot = robot.body_mass + jnp.sum(m_links)
-    com = (robot.body_mass * body_com + m_links @ com_links) / m_tot
+    com = (robot.body_mass * body_com + jnp.sum(m_links[:, None] * com_links, 0)) / m_tot
     g, rho = robot.gravity, robot.water_density
     zero = jnp.zeros((), dt)
     f_grav = jnp.stack([zero, zero, -m_tot * g])
     v_links = robot.link_volume.astype(dt).reshape(24)
     v_tot = robot.body_volume + jnp.sum(v_links)
     body_cob = to_g(robot.body_cob.astype(dt)[None, :])[0]
-    cob = (robot.body_volume * body_cob + v_links @ com_links) / jnp.maximum(v_tot, 1e-12)
+    cob = (robot.body_volume * body_cob + jnp.sum(v_links[:, None] * com_links, 0)) / jnp.maximum(v_tot, 1e-12)
     f_buoy = jnp.stack([zero, zero, rho * g * v_tot])
     # hull drag: projected box area along the flow, at the centre of pressure
     cop = to_g(robot.body_cop.astype(dt)[None, :])[0]
@@ -113,7 +113,7 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     vhat = v_body / jnp.sqrt(jnp.sum(v_body**2) + 1e-24)
     L, W, H = robot.body_size[0], robot.body_size[1], robot.body_size[2]
     face = jnp.stack([W * H, L * H, L * W]).astype(dt)  # areas normal to body x, y, z
-    area = jnp.sum(jnp.abs(R.T @ vhat) * face)
+    area = jnp.sum(jnp.abs(mtv(R, vhat)) * face)
     f_body = _drag(rho, robot.body_cd, area, v_body)
     # leg drag: cylinders in cross-flow at link mid-points
     ends = to_g(F[:, :, :3, 3].reshape(30, 3)).reshape(6, 5, 3)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .spatial import apply_inverse, rot_z, rpy_matrix
+from .spatial import apply_inverse, mm, mv, rot_z, rpy_matrix
 
 __all__ = ["posture_transform", "body_transform", "body_pose_vector", "feet_in_body", "cosine_blend"]
 
@@ -31,7 +31,7 @@ def posture_transform(posture, centre):
     ``posture (..., 6)`` = roll, pitch, yaw, x, y, z; ``centre (..., 3)`` the origin of R in B.
     """
     R = rpy_matrix(posture[..., 0], posture[..., 1], posture[..., 2])
-    p = posture[..., 3:6] + centre - jnp.einsum("...ij,...j->...i", R, centre)
+    p = posture[..., 3:6] + centre - mv(R, centre)
     return R, p
 
 
@@ -43,7 +43,7 @@ def body_transform(walk_xy, walk_yaw, body_height, posture, centre):
     Rw = rot_z(walk_yaw)
     pw = jnp.concatenate([walk_xy, body_height[..., None]], -1)
     Rp, pp = posture_transform(posture, centre)
-    return Rw @ Rp, pw + jnp.einsum("...ij,...j->...i", Rw, pp)
+    return mm(Rw, Rp), pw + mv(Rw, pp)
 
 
 def body_pose_vector(walk_xy, walk_yaw, body_height, posture, centre):

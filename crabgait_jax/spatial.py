@@ -7,7 +7,37 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["rot_x", "rot_y", "rot_z", "rpy_matrix", "matrix_rpy", "apply", "apply_inverse"]
+__all__ = ["rot_x", "rot_y", "rot_z", "rpy_matrix", "matrix_rpy", "apply", "apply_inverse", "mm",
+           "mv", "mtv"]
+
+
+# Small fixed-size products as broadcast-multiply-and-sum: XLA fuses these into the surrounding
+# element-wise loop, where a dot_general on 3x3 / 4x4 blocks is far slower on CPU.
+def _dot(terms):
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
+def mm(A, B):
+    """``A @ B`` for ``(..., n, k)`` and ``(..., k, m)`` of equal rank (unrolled)."""
+    n, k, m = A.shape[-2], A.shape[-1], B.shape[-1]
+    rows = [jnp.stack([_dot([A[..., i, l] * B[..., l, j] for l in range(k)]) for j in range(m)], -1)
+            for i in range(n)]
+    return jnp.stack(rows, -2)
+
+
+def mv(A, v):
+    """``A @ v`` for ``(..., n, k)`` and ``(..., k)`` of equal batch rank (unrolled)."""
+    n, k = A.shape[-2], A.shape[-1]
+    return jnp.stack([_dot([A[..., i, l] * v[..., l] for l in range(k)]) for i in range(n)], -1)
+
+
+def mtv(A, v):
+    """``Aᵀ @ v`` for ``(..., k, n)`` and ``(..., k)`` (unrolled)."""
+    k, n = A.shape[-2], A.shape[-1]
+    return jnp.stack([_dot([A[..., l, i] * v[..., l] for l in range(k)]) for i in range(n)], -1)
 
 
 def _rot(c, s, axis):
@@ -38,7 +68,7 @@ def rot_z(a):
 
 def rpy_matrix(roll, pitch, yaw):
     """Body attitude ``Rz(yaw) · Ry(pitch) · Rx(roll)`` ``(..., 3, 3)`` (the digest's R_ypr)."""
-    return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
+    return mm(mm(rot_z(yaw), rot_y(pitch)), rot_x(roll))
 
 
 def matrix_rpy(R):
@@ -51,9 +81,9 @@ def matrix_rpy(R):
 
 def apply(R, p, x):
     """``R x + p`` for points ``x (..., n, 3)`` and a transform ``R (..., 3, 3)``, ``p (..., 3)``."""
-    return jnp.einsum("...ij,...nj->...ni", R, x) + p[..., None, :]
+    return mv(R[..., None, :, :], x) + p[..., None, :]
 
 
 def apply_inverse(R, p, x):
     """``Rᵀ (x − p)``: points in G → the frame (R, p)."""
-    return jnp.einsum("...ji,...nj->...ni", R, x - p[..., None, :])
+    return mtv(R[..., None, :, :], x - p[..., None, :])

@@ -18,6 +18,7 @@ targets never give NaN: they are flagged ``reachable = False``.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -61,6 +62,7 @@ def _closed_form(robot: Robot, p):
     return tuple(_closed_form_core(robot, p))
 
 
+@jax.jit
 def solve_ik_closed_form(robot: Robot, feet_body) -> IKResult:
     """Closed-form IK for the ``foot_angle`` rule on legs with ``alpha = [±π/2, 0, 0, 0]``.
 
@@ -118,16 +120,31 @@ def _constraint(robot: Robot, q):
     return _wrap(theta[..., 1] + theta[..., 2] + theta[..., 3] - sig * robot.foot_angle)
 
 
+@batched("(6,3)->(6,4)")
+def _yaw_start(robot: Robot, p):
+    """Cold start: the nominal stance with joint 1 turned towards the target (Fig 4's first guess)."""
+    rel = p - robot.base_pos.astype(p.dtype)
+    off = joint_thetas(robot, jnp.zeros_like(robot.q_nominal)).astype(p.dtype)
+    yaw = _wrap(jnp.arctan2(rel[:, 1], rel[:, 0]) - off[:, 0])
+    qn = robot.q_nominal.astype(p.dtype)
+    yaw = jnp.clip(yaw, robot.q_min[:, 0].astype(p.dtype), robot.q_max[:, 0].astype(p.dtype))
+    return qn.at[:, 0].set(yaw)
+
+
+@partial(jax.jit, static_argnames=("iterations",))
 def solve_ik_numerical(robot: Robot, feet_body, q_init=None, iterations: int | None = None) -> IKResult:
     """Levenberg-Marquardt IK (Fig 4: iterate on the Jacobian until the foot reaches the target).
 
-    ``feet_body (..., 6, 3)``; ``q_init (..., 6, 4)`` warm start (default: the nominal stance).
+    ``feet_body (..., 6, 3)``; ``q_init (..., 6, 4)`` warm start (default: the nominal stance with
+    joint 1 turned towards the target).
     A fixed number of iterations (``robot.ik_iterations``) with accept/reject damping updates and
     projection onto the joint limits; differentiable by unrolling.
     """
     p = jnp.asarray(feet_body)
-    q0 = robot.q_nominal if q_init is None else q_init
-    q0 = jnp.broadcast_to(jnp.asarray(q0, p.dtype), p.shape[:-1] + (4,))
+    if q_init is None:
+        q0 = _yaw_start(robot, p)
+    else:
+        q0 = jnp.broadcast_to(jnp.asarray(q_init, p.dtype), p.shape[:-1] + (4,))
     n_iter = robot.ik_iterations if iterations is None else iterations
     core = jnp.vectorize(lambda pp, qq: tuple(_lm_core(robot, pp, qq, n_iter)),
                          signature="(6,3),(6,4)->(6,4),(6),(6)")

@@ -117,12 +117,15 @@ def forward_kinematics(robot: Robot, q, backend: str = "jax"):
     MJX's ``kinematics`` on the model exported by :func:`crabgait_jax.to_mjcf`.
     """
     if backend == "jax":
-        return foot_positions(robot, q)
+        return _fk_jit(robot, q)
     if backend == "mjx":
         from .mjcf import mjx_forward_kinematics
 
         return mjx_forward_kinematics(robot, q)
     raise ValueError(f"backend = {backend!r}: expected 'jax' or 'mjx'")
+
+
+_fk_jit = jax.jit(foot_positions)
 
 
 def _single_leg_fk(robot: Robot, leg: int):

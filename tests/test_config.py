@@ -1,0 +1,101 @@
+"""Robot config validation: every malformed file is refused with one line naming file, field,
+value and expectation; the CLI prints that line and exits 2 without a traceback."""
+
+import copy
+import math
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from crabgait_jax.config import ConfigError, config_dir
+from crabgait_jax.robot import robot_from_dict
+
+RAW = tomllib.loads((config_dir() / "robot" / "cr200.toml").read_text())
+
+
+def _mutate(fn):
+    raw = copy.deepcopy(RAW)
+    fn(raw)
+    return raw
+
+
+def _set(path, value):
+    def f(raw):
+        node = raw
+        for k in path[:-1]:
+            node = node[k]
+        node[path[-1]] = value
+    return f
+
+
+def _del(path):
+    def f(raw):
+        node = raw
+        for k in path[:-1]:
+            node = node[k]
+        del node[path[-1]]
+    return f
+
+
+CASES = [
+    # (id, mutation, expected substrings)
+    ("missing field", _del(["body", "mass"]), ["cr200.toml: body.mass", "missing"]),
+    ("wrong type", _set(["body", "mass"], "heavy"), ["body.mass = 'heavy'", "expected a number"]),
+    ("wrong length", _set(["body", "com"], [0.0, 0.0]), ["body.com = [0.0, 0.0]", "expected 3 numbers"]),
+    ("nan", _set(["body", "volume"], math.nan), ["body.volume = nan", "finite"]),
+    ("inf", _set(["water", "density"], math.inf), ["water.density = inf", "finite"]),
+    ("negative mass", _set(["body", "mass"], -5.0), ["body.mass = -5.0", "positive"]),
+    ("negative link length", lambda r: r["legs"][2].__setitem__(
+        "dh", [[0.0, 0.0, -0.15, 1.5707963267948966], [0.0, 0.0, 0.5, 0.0], [0.0, 0.0, 0.75, 0.0],
+               [0.0, 0.0, 0.15, 0.0]]), ["legs[3].dh[1]", "negative link length"]),
+    ("limits crossed", lambda r: r["legs"][2].__setitem__(
+        "joint_limits", [[-1.0, 1.0], [1.2, 0.4], [-2.8, -0.6], [-1.6, 1.2]]),
+     ["cr200.toml: legs[3].joint_limits[2] = [1.2, 0.4]: lower limit above upper"]),
+    ("nominal outside limits", lambda r: r["legs"][0].__setitem__(
+        "nominal_q", [0.0, 1.5, -2.0, -0.35]), ["legs[1].nominal_q[2] = 1.5", "outside joint limits"]),
+    ("duplicate leg id", lambda r: r["legs"][1].__setitem__("id", 1), ["legs[2].id = 1", "duplicate"]),
+    ("unknown key", _set(["body", "colour"], "yellow"), ["body.colour = 'yellow'", "unknown key"]),
+    ("unknown top-level key", _set(["wheels"], 4), ["wheels = 4", "unknown key"]),
+    ("wrong leg count", lambda r: r["legs"].pop(), ["legs", "expected 6 [[legs]] tables, got 5"]),
+    ("negative speed limit", _set(["leg_defaults", "joint_speed_limits"], [0.8, -0.8, 0.8, 1.0]),
+     ["leg_defaults.joint_speed_limits[2] = -0.8", "positive"]),
+    ("bad ik rule", _set(["ik", "rule"], "magic"), ["ik.rule = 'magic'", "expected one of"]),
+    ("negative volume", lambda r: r["leg_defaults"].__setitem__("link_volumes", [0.002, -0.006, 0.008, 0.002]),
+     ["leg_defaults.link_volumes[2] = -0.006", "non-negative"]),
+    ("bool as number", _set(["water", "gravity"], True), ["water.gravity = True", "expected a number"]),
+]
+
+
+@pytest.mark.parametrize("name,mutate,expected", CASES, ids=[c[0] for c in CASES])
+def test_bad_robot_config(name, mutate, expected):
+    raw = _mutate(mutate)
+    with pytest.raises(ConfigError) as e:
+        robot_from_dict(raw, file="cr200.toml")
+    msg = str(e.value)
+    assert "\n" not in msg
+    for s in expected:
+        assert s in msg, msg
+
+
+def test_shipped_config_loads(robot):
+    assert robot.name == "cr200"
+    assert robot.leg_names == ("L1", "L2", "L3", "R4", "R5", "R6")
+    assert float(robot.total_mass) == pytest.approx(620.0)
+    assert robot.closed_form
+    # joint 2 at 45 deg in the basic stance (published)
+    assert float(robot.q_nominal[0, 1]) == pytest.approx(math.pi / 4)
+
+
+def test_cli_bad_config_one_line_exit_2(tmp_path):
+    text = (config_dir() / "robot" / "cr200.toml").read_text()
+    bad = tmp_path / "cr200.toml"
+    bad.write_text(text.replace("[-0.6, 1.4],", "[1.2, 0.4],", 1))
+    p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "export-mjcf", "--robot", str(bad),
+                        "--out", str(tmp_path / "x.xml")], capture_output=True, text=True)
+    assert p.returncode == 2
+    assert "Traceback" not in p.stderr
+    lines = [ln for ln in p.stderr.strip().splitlines() if ln]
+    assert len(lines) == 1, p.stderr
+    assert "cr200.toml: leg_defaults.joint_limits[2] = [1.2, 0.4]: lower limit above upper" in lines[0]

@@ -1,0 +1,169 @@
+"""Runs: transitions through the shared variables, posture about a movable rotation centre, the
+mixed gait, and the simulate / plot CLI."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from crabgait_jax.run import Segment, simulate_run
+from crabgait_jax.spatial import rpy_matrix
+from crabgait_jax.trajectory import gait_params
+
+N = 8
+
+
+def _slip(a):
+    fg, c = a["feet_ground"], a["contact"]
+    both = c[1:] & c[:-1]
+    return float(np.max(np.where(both, np.abs(fg[1:] - fg[:-1]).max(-1), 0.0)))
+
+
+def test_fig7_transition_timeline_and_continuity(robot):
+    p = gait_params(stride=(0.3, 0.0))
+    res = simulate_run(robot, [Segment("walk", p, "5d"), Segment("walk", p, "4c"), Segment("walk", p, "3c")], N)
+    a = res.arrays
+    assert a["t"][-1] == pytest.approx(26.0)  # 16 + 6 + 4 s
+    names = res.gait_names
+    gait = a["gait"]
+    for g, t0, t1 in (("5d", 0, 16), ("4c", 16, 22), ("3c", 22, 26)):
+        sel = gait == names.index(g)
+        assert a["t"][sel].min() == pytest.approx(t0) and a["t"][sel].max() <= t1 + 1e-9
+    assert bool(np.all(a["reachable"]))
+    assert _slip(a) < 1e-9
+    # continuity across gait changes: steps at the boundaries no larger than inside the gaits
+    dt = np.diff(a["t"])
+    for key, scale in (("body_pose", 1.0), ("q", 1.0), ("feet_ground", 1.0)):
+        step = np.abs(np.diff(a[key], axis=0)).reshape(len(dt), -1).max(1)
+        bnd = np.flatnonzero(np.diff(gait) != 0)
+        assert step[bnd].max() <= step.max() + 1e-12
+        assert step.max() < 0.25 * scale, key
+    # the body walked one stride per cycle
+    assert a["body_pose"][-1, 0] == pytest.approx(0.9, abs=1e-9)
+
+
+def test_any_gait_follows_any_other(robot):
+    p = gait_params(stride=(0.25, 0.05))
+    r = gait_params(stride=(0.0, 0.0), turn=math.radians(10))
+    segs = [Segment("walk", p, "3c"), Segment("walk", r, "5d", "rotation"), Segment("walk", p, "4d"),
+            Segment("walk", r, "3c", "rotation", 2)]
+    a = simulate_run(robot, segs, N).arrays
+    assert _slip(a) < 1e-9 and bool(np.all(a["reachable"]))
+    assert a["body_pose"][-1, 5] == pytest.approx(math.radians(30), abs=1e-9)
+
+
+@pytest.mark.parametrize("centre", [(0.0, 0.0, 0.0), (0.8, 0.0, 0.3)])
+def test_posture_keeps_feet_fixed_and_reaches_pose(robot, centre):
+    target = np.array([math.radians(8), math.radians(-6), math.radians(10), 0.05, -0.04, 0.06])
+    res = simulate_run(robot, [Segment("posture", gait_params(posture=target, centre=centre))], 16)
+    a = res.arrays
+    assert bool(np.all(a["contact"])) and _slip(a) < 1e-12
+    # eq 16: the final body pose is the requested posture about R
+    R = np.asarray(rpy_matrix(*target[:3]))
+    c = np.asarray(centre)
+    expect_pos = np.array([0.0, 0.0, 0.6]) + target[3:] + c - R @ c
+    np.testing.assert_allclose(a["body_pose"][-1, :3], expect_pos, atol=1e-12)
+    np.testing.assert_allclose(a["body_pose"][-1, 3:], target[:3], atol=1e-12)
+    # feet in B are the fixed ground feet seen from the moved body
+    fb = (a["feet_ground"][-1] - expect_pos) @ R
+    np.testing.assert_allclose(a["feet_body"][-1], fb, atol=1e-12)
+    assert bool(np.all(a["reachable"]))
+    # the rotation centre R moves only with the translation part of the posture: in G it travels
+    # on the straight line to its target, whatever the rotation does
+    Rs = np.asarray(rpy_matrix(a["body_pose"][:, 3], a["body_pose"][:, 4], a["body_pose"][:, 5]))
+    world_c = np.einsum("kij,j->ki", Rs, c) + a["body_pose"][:, :3]
+    moved = world_c - world_c[0]
+    np.testing.assert_allclose(moved[-1], target[3:], atol=1e-12)
+    np.testing.assert_allclose(np.cross(moved, target[3:]), 0.0, atol=1e-12)
+
+
+def test_mixed_gait_pitched_into_current(robot):
+    """Fig 9a: walking with a held pitch; the body keeps it the whole run, feet never slip."""
+    pitch = math.radians(4)  # nose down (R = Rz Ry Rx), pressing into a head-on current
+    p = gait_params(stride=(0.3, 0.0), posture=(0.0, pitch, 0.0, 0.0, 0.0, -0.03))
+    a = simulate_run(robot, [Segment("walk", gait_params(stride=(0.3, 0.0)), "4c"),
+                             Segment("walk", p, "4c", cycles=2)], N).arrays
+    assert np.any(a["phase"] == -1)  # a posture phase was inserted between them
+    walk2 = a["segment"] == 1
+    held = walk2 & (a["phase"] >= 0)
+    np.testing.assert_allclose(a["body_pose"][held, 4], pitch, atol=1e-12)
+    assert _slip(a) < 1e-9 and bool(np.all(a["reachable"]))
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "crabgait_jax.cli", *args], capture_output=True,
+                          text=True, cwd=cwd)
+
+
+def test_simulate_cli_npz(tmp_path):
+    out = tmp_path / "run.npz"
+    p = _cli("simulate", "--gait", "5d", "--then", "4c:1", "--then", "3c:1:rotation", "--stride",
+             "0.3,0", "--turn", "10", "--dt", "0.5", "--current", "0.4,180", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    z = np.load(out, allow_pickle=False)
+    K = z["t"].shape[0]
+    shapes = {"t": (K,), "gait": (K,), "phase": (K,), "contact": (K, 6), "feet_body": (K, 6, 3),
+              "feet_ground": (K, 6, 3), "body_pose": (K, 6), "q": (K, 6, 4), "reachable": (K, 6),
+              "com_ground": (K, 3), "ssm": (K,), "ssm_fluid": (K,), "nesm": (K,), "force_angle": (K,)}
+    for k, s in shapes.items():
+        assert z[k].shape == s, k
+    assert z["contact"].dtype == bool
+    assert list(z["gait_names"][z["gait"][[0, -1]]]) == ["5d", "3c"]
+    assert z["t"][-1] == pytest.approx(16 + 6 + 4)
+    meta = json.loads(str(z["meta"]))
+    assert "versions" in meta and "git_revision" in meta and meta["config"]["segments"][2]["motion"] == "rotation"
+    assert meta["config"]["current"]["speed"] == 0.4
+    assert np.all(np.isfinite(z["ssm_fluid"]))
+
+
+def test_simulate_cli_posture_and_config(tmp_path):
+    out = tmp_path / "p.npz"
+    p = _cli("simulate", "--posture", "10,0,0,0,0,0.05", "--posture", "0,-8,0,0,0,0", "--centre",
+             "0.5,0,0", "--period", "2", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    z = np.load(out)
+    assert z["body_pose"][-1, 4] == pytest.approx(math.radians(-8))
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('samples_per_phase = 4\n[defaults]\nstride = [0.3, 0.0]\nperiod = 1.5\n'
+                   '[[segments]]\ngait = "5d"\n[[segments]]\ngait = "3c"\ncycles = 2\npitch_deg = -5\n')
+    p = _cli("simulate", "--config", str(cfg), "--out", str(tmp_path / "c.npz"))
+    assert p.returncode == 0, p.stderr
+    z = np.load(tmp_path / "c.npz")
+    assert z["t"][-1] == pytest.approx(1.5 * (8 + 1 + 4))  # 5d, posture phase, 2 x 3c
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--gait", "9q"], "unknown gait"),
+    (["--gait", "5d", "--period", "-1"], "--period = -1.0"),
+    (["--gait", "5d", "--lift", "0"], "--lift = 0.0"),
+    (["--gait", "5d", "--stride", "nan,0"], "--stride = 'nan,0'"),
+    (["--gait", "5d", "--stride", "0.3"], "expected 2 comma-separated numbers"),
+    (["--gait", "5d", "--then", "4c"], "--then = '4c'"),
+    (["--gait", "5d", "--dt", "5"], "--dt = 5.0"),
+    (["--gait", "5d", "--cycles", "0"], "--cycles = 0"),
+])
+def test_simulate_cli_bad_input(tmp_path, args, msg):
+    p = _cli("simulate", *args, "--out", str(tmp_path / "x.npz"))
+    assert p.returncode == 2, p.stderr
+    assert "Traceback" not in p.stderr and msg in p.stderr, p.stderr
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_simulate_cli_unreachable_stride(tmp_path):
+    p = _cli("simulate", "--gait", "3c", "--stride", "3.0,0", "--dt", "0.5", "--out", str(tmp_path / "x.npz"))
+    assert p.returncode == 2
+    assert "Traceback" not in p.stderr
+    assert "unreachable at t =" in p.stderr and "leg 1 (L1)" in p.stderr
+
+
+def test_plot_cli(tmp_path):
+    out = tmp_path / "run.npz"
+    assert _cli("simulate", "--gait", "3c", "--dt", "0.5", "--out", str(out)).returncode == 0
+    p = _cli("plot", str(out), "--out", str(tmp_path / "plots"))
+    assert p.returncode == 0, p.stderr
+    for name in ("gait_diagram.png", "joint2.png", "stick_figures.png", "margins.png", "run.gif"):
+        f = tmp_path / "plots" / name
+        assert f.exists() and f.stat().st_size > 1000, name

@@ -39,6 +39,7 @@ from .params import PARAMS, canonical_name, check_value, known_names
 
 __all__ = ["SweepConfig", "load_sweep_config", "parse_sweep_config", "run_sweep", "expand"]
 
+BLOCK = 256  # parameter sets per device per kernel call (a multiple of every SIMD width)
 RESULT_METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min",
                   "longitudinal_min", "reachable", "within_limits", "joint_speed_max",
                   "joint_speed_ratio", "ik_residual_max", "feasible")
@@ -214,13 +215,24 @@ def config_hash(cfg: SweepConfig, robot_fp: str, schedules: list) -> str:
 # the kernel and its sharded, chunked driver
 # ------------------------------------------------------------------------------------------
 
+_KERNELS: dict = {}
+
+
 def make_kernel(robot, schedule, cfg: SweepConfig):
-    """``jit(vmap(params → metrics))`` for one gait; inputs ``{canonical name: (C,)}``."""
+    """``jit(vmap(params → metrics))`` for one gait; inputs ``{canonical name: (BLOCK,)}``.
+
+    The driver runs this one program on every device, each on its shard of the batch (placed by
+    a ``NamedSharding``): the same per-device code on one device or many, so results are
+    bit-identical whatever the device count.
+    """
     import jax
 
     from .params import to_model
     from .pipeline import cycle_metrics
 
+    key = (robot.fingerprint(), schedule, cfg.samples_per_phase, cfg.temperature, cfg.dtype)
+    if key in _KERNELS:  # one compiled kernel per process for the same gait and settings
+        return _KERNELS[key]
     dtype = np.dtype(cfg.dtype)
 
     def one(flat):
@@ -228,7 +240,24 @@ def make_kernel(robot, schedule, cfg: SweepConfig):
         m = cycle_metrics(robot, schedule, gp, cur, cfg.samples_per_phase, cfg.temperature)
         return {k: m[k] for k in RESULT_METRICS}
 
-    return jax.jit(jax.vmap(one))
+    _KERNELS[key] = jax.jit(jax.vmap(one))
+    return _KERNELS[key]
+
+
+def _run_sharded(kernel, arrays: dict) -> dict:
+    """Apply ``kernel`` to every addressable shard of the sharded inputs (asynchronously, one
+    dispatch per device) and reassemble the outputs in batch order (this process's part)."""
+    import jax
+
+    first = next(iter(arrays.values()))
+    shards = sorted(first.addressable_shards, key=lambda sh: sh.index[0].start or 0)
+    outs = []
+    for sh in shards:
+        part = {k: next(s for s in v.addressable_shards if s.device == sh.device).data
+                for k, v in arrays.items()}
+        outs.append(kernel(part))
+    outs = jax.block_until_ready(outs)
+    return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
 
 
 class _Progress:
@@ -339,18 +368,22 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
 
     devices = jax.devices()
     ndev = len(devices)
-    C = int(math.ceil(min(cfg.chunk_size, M) / ndev) * ndev)  # padded static chunk shape
+    # Every kernel call sees the same static shape, BLOCK sets per device, whatever the chunk
+    # size, the grid or the device count: each parameter set then runs through the same compiled
+    # code, so results are bit-identical across chunkings and device counts.
+    C = BLOCK * ndev
     mesh = Mesh(np.array(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
     nproc, pid = jax.process_count(), jax.process_index()
     n_chunks = int(math.ceil(M / cfg.chunk_size))
     total_chunks = n_chunks * len(cfg.gaits)
     bar = _Progress(total_chunks, sys.stderr.isatty() if progress is None else progress)
-    compile_s, run_s = {}, 0.0
+    compile_s, run_s, block_times = {}, 0.0, {}
     computed = 0
     results = {k: [] for k in RESULT_METRICS}
     t_all = time.perf_counter()
     stopped = False
+    pause = float(os.environ.get("CRABGAIT_CHUNK_PAUSE", "0") or 0)  # debugging / kill tests
     for gi, (g, sched) in enumerate(zip(cfg.gaits, schedules)):
         kernel = None
         for ci in range(n_chunks):
@@ -363,32 +396,40 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
                     break
                 if kernel is None:
                     kernel = make_kernel(robot, sched, cfg)
-                    t0 = time.perf_counter()
-                    example = {k: jax.ShapeDtypeStruct((C,), np.dtype(cfg.dtype), sharding=sharding)
-                               for k in PARAMS}
-                    kernel = kernel.lower(example).compile()
-                    compile_s[g] = time.perf_counter() - t0
-                idx = np.minimum(np.arange(lo, lo + C), hi - 1)  # pad with the last set
-                per = C // nproc
-                local = {k: v[idx][pid * per:(pid + 1) * per].astype(cfg.dtype) for k, v in full.items()}
-                arr = {k: jax.make_array_from_process_local_data(sharding, v) for k, v in local.items()}
                 t0 = time.perf_counter()
-                res = kernel(arr)
-                if nproc > 1:
-                    from jax.experimental import multihost_utils
+                parts = []
+                for blo in range(lo, hi, C):
+                    idx = np.minimum(np.arange(blo, blo + C), hi - 1)  # pad with the last set
+                    per = C // nproc
+                    local = {k: v[idx][pid * per:(pid + 1) * per].astype(cfg.dtype)
+                             for k, v in full.items()}
+                    arr = {k: jax.make_array_from_process_local_data(sharding, v)
+                           for k, v in local.items()}
+                    tc = time.perf_counter()
+                    res = _run_sharded(kernel, arr)
+                    block_times.setdefault(g, []).append(time.perf_counter() - tc)
+                    if nproc > 1:
+                        from jax.experimental import multihost_utils
 
-                    res = multihost_utils.process_allgather(res, tiled=True)
-                got = {k: np.asarray(v)[: hi - lo] for k, v in jax.block_until_ready(res).items()}
+                        res = multihost_utils.process_allgather(res, tiled=True)
+                    n = min(C, hi - blo)
+                    parts.append({k: np.asarray(v)[:n] for k, v in res.items()})
+                got = {k: np.concatenate([p_[k] for p_ in parts]) for k in RESULT_METRICS}
                 run_s += time.perf_counter() - t0
                 computed += 1
                 if is_main:
                     _atomic_savez(path, **got)
+                if pause:
+                    time.sleep(pause)
             for k in RESULT_METRICS:
                 results[k].append(got[k])
             bar.update(1, hi - lo, g)
         if stopped:
             break
     bar.close()
+    for g, ts in block_times.items():
+        # the first call of a gait compiles its kernel (per device): its excess over a steady call
+        compile_s[g] = max(ts[0] - (float(np.median(ts[1:])) if len(ts) > 1 else 0.0), 0.0)
     if stopped:
         return {"stopped": True, "computed_chunks": computed}
     res = {k: np.concatenate(v) for k, v in results.items()}

@@ -1,0 +1,185 @@
+"""Stability margins against hand computations."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from crabgait_jax.loads import Current, Loads, net_load
+from crabgait_jax.margins import (NO_SUPPORT, force_angle, ground_point, hard_min, longitudinal_margin,
+                                  nesm, soft_min, ssm, ssm_fluid)
+
+SQUARE = np.array([[1.0, 1.0, 0], [-1.0, 1.0, 0], [-1.0, -1.0, 0], [1.0, -1.0, 0], [0.0, 0.0, 0], [0.0, 0.0, 0]])
+SQ_CONTACT = np.array([True, True, True, True, False, False])
+
+
+def _f(x):
+    return jnp.asarray(x, jnp.float64)
+
+
+def test_ssm_square():
+    c = jnp.asarray(SQ_CONTACT)
+    assert float(ssm(_f(SQUARE), c, _f([0.0, 0.0]))) == pytest.approx(1.0)
+    assert float(ssm(_f(SQUARE), c, _f([0.3, -0.5]))) == pytest.approx(0.5)
+    # outside: the (negative) Euclidean distance to the polygon, also past a corner
+    assert float(ssm(_f(SQUARE), c, _f([1.5, 0.0]))) == pytest.approx(-0.5)
+    assert float(ssm(_f(SQUARE), c, _f([2.0, 2.0]))) == pytest.approx(-math.sqrt(2))
+    # the two unused feet (in the middle) do not count, and foot order does not matter
+    perm = np.array([4, 2, 0, 5, 3, 1])
+    assert float(ssm(_f(SQUARE[perm]), jnp.asarray(SQ_CONTACT[perm]), _f([0.3, -0.5]))) == pytest.approx(0.5)
+
+
+def test_ssm_triangle_and_collinear_points():
+    tri = np.array([[0, 0, 0], [4, 0, 0], [0, 3, 0], [2, 0, 0], [9, 9, 0], [9, 9, 0]], float)
+    c = jnp.asarray([True, True, True, True, False, False])  # (2, 0) lies on an edge
+    # incircle of the 3-4-5 triangle: radius 1 at (1, 1)
+    assert float(ssm(_f(tri), c, _f([1.0, 1.0]))) == pytest.approx(1.0)
+    assert float(ssm(_f(tri), c, _f([1.0, 0.25]))) == pytest.approx(0.25)
+    assert float(ssm(_f(tri), c, _f([1.0, -0.5]))) == pytest.approx(-0.5)
+    # hypotenuse 3x + 4y = 12
+    assert float(ssm(_f(tri), c, _f([2.0, 1.4]))) == pytest.approx((12 - 6 - 5.6) / 5)
+
+
+def test_ssm_batched_and_degenerate():
+    feet = jnp.broadcast_to(_f(SQUARE), (3, 2, 6, 3))
+    c = jnp.broadcast_to(jnp.asarray(SQ_CONTACT), (3, 2, 6))
+    pts = jnp.zeros((3, 2, 2))
+    out = ssm(feet, c, pts)
+    assert out.shape == (3, 2)
+    one = jnp.asarray([True, False, False, False, False, False])
+    assert float(ssm(_f(SQUARE), one, _f([0.0, 0.0]))) == NO_SUPPORT
+    two = jnp.asarray([True, False, True, False, False, False])  # a diagonal: zero-area support
+    assert float(ssm(_f(SQUARE), two, _f([0.5, 0.0]))) < 0
+    assert bool(jnp.isfinite(jax.grad(lambda p: ssm(_f(SQUARE), jnp.asarray(SQ_CONTACT), p))(_f([0.2, 0.1]))).all())
+
+
+def test_longitudinal_margin():
+    c = jnp.asarray(SQ_CONTACT)
+    assert float(longitudinal_margin(_f(SQUARE), c, _f([0.3, 0.2]), _f([1.0, 0.0]))) == pytest.approx(0.7)
+    diag = _f([1.0, 1.0])
+    assert float(longitudinal_margin(_f(SQUARE), c, _f([0.0, 0.0]), diag)) == pytest.approx(math.sqrt(2))
+    assert float(longitudinal_margin(_f(SQUARE), c, _f([3.0, 0.0]), _f([1.0, 0.0]))) == pytest.approx(-2.0)
+
+
+def test_nesm_flat_and_tilted():
+    c = jnp.asarray(SQ_CONTACT)
+    h = 0.8
+    # flat square, COM at height h above the centre: rise = sqrt(1 + h^2) - h over every edge
+    assert float(nesm(_f(SQUARE), c, _f([0.0, 0.0, h]))) == pytest.approx(math.sqrt(1 + h * h) - h)
+    # tilted: the edge x = +1 is raised by 0.4 (feet at z = 0.4). Tipping over it, the COM at
+    # (0.2, 0, h) swings on a circle about that horizontal axis (x = 1, z = 0.4):
+    tilt = SQUARE.copy()
+    tilt[[0, 3], 2] = 0.4
+    com = np.array([0.2, 0.0, h])
+    r = math.hypot(1 - 0.2, h - 0.4)
+    rise_plus = 0.4 + r - h
+    # the opposite edge x = -1 (z = 0): r = hypot(1.2, 0.8)
+    rise_minus = math.hypot(1.2, h) - h
+    # side edges y = +-1 are sloped (from z 0.4 at x = 1 to 0 at x = -1): axis direction u
+    u = np.array([2.0, 0.0, 0.4]) / math.hypot(2.0, 0.4)
+    a = np.array([-1.0, 1.0, 0.0])
+    foot = a + np.dot(com - a, u) * u
+    rad = np.linalg.norm(com - foot)
+    rise_side = foot[2] + rad * math.sqrt(1 - u[2] ** 2) - h
+    expect = min(rise_plus, rise_minus, rise_side)
+    assert float(nesm(_f(tilt), c, _f(com))) == pytest.approx(expect, abs=1e-12)
+    assert float(nesm(_f(SQUARE), c, _f([1.5, 0.0, h]))) < 0  # outside: negative
+
+
+def _gravity_loads(com, m=100.0, g=9.81):
+    com = _f(com)
+    F = _f([0.0, 0.0, -m * g])
+    return Loads(F, jnp.cross(com, F), com, F, jnp.zeros(3), jnp.zeros(3))
+
+
+def test_force_angle_geometric_picture():
+    c = jnp.asarray(SQ_CONTACT)
+    com = np.array([0.25, -0.1, 0.8])
+    L = _gravity_loads(com)
+    # gravity only on flat ground: the angle to each edge is atan(horizontal distance / height)
+    d = min(1 - 0.25, 1 + 0.25, 1 - 0.1, 1 + 0.1)
+    assert float(force_angle(_f(SQUARE), c, _f(com), L)) == pytest.approx(math.atan2(d, 0.8))
+    # COM outside: negative
+    out = np.array([1.3, 0.0, 0.8])
+    assert float(force_angle(_f(SQUARE), c, _f(out), _gravity_loads(out))) == pytest.approx(-math.atan2(0.3, 0.8))
+    # a sideways push tilts the force towards one edge
+    F = _f([50.0, 0.0, -981.0])
+    push = Loads(F, jnp.cross(_f(com), F), _f(com), F, jnp.zeros(3), jnp.zeros(3))
+    expect = math.atan2(0.75, 0.8) - math.atan2(50.0, 981.0)
+    assert float(force_angle(_f(SQUARE), c, _f(com), push)) == pytest.approx(expect, abs=1e-9)
+
+
+def test_ground_point_and_fluid_margin_equals_ssm_without_current(robot):
+    """Zero current, centre of buoyancy above the COM: ssm_fluid == ssm."""
+    import crabgait_jax as cg
+    from crabgait_jax.robot import Robot
+
+    neutral = jax.tree_util.tree_map(lambda x: x, robot)
+    neutral = Robot(**{**{f: getattr(robot, f) for f in robot.__dataclass_fields__},
+                       "body_cob": robot.body_com.at[2].add(0.3),
+                       "link_volume": jnp.zeros_like(robot.link_volume)})
+    q = robot.q_nominal
+    pose = _f([0.1, -0.2, 0.6, 0.0, 0.0, 0.3])
+    cur = Current(_f(0.0), _f(0.0))
+    loads = net_load(neutral, q, pose, cur)
+    pt, down = ground_point(loads)
+    assert bool(down)
+    np.testing.assert_allclose(pt, loads.com[:2], atol=1e-12)
+    from crabgait_jax.loads import body_frame
+    from crabgait_jax.spatial import apply
+
+    R, p = body_frame(pose)
+    feet = apply(R, p, cg.forward_kinematics(neutral, q))
+    contact = jnp.ones(6, bool)
+    assert float(ssm_fluid(feet, contact, loads)) == pytest.approx(float(ssm(feet, contact, loads.com)), abs=1e-12)
+
+
+def test_loads_hand_values(robot):
+    q = robot.q_nominal
+    pose = _f([0.0, 0.0, 0.6, 0.0, 0.0, 0.0])
+    L = net_load(robot, q, pose, Current(_f(0.0), _f(0.0)))
+    assert float(L.gravity[2]) == pytest.approx(-620.0 * 9.81)
+    V = 0.32 + 6 * (0.002 + 0.006 + 0.008 + 0.002)
+    assert float(L.buoyancy[2]) == pytest.approx(1025.0 * 9.81 * V)
+    np.testing.assert_allclose(L.drag, 0.0, atol=1e-9)
+    # a 1 m/s current at the reference height on the hull's side face, head-on in +x
+    v = 1.0 * (0.6 / 1.0) ** 0.142857
+    L = net_load(robot, q, pose, Current(_f(1.0), _f(0.0)))
+    hull = 0.5 * 1025.0 * 1.05 * (0.9 * 0.5) * v * v
+    assert float(L.drag[0]) > hull  # hull plus the legs
+    assert float(L.drag[0]) < hull + 0.5 * 1025 * 1.2 * 0.12 * 1.55 * 6 * 1.0
+    assert abs(float(L.drag[1])) < 1e-6 * float(L.drag[0])
+
+
+def test_current_pushes_fluid_point_downstream(robot):
+    q = robot.q_nominal
+    pose = _f([0.0, 0.0, 0.6, 0.0, 0.0, 0.0])
+    p0, _ = ground_point(net_load(robot, q, pose, Current(_f(0.0), _f(0.0))))
+    p1, _ = ground_point(net_load(robot, q, pose, Current(_f(1.0), _f(math.pi / 2))))  # flowing to +y
+    assert float(p1[1]) > float(p0[1]) + 0.05
+    # crouching (lower body) reduces the shift
+    low = _f([0.0, 0.0, 0.45, 0.0, 0.0, 0.0])
+    from crabgait_jax.ik import solve_ik
+    import crabgait_jax as cg
+
+    feet = cg.forward_kinematics(robot, q).at[:, 2].set(-0.45)
+    ql = solve_ik(robot, feet, method="closed_form").q
+    p2, _ = ground_point(net_load(robot, ql, low, Current(_f(1.0), _f(math.pi / 2))))
+    p2b, _ = ground_point(net_load(robot, ql, low, Current(_f(0.0), _f(0.0))))
+    assert float(p2[1] - p2b[1]) < float(p1[1] - p0[1])
+
+
+def test_soft_min_approaches_hard_min():
+    x = _f(np.random.default_rng(0).normal(size=200))
+    hard = float(hard_min(x))
+    prev = None
+    for tau in (0.5, 0.1, 0.01, 0.001):
+        s = float(soft_min(x, tau))
+        assert s <= hard + 1e-12
+        assert hard - s <= tau * math.log(200) + 1e-12
+        if prev is not None:
+            assert s >= prev
+        prev = s
+    assert abs(float(soft_min(x, 1e-4)) - hard) < 1e-3

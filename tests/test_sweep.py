@@ -1,0 +1,184 @@
+"""The sweep engine: chunking, sharding, kill -9 and resume, config errors, outputs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from crabgait_jax.config import ConfigError
+from crabgait_jax.sweep import parse_sweep_config, run_sweep
+
+METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "reachable",
+           "joint_speed_max", "feasible")
+
+
+def _cfg(**over):
+    raw = {"robot": "cr200", "gaits": ["5d", "3c"], "motion": "straight", "samples_per_phase": 4,
+           "chunk_size": 7, "fixed": {"period": 2.0, "lift": 0.2, "current_speed": 0.3},
+           "axes": {"stride": {"start": 0.1, "stop": 0.9, "num": 5}, "body_height": {"values": [0.45, 0.6, 0.7]}}}
+    raw.update(over)
+    return raw
+
+
+def _toml(raw):
+    lines = []
+    for k, v in raw.items():
+        if not isinstance(v, dict):
+            lines.append(f"{k} = {json.dumps(v)}")
+    for k, v in raw.items():
+        if isinstance(v, dict) and k != "axes":
+            lines.append(f"[{k}]")
+            lines += [f"{a} = {json.dumps(b)}" for a, b in v.items()]
+    for a, spec in raw.get("axes", {}).items():
+        lines.append(f"[axes.{a}]")
+        lines += [f"{x} = {json.dumps(y)}" for x, y in spec.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _results(d):
+    with np.load(d / "results.npz") as z:
+        return {k: z[k] for k in z.files if k != "meta"}
+
+
+def _same(a, b):
+    assert sorted(a) == sorted(b)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_chunk_sizes_give_identical_results(tmp_path):
+    a = run_sweep(parse_sweep_config(_cfg(chunk_size=7)), tmp_path / "a", progress=False)
+    b = run_sweep(parse_sweep_config(_cfg(chunk_size=64)), tmp_path / "b", progress=False)
+    assert a["N"] == b["N"] == 30
+    assert a["chunks"] == 2 * 3 and b["chunks"] == 2
+    _same(_results(tmp_path / "a"), _results(tmp_path / "b"))
+    r = _results(tmp_path / "a")
+    for k in METRICS:
+        assert r[k].shape == (30,)
+    assert list(r["gait_names"]) == ["5d", "3c"]
+    np.testing.assert_allclose(r["stride"][:15], np.repeat(np.linspace(0.1, 0.9, 5), 3))
+    # physical sanity: 3c is 4x faster than 5d at the same stride and period
+    np.testing.assert_allclose(r["speed"][15:], 4 * r["speed"][:15], rtol=1e-6)
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    for k in ("config", "versions", "git_revision", "N", "compile_s", "run_s", "best_feasible"):
+        assert k in s
+    assert (tmp_path / "a" / "pareto.png").stat().st_size > 1000
+    heat = sorted(p.name for p in (tmp_path / "a" / "heatmaps").glob("*.png"))
+    assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 8
+
+
+def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):
+    cfg = parse_sweep_config(_cfg())
+    part = run_sweep(cfg, tmp_path / "s", progress=False, stop_after_chunks=2)
+    assert part["stopped"]
+    assert len(list((tmp_path / "s" / "chunks").glob("*.npz"))) == 2
+    full = run_sweep(cfg, tmp_path / "s", progress=False)
+    assert full["computed_chunks"] == 4
+    with pytest.raises(ConfigError, match="another config"):
+        run_sweep(parse_sweep_config(_cfg(samples_per_phase=5)), tmp_path / "s", progress=False)
+    again = run_sweep(parse_sweep_config(_cfg(samples_per_phase=5)), tmp_path / "s", overwrite=True,
+                      progress=False)
+    assert again["computed_chunks"] == again["chunks"]
+
+
+def _env(tmp_path, **extra):
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path.parent / "jax-cache")
+    env.update(extra)
+    return env
+
+
+def _sweep_cmd(cfg_path, out):
+    return [sys.executable, "-m", "crabgait_jax.cli", "sweep", str(cfg_path), "--out", str(out), "--quiet"]
+
+
+def test_kill_9_and_resume_is_bit_identical(tmp_path):
+    raw = _cfg(gaits=["3c"], chunk_size=3, axes={"stride": {"start": 0.1, "stop": 0.7, "num": 6},
+                                                 "body_height": {"values": [0.5, 0.6, 0.7]}})
+    cfg = tmp_path / "k.toml"
+    cfg.write_text(_toml(raw))
+    ref = tmp_path / "ref"
+    p = subprocess.run(_sweep_cmd(cfg, ref), env=_env(tmp_path), capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_sweep_cmd(cfg, out), env=_env(tmp_path, CRABGAIT_CHUNK_PAUSE="0.5"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    chunks = out / "chunks"
+    t0 = time.time()
+    while time.time() - t0 < 120:
+        if chunks.exists() and len(list(chunks.glob("*.npz"))) >= 1:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_done = len(list(chunks.glob("*.npz")))
+    assert 1 <= n_done < 6, n_done
+    assert not (out / "results.npz").exists()
+    p = subprocess.run(_sweep_cmd(cfg, out), env=_env(tmp_path), capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert f"({n_done} resumed)" in p.stdout or f"{6 - n_done} of 6 chunks computed" in p.stdout, p.stdout
+    _same(_results(ref), _results(out))
+
+
+def test_two_forced_host_devices_identical(tmp_path):
+    raw = _cfg(gaits=["4c"], chunk_size=8)
+    cfg = tmp_path / "d.toml"
+    cfg.write_text(_toml(raw))
+    one = subprocess.run(_sweep_cmd(cfg, tmp_path / "one"), env=_env(tmp_path), capture_output=True, text=True)
+    assert one.returncode == 0, one.stderr
+    two = subprocess.run(_sweep_cmd(cfg, tmp_path / "two"),
+                         env=_env(tmp_path, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+                         capture_output=True, text=True)
+    assert two.returncode == 0, two.stderr
+    assert "on 2 device(s)" in two.stdout and "on 1 device(s)" in one.stdout
+    _same(_results(tmp_path / "one"), _results(tmp_path / "two"))
+
+
+BAD = [
+    (dict(axes={"strid": {"start": 0.1, "stop": 0.5, "num": 3}}), "axes.strid", "unknown axis"),
+    (dict(axes={"stride": {"start": 0.3, "stop": 0.3, "num": 3}}), "axes.stride", "empty range"),
+    (dict(axes={"stride": {"start": 0.1, "stop": 0.3, "num": 0}}), "axes.stride.num = 0", "positive integer"),
+    (dict(axes={"stride": {"values": []}}), "axes.stride.values", "empty"),
+    (dict(gaits=["5d", "9z"]), "gaits[2] = '9z'", "unknown gait"),
+    (dict(chunk_size=0), "chunk_size = 0", ">= 1"),
+    (dict(fixed={"period": float("nan")}), "fixed.period = nan", "finite"),
+    (dict(fixed={"period": -2.0}), "fixed.period = -2.0", "period must be > 0"),
+    (dict(fixed={"colour": 1.0}), "fixed.colour", "unknown parameter"),
+    (dict(motion="sideways"), "motion = 'sideways'", "expected one of"),
+    (dict(sampling="random"), "num_samples", "needs num_samples"),
+    (dict(axes={"stride": {"start": 0.1, "stop": 0.5, "num": 3}}, fixed={"stride": 0.2}), "axes.stride", "given twice"),
+]
+
+
+@pytest.mark.parametrize("over,field,msg", BAD)
+def test_bad_sweep_configs(over, field, msg):
+    with pytest.raises(ConfigError) as e:
+        parse_sweep_config(_cfg(**over), "sw.toml")
+    s = str(e.value)
+    assert s.startswith("sw.toml: ") and field in s and msg in s, s
+
+
+def test_bad_sweep_config_cli_exit_2(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(_toml(_cfg(chunk_size=-1)))
+    p = subprocess.run(_sweep_cmd(cfg, tmp_path / "o"), capture_output=True, text=True)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "bad.toml: chunk_size = -1" in p.stderr
+
+
+def test_random_sampling_is_seeded():
+    from crabgait_jax.sweep import expand
+
+    raw = _cfg(sampling="random", num_samples=50, seed=3,
+               axes={"stride": {"start": 0.1, "stop": 0.5}, "pitch_deg": {"start": -5, "stop": 5}})
+    a, b = expand(parse_sweep_config(raw)), expand(parse_sweep_config(raw))
+    np.testing.assert_array_equal(a["stride"], b["stride"])
+    assert a["pitch_deg"].min() >= -5 and a["pitch_deg"].max() <= 5
+    c = expand(parse_sweep_config({**raw, "seed": 4}))
+    assert not np.array_equal(a["stride"], c["stride"])

@@ -23,6 +23,7 @@ __all__ = [
     "foot_positions",
     "leg_jacobian",
     "link_coms",
+    "leg_points",
     "robot_com",
 ]
 
@@ -142,11 +143,36 @@ def leg_jacobian(robot: Robot, q):
     return jnp.stack([jax.jacfwd(_single_leg_fk(robot, i))(q[i]) for i in range(6)])
 
 
+@batched("(6,4)->(6,5,3),(6,4,3)")
+def leg_points(robot: Robot, q):
+    """Frame origins ``(..., 6, 5, 3)`` (base, joints 2-4, foot) and link COMs ``(..., 6, 4, 3)``
+    in B, in one pass of the rotation/position chain (no 4x4 products)."""
+    theta = joint_thetas(robot, q)
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    dt = q.dtype
+    ca, sa = jnp.cos(robot.dh_alpha).astype(dt), jnp.sin(robot.dh_alpha).astype(dt)
+    d, a, com = robot.dh_d.astype(dt), robot.dh_a.astype(dt), robot.link_com.astype(dt)
+    p = robot.base_pos.astype(dt)
+    origins, coms, R = [p], [], None
+    for k in range(4):
+        c, s = ct[:, k], st[:, k]
+        local = jnp.stack([a[:, k] * c, a[:, k] * s, d[:, k]], -1)
+        Rk = jnp.stack([
+            jnp.stack([c, -ca[:, k] * s, sa[:, k] * s], -1),
+            jnp.stack([s, ca[:, k] * c, -sa[:, k] * c], -1),
+            jnp.stack([jnp.zeros_like(c), sa[:, k], ca[:, k]], -1),
+        ], -2)
+        p = p + (local if R is None else mv(R, local))
+        R = Rk if R is None else mm(R, Rk)
+        origins.append(p)
+        coms.append(p + mv(R, com[:, k]))
+    return jnp.stack(origins, 1), jnp.stack(coms, 1)
+
+
 @batched("(6,4)->(6,4,3)")
 def link_coms(robot: Robot, q):
     """Centre of mass of every link in B: ``(..., 6, 4, 3)`` (link k's COM given in DH frame k)."""
-    F = leg_frames(robot, q)[:, 1:]  # (6, 4, 4, 4)
-    return mv(F[..., :3, :3], robot.link_com.astype(q.dtype)) + F[..., :3, 3]
+    return leg_points(robot, q)[1]
 
 
 @batched("(6,4)->(3)")

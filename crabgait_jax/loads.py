@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 
 from ._batching import batched
-from .kinematics import leg_frames
+from .kinematics import leg_points
 from .robot import Robot
-from .spatial import mm, mtv, mv, rpy_matrix
+from .spatial import mtv, mv, rpy_matrix
 
 __all__ = ["Current", "current", "Loads", "net_load", "current_at_height", "body_frame"]
 
@@ -91,9 +91,7 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     cur = Current(speed, direction)
     R, p = body_frame(body_pose)
     to_g = lambda x: mv(R[None], x) + p[None, :]  # noqa: E731  (n, 3) in B -> G
-    F = leg_frames(robot, q)  # (6, 5, 4, 4) in B
-    link_R, link_o = F[:, 1:, :3, :3], F[:, 1:, :3, 3]  # frames after joints 1-4
-    com_links_b = mv(link_R, robot.link_com.astype(dt)) + link_o
+    origins, com_links_b = leg_points(robot, q)  # (6, 5, 3), (6, 4, 3) in B
     com_links = to_g(com_links_b.reshape(24, 3))
     body_com = to_g(robot.body_com.astype(dt)[None, :])[0]
     m_links = robot.link_mass.astype(dt).reshape(24)
@@ -116,7 +114,7 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     area = jnp.sum(jnp.abs(mtv(R, vhat)) * face)
     f_body = _drag(rho, robot.body_cd, area, v_body)
     # leg drag: cylinders in cross-flow at link mid-points
-    ends = to_g(F[:, :, :3, 3].reshape(30, 3)).reshape(6, 5, 3)
+    ends = to_g(origins.reshape(30, 3)).reshape(6, 5, 3)
     seg = ends[:, 1:] - ends[:, :-1]  # (6, 4, 3)
     mid = 0.5 * (ends[:, 1:] + ends[:, :-1])
     length = jnp.sqrt(jnp.sum(seg**2, -1) + 1e-24)

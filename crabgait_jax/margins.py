@@ -34,7 +34,7 @@ from .loads import Loads
 
 __all__ = [
     "ssm", "longitudinal_margin", "ssm_fluid", "nesm", "force_angle", "ground_point",
-    "hard_min", "soft_min", "NO_SUPPORT", "SOFT_MIN_TEMPERATURE",
+    "all_margins", "hard_min", "soft_min", "NO_SUPPORT", "SOFT_MIN_TEMPERATURE",
 ]
 
 NO_SUPPORT = -1.0e3
@@ -82,8 +82,11 @@ def _seg_dist(A, E, p):
 
 
 def _ssm_core(xy, contact, p):
-    A, E, valid = _edges(xy, contact)
-    big = jnp.asarray(1e6, xy.dtype)
+    return _ssm_edges(*_edges(xy, contact), contact, p)
+
+
+def _ssm_edges(A, E, valid, contact, p):
+    big = jnp.asarray(1e6, A.dtype)
     ld = _line_dist(A, E, p)
     inside = jnp.all(jnp.where(valid, ld >= 0, True))
     d_in = jnp.min(jnp.where(valid, ld, big))
@@ -101,6 +104,10 @@ def ssm(feet, contact, point):
 
 def _long_core(xy, contact, p, direction):
     A, E, valid = _edges(xy, contact)
+    return _long_edges(A, E, valid, p, direction, _ssm_edges(A, E, valid, contact, p))
+
+
+def _long_edges(A, E, valid, p, direction, s):
     d = direction / jnp.sqrt(jnp.sum(direction * direction) + 1e-30)
     den = _cross2(jnp.broadcast_to(d, E.shape), E)
     ok = valid & (jnp.abs(den) > 1e-12)
@@ -109,10 +116,9 @@ def _long_core(xy, contact, p, direction):
     t = _cross2(rel, E) / safe
     lam = _cross2(rel, jnp.broadcast_to(d, E.shape)) / safe
     hit = ok & (lam >= -1e-12) & (lam <= 1 + 1e-12)
-    big = jnp.asarray(1e6, xy.dtype)
+    big = jnp.asarray(1e6, A.dtype)
     ahead = jnp.min(jnp.where(hit & (t >= 0), t, big))
     behind = jnp.min(jnp.where(hit & (t <= 0), -t, big))
-    s = _ssm_core(xy, contact, p)
     return jnp.where(s >= 0, jnp.minimum(ahead, behind), s)
 
 
@@ -138,7 +144,10 @@ def ssm_fluid(feet, contact, loads: Loads):
 
 
 def _nesm_core(feet, contact, com):
-    A2, E2, valid = _edges(feet[:, :2], contact)
+    return _nesm_edges(*_edges(feet[:, :2], contact), feet, contact, com)
+
+
+def _nesm_edges(A2, E2, valid, feet, contact, com):
     i, j = _PAIRS[:, 0], _PAIRS[:, 1]
     a3 = jnp.concatenate([feet[i], feet[j]])
     b3 = jnp.concatenate([feet[j], feet[i]])
@@ -165,7 +174,10 @@ def nesm(feet, contact, com):
 
 
 def _fa_core(feet, contact, com, force, moment_com):
-    A2, E2, valid = _edges(feet[:, :2], contact)
+    return _fa_edges(_edges(feet[:, :2], contact)[2], feet, contact, com, force, moment_com)
+
+
+def _fa_edges(valid, feet, contact, com, force, moment_com):
     i, j = _PAIRS[:, 0], _PAIRS[:, 1]
     a3 = jnp.concatenate([feet[i], feet[j]])
     b3 = jnp.concatenate([feet[j], feet[i]])
@@ -195,6 +207,25 @@ def force_angle(feet, contact, com, loads: Loads):
     moment_com = loads.moment - jnp.cross(com, loads.force)
     f = jnp.vectorize(_fa_core, signature="(6,3),(6),(3),(3),(3)->()")
     return f(feet, contact, com, loads.force, moment_com)
+
+
+def _all_core(feet, contact, com, gpt, down, direction, force, moment_com):
+    A, E, valid = _edges(feet[:, :2], contact)
+    s = _ssm_edges(A, E, valid, contact, com[:2])
+    return (s, _long_edges(A, E, valid, com[:2], direction, s),
+            jnp.where(down, _ssm_edges(A, E, valid, contact, gpt), NO_SUPPORT),
+            _nesm_edges(A, E, valid, feet, contact, com),
+            _fa_edges(valid, feet, contact, com, force, moment_com))
+
+
+def all_margins(feet, contact, com, loads: Loads, direction) -> dict:
+    """Every margin of one support state at once, sharing the hull-edge search: a dict of
+    ``ssm``, ``longitudinal``, ``ssm_fluid``, ``nesm``, ``force_angle`` ``(...)``."""
+    gpt, down = ground_point(loads)
+    moment_com = loads.moment - jnp.cross(com, loads.force)
+    f = jnp.vectorize(_all_core, signature="(6,3),(6),(3),(2),(),(2),(3),(3)->(),(),(),(),()")
+    out = f(feet, contact, com, gpt, down, direction[..., :2], loads.force, moment_com)
+    return dict(zip(("ssm", "longitudinal", "ssm_fluid", "nesm", "force_angle"), out))
 
 
 def hard_min(x, axis: int = -1):

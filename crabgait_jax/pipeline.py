@@ -11,8 +11,7 @@ import jax.numpy as jnp
 
 from .gaits import Schedule
 from .loads import Current, net_load
-from .margins import (SOFT_MIN_TEMPERATURE, force_angle, hard_min, longitudinal_margin, nesm,
-                      soft_min, ssm, ssm_fluid)
+from .margins import SOFT_MIN_TEMPERATURE, all_margins, hard_min, soft_min
 from .robot import Robot
 from .trajectory import GaitParams, gait_trajectory, joint_speeds_periodic, mean_speed
 
@@ -32,16 +31,8 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     (``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``) and ``com_ground (..., 3)``.
     """
     loads = net_load(robot, q, body_pose, cur)
-    com = loads.com
     feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
-    return dict(
-        com_ground=com,
-        ssm=ssm(feet_g, contact, com),
-        longitudinal=longitudinal_margin(feet_g, contact, com, direction),
-        ssm_fluid=ssm_fluid(feet_g, contact, loads),
-        nesm=nesm(feet_g, contact, com),
-        force_angle=force_angle(feet_g, contact, com, loads),
-    )
+    return dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
 
 
 def motion_direction(params: GaitParams, body_yaw):

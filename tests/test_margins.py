@@ -183,3 +183,22 @@ def test_soft_min_approaches_hard_min():
             assert s >= prev
         prev = s
     assert abs(float(soft_min(x, 1e-4)) - hard) < 1e-3
+
+
+def test_all_margins_equals_individual_functions(robot):
+    from crabgait_jax.margins import all_margins
+    from crabgait_jax.gaits import get_schedule
+    from crabgait_jax.trajectory import gait_params, gait_trajectory
+
+    tr = gait_trajectory(robot, get_schedule("4d"), gait_params(stride=(0.4, 0.1), posture=(0.05, 0.04, 0, 0, 0, 0)), 4)
+    K = tr.q.shape[0]
+    loads = net_load(robot, tr.q, tr.body_pose, Current(jnp.full(K, 0.8), jnp.full(K, 2.0)))
+    d = jnp.broadcast_to(_f([0.9, 0.1]), (K, 2))
+    feet = tr.feet_ground.at[..., 2].set(jnp.where(tr.contact, 0.0, tr.feet_ground[..., 2]))
+    allm = all_margins(feet, tr.contact, loads.com, loads, d)
+    np.testing.assert_array_equal(allm["ssm"], ssm(feet, tr.contact, loads.com))
+    np.testing.assert_array_equal(allm["longitudinal"], longitudinal_margin(feet, tr.contact, loads.com, d))
+    np.testing.assert_array_equal(allm["ssm_fluid"], ssm_fluid(feet, tr.contact, loads))
+    np.testing.assert_array_equal(allm["nesm"], nesm(feet, tr.contact, loads.com))
+    np.testing.assert_array_equal(allm["force_angle"], force_angle(feet, tr.contact, loads.com, loads))
+    assert float(jnp.min(allm["ssm_fluid"])) < float(jnp.min(allm["ssm"]))  # the current costs margin

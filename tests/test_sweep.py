@@ -89,7 +89,6 @@ def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):
 def _env(tmp_path, **extra):
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
-    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path.parent / "jax-cache")
     env.update(extra)
     return env
 

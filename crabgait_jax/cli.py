@@ -272,8 +272,7 @@ def cmd_simulate(args) -> int:
 
     from . import load_robot
     from .loads import Current
-    from .provenance import provenance, to_json
-    from .run import simulate_run, unreachable_report
+    from .run import save_run_npz, simulate_run, unreachable_report
 
     cfg_raw = None
     robot_name = args.robot
@@ -317,16 +316,7 @@ def cmd_simulate(args) -> int:
                                                     "direction_rad": float(cur.direction)}}
     a = res.arrays
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    payload = {k: a[k] for k in ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_ground",
-                                 "body_pose", "q", "reachable", "ik_residual", "com_ground", "ssm",
-                                 "ssm_fluid", "nesm", "force_angle", "longitudinal")}
-    payload["gait_names"] = np.array(res.gait_names)
-    payload["leg_names"] = np.array(robot.leg_names)
-    payload["meta"] = np.array(to_json(provenance(config)))
-    tmp = out.with_name(out.name + ".tmp.npz")
-    np.savez(tmp, **payload)
-    os.replace(tmp, out)
+    save_run_npz(out, robot, res, config)
     print(f"wrote {out}: {len(a['t'])} samples over {a['t'][-1]:.2f} s ({wall:.2f} s wall); "
           f"min ssm {np.min(a['ssm']):.3f} m, min ssm_fluid {np.min(a['ssm_fluid']):.3f} m, "
           f"min nesm {np.min(a['nesm']):.3f} m, min force angle {np.degrees(np.min(a['force_angle'])):.1f} deg")
@@ -459,7 +449,69 @@ def _register_sweep(sub):
     w.set_defaults(func=cmd_sweep)
 
 
-_EXTRA: list = [_register_sweep]
+def cmd_optimize(args) -> int:
+    from .optimize import load_optimize_config
+
+    cfg = load_optimize_config(args.config)
+    _setup_jax(cfg.dtype == "float64")
+    import jax.numpy as jnp
+
+    from .optimize import optimize_gait
+    from .params import to_model
+    from .plots import convergence
+    from .provenance import provenance, to_json
+    from .robot import load_robot
+    from .run import Segment, save_run_npz, simulate_run
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    quiet = args.quiet or bool(os.environ.get("CI"))
+    log = (lambda s: None) if quiet else (lambda s: print(s, flush=True))
+    print(f"optimize {cfg.file}: {cfg.objective} on {cfg.margin}, {len(cfg.gaits)} gait(s), "
+          f"{cfg.starts} starts x {cfg.steps} steps ({cfg.optimizer}, {cfg.schedule} lr "
+          f"{cfg.learning_rate}) -> {out}", flush=True)
+    results, hist = {}, {}
+    robot = load_robot(cfg.robot)
+    for g in cfg.gaits:
+        r = optimize_gait(cfg, g, log)
+        h = r.pop("history")
+        for k, v in h.items():
+            hist[f"{g}_{k}"] = v
+        for k in ("all_params", "all_feasible", "all_objective_hard"):
+            v = r.pop(k)
+            if isinstance(v, dict):
+                for name, arr in v.items():
+                    hist[f"{g}_final_{name}"] = arr
+            else:
+                hist[f"{g}_{k.replace('all_', 'final_')}"] = v
+        results[g] = r
+        verdict = "feasible" if r["feasible"] else "NO FEASIBLE START: least-violating shown"
+        print(f"{g}: {verdict}; speed {r['speed']:.4f} m/s, {cfg.margin}_min "
+              f"{r['margins_hard_min'][cfg.margin]:.3f} m, params "
+              + ", ".join(f"{k}={v:.4g}" for k, v in r["params"].items())
+              + f" ({r['feasible_starts']}/{cfg.starts} starts feasible, {r['wall_s']:.1f} s)", flush=True)
+        gp, cur = to_model({k: v for k, v in r["params_si"].items()}, jnp.float64)
+        res = simulate_run(robot, [Segment("walk", gp, g, cfg.motion, 1)], cfg.samples_per_phase, cur)
+        save_run_npz(out / f"best_{g}.npz", robot, res,
+                     {"robot": cfg.robot, "from": "optimize", "gait": g, "params_si": r["params_si"],
+                      "optimize_config": cfg.canonical(), "samples_per_phase": cfg.samples_per_phase})
+    best = {"results": results, **provenance(cfg.canonical())}
+    (out / "best.json").write_text(to_json(best))
+    np.savez(out / "history.npz", **hist)
+    convergence(out / "convergence.png", hist, list(cfg.gaits))
+    print(f"wrote {out / 'best.json'}, history.npz, convergence.png, best_<gait>.npz")
+    return 0 if all(r["feasible"] for r in results.values()) else 1
+
+
+def _register_optimize(sub):
+    o = sub.add_parser("optimize", help="tune gait parameters with optax under margin and joint constraints")
+    o.add_argument("config", help="optimisation TOML, or a shipped name (speed, smoke)")
+    o.add_argument("--out", required=True)
+    o.add_argument("--quiet", action="store_true")
+    o.set_defaults(func=cmd_optimize)
+
+
+_EXTRA: list = [_register_sweep, _register_optimize]
 
 
 def main(argv=None) -> int:

@@ -50,7 +50,10 @@ def _within_limits(robot: Robot, q, tol):
 def _finish(robot: Robot, q, target, extra_ok=True):
     """Residual, reachable flag, and NaN-free output for a candidate solution."""
     q = jnp.where(jnp.isfinite(q), q, robot.q_nominal.astype(q.dtype))
-    res = jnp.linalg.norm(foot_positions(robot, q) - target, axis=-1)
+    d = foot_positions(robot, q) - target
+    ss = jnp.sum(d * d, axis=-1)
+    pos = ss > 0
+    res = jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)  # |d| with a finite gradient at 0
     tol = robot.ik_tolerance
     lim_tol = jnp.asarray(1e-9, q.dtype) if q.dtype == jnp.float64 else jnp.asarray(1e-5, q.dtype)
     ok = (res <= tol) & _within_limits(robot, q, lim_tol) & extra_ok & jnp.isfinite(res)

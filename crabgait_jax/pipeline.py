@@ -25,6 +25,12 @@ METRIC_NAMES = (
 )
 
 
+def soft_max_excess(x, temperature):
+    """Smooth maximum of non-negative excesses ``x (n,)``: ``τ (log Σ exp(x/τ) − log n)``, which is 0
+    when nothing is exceeded and within ``τ log n`` below the hard maximum otherwise."""
+    return temperature * (jax.nn.logsumexp(x / temperature) - jnp.log(x.shape[0]))
+
+
 def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction):
     """Per-sample margins for ``q (..., 6, 4)``, ``body_pose (..., 6)``, ``feet_ground (..., 6, 3)``,
     ``contact (..., 6)``, motion ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
@@ -77,6 +83,12 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
         joint_speed_max=jnp.max(qd_abs), joint_speed_ratio=ratio,
         ik_residual_max=jnp.max(tr.residual),
     )
+    # smooth companions for gradient-based tuning (soft maxima over the cycle)
+    over = jnp.maximum(tr.q - robot.q_max[None], 0.0) + jnp.maximum(robot.q_min[None] - tr.q, 0.0)
+    out["limit_violation_soft"] = soft_max_excess(over.reshape(-1), 0.01)
+    ratio_all = (jnp.abs(qd) / robot.qd_max[None]).reshape(-1)
+    out["joint_speed_ratio_soft"] = -soft_min(-ratio_all, 0.02)
+    out["ik_residual_soft"] = soft_max_excess(jnp.maximum(tr.residual - 1e-4, 0.0).reshape(-1), 0.01)
     out["feasible"] = (reachable & out["within_limits"] & (ratio <= 1.0) & (out["ssm_min"] > 0)
                        & (out["ssm_fluid_min"] > 0))
     return out

@@ -256,3 +256,22 @@ def pareto(path, groups, xlabel="mean speed [m/s]", ylabel="ssm_fluid_min [m]", 
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def convergence(path, hist: dict, gaits: list):
+    """Objective and constraint violation per step for every start, one column per gait."""
+    fig, axes = plt.subplots(2, len(gaits), figsize=(4 * len(gaits), 6), squeeze=False)
+    for c, g in enumerate(gaits):
+        obj, viol = hist[f"{g}_objective"], hist[f"{g}_violation"]
+        axes[0, c].plot(obj, color="tab:blue", alpha=0.15, lw=0.8)
+        axes[0, c].plot(np.min(np.where(viol < 1e-6, obj, np.inf), axis=1), color="k", lw=1.5,
+                        label="best (near-)feasible")
+        axes[0, c].set_title(f"{g}: objective")
+        axes[0, c].legend(fontsize=7)
+        axes[1, c].semilogy(np.maximum(viol, 1e-12), color="tab:red", alpha=0.15, lw=0.8)
+        axes[1, c].set_title(f"{g}: constraint violation")
+        axes[1, c].set_xlabel("step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

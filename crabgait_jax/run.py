@@ -28,7 +28,11 @@ from .robot import Robot
 from .trajectory import (GaitParams, cycle_kinematics, cycle_tables, nominal_footprint,
                          solve_trajectory_ik)
 
-__all__ = ["Segment", "RunResult", "simulate_run", "unreachable_report"]
+__all__ = ["Segment", "RunResult", "simulate_run", "unreachable_report", "save_run_npz", "NPZ_FIELDS"]
+
+NPZ_FIELDS = ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_ground", "body_pose", "q",
+              "reachable", "ik_residual", "com_ground", "ssm", "ssm_fluid", "nesm", "force_angle",
+              "longitudinal")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,3 +191,22 @@ def unreachable_report(robot: Robot, result: RunResult, limit: int = 3) -> list[
                          f"{result['ik_residual'][k, leg]:.3g} m, target in B "
                          f"{np.round(result['feet_body'][k, leg], 3).tolist()}")
     return lines[:limit] if limit else lines
+
+
+def save_run_npz(path, robot: Robot, result: RunResult, config: dict):
+    """Write a run as the ``crabgait simulate`` ``.npz`` (plain arrays, JSON ``meta``; no pickle),
+    atomically."""
+    import os
+    from pathlib import Path
+
+    from .provenance import provenance, to_json
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {k: result.arrays[k] for k in NPZ_FIELDS}
+    payload["gait_names"] = np.array(result.gait_names)
+    payload["leg_names"] = np.array(robot.leg_names)
+    payload["meta"] = np.array(to_json(provenance(config)))
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **payload)
+    os.replace(tmp, path)

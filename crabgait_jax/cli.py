@@ -511,7 +511,26 @@ def _register_optimize(sub):
     o.set_defaults(func=cmd_optimize)
 
 
-_EXTRA: list = [_register_sweep, _register_optimize]
+def cmd_bench(args) -> int:
+    _setup_jax(False)
+    from .bench import format_table, run_bench
+
+    res = run_bench(args.quick, args.out, log=lambda s: print(s, flush=True))
+    print(format_table(res))
+    m = res["machine"]
+    print(f"machine: {m['platform']}, {m['cpu_count']} CPUs, JAX backend {m['jax_backend']}")
+    print(f"wrote {Path(args.out) / 'bench.json'} and scaling.png")
+    return 0
+
+
+def _register_bench(sub):
+    b = sub.add_parser("bench", help="side-by-side benchmark: FK, IK, pipeline, compile, scaling, devices")
+    b.add_argument("--quick", action="store_true", help="small sizes, under 2 minutes")
+    b.add_argument("--out", default="results/bench")
+    b.set_defaults(func=cmd_bench)
+
+
+_EXTRA: list = [_register_sweep, _register_optimize, _register_bench]
 
 
 def main(argv=None) -> int:

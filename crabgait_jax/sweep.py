@@ -430,6 +430,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
     for g, ts in block_times.items():
         # the first call of a gait compiles its kernel (per device): its excess over a steady call
         compile_s[g] = max(ts[0] - (float(np.median(ts[1:])) if len(ts) > 1 else 0.0), 0.0)
+    run_s = max(run_s - sum(compile_s.values()), 0.0)  # evaluation time, compilation excluded
     if stopped:
         return {"stopped": True, "computed_chunks": computed}
     res = {k: np.concatenate(v) for k, v in results.items()}
@@ -483,7 +484,7 @@ def write_plots(cfg: SweepConfig, arrays: dict, out: Path):
         if cfg.sampling == "grid" else []
     margins = ("ssm_fluid_min", "ssm_min", "nesm_min", "force_angle_min")
     M = cfg.per_gait
-    for gi, g in enumerate(cfg.gaits):
+    for gi, g in enumerate(cfg.gaits if grid_axes else ()):
         sl = slice(gi * M, (gi + 1) * M)
         shape = tuple(len(a.values) for a in cfg.axes)
         feas = arrays["feasible"][sl].reshape(shape).astype(bool)

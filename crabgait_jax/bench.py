@@ -1,0 +1,348 @@
+"""``crabgait bench``: side-by-side throughput in one run, as ratios and medians.
+
+One *robot-sample* is one robot configuration at one time instant. Every JAX figure is measured
+after a warm-up call (compile time is reported apart), as the median of several repeats, float32.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["run_bench"]
+
+
+def _median_time(fn, repeats: int, min_time: float = 0.0) -> float:
+    fn()  # warm-up (compile)
+    ts = []
+    t_all = time.perf_counter()
+    while len(ts) < repeats or (time.perf_counter() - t_all < min_time and len(ts) < 50):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def _random_q(robot, n, seed=0):
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(robot.q_min) + 0.02, np.asarray(robot.q_max) - 0.02
+    a = np.asarray(robot.dh_a)
+    out = []
+    while sum(len(o) for o in out) < n:
+        q = rng.uniform(lo, hi, (2 * n, 6, 4))
+        q[..., 3] = np.asarray(robot.foot_angle) - q[..., 1] - q[..., 2]
+        planar = (a[:, 1] * np.cos(q[..., 1]) + a[:, 2] * np.cos(q[..., 1] + q[..., 2])
+                  + a[:, 3] * np.cos(q[..., 1] + q[..., 2] + q[..., 3]))
+        ok = np.all((q >= lo) & (q <= hi), axis=(1, 2)) & np.all(planar > 0.05, axis=1)
+        out.append(q[ok])
+    return np.concatenate(out)[:n].astype(np.float32)
+
+
+def bench_fk(robot, n, repeats, loop_n):
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+
+    from . import _numpy_ref as ref
+    from .kinematics import forward_kinematics
+    from .mjcf import _import_mjx, mjx_model
+
+    mjx = _import_mjx()
+    q = jnp.asarray(_random_q(robot, n))
+    fk = jax.jit(lambda x: forward_kinematics(robot, x))
+    t_cg = _median_time(lambda: fk(q).block_until_ready(), repeats)
+    m, mx, qadr, sids = mjx_model(robot)
+    d0 = mjx.make_data(mx)
+    qadr_j = jnp.asarray(qadr)
+
+    def one(qv):
+        qpos = jnp.zeros_like(d0.qpos).at[qadr_j].set(qv.reshape(-1).astype(d0.qpos.dtype))
+        return mjx.kinematics(mx, d0.replace(qpos=qpos)).site_xpos[sids]
+
+    mj = jax.jit(jax.vmap(one))
+    t_mjx = _median_time(lambda: mj(q).block_until_ready(), repeats)
+    ref_out = np.asarray(fk(q))
+    assert np.abs(np.asarray(mj(q)) - ref_out).max() < 1e-4
+    d = mujoco.MjData(m)
+    qn = np.asarray(q, np.float64)
+    k = min(loop_n, n)
+
+    def loop():
+        for i in range(k):
+            d.qpos[qadr] = qn[i].reshape(-1)
+            mujoco.mj_kinematics(m, d)
+
+    t_c = _median_time(loop, max(3, repeats // 2))
+    rn = ref._np(robot)
+    t_np = _median_time(lambda: ref.leg_points(rn, np.asarray(q)), repeats)
+    return {"crabgait_per_s": n / t_cg, "mjx_per_s": n / t_mjx, "mujoco_c_per_s": k / t_c,
+            "numpy_per_s": n / t_np, "batch": n, "mujoco_c_loop_samples": k}
+
+
+def bench_ik(robot, n, repeats, lm_iterations=30):
+    import jax
+    import jax.numpy as jnp
+
+    from .ik import solve_ik
+    from .kinematics import foot_positions
+
+    q = jnp.asarray(_random_q(robot, n, seed=1))
+    targets = jax.jit(lambda x: foot_positions(robot, x))(q)
+    cg = jax.jit(lambda t: solve_ik(robot, t, method="closed_form"))
+    t_cg = _median_time(lambda: cg(targets).q.block_until_ready(), repeats)
+    res = cg(targets)
+    err = jnp.linalg.norm(foot_positions(robot, res.q) - targets, axis=-1)
+    conv_cg = float(jnp.mean(err < 1e-6))
+
+    # a generic Levenberg-Marquardt: jacfwd Jacobian of each leg's foot, minimum-norm damped steps
+    def leg_fk(qi, leg):
+        full = jnp.broadcast_to(robot.q_nominal.astype(qi.dtype), (6, 4)).at[leg].set(qi)
+        return foot_positions(robot, full)[leg]
+
+    def lm_leg(target, leg):
+        def body(_, carry):
+            qi, lam = carry
+            e = leg_fk(qi, leg) - target
+            J = jax.jacfwd(leg_fk)(qi, leg)
+            A = J @ J.T + lam * jnp.eye(3, dtype=qi.dtype)
+            dq = -J.T @ jnp.linalg.solve(A, e)
+            qn = qi + dq
+            better = jnp.sum((leg_fk(qn, leg) - target) ** 2) < jnp.sum(e**2)
+            return jnp.where(better, qn, qi), jnp.where(better, lam * 0.3, lam * 3.0)
+
+        q0 = robot.q_nominal[leg].astype(target.dtype)
+        qf, _ = jax.lax.fori_loop(0, lm_iterations, body, (q0, jnp.asarray(1e-2, target.dtype)))
+        return qf
+
+    def lm(t):  # t (N, 6, 3)
+        return jnp.stack([jax.vmap(lambda x, i=i: lm_leg(x, i))(t[:, i]) for i in range(6)], 1)
+
+    lmj = jax.jit(lm)
+    t_lm = _median_time(lambda: lmj(targets).block_until_ready(), repeats)
+    ql = lmj(targets)
+    err_lm = jnp.linalg.norm(foot_positions(robot, ql) - targets, axis=-1)
+    conv_lm = float(jnp.mean(err_lm < 1e-6))
+    return {"crabgait_per_s": n / t_cg, "generic_lm_per_s": n / t_lm, "crabgait_converged": conv_cg,
+            "generic_lm_converged": conv_lm, "batch": n, "generic_lm_iterations": lm_iterations,
+            "tolerance_m": 1e-6}
+
+
+def _pipeline_inputs(n):
+    rng = np.random.default_rng(2)
+    return {"stride": rng.uniform(0.05, 0.6, n).astype(np.float32),
+            "period": rng.uniform(1.0, 3.0, n).astype(np.float32),
+            "lift": np.full(n, 0.2, np.float32),
+            "body_height": rng.uniform(0.5, 0.75, n).astype(np.float32),
+            "current_speed": rng.uniform(0.0, 1.0, n).astype(np.float32),
+            "current_direction": np.full(n, np.pi, np.float32)}
+
+
+def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
+    import jax
+
+    from . import _numpy_ref as ref
+    from .params import to_model
+    from .pipeline import cycle_metrics
+
+    K = schedule.num_phases * spp
+    x = _pipeline_inputs(n_sets)
+    gp, cur = to_model(x, np.float32)
+    f = jax.jit(jax.vmap(lambda p, c: cycle_metrics(robot, schedule, p, c, spp)))
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(gp, cur))
+    first = time.perf_counter() - t0
+    t_cg = _median_time(lambda: jax.block_until_ready(f(gp, cur)), repeats)
+    out = f(gp, cur)
+
+    def np_run(sl=slice(None)):
+        return ref.pipeline(robot, schedule, spp, x["stride"][sl], x["period"][sl], x["lift"][sl],
+                            x["body_height"][sl], x["current_speed"][sl], x["current_direction"][sl])
+
+    t_np = _median_time(np_run, max(3, repeats // 2))
+    o_np = np_run()
+    agree = max(float(np.max(np.abs(np.asarray(out[k], np.float64) - o_np[k]))) for k in
+                ("ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min"))
+    # the per-sample loop a MATLAB-style user writes: one parameter set, one time instant at a time
+    k_loop = min(loop_sets, n_sets)
+
+    def loop():
+        r = ref._np(robot)
+        for i in range(k_loop):
+            sl = slice(i, i + 1)
+            feet, body, _, contact = ref.trajectory(r, schedule, spp, x["stride"][sl], x["period"][sl],
+                                                    x["lift"][sl], x["body_height"][sl])
+            for k in range(K):
+                fb = feet[:, k:k + 1] - body[:, k:k + 1, None, :]
+                q, _ = ref.ik(r, fb)
+                F, M, com = ref.loads(r, q, body[:, k:k + 1], x["current_speed"][sl, None],
+                                      x["current_direction"][sl, None])
+                c = contact[k:k + 1][None]
+                ref.margins(feet[:, k:k + 1], c, com, F, M)
+
+    t_loop = _median_time(loop, 3)
+    return {"crabgait_per_s": n_sets * K / t_cg, "numpy_per_s": n_sets * K / t_np,
+            "loop_per_s": k_loop * K / t_loop, "parameter_sets": n_sets, "samples_per_set": K,
+            "gait": schedule.gait, "loop_parameter_sets_timed": k_loop,
+            "loop_extrapolation": f"timed {k_loop} sets x {K} samples; rate per robot-sample",
+            "numpy_max_abs_difference": agree, "first_call_s": first}
+
+
+def bench_compile(robot, schedule, spp):
+    import jax
+
+    from .params import PARAMS
+    from .sweep import BLOCK, SweepConfig, make_kernel, _KERNELS
+
+    cfg = SweepConfig("cr200", (schedule.gait,), "straight", spp, BLOCK, {}, (), dtype="float32")
+    _KERNELS.clear()
+    kern = make_kernel(robot, schedule, cfg)
+    ex = {k: jax.ShapeDtypeStruct((BLOCK,), np.float32) for k in PARAMS}
+    t0 = time.perf_counter()
+    lowered = kern.lower(ex)
+    t1 = time.perf_counter()
+    lowered.compile()
+    t2 = time.perf_counter()
+    hlo = lowered.as_text()
+    return {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "stablehlo_lines": hlo.count("\n")}
+
+
+_SCALING_SCRIPT = r"""
+import json, resource, sys, time
+from crabgait_jax.sweep import parse_sweep_config, run_sweep
+n, out, spp = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+cfg = parse_sweep_config({"gaits": ["4c"], "samples_per_phase": spp, "chunk_size": 65536,
+    "sampling": "random", "num_samples": n, "seed": 0,
+    "fixed": {"current_speed": 0.5, "current_direction_deg": 180.0},
+    "axes": {"stride": {"start": 0.05, "stop": 0.6}, "body_height": {"start": 0.5, "stop": 0.75}}}, "bench")
+t0 = time.perf_counter()
+s = run_sweep(cfg, out, overwrite=True, progress=False)
+wall = time.perf_counter() - t0
+print(json.dumps({"n": n, "seconds": wall, "run_s": s["run_s"], "compile_s": sum(s["compile_s"].values()),
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+                  "devices": s["devices"]}))
+"""
+
+
+def _scaling_run(n, spp, extra_env=None):
+    env = dict(os.environ)
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    env.pop("XLA_FLAGS", None)
+    if extra_env:
+        env.update(extra_env)
+    with tempfile.TemporaryDirectory() as d:
+        p = subprocess.run([sys.executable, "-c", _SCALING_SCRIPT, str(n), d, str(spp)],
+                           capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        raise RuntimeError(f"scaling run n={n} failed: {p.stderr[-2000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
+    import jax
+
+    from .gaits import get_schedule
+    from .provenance import machine, versions
+    from .robot import load_robot
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    robot = load_robot("cr200").astype("float32")
+    sched = get_schedule("4c")
+    if quick:
+        sizes = dict(fk=2048, ik=2048, sets=128, spp=4, rep=3, loop=2, loop_c=1000,
+                     scaling=[1000, 4000], scaling_spp=4, dev_n=8000)
+    else:
+        sizes = dict(fk=65536, ik=65536, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
+                     scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=200000)
+    res = {"quick": quick, "sizes": sizes}
+    log("bench: FK ...")
+    res["fk"] = bench_fk(robot, sizes["fk"], sizes["rep"], sizes["loop_c"])
+    log("bench: IK ...")
+    res["ik"] = bench_ik(robot, sizes["ik"], sizes["rep"])
+    log("bench: pipeline ...")
+    res["pipeline"] = bench_pipeline(robot, sched, sizes["sets"], sizes["spp"], sizes["rep"], sizes["loop"])
+    log("bench: compile ...")
+    comp = bench_compile(robot, sched, 16)
+    res["compile_s"] = comp["compile_s"]
+    res["compile"] = comp
+    log("bench: scaling ...")
+    res["scaling"] = []
+    for n in sizes["scaling"]:
+        r = _scaling_run(n, sizes["scaling_spp"])
+        res["scaling"].append(r)
+        log(f"  N = {n}: {r['seconds']:.1f} s ({r['run_s']:.1f} s run), peak RSS {r['peak_rss_mb']:.0f} MB")
+    log("bench: devices ...")
+    one = _scaling_run(sizes["dev_n"], sizes["scaling_spp"])
+    two = _scaling_run(sizes["dev_n"], sizes["scaling_spp"],
+                       {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    res["devices"] = {"one_device_s": one["run_s"], "two_devices_s": two["run_s"], "n": sizes["dev_n"],
+                      "speedup": one["run_s"] / max(two["run_s"], 1e-9)}
+    res["versions"] = versions()
+    res["machine"] = {**machine(), "python": platform.python_version()}
+    res["ratios"] = {
+        "fk_vs_mjx": res["fk"]["crabgait_per_s"] / res["fk"]["mjx_per_s"],
+        "fk_vs_mujoco_c": res["fk"]["crabgait_per_s"] / res["fk"]["mujoco_c_per_s"],
+        "fk_vs_numpy": res["fk"]["crabgait_per_s"] / res["fk"]["numpy_per_s"],
+        "ik_vs_generic_lm": res["ik"]["crabgait_per_s"] / res["ik"]["generic_lm_per_s"],
+        "pipeline_vs_numpy": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["numpy_per_s"],
+        "pipeline_vs_loop": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["loop_per_s"],
+        "two_vs_one_device": res["devices"]["speedup"],
+    }
+    (out / "bench.json").write_text(json.dumps(res, indent=2))
+    _scaling_plot(out / "scaling.png", res["scaling"])
+    return res
+
+
+def _scaling_plot(path, rows):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = np.array([r["n"] for r in rows], float)
+    t = np.array([r["run_s"] for r in rows], float)
+    rss = np.array([r["peak_rss_mb"] for r in rows], float)
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].loglog(n, np.maximum(t, 1e-4), "o-", label="sweep run time (compile excluded)")
+    if len(n) > 1:
+        ax[0].loglog(n, t[-1] * n / n[-1], "k--", lw=0.8, label="linear")
+    ax[0].set_xlabel("parameter sets N")
+    ax[0].set_ylabel("seconds")
+    ax[0].legend(fontsize=8)
+    ax[1].semilogx(n, rss, "o-")
+    ax[1].set_xlabel("parameter sets N")
+    ax[1].set_ylabel("peak RSS [MB]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def format_table(res: dict) -> str:
+    fk, ik, pl, r = res["fk"], res["ik"], res["pipeline"], res["ratios"]
+    lines = [
+        "| what | crabgait_jax | other | ratio |",
+        "|---|---|---|---|",
+        f"| FK (robot-samples/s) | {fk['crabgait_per_s']:.3g} | MJX {fk['mjx_per_s']:.3g} | {r['fk_vs_mjx']:.1f} x |",
+        f"| FK | | MuJoCo C loop {fk['mujoco_c_per_s']:.3g} | {r['fk_vs_mujoco_c']:.1f} x |",
+        f"| FK | | NumPy {fk['numpy_per_s']:.3g} | {r['fk_vs_numpy']:.1f} x |",
+        f"| IK (robot-samples/s) | {ik['crabgait_per_s']:.3g} ({100 * ik['crabgait_converged']:.1f} % conv.) "
+        f"| generic LM {ik['generic_lm_per_s']:.3g} ({100 * ik['generic_lm_converged']:.1f} % conv.) "
+        f"| {r['ik_vs_generic_lm']:.1f} x |",
+        f"| pipeline (robot-samples/s) | {pl['crabgait_per_s']:.3g} | NumPy {pl['numpy_per_s']:.3g} | "
+        f"{r['pipeline_vs_numpy']:.1f} x |",
+        f"| pipeline | | per-sample loop {pl['loop_per_s']:.3g} | {r['pipeline_vs_loop']:.0f} x |",
+        f"| sweep kernel compile | {res['compile_s']:.1f} s | | |",
+        f"| 2 vs 1 forced host devices | {res['devices']['two_devices_s']:.2f} s | "
+        f"{res['devices']['one_device_s']:.2f} s | {r['two_vs_one_device']:.2f} x |",
+    ]
+    for s in res["scaling"]:
+        lines.append(f"| sweep N = {s['n']} | {s['run_s']:.2f} s run | peak RSS {s['peak_rss_mb']:.0f} MB | |")
+    return "\n".join(lines)

@@ -1,0 +1,52 @@
+"""The benchmark smoke-runs and reports every key with finite positive values (no timing
+assertions), and the NumPy reference pipeline it races agrees with the JAX pipeline."""
+
+import json
+import math
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import crabgait_jax as cg
+from crabgait_jax import _numpy_ref as ref
+from crabgait_jax.gaits import get_schedule
+from crabgait_jax.params import to_model
+from crabgait_jax.pipeline import cycle_metrics
+
+
+def test_numpy_reference_agrees_with_jax_pipeline(robot):
+    s = get_schedule("3d")
+    N = 16
+    rng = np.random.default_rng(0)
+    x = {"stride": rng.uniform(0.05, 0.7, N), "period": rng.uniform(1, 3, N), "lift": np.full(N, 0.2),
+         "body_height": rng.uniform(0.5, 0.75, N), "current_speed": rng.uniform(0, 1.5, N),
+         "current_direction": rng.uniform(-np.pi, np.pi, N)}
+    gp, cur = to_model(x, jnp.float64)
+    m = jax.jit(jax.vmap(lambda p, c: cycle_metrics(robot, s, p, c, 4)))(gp, cur)
+    o = ref.pipeline(robot, s, 4, *(x[k] for k in ("stride", "period", "lift", "body_height",
+                                                   "current_speed", "current_direction")))
+    for k in ("ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min"):
+        np.testing.assert_allclose(np.asarray(m[k]), o[k], atol=1e-9, err_msg=k)
+    np.testing.assert_array_equal(np.asarray(m["reachable"]), o["reachable"])
+
+
+def test_bench_quick_smoke(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "bench", "--quick", "--out", str(tmp_path)],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads((tmp_path / "bench.json").read_text())
+    for sec, keys in {"fk": ("crabgait_per_s", "mjx_per_s", "mujoco_c_per_s", "numpy_per_s"),
+                      "ik": ("crabgait_per_s", "generic_lm_per_s", "crabgait_converged", "generic_lm_converged"),
+                      "pipeline": ("crabgait_per_s", "numpy_per_s", "loop_per_s"),
+                      "devices": ("one_device_s", "two_devices_s")}.items():
+        for k in keys:
+            v = res[sec][k]
+            assert isinstance(v, float) and math.isfinite(v) and v > 0, (sec, k, v)
+    assert math.isfinite(res["compile_s"]) and res["compile_s"] > 0
+    assert res["scaling"] and all(r["n"] > 0 and r["seconds"] > 0 and r["peak_rss_mb"] > 0 for r in res["scaling"])
+    assert res["versions"]["jax"] and res["machine"]["cpu_count"]
+    assert res["pipeline"]["numpy_max_abs_difference"] < 1e-4
+    assert (tmp_path / "scaling.png").stat().st_size > 1000

@@ -81,8 +81,18 @@ def test_unreachable_flagged_finite(robot, method):
         assert bool(jnp.all(jnp.isfinite(r.q))) and bool(jnp.all(jnp.isfinite(r.residual)))
     r = cg.solve_ik(robot, far, method=method)
     assert not bool(r.reachable[0]) and bool(jnp.all(r.reachable[1:]))
-    g = jax.grad(lambda t: jnp.sum(cg.solve_ik(robot, t, method=method).q))(far)
+    g = _ik_jacobian(robot, method)(far)
     assert bool(jnp.all(jnp.isfinite(g)))
+
+
+_JACS = {}
+
+
+def _ik_jacobian(robot, method):
+    """d q / d targets through the solver (one compiled function per method for all tests)."""
+    if method not in _JACS:
+        _JACS[method] = jax.jit(jax.jacrev(lambda t: cg.solve_ik(robot, t, method=method).q))
+    return _JACS[method]
 
 
 def test_check_grads_ik(robot):
@@ -92,13 +102,13 @@ def test_check_grads_ik(robot):
     check_grads(lambda t: cg.solve_ik(robot, t, method="closed_form").q, (f,), order=1,
                 modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
     check_grads(lambda t: cg.solve_ik(robot, t, method="numerical").q, (f,), order=1,
-                modes=("rev",), atol=1e-4, rtol=1e-4)
+                modes=("fwd",), atol=1e-4, rtol=1e-4)
 
 
 def test_numerical_gradient_matches_closed_form(robot):
     f = cg.forward_kinematics(robot, robot.q_nominal) + 0.02
-    ga = jax.jacrev(lambda t: cg.solve_ik(robot, t, method="closed_form").q[0])(f)
-    gb = jax.jacrev(lambda t: cg.solve_ik(robot, t, method="numerical").q[0])(f)
+    ga = _ik_jacobian(robot, "closed_form")(f)
+    gb = _ik_jacobian(robot, "numerical")(f)  # reverse mode through the unrolled iterations
     np.testing.assert_allclose(ga, gb, atol=1e-6)
 
 

@@ -32,18 +32,9 @@ def _median_time(fn, repeats: int, min_time: float = 0.0) -> float:
 
 
 def _random_q(robot, n, seed=0):
-    rng = np.random.default_rng(seed)
-    lo, hi = np.asarray(robot.q_min) + 0.02, np.asarray(robot.q_max) - 0.02
-    a = np.asarray(robot.dh_a)
-    out = []
-    while sum(len(o) for o in out) < n:
-        q = rng.uniform(lo, hi, (2 * n, 6, 4))
-        q[..., 3] = np.asarray(robot.foot_angle) - q[..., 1] - q[..., 2]
-        planar = (a[:, 1] * np.cos(q[..., 1]) + a[:, 2] * np.cos(q[..., 1] + q[..., 2])
-                  + a[:, 3] * np.cos(q[..., 1] + q[..., 2] + q[..., 3]))
-        ok = np.all((q >= lo) & (q <= hi), axis=(1, 2)) & np.all(planar > 0.05, axis=1)
-        out.append(q[ok])
-    return np.concatenate(out)[:n].astype(np.float32)
+    from .ik import sample_workspace_q
+
+    return sample_workspace_q(robot, n, seed, dtype=np.float32)
 
 
 def bench_fk(robot, n, repeats, loop_n):

@@ -79,11 +79,9 @@ def cmd_demo(args) -> int:
     print("nominal stance feet in B [m]:")
     for i, n in enumerate(robot.leg_names):
         print(f"  leg {i + 1} ({n}): x={feet[i, 0]:+.4f} y={feet[i, 1]:+.4f} z={feet[i, 2]:+.4f}")
-    rng = np.random.default_rng(0)
-    q = rng.uniform(np.asarray(robot.q_min) + 0.05, np.asarray(robot.q_max) - 0.05, (256, 6, 4))
-    q[..., 3] = np.asarray(robot.foot_angle)[None, :] - q[..., 1] - q[..., 2]  # on the rule's manifold
-    ok = np.all((q >= np.asarray(robot.q_min)) & (q <= np.asarray(robot.q_max)), axis=(1, 2))
-    q = jnp.asarray(q[ok])
+    from .ik import sample_workspace_q
+
+    q = jnp.asarray(sample_workspace_q(robot, 256, seed=0))
     f = forward_kinematics(robot, q)
     res = solve_ik(robot, f)
     err = float(jnp.max(jnp.linalg.norm(forward_kinematics(robot, res.q) - f, axis=-1)))
@@ -201,7 +199,7 @@ def _run_from_flags(args):
 def _run_from_config(path, args):
     from .config import MISSING, Ctx, read_toml
     from .gaits import MOTIONS, get_schedule
-    from .params import canonical_name, check_value, known_names, to_model
+    from .params import read_values, to_model
     from .run import Segment
 
     raw = read_toml(path)
@@ -210,28 +208,13 @@ def _run_from_config(path, args):
                                                      "current", "gaits"))
     values = {}
 
-    def read_values(c: Ctx, tbl: dict, allowed_extra=()):
-        out = {}
-        for k, v in tbl.items():
-            if k in allowed_extra:
-                continue
-            if k == "stride" and isinstance(v, list):
-                xy = c.sub(k).vector(v, 2)
-                out["stride"] = math.hypot(*xy)
-                out["stride_direction"] = math.atan2(xy[1], xy[0])
-                continue
-            cn = canonical_name(k)
-            if cn is None:
-                c.sub(k).fail(v, f"unknown parameter (expected one of {known_names()})")
-            name, factor = cn
-            out[name] = check_value(c.sub(k), name, c.sub(k).number(v) * factor)
-        return out
+    def read(c: Ctx, tbl, allowed_extra=()):
+        return read_values(c, tbl, skip=allowed_extra, stride_vector=True)
 
     if "defaults" in raw:
-        values.update(read_values(ctx.sub("defaults"), ctx.sub("defaults").table(raw["defaults"],
-                                                                              optional=list(raw["defaults"]))))
+        values.update(read(ctx.sub("defaults"), raw["defaults"]))
     if "current" in raw:
-        values.update(read_values(ctx.sub("current"), raw["current"]))
+        values.update(read(ctx.sub("current"), raw["current"]))
     segs_raw = raw["segments"]
     if not isinstance(segs_raw, list) or not segs_raw:
         ctx.sub("segments").fail(segs_raw, "expected a non-empty array of [[segments]] tables")
@@ -241,7 +224,7 @@ def _run_from_config(path, args):
         if not isinstance(s, dict):
             sc.fail(s, "expected a table")
         kind = sc.sub("kind").string(s.get("kind", "walk"), ("walk", "posture"))
-        v = {**values, **read_values(sc, s, allowed_extra=("kind", "gait", "motion", "cycles"))}
+        v = {**values, **read(sc, s, allowed_extra=("kind", "gait", "motion", "cycles"))}
         gp, cur = to_model(v)
         if kind == "posture":
             segs.append(Segment("posture", gp))

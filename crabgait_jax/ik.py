@@ -28,7 +28,8 @@ from .kinematics import foot_positions, joint_thetas, leg_frames
 from ._batching import batched
 from .robot import Robot
 
-__all__ = ["IKResult", "solve_ik", "solve_ik_closed_form", "solve_ik_numerical", "analytic_jacobian"]
+__all__ = ["IKResult", "solve_ik", "solve_ik_closed_form", "solve_ik_numerical", "analytic_jacobian",
+           "sample_workspace_q"]
 
 
 class IKResult(NamedTuple):
@@ -215,3 +216,25 @@ def solve_ik(robot: Robot, feet_body, q_init=None, method: str = "numerical") ->
     if method == "numerical":
         return solve_ik_numerical(robot, feet_body, q_init)
     raise ValueError(f"method = {method!r}: expected 'numerical', 'closed_form' or 'auto'")
+
+
+def sample_workspace_q(robot: Robot, n: int, seed: int = 0, margin: float = 0.02, dtype=None):
+    """``n`` random joint vectors ``(n, 6, 4)`` (NumPy) on the redundancy rule's manifold, within
+    the joint limits shrunk by ``margin`` rad, with the foot outboard of the coxa as in every
+    stance: their FK is a sample of reachable targets over the walking workspace."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(robot.q_min) + margin, np.asarray(robot.q_max) - margin
+    a = np.asarray(robot.dh_a)
+    out, have = [], 0
+    while have < n:
+        q = rng.uniform(lo, hi, (4 * n, 6, 4))
+        q[..., 3] = np.asarray(robot.foot_angle) - q[..., 1] - q[..., 2]
+        planar = (a[:, 1] * np.cos(q[..., 1]) + a[:, 2] * np.cos(q[..., 1] + q[..., 2])
+                  + a[:, 3] * np.cos(q[..., 1] + q[..., 2] + q[..., 3]))
+        ok = np.all((q >= lo) & (q <= hi), axis=(1, 2)) & np.all(planar > 0.05, axis=1)
+        out.append(q[ok])
+        have += int(ok.sum())
+    q = np.concatenate(out)[:n]
+    return q if dtype is None else q.astype(dtype)

@@ -147,12 +147,17 @@ def _nesm_core(feet, contact, com):
     return _nesm_edges(*_edges(feet[:, :2], contact), feet, contact, com)
 
 
-def _nesm_edges(A2, E2, valid, feet, contact, com):
+def _axes3(feet):
+    """The 30 candidate tip-over axes in 3-D, in :func:`_edges`' order: start points and unit
+    directions ``(30, 3)``."""
     i, j = _PAIRS[:, 0], _PAIRS[:, 1]
     a3 = jnp.concatenate([feet[i], feet[j]])
-    b3 = jnp.concatenate([feet[j], feet[i]])
-    u = b3 - a3
-    u = u / jnp.sqrt(jnp.sum(u * u, -1, keepdims=True) + 1e-30)
+    u = jnp.concatenate([feet[j], feet[i]]) - a3
+    return a3, u / jnp.sqrt(jnp.sum(u * u, -1, keepdims=True) + 1e-30)
+
+
+def _nesm_edges(A2, E2, valid, feet, contact, com):
+    a3, u = _axes3(feet)
     r = com[None, :] - a3
     foot_pt = a3 + jnp.sum(r * u, -1, keepdims=True) * u
     radius = jnp.sqrt(jnp.sum((com[None, :] - foot_pt) ** 2, -1) + 1e-30)
@@ -178,11 +183,7 @@ def _fa_core(feet, contact, com, force, moment_com):
 
 
 def _fa_edges(valid, feet, contact, com, force, moment_com):
-    i, j = _PAIRS[:, 0], _PAIRS[:, 1]
-    a3 = jnp.concatenate([feet[i], feet[j]])
-    b3 = jnp.concatenate([feet[j], feet[i]])
-    ahat = b3 - a3
-    ahat = ahat / jnp.sqrt(jnp.sum(ahat * ahat, -1, keepdims=True) + 1e-30)
+    a3, ahat = _axes3(feet)
     proj = lambda v: v - jnp.sum(v * ahat, -1, keepdims=True) * ahat  # noqa: E731
     l_vec = proj(a3 - com[None, :])  # from the COM to the axis, normal to it
     l_len = jnp.sqrt(jnp.sum(l_vec * l_vec, -1, keepdims=True) + 1e-30)

@@ -26,7 +26,7 @@ import numpy as np
 import optax
 
 from .config import MISSING, Ctx, read_toml, resolve_config
-from .params import PARAMS, canonical_name, check_value, known_names, to_model
+from .params import canonical_name, check_value, known_names, read_values, to_model
 
 __all__ = ["OptimizeConfig", "load_optimize_config", "parse_optimize_config", "optimize_gait",
            "OBJECTIVES", "MARGINS"]
@@ -132,15 +132,10 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
             bc.sub(k).fail(v, f"{canon} bounded twice")
         bounds[canon] = (lohi[0] * f, lohi[1] * f)
         names[canon] = k
-    fixed = {}
-    fc = c.sub("fixed")
-    for k, v in fc.table(raw.get("fixed", {}), optional=list(raw.get("fixed", {}))).items():
-        cn = canonical_name(k)
-        if cn is None:
-            fc.sub(k).fail(v, f"unknown parameter (expected one of {known_names()})")
-        if cn[0] in bounds:
-            fc.sub(k).fail(v, f"{cn[0]} is both fixed and tuned")
-        fixed[cn[0]] = check_value(fc.sub(k), cn[0], fc.sub(k).number(v) * cn[1])
+    fixed = read_values(c.sub("fixed"), raw.get("fixed", {}))
+    for k, v in raw.get("fixed", {}).items():
+        if canonical_name(k)[0] in bounds:
+            c.sub("fixed").sub(k).fail(v, f"{canonical_name(k)[0]} is both fixed and tuned")
     starts = c.sub("starts").integer(raw.get("starts", 64), lo=1, hi=100000)
     steps = c.sub("steps").integer(raw.get("steps", 300), lo=1, hi=100000)
     oraw = raw.get("optimizer", {})

@@ -18,7 +18,8 @@ from .config import Ctx
 from .loads import Current
 from .trajectory import GaitParams
 
-__all__ = ["ParamSpec", "PARAMS", "canonical_name", "to_model", "defaults", "check_value"]
+__all__ = ["ParamSpec", "PARAMS", "canonical_name", "to_model", "defaults", "check_value",
+           "read_values", "known_names", "from_model"]
 
 
 class ParamSpec(NamedTuple):
@@ -76,6 +77,31 @@ def check_value(ctx: Ctx, name: str, value) -> float:
     if spec.hi is not None and x > spec.hi:
         ctx.fail(value, f"{name} must be <= {spec.hi} {spec.unit}")
     return x
+
+
+def read_values(ctx: Ctx, table, skip=(), stride_vector: bool = False) -> dict[str, float]:
+    """Validate a table of flat parameter values (``[fixed]``, ``[defaults]``, a segment) into
+    ``{canonical name: SI value}``; ``stride = [x, y]`` is accepted when ``stride_vector``."""
+    if not isinstance(table, dict):
+        ctx.fail(table, "expected a table of parameter values")
+    out = {}
+    for k, v in table.items():
+        if k in skip:
+            continue
+        c = ctx.sub(k)
+        if stride_vector and k == "stride" and isinstance(v, list):
+            xy = c.vector(v, 2)
+            out["stride"] = math.hypot(*xy)
+            out["stride_direction"] = math.atan2(xy[1], xy[0])
+            continue
+        cn = canonical_name(k)
+        if cn is None:
+            c.fail(v, f"unknown parameter (expected one of {known_names()})")
+        name, factor = cn
+        if name in out:
+            c.fail(v, f"{name} is given twice")
+        out[name] = check_value(c, name, c.number(v) * factor)
+    return out
 
 
 def defaults() -> dict[str, float]:

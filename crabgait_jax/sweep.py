@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 from .config import MISSING, ConfigError, Ctx, read_toml, resolve_config
-from .params import PARAMS, canonical_name, check_value, known_names
+from .params import PARAMS, canonical_name, check_value, known_names, read_values
 
 __all__ = ["SweepConfig", "load_sweep_config", "parse_sweep_config", "run_sweep", "expand"]
 
@@ -130,13 +130,7 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
         if "num_samples" not in raw:
             c.sub("num_samples").fail(MISSING, "missing: random sampling needs num_samples")
         num_samples = c.sub("num_samples").integer(raw["num_samples"], lo=1)
-    fixed = {}
-    fc = c.sub("fixed")
-    for k, v in fc.table(raw.get("fixed", {}), optional=list(raw.get("fixed", {}))).items():
-        cn = canonical_name(k)
-        if cn is None:
-            fc.sub(k).fail(v, f"unknown parameter (expected one of {known_names()})")
-        fixed[cn[0]] = check_value(fc.sub(k), cn[0], fc.sub(k).number(v) * cn[1])
+    fixed = read_values(c.sub("fixed"), raw.get("fixed", {}))
     axes = []
     ac = c.sub("axes")
     araw = ac.table(raw.get("axes", {}), optional=list(raw.get("axes", {})))

@@ -9,23 +9,12 @@ from hypothesis import strategies as st
 from jax.test_util import check_grads
 
 import crabgait_jax as cg
+from crabgait_jax.ik import sample_workspace_q
 
 
 def _rule_q(robot, n, seed=0, margin=0.02):
-    """Random joint vectors within limits on the foot-angle rule's manifold: reachable targets
-    over the walking workspace (the foot outboard of the coxa joint, as in every stance)."""
-    rng = np.random.default_rng(seed)
-    lo, hi = np.asarray(robot.q_min) + margin, np.asarray(robot.q_max) - margin
-    a = np.asarray(robot.dh_a)
-    out = []
-    while sum(len(o) for o in out) < n:
-        q = rng.uniform(lo, hi, (4 * n, 6, 4))
-        q[..., 3] = np.asarray(robot.foot_angle) - q[..., 1] - q[..., 2]
-        planar = (a[:, 1] * np.cos(q[..., 1]) + a[:, 2] * np.cos(q[..., 1] + q[..., 2])
-                  + a[:, 3] * np.cos(q[..., 1] + q[..., 2] + q[..., 3]))
-        ok = np.all((q >= lo) & (q <= hi), axis=(1, 2)) & np.all(planar > 0.05, axis=1)
-        out.append(q[ok])
-    return np.concatenate(out)[:n]
+    """Reachable targets over the walking workspace (see ``sample_workspace_q``)."""
+    return sample_workspace_q(robot, n, seed, margin)
 
 
 def test_numerical_ik_converges_on_workspace(robot):

@@ -1,0 +1,36 @@
+"""The fastest safe walk as the head-on current rises from 0 to 1.5 m/s (CR200's design current):
+for each current the optimiser tunes stride, period, body height, pitch and surge of 5c, 4c and 3c
+under ssm_fluid_min >= 0.05 m; we print the fastest feasible gait and the body height, pitch and
+surge it chose — the paper's crouch-and-lean-into-the-current strategy, found by gradient."""
+
+import copy
+
+from _common import out_dir
+
+from crabgait_jax.optimize import optimize_gait, parse_optimize_config
+
+out = out_dir(__file__, x64=False)
+base = {
+    "robot": "cr200", "gaits": ["5c", "4c", "3c"], "objective": "max_speed", "margin": "ssm_fluid",
+    "margin_floor": 0.05, "starts": 32, "steps": 120, "seed": 0, "samples_per_phase": 8,
+    "dtype": "float32", "optimizer": {"name": "adam", "learning_rate": 0.08, "schedule": "cosine"},
+    "fixed": {"lift": 0.2, "current_direction_deg": 180.0},
+    "bounds": {"stride": [0.05, 0.8], "period": [0.6, 3.0], "body_height": [0.45, 0.8],
+               "pitch_deg": [-8.0, 8.0], "surge": [-0.2, 0.2]},
+}
+print("current [m/s]  gait  speed [m/s]  body height [m]  pitch [deg]  surge [m]  ssm_fluid_min [m]")
+for v in (0.0, 0.5, 1.0, 1.5):
+    raw = copy.deepcopy(base)
+    raw["fixed"]["current_speed"] = v
+    cfg = parse_optimize_config(raw, f"current_{v}")
+    best = None
+    for g in cfg.gaits:
+        r = optimize_gait(cfg, g)
+        if r["feasible"] and (best is None or r["speed"] > best["speed"]):
+            best = r
+    if best is None:
+        print(f"{v:>13.1f}  no feasible gait")
+        continue
+    p = best["params"]
+    print(f"{v:>13.1f}  {best['gait']:>4}  {best['speed']:>11.4f}  {p['body_height']:>15.3f}  "
+          f"{p['pitch_deg']:>11.2f}  {p['surge']:>9.3f}  {best['margins_hard_min']['ssm_fluid']:>17.3f}")

@@ -1,0 +1,51 @@
+"""The README's first command: the main job on the embedded default config, and the demo."""
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+
+
+def test_main_job_default_sweep(tmp_path):
+    """`make run` runs `crabgait sweep default --out results/default`; the same command here."""
+    out = tmp_path / "default"
+    p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", "default", "--out", str(out)],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "4608 parameter sets (6 gaits x 768)" in p.stdout
+    table = [ln for ln in p.stdout.splitlines() if re.match(r"^(5d|5c|4d|4c|3d|3c)\s+\d+", ln)]
+    assert len(table) == 6, p.stdout
+    s = json.loads((out / "summary.json").read_text())
+    assert s["N"] == 4608 and all(s["best_feasible"][g] is not None for g in ("5d", "5c", "4d", "4c", "3d", "3c"))
+    z = np.load(out / "results.npz")
+    assert z["speed"].shape == (4608,) and z["stride"].shape == (4608,) and z["body_height"].shape == (4608,)
+    # the continuous tripod is the fastest feasible gait, as the paper's conclusion expects
+    best = {g: b["speed"] for g, b in s["best_feasible"].items()}
+    assert max(best, key=best.get) == "3c"
+    assert len(list((out / "heatmaps").glob("*.png"))) == 24 and (out / "pareto.png").exists()
+    # running it again resumes: nothing is recomputed
+    p2 = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", "default", "--out", str(out)],
+                        capture_output=True, text=True)
+    assert p2.returncode == 0 and "0 of 6 chunks computed (6 resumed)" in p2.stdout, p2.stdout
+
+
+def test_demo(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "demo", "--out", str(tmp_path)],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "leg 1 (L1): x=+1.2398 y=+0.9898 z=-0.6000" in p.stdout
+    m = re.search(r"max foot error ([0-9.e+-]+) m, reachable ([0-9.]+) %", p.stdout)
+    assert m and float(m.group(1)) < 1e-6 and float(m.group(2)) == 100.0
+    assert (tmp_path / "cr200.xml").exists() and "24 joints, 6 foot sites" in p.stdout
+
+
+def test_version():
+    p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "--version"], capture_output=True, text=True)
+    assert p.returncode == 0
+    for pkg in ("crabgait_jax", "jax", "mujoco", "mujoco-mjx", "optax", "numpy", "matplotlib"):
+        assert pkg in p.stdout
+    p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "--help"], capture_output=True, text=True)
+    for cmd in ("demo", "export-mjcf", "schedule", "simulate", "plot", "sweep", "optimize", "bench"):
+        assert cmd in p.stdout

@@ -154,7 +154,7 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
         seed=c.sub("seed").integer(raw.get("seed", 0), lo=0),
         samples_per_phase=c.sub("samples_per_phase").integer(raw.get("samples_per_phase", 8), lo=1, hi=1024),
         dtype=c.sub("dtype").string(raw.get("dtype", "float64"), ("float32", "float64")),
-        temperature=c.sub("temperature").number(raw.get("temperature", 0.01), positive=True),
+        temperature=c.sub("temperature").number(raw.get("temperature", 0.002), positive=True),
         raw=raw, file=file)
 
 
@@ -322,7 +322,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     if n_bad:
         log(f"  {gait}: warning: {n_bad} non-finite gradient entries were replaced by 0")
     final_m = metrics_fn(z)
-    final_m = {k: np.asarray(v) for k, v in final_m.items()}
+    final_m = {k: np.array(v) for k, v in final_m.items()}
     params = {k: np.asarray(v) for k, v in params_fn(z).items()}
     verdicts = [prob.verdict({k: v[i] for k, v in final_m.items()}) for i in range(cfg.starts)]
     hard_obj = np.array([float(prob.terms({k: jnp.asarray(v[i]) for k, v in final_m.items()}, soft=False)[0])
@@ -330,8 +330,21 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     feas = np.array([v["feasible"] for v in verdicts])
     if feas.any():
         best = int(np.flatnonzero(feas)[np.argmin(hard_obj[feas])])
+        # polish: a pattern search on the hard metrics from the best feasible start pushes the
+        # result onto the active constraints that the smooth penalties approach from inside
+        zb, mb, ob, vb, n_polish = _polish(prob, metrics_fn, {k: np.asarray(v[best]) for k, v in z.items()},
+                                           hard_obj[best], cfg.starts)
+        if ob < hard_obj[best]:
+            for k in z:
+                z = {**z, k: jnp.asarray(np.asarray(z[k]).copy()).at[best].set(zb[k])}
+            for k in final_m:
+                final_m[k][best] = mb[k]
+            params = {k: np.asarray(v) for k, v in params_fn(z).items()}
+            hard_obj[best] = ob
+            verdicts[best] = vb
     else:
         best = int(np.argmin([v["violation"] for v in verdicts]))
+        n_polish = 0
     m = {k: v[best] for k, v in final_m.items()}
     full = {**cfg.fixed, **{k: float(params[k][best]) for k in prob.names}}
     return {
@@ -346,9 +359,44 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         "reachable": bool(m["reachable"]),
         "slack": verdicts[best]["slack"], "objective_hard": float(hard_obj[best]),
         "steps": n, "starts": cfg.starts, "wall_s": wall, "compile_s": t_compile,
-        "best_start": best, "history": hist, "nonfinite_gradients": n_bad,
+        "best_start": best, "history": hist, "nonfinite_gradients": n_bad, "polish_steps": n_polish,
         "all_params": params, "all_feasible": feas, "all_objective_hard": hard_obj,
     }
+
+
+def _polish(prob, metrics_fn, z0: dict, obj0: float, batch: int, iterations: int = 40):
+    """Derivative-free refinement on the hard (verdict) metrics: try ± h along every tuned
+    coordinate (in the unbounded space) and keep the best feasible improvement; halve h when none.
+    Candidates are evaluated as one batch of ``batch`` sets (the compiled multi-start size)."""
+    names = list(z0)
+    d = len(names)
+    z, obj, h = dict(z0), float(obj0), 0.5
+    m_best, v_best, used = None, None, 0
+    for _ in range(iterations):
+        cands = []
+        for i in range(d):
+            for sgn in (1.0, -1.0):
+                c = dict(z)
+                c[names[i]] = z[names[i]] + sgn * h
+                cands.append(c)
+        while len(cands) < batch:
+            cands.append(dict(z))
+        cands = cands[:batch]
+        zb = {k: jnp.asarray(np.stack([c[k] for c in cands])) for k in names}
+        mb = {k: np.asarray(v) for k, v in metrics_fn(zb).items()}
+        improved = False
+        for i in range(min(2 * d, batch)):
+            mi = {k: v[i] for k, v in mb.items()}
+            vi = prob.verdict(mi)
+            oi = float(prob.terms({k: jnp.asarray(v) for k, v in mi.items()}, soft=False)[0])
+            if vi["feasible"] and oi < obj - 1e-9:
+                z, obj, m_best, v_best, improved = cands[i], oi, mi, vi, True
+        used += 1
+        if not improved:
+            h /= 2
+            if h < 1e-4:
+                break
+    return z, m_best, obj, v_best, used
 
 
 def _with_value(out):

@@ -87,7 +87,7 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
     over = jnp.maximum(tr.q - robot.q_max[None], 0.0) + jnp.maximum(robot.q_min[None] - tr.q, 0.0)
     out["limit_violation_soft"] = soft_max_excess(over.reshape(-1), 0.01)
     ratio_all = (jnp.abs(qd) / robot.qd_max[None]).reshape(-1)
-    out["joint_speed_ratio_soft"] = -soft_min(-ratio_all, 0.02)
+    out["joint_speed_ratio_soft"] = -soft_min(-ratio_all, 0.005)
     out["ik_residual_soft"] = soft_max_excess(jnp.maximum(tr.residual - 1e-4, 0.0).reshape(-1), 0.01)
     out["feasible"] = (reachable & out["within_limits"] & (ratio <= 1.0) & (out["ssm_min"] > 0)
                        & (out["ssm_fluid_min"] > 0))

@@ -20,7 +20,7 @@ for g in ocfg.gaits:
     t_opt = time.perf_counter() - t0
     v_opt = r["speed"] if r["feasible"] else float("nan")
     grid = []
-    for n in (6, 12, 24):
+    for n in (6, 12, 24, 36):
         cfg = parse_sweep_config({
             "gaits": [g], "samples_per_phase": ocfg.samples_per_phase, "chunk_size": 65536,
             "fixed": {**ocfg.fixed},
@@ -38,9 +38,9 @@ for g in ocfg.gaits:
     for n, N, best, wall in grid:
         print(f"    grid {n}^{len(b)} = {N:>6} sets: best feasible {best:.4f} m/s in {wall:.1f} s "
               f"(optimiser better by {100 * (v_opt - best) / best:+.2f} %)")
-print("\nsummary: gait, optimiser speed, best grid speed (24^3), gain, optimiser time, time of the "
+print("\nsummary: gait, optimiser speed, best grid speed (36^3), gain, optimiser time, time of the "
       "first grid reaching the optimiser's value")
 for g, v, t, r, grid in rows:
     reach = [w for n, N, best, w in grid if best >= v - 1e-6]
     print(f"  {g}: {v:.4f} vs {grid[-1][2]:.4f} m/s ({100 * (v - grid[-1][2]) / grid[-1][2]:+.2f} %), "
-          f"{t:.1f} s vs " + (f"{reach[0]:.1f} s" if reach else "no grid up to 24^3 reaches it"))
+          f"{t:.1f} s vs " + (f"{reach[0]:.1f} s" if reach else "no grid up to 36^3 reaches it"))

@@ -35,6 +35,7 @@ OBJECTIVES = ("max_speed", "max_margin", "weighted")
 MARGINS = ("ssm", "ssm_fluid", "nesm", "force_angle")
 OPTIMIZERS = ("adam", "adamw", "sgd")
 SCHEDULES = ("constant", "cosine", "exponential")
+POLISH_STARTS = 3  # feasible starts refined on the hard metrics after the gradient phase
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,19 +330,22 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
                          for i in range(cfg.starts)])
     feas = np.array([v["feasible"] for v in verdicts])
     if feas.any():
+        # polish: a pattern search on the hard metrics from the best few feasible starts pushes
+        # each onto the active constraints that the smooth penalties approach from inside
+        order = np.flatnonzero(feas)[np.argsort(hard_obj[feas])][:POLISH_STARTS]
+        n_polish = 0
+        for i in order:
+            zb, mb, ob, vb, used = _polish(prob, metrics_fn, {k: np.asarray(v[i]) for k, v in z.items()},
+                                           hard_obj[i], cfg.starts)
+            n_polish += used
+            if ob < hard_obj[i]:
+                z = {k: jnp.asarray(z[k]).at[i].set(zb[k]) for k in z}
+                for k in final_m:
+                    final_m[k][i] = mb[k]
+                hard_obj[i] = ob
+                verdicts[i] = vb
+        params = {k: np.asarray(v) for k, v in params_fn(z).items()}
         best = int(np.flatnonzero(feas)[np.argmin(hard_obj[feas])])
-        # polish: a pattern search on the hard metrics from the best feasible start pushes the
-        # result onto the active constraints that the smooth penalties approach from inside
-        zb, mb, ob, vb, n_polish = _polish(prob, metrics_fn, {k: np.asarray(v[best]) for k, v in z.items()},
-                                           hard_obj[best], cfg.starts)
-        if ob < hard_obj[best]:
-            for k in z:
-                z = {**z, k: jnp.asarray(np.asarray(z[k]).copy()).at[best].set(zb[k])}
-            for k in final_m:
-                final_m[k][best] = mb[k]
-            params = {k: np.asarray(v) for k, v in params_fn(z).items()}
-            hard_obj[best] = ob
-            verdicts[best] = vb
     else:
         best = int(np.argmin([v["violation"] for v in verdicts]))
         n_polish = 0

@@ -207,8 +207,7 @@ def heatmap(path, x, y, z, xlabel, ylabel, title, mask=None, cmap="viridis", zla
     """A heatmap of ``z (ny, nx)`` over grid vectors ``x (nx,)`` and ``y (ny,)``; ``mask`` cells grey."""
     fig, ax = plt.subplots(figsize=(6, 4.5))
     zz = np.ma.array(z, mask=None if mask is None else ~np.asarray(mask, bool))
-    cm = plt.get_cmap(cmap).copy()
-    cm.set_bad("0.8")
+    cm = plt.get_cmap(cmap).with_extremes(bad="0.8")
     m = ax.pcolormesh(x, y, zz, shading="nearest", cmap=cm)
     fig.colorbar(m, ax=ax, label=zlabel)
     try:

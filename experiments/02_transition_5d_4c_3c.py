@@ -15,9 +15,9 @@ p = gait_params(stride=(0.3, 0.0), period=2.0)
 res = simulate_run(robot, [Segment("walk", p, "5d"), Segment("walk", p, "4c"), Segment("walk", p, "3c")], 16)
 a = res.arrays
 print(f"duration {a['t'][-1]:.1f} s (paper: 16 + 6 + 4 = 26 s)")
-for name in ("5d", "4c", "3c"):
-    sel = a["gait"] == res.gait_names.index(name)
-    print(f"  {name}: t = {a['t'][sel].min():5.1f} .. {a['t'][sel].max() + 2.0 / 16:5.1f} s")
+starts = [float(a["t"][a["gait"] == res.gait_names.index(g)].min()) for g in ("5d", "4c", "3c")]
+print("  segments start at " + ", ".join(f"{g} {t:.1f} s" for g, t in zip(("5d", "4c", "3c"), starts))
+      + f"; the run ends at {a['t'][-1]:.1f} s")
 steps = {k: np.abs(np.diff(a[k], axis=0)).reshape(len(a["t"]) - 1, -1).max(1) for k in ("q", "body_pose", "feet_ground")}
 bnd = np.flatnonzero(np.diff(a["gait"]) != 0)
 for k, s in steps.items():

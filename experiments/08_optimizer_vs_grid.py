@@ -2,6 +2,7 @@
 ssm_fluid_min >= 0.10 m in a 0.5 m/s head-on current (configs/optimize/speed.toml), then search
 the same bounds with dense grids of rising resolution, and compare best feasible value and time."""
 
+import sys
 import time
 
 import numpy as np
@@ -14,7 +15,7 @@ out = out_dir(__file__, x64=False)
 ocfg = load_optimize_config("speed")
 b = ocfg.bounds
 rows = []
-for g in ocfg.gaits:
+for g in (sys.argv[1:] or ocfg.gaits):  # optional: gait names to run a subset
     t0 = time.perf_counter()
     r = optimize_gait(ocfg, g)
     t_opt = time.perf_counter() - t0

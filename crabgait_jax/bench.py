@@ -237,7 +237,6 @@ def _scaling_run(n, spp, extra_env=None):
 
 
 def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
-    import jax
 
     from .gaits import get_schedule
     from .provenance import machine, versions

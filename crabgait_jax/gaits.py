@@ -112,7 +112,7 @@ def _validate_gait(ctx: Ctx, name: str, tbl: dict) -> dict[str, Schedule]:
     S = tbl["S"]
     sc.table(S, optional=MOTIONS)
     if not S:
-        sc.fail(MISSING, f"no schedule given (expected S.straight and/or S.rotation)")
+        sc.fail(MISSING, "no schedule given (expected S.straight and/or S.rotation)")
     out = {}
     body = len(rows) + 1
     for motion, vec in S.items():

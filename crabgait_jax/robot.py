@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import MISSING, ConfigError, Ctx, read_toml, resolve_config
+from .config import MISSING, Ctx, read_toml, resolve_config
 
 __all__ = ["Robot", "load_robot", "robot_from_dict", "NUM_LEGS", "NUM_JOINTS", "LEG_NAMES"]
 

@@ -318,7 +318,6 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
     ``stop_after_chunks`` stops after computing that many new chunks (for tests of resuming).
     """
     import jax
-    import jax.numpy as jnp
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from .gaits import get_schedule

@@ -28,7 +28,7 @@ import numpy as np
 from .gaits import Schedule
 from .ik import solve_ik
 from .kinematics import foot_positions
-from .posture import body_pose_vector, cosine_blend, feet_in_body
+from .posture import body_pose_vector, feet_in_body
 from .robot import Robot
 
 __all__ = [

@@ -4,7 +4,6 @@ head-on current, (b) raised by 0.1 m to clear an obstacle. Margins against plain
 import math
 
 import jax.numpy as jnp
-import numpy as np
 from _common import out_dir
 
 import crabgait_jax as cg

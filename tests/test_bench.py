@@ -10,7 +10,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import crabgait_jax as cg
 from crabgait_jax import _numpy_ref as ref
 from crabgait_jax.gaits import get_schedule
 from crabgait_jax.params import to_model

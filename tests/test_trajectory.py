@@ -81,8 +81,6 @@ def test_speed_ratios(robot):
     for g in ("5d", "3c"):
         tr = gait_trajectory(robot, get_schedule(g), p, N)
         pose = np.asarray(tr.body_pose)
-        K = pose.shape[0]
-        # last sample is one step before the cycle end; extrapolate with the cosine profile
         assert pose[0, 0] == pytest.approx(0.0)
         tabs = cycle_tables(get_schedule(g), N)
         np.testing.assert_allclose(pose[:, 0], 0.4 * tabs.beta, atol=1e-12)

@@ -77,38 +77,13 @@ def leg_frames(robot: Robot, q):
     return jnp.stack(frames, -3)
 
 
-@batched("(6,4)->(6,3)")
 def foot_positions(robot: Robot, q):
-    """Feet in B ``(..., 6, 3)`` by the fused DH chain (position-only, no 4x4 products).
+    """Feet in B ``(..., 6, 3)`` by the fused rotation/position chain (no 4x4 products).
 
-    Same result as ``leg_frames(robot, q)[..., 4, :3, 3]`` with a third of the arithmetic: the
-    chain is carried as a rotation (3x3) and a position (3) and the last rotation is skipped.
+    The foot is the last origin of :func:`leg_points`; under ``jit`` the link COMs and the last
+    rotation it also computes are dead code and removed by XLA.
     """
-    theta = joint_thetas(robot, q)
-    ct, st = jnp.cos(theta), jnp.sin(theta)
-    dt = q.dtype
-    ca, sa = jnp.cos(robot.dh_alpha).astype(dt), jnp.sin(robot.dh_alpha).astype(dt)
-    d, a = robot.dh_d.astype(dt), robot.dh_a.astype(dt)
-    # R, p after joint k: p += R @ [a cθ, a sθ, d]; R = R @ Rz(θ) Rx(α)
-    p = robot.base_pos.astype(dt)
-    R = None
-    for k in range(4):
-        c, s = ct[..., k], st[..., k]
-        local = jnp.stack([a[:, k] * c, a[:, k] * s, jnp.broadcast_to(d[:, k], c.shape)], -1)
-        Rk = jnp.stack([
-            jnp.stack([c, -ca[:, k] * s, sa[:, k] * s], -1),
-            jnp.stack([s, ca[:, k] * c, -sa[:, k] * c], -1),
-            jnp.stack([jnp.zeros_like(c), jnp.broadcast_to(sa[:, k], c.shape),
-                       jnp.broadcast_to(ca[:, k], c.shape)], -1),
-        ], -2)
-        if R is None:
-            p = p + local
-            R = Rk
-        else:
-            p = p + mv(R, local)
-            if k < 3:
-                R = mm(R, Rk)
-    return p
+    return leg_points(robot, q)[0][..., 4, :]
 
 
 def forward_kinematics(robot: Robot, q, backend: str = "jax"):

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from .kinematics import foot_positions, joint_thetas, leg_frames
 from ._batching import batched
 from .robot import Robot
+from .spatial import wrap_angle
 
 __all__ = ["IKResult", "solve_ik", "solve_ik_closed_form", "solve_ik_numerical", "analytic_jacobian",
            "sample_workspace_q"]
@@ -41,7 +42,12 @@ class IKResult(NamedTuple):
 
 
 def _wrap(x):
-    return jnp.arctan2(jnp.sin(x), jnp.cos(x))
+    return wrap_angle(x)
+
+
+def _angle_diff(y1, x1, y2, x2):
+    """``atan2(y1, x1) − atan2(y2, x2)`` modulo 2π, with one ``atan2``."""
+    return jnp.arctan2(y1 * x2 - x1 * y2, x1 * x2 + y1 * y2)
 
 
 def _within_limits(robot: Robot, q, tol):
@@ -86,7 +92,7 @@ def _closed_form_core(robot: Robot, p) -> IKResult:
     rho2 = rel[..., 0] ** 2 + rel[..., 1] ** 2
     radial2 = rho2 - lateral**2
     radial = jnp.sqrt(jnp.maximum(radial2, eps))  # a1 + x in the leg plane
-    th1 = jnp.arctan2(rel[..., 1], rel[..., 0]) - jnp.arctan2(-sig * lateral, radial)
+    th1 = _angle_diff(rel[..., 1], rel[..., 0], -sig * lateral, radial)
     X = radial - a[:, 0]
     Y = sig * (rel[..., 2] - d[:, 0])
     phi = sig * robot.foot_angle.astype(dtype)
@@ -98,7 +104,8 @@ def _closed_form_core(robot: Robot, p) -> IKResult:
     th_nom = joint_thetas(robot, robot.q_nominal)
     knee = jnp.where(jnp.sin(th_nom[:, 2]) < 0, -1.0, 1.0).astype(dtype)
     th3 = knee * jnp.arccos(c3c)
-    th2 = jnp.arctan2(Yw, Xw) - jnp.arctan2(a[:, 2] * jnp.sin(th3), a[:, 1] + a[:, 2] * jnp.cos(th3))
+    s3 = knee * jnp.sqrt(1.0 - c3c * c3c)  # sin θ3 (cos θ3 = c3c)
+    th2 = _angle_diff(Yw, Xw, a[:, 2] * s3, a[:, 1] + a[:, 2] * c3c)
     th4 = phi - th2 - th3
     theta = jnp.stack([th1, th2, th3, th4], -1)
     q_raw = theta - (joint_thetas(robot, jnp.zeros_like(robot.q_nominal))).astype(dtype)

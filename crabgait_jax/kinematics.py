@@ -24,6 +24,7 @@ __all__ = [
     "leg_jacobian",
     "link_coms",
     "leg_points",
+    "leg_points_soa",
     "robot_com",
 ]
 
@@ -118,30 +119,60 @@ def leg_jacobian(robot: Robot, q):
     return jnp.stack([jax.jacfwd(_single_leg_fk(robot, i))(q[i]) for i in range(6)])
 
 
-@batched("(6,4)->(6,5,3),(6,4,3)")
-def leg_points(robot: Robot, q):
-    """Frame origins ``(..., 6, 5, 3)`` (base, joints 2-4, foot) and link COMs ``(..., 6, 4, 3)``
-    in B, in one pass of the rotation/position chain (no 4x4 products)."""
-    theta = joint_thetas(robot, q)
+def leg_points_soa(robot: Robot, qf):
+    """:func:`leg_points` in structure-of-arrays form for ``qf (n, 6, 4)``: lists of 5 origins and
+    4 link COMs, each ``[x, y, z]`` of ``(6, n)`` arrays (B frame).
+
+    The batch is the minor axis of every intermediate (one array per matrix entry and
+    coordinate), so XLA CPU evaluates the chain as wide element-wise loops instead of many tiny
+    3x3 blocks.
+    """
+    dt = qf.dtype
+    n = qf.shape[0]
+    off = robot.dh_theta.at[:, 0].add(robot.base_yaw).astype(dt)
+    theta = jnp.transpose(qf, (1, 2, 0)) + off[:, :, None]  # (6, 4, n)
     ct, st = jnp.cos(theta), jnp.sin(theta)
-    dt = q.dtype
-    ca, sa = jnp.cos(robot.dh_alpha).astype(dt), jnp.sin(robot.dh_alpha).astype(dt)
-    d, a, com = robot.dh_d.astype(dt), robot.dh_a.astype(dt), robot.link_com.astype(dt)
-    p = robot.base_pos.astype(dt)
+
+    def col(x):  # per-leg constant (6,) -> (6, 1), broadcast against (6, n)
+        return x.astype(dt)[:, None]
+
+    ca, sa = jnp.cos(robot.dh_alpha), jnp.sin(robot.dh_alpha)
+    d, a, com = robot.dh_d, robot.dh_a, robot.link_com
+    p = [jnp.broadcast_to(col(robot.base_pos[:, i]), (6, n)) for i in range(3)]
     origins, coms, R = [p], [], None
     for k in range(4):
         c, s = ct[:, k], st[:, k]
-        local = jnp.stack([a[:, k] * c, a[:, k] * s, d[:, k]], -1)
-        Rk = jnp.stack([
-            jnp.stack([c, -ca[:, k] * s, sa[:, k] * s], -1),
-            jnp.stack([s, ca[:, k] * c, -sa[:, k] * c], -1),
-            jnp.stack([jnp.zeros_like(c), sa[:, k], ca[:, k]], -1),
-        ], -2)
-        p = p + (local if R is None else mv(R, local))
-        R = Rk if R is None else mm(R, Rk)
+        cak, sak = col(ca[:, k]), col(sa[:, k])
+        # DH rotation of joint k (eq 3); its last row is (0, sin α, cos α)
+        Rk = [[c, -cak * s, sak * s], [s, cak * c, -sak * c], [None, sak, cak]]
+        local = [col(a[:, k]) * c, col(a[:, k]) * s, col(d[:, k])]
+        if R is None:
+            p = [p[i] + local[i] for i in range(3)]
+            R = [[jnp.zeros_like(c) if Rk[i][j] is None else jnp.broadcast_to(Rk[i][j], (6, n))
+                  for j in range(3)] for i in range(3)]
+        else:
+            p = [p[i] + R[i][0] * local[0] + R[i][1] * local[1] + R[i][2] * local[2] for i in range(3)]
+            R = [[R[i][0] * Rk[0][j] + R[i][1] * Rk[1][j] + (0.0 if Rk[2][j] is None else R[i][2] * Rk[2][j])
+                  for j in range(3)] for i in range(3)]
         origins.append(p)
-        coms.append(p + mv(R, com[:, k]))
-    return jnp.stack(origins, 1), jnp.stack(coms, 1)
+        cm = [col(com[:, k, i]) for i in range(3)]
+        coms.append([p[i] + R[i][0] * cm[0] + R[i][1] * cm[1] + R[i][2] * cm[2] for i in range(3)])
+    return origins, coms
+
+
+def leg_points(robot: Robot, q):
+    """Frame origins ``(..., 6, 5, 3)`` (base, joints 2-4, foot) and link COMs ``(..., 6, 4, 3)``
+    in B, in one pass of the rotation/position chain (no 4x4 products; see
+    :func:`leg_points_soa`, transposed back once at the end)."""
+    q = jnp.asarray(q)
+    batch = q.shape[:-2]
+    origins, coms = leg_points_soa(robot, q.reshape((-1, 6, 4)))
+
+    def aos(points, m):  # m lists of 3 (6, n) arrays -> (..., 6, m, 3)
+        x = jnp.stack([jnp.stack(pt, 0) for pt in points], 0)  # (m, 3, 6, n)
+        return jnp.transpose(x, (3, 2, 0, 1)).reshape(batch + (6, m, 3))
+
+    return aos(origins, 5), aos(coms, 4)
 
 
 @batched("(6,4)->(6,4,3)")

@@ -68,7 +68,7 @@ def body_frame(body_pose):
 def current_at_height(robot: Robot, cur: Current, z):
     """Current velocity ``(..., 3)`` in G at heights ``z (...)`` above the floor (power-law profile)."""
     zc = jnp.maximum(z, _MIN_HEIGHT)
-    s = cur.speed * (zc / robot.current_ref_height) ** robot.current_exponent
+    s = cur.speed * jnp.exp(robot.current_exponent * jnp.log(zc / robot.current_ref_height))  # power law
     return jnp.stack([s * jnp.cos(cur.direction), s * jnp.sin(cur.direction), jnp.zeros_like(s)], -1)
 
 
@@ -113,17 +113,22 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     face = jnp.stack([W * H, L * H, L * W]).astype(dt)  # areas normal to body x, y, z
     area = jnp.sum(jnp.abs(mtv(R, vhat)) * face)
     f_body = _drag(rho, robot.body_cd, area, v_body)
-    # leg drag: cylinders in cross-flow at link mid-points
+    # leg drag: cylinders in cross-flow at link mid-points, one (6, 4) array per coordinate
     ends = to_g(origins.reshape(30, 3)).reshape(6, 5, 3)
-    seg = ends[:, 1:] - ends[:, :-1]  # (6, 4, 3)
-    mid = 0.5 * (ends[:, 1:] + ends[:, :-1])
-    length = jnp.sqrt(jnp.sum(seg**2, -1) + 1e-24)
-    e = seg / length[..., None]
-    v_leg = current_at_height(robot, Current(jnp.broadcast_to(speed, (6, 4)),
-                                             jnp.broadcast_to(direction, (6, 4))), mid[..., 2])
-    v_perp = v_leg - jnp.sum(v_leg * e, -1, keepdims=True) * e
-    f_leg = _drag(rho, robot.leg_cd, robot.leg_diameter * length, v_perp)  # (6, 4, 3)
-    force = f_grav + f_buoy + f_body + jnp.sum(f_leg, (0, 1))
-    moment = (jnp.cross(com, f_grav) + jnp.cross(cob, f_buoy) + jnp.cross(cop, f_body)
-              + jnp.sum(jnp.cross(mid, f_leg), (0, 1)))
-    return force, moment, com, f_grav, f_buoy, f_body + jnp.sum(f_leg, (0, 1))
+    ex, ey, ez = ends[..., 0], ends[..., 1], ends[..., 2]  # (6, 5)
+    sx, sy, sz = (c[:, 1:] - c[:, :-1] for c in (ex, ey, ez))
+    mx, my, mz = (0.5 * (c[:, 1:] + c[:, :-1]) for c in (ex, ey, ez))
+    length = jnp.sqrt(sx * sx + sy * sy + sz * sz + 1e-24)
+    ux, uy, uz = sx / length, sy / length, sz / length
+    v_leg = speed * jnp.exp(robot.current_exponent * jnp.log(
+        jnp.maximum(mz, _MIN_HEIGHT) / robot.current_ref_height))
+    vx, vy = v_leg * jnp.cos(direction), v_leg * jnp.sin(direction)
+    along = vx * ux + vy * uy
+    px, py, pz = vx - along * ux, vy - along * uy, -along * uz
+    c_leg = 0.5 * rho * robot.leg_cd * robot.leg_diameter * length * jnp.sqrt(px * px + py * py + pz * pz + 1e-24)
+    fx, fy, fz = c_leg * px, c_leg * py, c_leg * pz
+    f_leg = jnp.stack([jnp.sum(fx), jnp.sum(fy), jnp.sum(fz)])
+    m_leg = jnp.stack([jnp.sum(my * fz - mz * fy), jnp.sum(mz * fx - mx * fz), jnp.sum(mx * fy - my * fx)])
+    force = f_grav + f_buoy + f_body + f_leg
+    moment = jnp.cross(com, f_grav) + jnp.cross(cob, f_buoy) + jnp.cross(cop, f_body) + m_leg
+    return force, moment, com, f_grav, f_buoy, f_body + f_leg

@@ -25,6 +25,8 @@ never NaN.
 from __future__ import annotations
 
 import itertools
+from functools import lru_cache
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,61 +41,98 @@ __all__ = [
 
 NO_SUPPORT = -1.0e3
 SOFT_MIN_TEMPERATURE = 0.01
-_PAIRS = np.array(list(itertools.combinations(range(6), 2)))  # (15, 2)
+_BIG = 1e6
 
 
-def _cross2(a, b):
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+@lru_cache(maxsize=None)
+def _pair_tables(n: int):
+    """Static index tables for ``n`` feet: pairs ``i, j (P,)`` and the other feet ``(P, n − 2)``."""
+    pairs = np.array(list(itertools.combinations(range(n), 2)), int).reshape(-1, 2)
+    others = np.array([[k for k in range(n) if k not in p] for p in pairs], int).reshape(len(pairs), n - 2)
+    return pairs[:, 0], pairs[:, 1], others
 
 
-def _edges(xy, contact):
-    """Candidate hull edges of the contact feet ``xy (6, 2)``.
+class _Edges(NamedTuple):
+    """Hull edges of the contact feet, one per foot pair (``P = n(n−1)/2``), one ``(P,)`` array
+    per coordinate (structure of arrays: XLA CPU vectorises these as wide element-wise loops):
+    start ``ax, ay, az``, counter-clockwise edge vector ``ex, ey, ez`` (interior on the left in
+    the ground plane), ``valid`` (the pair is a hull edge) and ``degenerate`` (every contact foot
+    lies on its line: the support is a segment, seen from both sides)."""
 
-    Returns ``a (30, 2)`` start, ``e (30, 2)`` counter-clockwise edge vector (interior on the
-    left), ``valid (30,)``: each of the 15 foot pairs in both orientations.
+    ax: jax.Array
+    ay: jax.Array
+    az: jax.Array
+    ex: jax.Array
+    ey: jax.Array
+    ez: jax.Array
+    valid: jax.Array
+    degenerate: jax.Array
+
+
+def _edges(feet, contact) -> _Edges:
+    """Hull edges of ``feet (n, 2 or 3)``; ``contact (n,)`` bool, or ``None`` when every foot is
+    in contact (a static support pattern: the masks vanish at trace time).
+
+    Without sorting: the segment between two contact feet is an edge when every other contact foot
+    lies on one side of it; it is oriented so that they lie on its left.
     """
-    i, j = _PAIRS[:, 0], _PAIRS[:, 1]
-    a, b = xy[i], xy[j]
-    e = b - a
-    rel = xy[None, :, :] - a[:, None, :]  # (15, 6, 2)
-    s = _cross2(jnp.broadcast_to(e[:, None, :], rel.shape), rel)  # (15, 6) left of a→b is > 0
-    scale = jnp.sum(e * e, -1)[:, None] + 1e-30
-    tol = (1e-9 if xy.dtype == jnp.float64 else 1e-5) * scale
-    others = contact[None, :] & (np.arange(6)[None, :] != i[:, None]) & (np.arange(6)[None, :] != j[:, None])
-    left = jnp.all(jnp.where(others, s >= -tol, True), -1)
-    right = jnp.all(jnp.where(others, s <= tol, True), -1)
-    both = contact[i] & contact[j] & (jnp.sum(e * e, -1) > 0)
-    A = jnp.concatenate([a, b])
-    E = jnp.concatenate([e, -e])
-    valid = jnp.concatenate([both & left, both & right])
-    return A, E, valid
+    n = feet.shape[0]
+    i, j, oth = _pair_tables(n)
+    fx, fy = feet[:, 0], feet[:, 1]
+    fz = feet[:, 2] if feet.shape[1] > 2 else jnp.zeros_like(fx)
+    ax, ay, az, bx, by, bz = fx[i], fy[i], fz[i], fx[j], fy[j], fz[j]
+    ex, ey = bx - ax, by - ay
+    side = ex[:, None] * (fy[oth] - ay[:, None]) - ey[:, None] * (fx[oth] - ax[:, None])  # (P, n-2)
+    ee = ex * ex + ey * ey
+    tol = ((1e-9 if feet.dtype == jnp.float64 else 1e-5) * (ee + 1e-30))[:, None]
+    if contact is None:
+        left, right = jnp.all(side >= -tol, -1), jnp.all(side <= tol, -1)
+        both = ee > 0
+    else:
+        others = contact[oth]
+        left = jnp.all(jnp.where(others, side >= -tol, True), -1)
+        right = jnp.all(jnp.where(others, side <= tol, True), -1)
+        both = contact[i] & contact[j] & (ee > 0)
+    flip = ~left
+    pick = lambda u, v: jnp.where(flip, v, u)  # noqa: E731
+    sgn = jnp.where(flip, -1.0, 1.0).astype(feet.dtype)
+    valid = both & (left | right)
+    return _Edges(pick(ax, bx), pick(ay, by), pick(az, bz), sgn * ex, sgn * ey, sgn * (bz - az),
+                  valid, valid & left & right)
 
 
-def _line_dist(A, E, p):
-    """Signed distance of ``p (2,)`` to each edge line, positive on the interior (left) side."""
-    n = jnp.sqrt(jnp.sum(E * E, -1) + 1e-30)
-    return _cross2(E, p[None, :] - A) / n
+def _n_contact(contact, n):
+    return n if contact is None else jnp.sum(contact)
 
 
-def _seg_dist(A, E, p):
-    t = jnp.clip(jnp.sum((p[None, :] - A) * E, -1) / (jnp.sum(E * E, -1) + 1e-30), 0.0, 1.0)
-    d = p[None, :] - (A + t[:, None] * E)
-    return jnp.sqrt(jnp.sum(d * d, -1) + 1e-30)
+def _line_dist(ed: _Edges, px, py):
+    """Signed distance of ``(px, py)`` to each edge line, positive on the interior (left) side."""
+    n = jnp.sqrt(ed.ex * ed.ex + ed.ey * ed.ey + 1e-30)
+    return (ed.ex * (py - ed.ay) - ed.ey * (px - ed.ax)) / n
+
+
+def _seg_dist(ed: _Edges, px, py):
+    rx, ry = px - ed.ax, py - ed.ay
+    t = jnp.clip((rx * ed.ex + ry * ed.ey) / (ed.ex * ed.ex + ed.ey * ed.ey + 1e-30), 0.0, 1.0)
+    dx, dy = rx - t * ed.ex, ry - t * ed.ey
+    return jnp.sqrt(dx * dx + dy * dy + 1e-30)
+
+
+def _inside(ed: _Edges, ld):
+    """Whether the point is inside the support polygon (never inside a degenerate segment)."""
+    return jnp.all(jnp.where(ed.valid, ld >= 0, True)) & ~jnp.any(ed.degenerate)
+
+
+def _ssm_edges(ed: _Edges, n_contact, p):
+    ld = _line_dist(ed, p[0], p[1])
+    d_in = jnp.min(jnp.where(ed.valid, ld, _BIG))
+    d_out = jnp.min(jnp.where(ed.valid, _seg_dist(ed, p[0], p[1]), _BIG))
+    out = jnp.where(_inside(ed, ld), d_in, -d_out)
+    return jnp.where(n_contact >= 2, out, NO_SUPPORT), ld
 
 
 def _ssm_core(xy, contact, p):
-    return _ssm_edges(*_edges(xy, contact), contact, p)
-
-
-def _ssm_edges(A, E, valid, contact, p):
-    big = jnp.asarray(1e6, A.dtype)
-    ld = _line_dist(A, E, p)
-    inside = jnp.all(jnp.where(valid, ld >= 0, True))
-    d_in = jnp.min(jnp.where(valid, ld, big))
-    d_out = jnp.min(jnp.where(valid, _seg_dist(A, E, p), big))
-    n_contact = jnp.sum(contact)
-    out = jnp.where(inside, d_in, -d_out)
-    return jnp.where(n_contact >= 2, out, NO_SUPPORT)
+    return _ssm_edges(_edges(xy, contact), _n_contact(contact, 6), p)[0]
 
 
 def ssm(feet, contact, point):
@@ -102,24 +141,24 @@ def ssm(feet, contact, point):
     return f(feet[..., :2], contact, point[..., :2])
 
 
-def _long_core(xy, contact, p, direction):
-    A, E, valid = _edges(xy, contact)
-    return _long_edges(A, E, valid, p, direction, _ssm_edges(A, E, valid, contact, p))
-
-
-def _long_edges(A, E, valid, p, direction, s):
-    d = direction / jnp.sqrt(jnp.sum(direction * direction) + 1e-30)
-    den = _cross2(jnp.broadcast_to(d, E.shape), E)
-    ok = valid & (jnp.abs(den) > 1e-12)
-    rel = A - p[None, :]
+def _long_edges(ed: _Edges, p, direction, s):
+    nd = jnp.sqrt(direction[0] ** 2 + direction[1] ** 2 + 1e-30)
+    dx, dy = direction[0] / nd, direction[1] / nd
+    den = dx * ed.ey - dy * ed.ex
+    ok = ed.valid & (jnp.abs(den) > 1e-12)
+    rx, ry = ed.ax - p[0], ed.ay - p[1]
     safe = jnp.where(ok, den, 1.0)
-    t = _cross2(rel, E) / safe
-    lam = _cross2(rel, jnp.broadcast_to(d, E.shape)) / safe
+    t = (rx * ed.ey - ry * ed.ex) / safe
+    lam = (rx * dy - ry * dx) / safe
     hit = ok & (lam >= -1e-12) & (lam <= 1 + 1e-12)
-    big = jnp.asarray(1e6, A.dtype)
-    ahead = jnp.min(jnp.where(hit & (t >= 0), t, big))
-    behind = jnp.min(jnp.where(hit & (t <= 0), -t, big))
+    ahead = jnp.min(jnp.where(hit & (t >= 0), t, _BIG))
+    behind = jnp.min(jnp.where(hit & (t <= 0), -t, _BIG))
     return jnp.where(s >= 0, jnp.minimum(ahead, behind), s)
+
+
+def _long_core(xy, contact, p, direction):
+    ed = _edges(xy, contact)
+    return _long_edges(ed, p, direction, _ssm_edges(ed, _n_contact(contact, 6), p)[0])
 
 
 def longitudinal_margin(feet, contact, point, direction):
@@ -143,33 +182,28 @@ def ssm_fluid(feet, contact, loads: Loads):
     return jnp.where(down, ssm(feet, contact, pt), NO_SUPPORT)
 
 
-def _nesm_core(feet, contact, com):
-    return _nesm_edges(*_edges(feet[:, :2], contact), feet, contact, com)
+def _unit_axes(ed: _Edges):
+    n = jnp.sqrt(ed.ex * ed.ex + ed.ey * ed.ey + ed.ez * ed.ez + 1e-30)
+    return ed.ex / n, ed.ey / n, ed.ez / n
 
 
-def _axes3(feet):
-    """The 30 candidate tip-over axes in 3-D, in :func:`_edges`' order: start points and unit
-    directions ``(30, 3)``."""
-    i, j = _PAIRS[:, 0], _PAIRS[:, 1]
-    a3 = jnp.concatenate([feet[i], feet[j]])
-    u = jnp.concatenate([feet[j], feet[i]]) - a3
-    return a3, u / jnp.sqrt(jnp.sum(u * u, -1, keepdims=True) + 1e-30)
-
-
-def _nesm_edges(A2, E2, valid, feet, contact, com):
-    a3, u = _axes3(feet)
-    r = com[None, :] - a3
-    foot_pt = a3 + jnp.sum(r * u, -1, keepdims=True) * u
-    radius = jnp.sqrt(jnp.sum((com[None, :] - foot_pt) ** 2, -1) + 1e-30)
-    top = foot_pt[:, 2] + radius * jnp.sqrt(jnp.maximum(1.0 - u[:, 2] ** 2, 0.0))
+def _nesm_edges(ed: _Edges, ld, n_contact, com):
+    ux, uy, uz = _unit_axes(ed)
+    rx, ry, rz = com[0] - ed.ax, com[1] - ed.ay, com[2] - ed.az
+    ru = rx * ux + ry * uy + rz * uz
+    qx, qy, qz = rx - ru * ux, ry - ru * uy, rz - ru * uz  # from the axis to the COM, normal to it
+    radius = jnp.sqrt(qx * qx + qy * qy + qz * qz + 1e-30)
+    top = ed.az + ru * uz + radius * jnp.sqrt(jnp.maximum(1.0 - uz * uz, 0.0))
     rise = top - com[2]
-    ld = _line_dist(A2, E2, com[:2])
-    inside = jnp.all(jnp.where(valid, ld >= 0, True))
-    big = jnp.asarray(1e6, feet.dtype)
-    d_in = jnp.min(jnp.where(valid, rise, big))
-    d_out = jnp.min(jnp.where(valid & (ld < 0), rise, big))
-    out = jnp.where(inside, d_in, -d_out)
-    return jnp.where(jnp.sum(contact) >= 2, out, NO_SUPPORT)
+    d_in = jnp.min(jnp.where(ed.valid, rise, _BIG))
+    d_out = jnp.min(jnp.where(ed.valid & ((ld < 0) | ed.degenerate), rise, _BIG))
+    out = jnp.where(_inside(ed, ld), d_in, -d_out)
+    return jnp.where(n_contact >= 2, out, NO_SUPPORT)
+
+
+def _nesm_core(feet, contact, com):
+    ed = _edges(feet, contact)
+    return _nesm_edges(ed, _line_dist(ed, com[0], com[1]), _n_contact(contact, 6), com)
 
 
 def nesm(feet, contact, com):
@@ -178,28 +212,41 @@ def nesm(feet, contact, com):
     return f(feet, contact, com)
 
 
+def _fa_edges(ed: _Edges, n_contact, com, force, moment_com):
+    ux, uy, uz = _unit_axes(ed)
+
+    def proj(vx, vy, vz):  # the part normal to the axis
+        vu = vx * ux + vy * uy + vz * uz
+        return vx - vu * ux, vy - vu * uy, vz - vu * uz
+
+    lx, ly, lz = proj(ed.ax - com[0], ed.ay - com[1], ed.az - com[2])  # from the COM to the axis
+    l_len = jnp.sqrt(lx * lx + ly * ly + lz * lz + 1e-30)
+    lx, ly, lz = lx / l_len, ly / l_len, lz / l_len
+    fx, fy, fz = proj(force[0], force[1], force[2])
+    mu = (moment_com[0] * ux + moment_com[1] * uy + moment_com[2] * uz) / l_len  # n_i = mu u
+    # f* = f_i + (l̂ × n_i) / |l|
+    sx = fx + (ly * uz - lz * uy) * mu
+    sy = fy + (lz * ux - lx * uz) * mu
+    sz = fz + (lx * uy - ly * ux) * mu
+    s_len = jnp.sqrt(sx * sx + sy * sy + sz * sz + 1e-30)
+    cosang = jnp.clip((sx * lx + sy * ly + sz * lz) / s_len, -1.0 + 1e-12, 1.0 - 1e-12)
+    # tipping moment of f* (applied at the COM) about the counter-clockwise axis: < 0 restores;
+    # a degenerate (segment) support tips to whichever side the force leans.
+    cx, cy, cz = com[0] - ed.ax, com[1] - ed.ay, com[2] - ed.az
+    m_axis = (cy * sz - cz * sy) * ux + (cz * sx - cx * sz) * uy + (cx * sy - cy * sx) * uz
+    restoring = (m_axis <= 0) & ~ed.degenerate
+    # the signed angle is ±arccos(cos); order the edges by a key monotone in it, so that one
+    # arccos per sample is taken instead of one per edge
+    key = jnp.where(restoring, -cosang, cosang - 2.0)
+    kmin = jnp.min(jnp.where(ed.valid, key, _BIG))
+    out = jnp.where(kmin >= -1.0, jnp.arccos(jnp.clip(-kmin, -1.0, 1.0)),
+                    -jnp.arccos(jnp.clip(kmin + 2.0, -1.0, 1.0)))
+    out = jnp.where(jnp.any(ed.valid), out, _BIG)
+    return jnp.where(n_contact >= 2, out, NO_SUPPORT)
+
+
 def _fa_core(feet, contact, com, force, moment_com):
-    return _fa_edges(_edges(feet[:, :2], contact)[2], feet, contact, com, force, moment_com)
-
-
-def _fa_edges(valid, feet, contact, com, force, moment_com):
-    a3, ahat = _axes3(feet)
-    proj = lambda v: v - jnp.sum(v * ahat, -1, keepdims=True) * ahat  # noqa: E731
-    l_vec = proj(a3 - com[None, :])  # from the COM to the axis, normal to it
-    l_len = jnp.sqrt(jnp.sum(l_vec * l_vec, -1, keepdims=True) + 1e-30)
-    lhat = l_vec / l_len
-    f_i = proj(jnp.broadcast_to(force, ahat.shape))
-    n_i = jnp.sum(moment_com[None, :] * ahat, -1, keepdims=True) * ahat
-    f_n = jnp.cross(lhat, n_i) / l_len
-    f_star = f_i + f_n
-    fhat = f_star / jnp.sqrt(jnp.sum(f_star * f_star, -1, keepdims=True) + 1e-30)
-    cosang = jnp.clip(jnp.sum(fhat * lhat, -1), -1.0 + 1e-12, 1.0 - 1e-12)
-    theta = jnp.arccos(cosang)
-    # tipping moment of f* (applied at the COM) about the counter-clockwise axis: < 0 restores
-    m_axis = jnp.sum(jnp.cross(com[None, :] - a3, f_star) * ahat, -1)
-    signed = jnp.where(m_axis <= 0, theta, -theta)
-    out = jnp.min(jnp.where(valid, signed, jnp.asarray(1e6, feet.dtype)))
-    return jnp.where(jnp.sum(contact) >= 2, out, NO_SUPPORT)
+    return _fa_edges(_edges(feet, contact), _n_contact(contact, 6), com, force, moment_com)
 
 
 def force_angle(feet, contact, com, loads: Loads):
@@ -211,22 +258,80 @@ def force_angle(feet, contact, com, loads: Loads):
 
 
 def _all_core(feet, contact, com, gpt, down, direction, force, moment_com):
-    A, E, valid = _edges(feet[:, :2], contact)
-    s = _ssm_edges(A, E, valid, contact, com[:2])
-    return (s, _long_edges(A, E, valid, com[:2], direction, s),
-            jnp.where(down, _ssm_edges(A, E, valid, contact, gpt), NO_SUPPORT),
-            _nesm_edges(A, E, valid, feet, contact, com),
-            _fa_edges(valid, feet, contact, com, force, moment_com))
+    """Every margin of one support state, sharing one edge search. ``contact`` may be ``None``."""
+    ed = _edges(feet, contact)
+    nc = _n_contact(contact, feet.shape[0])
+    s, ld = _ssm_edges(ed, nc, com)
+    return (s, _long_edges(ed, com, direction, s),
+            jnp.where(down, _ssm_edges(ed, nc, gpt)[0], NO_SUPPORT),
+            _nesm_edges(ed, ld, nc, com),
+            _fa_edges(ed, nc, com, force, moment_com))
+
+
+_ORDER = ("ssm", "longitudinal", "ssm_fluid", "nesm", "force_angle")
 
 
 def all_margins(feet, contact, com, loads: Loads, direction) -> dict:
     """Every margin of one support state at once, sharing the hull-edge search: a dict of
-    ``ssm``, ``longitudinal``, ``ssm_fluid``, ``nesm``, ``force_angle`` ``(...)``."""
+    ``ssm``, ``longitudinal``, ``ssm_fluid``, ``nesm``, ``force_angle`` ``(...)``.
+
+    ``contact (..., 6)`` may be traced. When it is a NumPy array of shape ``(K, 6)`` matching the
+    sample axis of ``feet (..., K, 6, 3)`` (a gait's static support schedule),
+    :func:`all_margins_static` is used: same values, a fraction of the work.
+    """
+    if isinstance(contact, np.ndarray) and contact.ndim == 2 and feet.ndim >= 3 \
+            and contact.shape == feet.shape[-3:-1]:
+        return all_margins_static(feet, contact, com, loads, direction)
     gpt, down = ground_point(loads)
     moment_com = loads.moment - jnp.cross(com, loads.force)
     f = jnp.vectorize(_all_core, signature="(6,3),(6),(3),(2),(),(2),(3),(3)->(),(),(),(),()")
     out = f(feet, contact, com, gpt, down, direction[..., :2], loads.force, moment_com)
-    return dict(zip(("ssm", "longitudinal", "ssm_fluid", "nesm", "force_angle"), out))
+    return dict(zip(_ORDER, out))
+
+
+def all_margins_static(feet, contact: np.ndarray, com, loads: Loads, direction) -> dict:
+    """:func:`all_margins` for a static support schedule ``contact (K, 6)`` (NumPy bool).
+
+    Samples are grouped by support pattern; each group is evaluated on its contact feet only
+    (``c (c − 1) / 2`` candidate edges instead of 15 with masks). Shapes: ``feet (..., K, 6, 3)``,
+    ``com (..., K, 3)``, ``direction (..., K, 2)``; results ``(..., K)``.
+    """
+    contact = np.asarray(contact, bool)
+    K = contact.shape[0]
+    gpt, down = ground_point(loads)
+    moment_com = loads.moment - jnp.cross(com, loads.force)
+    per_k = [feet, com, gpt, down, direction[..., :2], loads.force, moment_com]
+    patterns = {}
+    for k in range(K):  # contiguous runs of equal support, grouped by pattern
+        key = tuple(contact[k])
+        runs = patterns.setdefault(key, [])
+        if runs and runs[-1][1] == k:
+            runs[-1][1] = k + 1
+        else:
+            runs.append([k, k + 1])
+    pieces = {}
+    for key, runs in patterns.items():
+        legs = [i for i in range(6) if key[i]]
+        take = lambda x, nd: jnp.concatenate(  # noqa: E731
+            [jax.lax.slice_in_dim(x, a, b, axis=x.ndim - nd - 1) for a, b in runs], axis=x.ndim - nd - 1)
+        if len(legs) < 2:
+            n = sum(b - a for a, b in runs)
+            shape = feet.shape[:-3] + (n,)
+            res = [jnp.full(shape, NO_SUPPORT, feet.dtype)] * 5
+        else:
+            f_g = take(feet, 2)
+            f_g = jnp.stack([f_g[..., i, :] for i in legs], -2)
+            args = [take(x, nd) for x, nd in zip(per_k[1:], (1, 1, 0, 1, 1, 1))]
+            c = len(legs)
+            core = jnp.vectorize(lambda f, *a: _all_core(f, None, *a),
+                                 signature=f"({c},3),(3),(2),(),(2),(3),(3)->(),(),(),(),()")
+            res = core(f_g, *args)
+        off = 0
+        for a, b in runs:
+            pieces[a] = [r[..., off:off + b - a] for r in res]
+            off += b - a
+    order = sorted(pieces)
+    return {name: jnp.concatenate([pieces[a][m] for a in order], -1) for m, name in enumerate(_ORDER)}
 
 
 def hard_min(x, axis: int = -1):

@@ -35,7 +35,7 @@ OBJECTIVES = ("max_speed", "max_margin", "weighted")
 MARGINS = ("ssm", "ssm_fluid", "nesm", "force_angle")
 OPTIMIZERS = ("adam", "adamw", "sgd")
 SCHEDULES = ("constant", "cosine", "exponential")
-POLISH_STARTS = 3  # feasible starts refined on the hard metrics after the gradient phase
+POLISH_STARTS = 8  # feasible starts refined on the hard metrics after the gradient phase
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,6 +234,17 @@ class Problem:
         obj, viol = self.terms(m)
         return obj + mu * jnp.sum(viol**2), (obj, viol, m["speed"], m[f"{self.cfg.margin}_soft"])
 
+    def hard_objective(self, m: dict) -> np.ndarray:
+        """The objective of :meth:`terms` on the hard metrics, in NumPy over a batch ``(n,)``."""
+        cfg = self.cfg
+        speed = np.asarray(m["speed"], float)
+        margin = np.asarray(m[f"{cfg.margin}_min"], float)
+        if cfg.objective == "max_speed":
+            return -speed / cfg.speed_scale
+        if cfg.objective == "max_margin":
+            return -margin / 0.1
+        return -(cfg.weights[0] * speed / cfg.speed_scale + cfg.weights[1] * margin / 0.1)
+
     def verdict(self, m: dict) -> dict:
         """Hard re-check of one start: feasibility under the non-smooth metrics."""
         cfg = self.cfg
@@ -326,19 +337,16 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     final_m = {k: np.array(v) for k, v in final_m.items()}
     params = {k: np.asarray(v) for k, v in params_fn(z).items()}
     verdicts = [prob.verdict({k: v[i] for k, v in final_m.items()}) for i in range(cfg.starts)]
-    hard_obj = np.array([float(prob.terms({k: jnp.asarray(v[i]) for k, v in final_m.items()}, soft=False)[0])
-                         for i in range(cfg.starts)])
+    hard_obj = prob.hard_objective(final_m)
     feas = np.array([v["feasible"] for v in verdicts])
     if feas.any():
         # polish: a pattern search on the hard metrics from the best few feasible starts pushes
         # each onto the active constraints that the smooth penalties approach from inside
         order = np.flatnonzero(feas)[np.argsort(hard_obj[feas])][:POLISH_STARTS]
-        n_polish = 0
-        for i in order:
-            zb, mb, ob, vb, used = _polish(prob, metrics_fn, {k: np.asarray(v[i]) for k, v in z.items()},
-                                           hard_obj[i], cfg.starts)
-            n_polish += used
-            if ob < hard_obj[i]:
+        polished, n_polish = _polish(prob, metrics_fn, [{k: np.asarray(v[i]) for k, v in z.items()}
+                                                        for i in order], hard_obj[order], cfg.starts)
+        for i, (zb, mb, ob, vb) in zip(order, polished):
+            if mb is not None and ob < hard_obj[i]:
                 z = {k: jnp.asarray(z[k]).at[i].set(zb[k]) for k in z}
                 for k in final_m:
                     final_m[k][i] = mb[k]
@@ -368,39 +376,62 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     }
 
 
-def _polish(prob, metrics_fn, z0: dict, obj0: float, batch: int, iterations: int = 40):
-    """Derivative-free refinement on the hard (verdict) metrics: try ± h along every tuned
-    coordinate (in the unbounded space) and keep the best feasible improvement; halve h when none.
-    Candidates are evaluated as one batch of ``batch`` sets (the compiled multi-start size)."""
-    names = list(z0)
-    d = len(names)
-    z, obj, h = dict(z0), float(obj0), 0.5
-    m_best, v_best, used = None, None, 0
+def _directions(d: int) -> np.ndarray:
+    """Pattern-search moves in ``d`` unbounded coordinates: ± every axis and ± every pair of axes
+    together (diagonals follow a curved active constraint that single-axis moves cannot)."""
+    dirs = []
+    for i in range(d):
+        for sgn in (1.0, -1.0):
+            e = np.zeros(d)
+            e[i] = sgn
+            dirs.append(e)
+    for i in range(d):
+        for j in range(i + 1, d):
+            for si in (1.0, -1.0):
+                for sj in (1.0, -1.0):
+                    e = np.zeros(d)
+                    e[i], e[j] = si, sj
+                    dirs.append(e)
+    return np.array(dirs)
+
+
+def _polish(prob, metrics_fn, z_starts: list, objs, batch: int, iterations: int = 40):
+    """Derivative-free refinement on the hard (verdict) metrics of several starts at once: each
+    tries ``z + h · e`` for the moves of :func:`_directions` and keeps its best feasible
+    improvement, halving ``h`` when there is none. Candidates of all starts are packed into
+    batches of ``batch`` sets (the compiled multi-start size). Returns per start
+    ``(z, metrics or None, objective, verdict or None)`` and the number of batches evaluated."""
+    names = list(z_starts[0])
+    dirs = _directions(len(names))
+    st = [{"z": dict(z0), "obj": float(o), "h": 0.5, "m": None, "v": None} for z0, o in zip(z_starts, objs)]
+    used = 0
     for _ in range(iterations):
-        cands = []
-        for i in range(d):
-            for sgn in (1.0, -1.0):
-                c = dict(z)
-                c[names[i]] = z[names[i]] + sgn * h
-                cands.append(c)
-        while len(cands) < batch:
-            cands.append(dict(z))
-        cands = cands[:batch]
-        zb = {k: jnp.asarray(np.stack([c[k] for c in cands])) for k in names}
-        mb = {k: np.asarray(v) for k, v in metrics_fn(zb).items()}
-        improved = False
-        for i in range(min(2 * d, batch)):
-            mi = {k: v[i] for k, v in mb.items()}
-            vi = prob.verdict(mi)
-            oi = float(prob.terms({k: jnp.asarray(v) for k, v in mi.items()}, soft=False)[0])
-            if vi["feasible"] and oi < obj - 1e-9:
-                z, obj, m_best, v_best, improved = cands[i], oi, mi, vi, True
-        used += 1
-        if not improved:
-            h /= 2
-            if h < 1e-4:
-                break
-    return z, m_best, obj, v_best, used
+        active = [s for s in st if s["h"] >= 1e-4]
+        if not active:
+            break
+        cands = [(s, {k: s["z"][k] + s["h"] * e[n] for n, k in enumerate(names)}) for s in active for e in dirs]
+        best = {id(s): None for s in active}
+        for b0 in range(0, len(cands), batch):
+            chunk = cands[b0:b0 + batch]
+            pad = [chunk[0][1]] * (batch - len(chunk))
+            zb = {k: jnp.asarray(np.stack([c[k] for _, c in chunk] + [c[k] for c in pad])) for k in names}
+            mb = {k: np.asarray(v) for k, v in metrics_fn(zb).items()}
+            ob = prob.hard_objective(mb)
+            used += 1
+            for i, (s, c) in enumerate(chunk):
+                cur = best[id(s)]
+                if ob[i] < s["obj"] - 1e-9 and (cur is None or ob[i] < cur[0]):
+                    mi = {k: v[i] for k, v in mb.items()}
+                    vi = prob.verdict(mi)
+                    if vi["feasible"]:
+                        best[id(s)] = (float(ob[i]), c, mi, vi)
+        for s in active:
+            b = best[id(s)]
+            if b is None:
+                s["h"] /= 2
+            else:
+                s["obj"], s["z"], s["m"], s["v"] = b
+    return [(s["z"], s["m"], s["obj"], s["v"]) for s in st], used
 
 
 def _with_value(out):

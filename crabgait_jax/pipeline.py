@@ -13,7 +13,7 @@ from .gaits import Schedule
 from .loads import Current, net_load
 from .margins import SOFT_MIN_TEMPERATURE, all_margins, hard_min, soft_min
 from .robot import Robot
-from .trajectory import GaitParams, gait_trajectory, joint_speeds_periodic, mean_speed
+from .trajectory import GaitParams, cycle_tables, gait_trajectory, joint_speeds_periodic, mean_speed
 
 __all__ = ["sample_margins", "cycle_metrics", "METRIC_NAMES", "MARGIN_NAMES"]
 
@@ -33,7 +33,7 @@ def soft_max_excess(x, temperature):
 
 def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction):
     """Per-sample margins for ``q (..., 6, 4)``, ``body_pose (..., 6)``, ``feet_ground (..., 6, 3)``,
-    ``contact (..., 6)``, motion ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
+    ``contact (..., 6)`` (a NumPy ``(K, 6)`` schedule takes the static fast path), motion ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
     (``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``) and ``com_ground (..., 3)``.
     """
     loads = net_load(robot, q, body_pose, cur)
@@ -65,7 +65,8 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
     tr = gait_trajectory(robot, schedule, params, samples_per_phase, ik)
     yaw = tr.body_pose[..., 0, 5] - params.posture[2]
     direction = jnp.broadcast_to(motion_direction(params, yaw), tr.body_pose.shape[:-1] + (2,))
-    m = sample_margins(robot, tr.q, tr.body_pose, tr.feet_ground, tr.contact, cur, direction)
+    contact = cycle_tables(schedule, samples_per_phase).contact  # static: margins per support pattern
+    m = sample_margins(robot, tr.q, tr.body_pose, tr.feet_ground, contact, cur, direction)
     qd = joint_speeds_periodic(tr.q, params.period, samples_per_phase)
     qd_abs = jnp.max(jnp.abs(qd), axis=-3)  # (6, 4)
     ratio = jnp.max(qd_abs / robot.qd_max)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 __all__ = ["rot_x", "rot_y", "rot_z", "rpy_matrix", "matrix_rpy", "apply", "apply_inverse", "mm",
-           "mv", "mtv"]
+           "mv", "mtv", "wrap_angle"]
 
 
 # Small fixed-size products as broadcast-multiply-and-sum: XLA fuses these into the surrounding
@@ -38,6 +38,12 @@ def mtv(A, v):
     """``Aᵀ @ v`` for ``(..., k, n)`` and ``(..., k)`` (unrolled)."""
     k, n = A.shape[-2], A.shape[-1]
     return jnp.stack([_dot([A[..., l, i] * v[..., l] for l in range(k)]) for i in range(n)], -1)
+
+
+def wrap_angle(x):
+    """``x`` wrapped to ``[−π, π]`` by subtracting whole turns (no transcendentals; gradient 1)."""
+    two_pi = 2.0 * jnp.pi
+    return x - two_pi * jnp.round(x / two_pi)
 
 
 def _rot(c, s, axis):

@@ -30,6 +30,7 @@ from .ik import solve_ik
 from .kinematics import foot_positions
 from .posture import body_pose_vector, feet_in_body
 from .robot import Robot
+from .spatial import wrap_angle
 
 __all__ = [
     "GaitParams", "gait_params", "Trajectory", "CycleTables", "cycle_tables",
@@ -247,7 +248,7 @@ def joint_speeds_periodic(q, period, samples_per_phase: int):
     """
     dt = period / samples_per_phase
     dq = jnp.roll(q, -1, axis=-3) - jnp.roll(q, 1, axis=-3)
-    dq = jnp.arctan2(jnp.sin(dq), jnp.cos(dq))
+    dq = wrap_angle(dq)
     return dq / (2.0 * jnp.asarray(dt)[..., None, None, None])
 
 

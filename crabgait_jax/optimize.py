@@ -203,8 +203,9 @@ class Problem:
 
         flat = {**self.cfg.fixed, **self.params(z)}
         gp, cur = to_model(flat, self.dtype)
+        # contact flags as data: under jacfwd the per-pattern program compiles ~1.6 x slower
         return cycle_metrics(self.robot, self.schedule, gp, cur, self.cfg.samples_per_phase,
-                             self.cfg.temperature)
+                             self.cfg.temperature, static_support=False)
 
     def terms(self, m: dict, soft: bool = True) -> tuple:
         """(objective to minimise, constraint violations ``(n,)`` scaled to ~1 at 0.1 m / 10 %)."""
@@ -303,23 +304,29 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
 
     loss1 = lambda z, mu: prob.loss(z, mu)  # noqa: E731
     key = (json.dumps(cfg.canonical(), sort_keys=True), gait)
-    if key in _STEPS:  # the same problem in this process: reuse the compiled step
+    t_start = time.perf_counter()
+    mu0 = jnp.asarray(mu_at(0), cfg.dtype)
+    if key in _STEPS:  # the same problem in this process: reuse the compiled functions
         step, metrics_fn, params_fn = _STEPS[key]
     else:
         step, metrics_fn, params_fn = _make_step(prob, opt, loss1)
+        # compile the gradient step and the hard re-check side by side: XLA compiles on one core
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(2) as ex:
+            fs = ex.submit(lambda: step.lower(z0, state, mu0).compile())
+            fm = ex.submit(lambda: metrics_fn.lower(z0).compile())
+            step, metrics_fn = fs.result(), fm.result()
         _STEPS[key] = (step, metrics_fn, params_fn)
+    t_compile = time.perf_counter() - t_start
+    log(f"  {gait}: compiled in {t_compile:.1f} s")
 
     t0 = time.perf_counter()
     hist = {k: np.zeros((n, cfg.starts)) for k in ("loss", "objective", "violation", "speed", "margin",
                                                      "nonfinite_grad")}
     z = z0
-    t_compile = None
     for s in range(n):
-        ts = time.perf_counter()
         z, state, val, (obj, viol, speed, margin, bad) = step(z, state, jnp.asarray(mu_at(s), cfg.dtype))
-        if t_compile is None:
-            jax.block_until_ready(val)
-            t_compile = time.perf_counter() - ts
         hist["loss"][s] = np.asarray(val)
         hist["objective"][s] = np.asarray(obj)
         hist["violation"][s] = np.asarray(jnp.sum(viol**2, -1))
@@ -329,7 +336,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         if s % max(n // 10, 1) == 0 or s == n - 1:
             log(f"  {gait} step {s + 1}/{n}: best objective {np.min(hist['objective'][s]):.4f}, "
                 f"min violation {np.min(hist['violation'][s]):.2e}")
-    wall = time.perf_counter() - t0
+    t_steps = time.perf_counter() - t0
     n_bad = int(hist["nonfinite_grad"].sum())
     if n_bad:
         log(f"  {gait}: warning: {n_bad} non-finite gradient entries were replaced by 0")
@@ -339,6 +346,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     verdicts = [prob.verdict({k: v[i] for k, v in final_m.items()}) for i in range(cfg.starts)]
     hard_obj = prob.hard_objective(final_m)
     feas = np.array([v["feasible"] for v in verdicts])
+    t0 = time.perf_counter()
     if feas.any():
         # polish: a pattern search on the hard metrics from the best few feasible starts pushes
         # each onto the active constraints that the smooth penalties approach from inside
@@ -357,6 +365,8 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     else:
         best = int(np.argmin([v["violation"] for v in verdicts]))
         n_polish = 0
+    t_polish = time.perf_counter() - t0
+    wall = time.perf_counter() - t_start
     m = {k: v[best] for k, v in final_m.items()}
     full = {**cfg.fixed, **{k: float(params[k][best]) for k in prob.names}}
     return {
@@ -371,6 +381,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         "reachable": bool(m["reachable"]),
         "slack": verdicts[best]["slack"], "objective_hard": float(hard_obj[best]),
         "steps": n, "starts": cfg.starts, "wall_s": wall, "compile_s": t_compile,
+        "steps_s": t_steps, "polish_s": t_polish,
         "best_start": best, "history": hist, "nonfinite_gradients": n_bad, "polish_steps": n_polish,
         "all_params": params, "all_feasible": feas, "all_objective_hard": hard_obj,
     }
@@ -397,18 +408,25 @@ def _directions(d: int) -> np.ndarray:
 
 def _polish(prob, metrics_fn, z_starts: list, objs, batch: int, iterations: int = 40):
     """Derivative-free refinement on the hard (verdict) metrics of several starts at once: each
-    tries ``z + h · e`` for the moves of :func:`_directions` and keeps its best feasible
+    tries ``z + h · e`` for the moves of :func:`_directions` and as many seeded random unit
+    directions, and keeps its best feasible
     improvement, halving ``h`` when there is none. Candidates of all starts are packed into
     batches of ``batch`` sets (the compiled multi-start size). Returns per start
     ``(z, metrics or None, objective, verdict or None)`` and the number of batches evaluated."""
     names = list(z_starts[0])
-    dirs = _directions(len(names))
+    d = len(names)
+    rng = np.random.default_rng(0)
     st = [{"z": dict(z0), "obj": float(o), "h": 0.5, "m": None, "v": None} for z0, o in zip(z_starts, objs)]
     used = 0
     for _ in range(iterations):
         active = [s for s in st if s["h"] >= 1e-4]
         if not active:
             break
+        # the fixed moves plus as many random unit directions (seeded): kinks of the hard
+        # max/min metrics can need a move that no axis or pair of axes makes
+        fixed = _directions(d)
+        rand = rng.normal(size=(len(fixed), d))
+        dirs = np.concatenate([fixed, rand / np.linalg.norm(rand, axis=1, keepdims=True)])
         cands = [(s, {k: s["z"][k] + s["h"] * e[n] for n, k in enumerate(names)}) for s in active for e in dirs]
         best = {id(s): None for s in active}
         for b0 in range(0, len(cands), batch):

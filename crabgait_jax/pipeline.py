@@ -51,21 +51,27 @@ def motion_direction(params: GaitParams, body_yaw):
     return jnp.where(n > 1e-9, d / jnp.maximum(n, 1e-9), head)
 
 
-@partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "temperature", "ik"))
+@partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "temperature", "ik", "static_support"))
 def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
                   samples_per_phase: int = 16, temperature: float = SOFT_MIN_TEMPERATURE,
-                  ik: str = "auto") -> dict:
+                  ik: str = "auto", static_support: bool = True) -> dict:
     """Scalar verdicts of one steady-state cycle (one parameter set; ``vmap`` for batches).
 
     ``*_min`` hard cycle minima, ``*_soft`` soft minima (temperature ``temperature``),
     ``reachable`` IK reachable at every sample, ``within_limits``, ``joint_speed_max`` rad/s,
     ``joint_speed_ratio`` max |q̇| / limit, ``feasible`` = reachable ∧ within speed limits ∧
     ``ssm_min > 0`` ∧ ``ssm_fluid_min > 0``.
+
+    ``static_support``: evaluate the margins per support pattern of the schedule (fewer
+    operations, larger program: the fastest for sweeps) or with the contact flags as data (the
+    same values; a smaller program, which compiles faster under forward-mode differentiation).
     """
     tr = gait_trajectory(robot, schedule, params, samples_per_phase, ik)
     yaw = tr.body_pose[..., 0, 5] - params.posture[2]
     direction = jnp.broadcast_to(motion_direction(params, yaw), tr.body_pose.shape[:-1] + (2,))
-    contact = cycle_tables(schedule, samples_per_phase).contact  # static: margins per support pattern
+    contact = cycle_tables(schedule, samples_per_phase).contact  # NumPy: margins per support pattern
+    if not static_support:
+        contact = jnp.asarray(contact)
     m = sample_margins(robot, tr.q, tr.body_pose, tr.feet_ground, contact, cur, direction)
     qd = joint_speeds_periodic(tr.q, params.period, samples_per_phase)
     qd_abs = jnp.max(jnp.abs(qd), axis=-3)  # (6, 4)

@@ -1,7 +1,14 @@
 """Does gradient tuning beat the sweep grid? For each gait: maximise speed subject to
 ssm_fluid_min >= 0.10 m in a 0.5 m/s head-on current (configs/optimize/speed.toml), then search
-the same bounds with dense grids of rising resolution, and compare best feasible value and time."""
+the same bounds with dense grids of rising resolution until one reaches the optimiser's value or
+a grid costs more than GRID_TIME_CAP x the optimiser's wall time. Prints and plots both.
 
+Wall times: the optimiser's includes compiling its step; a grid's includes compiling the sweep
+kernel only for the first (coarsest) grid of a gait, later grids reuse it — the comparison is
+tilted towards the grid. Usage: python experiments/08_optimizer_vs_grid.py [gait ...]
+"""
+
+import json
 import sys
 import time
 
@@ -10,6 +17,9 @@ from _common import out_dir
 
 from crabgait_jax.optimize import load_optimize_config, optimize_gait
 from crabgait_jax.sweep import parse_sweep_config, run_sweep
+
+GRIDS = (6, 12, 24, 36, 48, 64, 96)
+GRID_TIME_CAP = 2.0  # stop refining once a grid costs this many optimiser wall times
 
 out = out_dir(__file__, x64=False)
 ocfg = load_optimize_config("speed")
@@ -20,28 +30,61 @@ for g in (sys.argv[1:] or ocfg.gaits):  # optional: gait names to run a subset
     r = optimize_gait(ocfg, g)
     t_opt = time.perf_counter() - t0
     v_opt = r["speed"] if r["feasible"] else float("nan")
+    print(f"{g}: optimiser {v_opt:.5f} m/s in {t_opt:.1f} s ({r['feasible_starts']}/{ocfg.starts} starts "
+          f"feasible; params {', '.join(f'{k}={v:.4f}' for k, v in r['params'].items())})", flush=True)
     grid = []
-    for n in (6, 12, 24, 36):
+    for n in GRIDS:
         cfg = parse_sweep_config({
             "gaits": [g], "samples_per_phase": ocfg.samples_per_phase, "chunk_size": 65536,
             "fixed": {**ocfg.fixed},
             "axes": {k: {"start": lo, "stop": hi, "num": n} for k, (lo, hi) in b.items()}}, f"grid{n}")
         t0 = time.perf_counter()
-        s = run_sweep(cfg, out / f"{g}_grid{n}", overwrite=True, progress=False)
+        run_sweep(cfg, out / f"{g}_grid", overwrite=True, progress=False)
         wall = time.perf_counter() - t0
-        with np.load(out / f"{g}_grid{n}" / "results.npz") as z:
+        with np.load(out / f"{g}_grid" / "results.npz") as z:
             feas = z["feasible"] & (z["ssm_fluid_min"] >= ocfg.margin_floor)
             best = float(z["speed"][feas].max()) if feas.any() else float("nan")
-        grid.append((n, n ** len(b), best, wall))
-    rows.append((g, v_opt, t_opt, r, grid))
-    print(f"{g}: optimiser {v_opt:.4f} m/s in {t_opt:.1f} s ({r['feasible_starts']}/{ocfg.starts} starts "
-          f"feasible; params {', '.join(f'{k}={v:.3f}' for k, v in r['params'].items())})")
-    for n, N, best, wall in grid:
-        print(f"    grid {n}^{len(b)} = {N:>6} sets: best feasible {best:.4f} m/s in {wall:.1f} s "
-              f"(optimiser better by {100 * (v_opt - best) / best:+.2f} %)")
-print("\nsummary: gait, optimiser speed, best grid speed (36^3), gain, optimiser time, time of the "
-      "first grid reaching the optimiser's value")
-for g, v, t, r, grid in rows:
-    reach = [w for n, N, best, w in grid if best >= v - 1e-6]
-    print(f"  {g}: {v:.4f} vs {grid[-1][2]:.4f} m/s ({100 * (v - grid[-1][2]) / grid[-1][2]:+.2f} %), "
-          f"{t:.1f} s vs " + (f"{reach[0]:.1f} s" if reach else "no grid up to 36^3 reaches it"))
+        grid.append({"n": n, "sets": n ** len(b), "best": best, "wall_s": wall})
+        print(f"    grid {n}^{len(b)} = {n ** len(b):>7} sets: best feasible {best:.5f} m/s in {wall:.1f} s "
+              f"(optimiser better by {100 * (v_opt - best) / best:+.3f} %)", flush=True)
+        if best >= v_opt or wall > GRID_TIME_CAP * t_opt:
+            break
+    rows.append({"gait": g, "optimizer": v_opt, "optimizer_s": t_opt, "feasible": r["feasible"],
+                 "params": r["params"], "grids": grid})
+
+print("\nsummary: gait | optimiser m/s (s) | best grid m/s (resolution, s) | gain | verdict")
+for row in rows:
+    v, t, gr = row["optimizer"], row["optimizer_s"], row["grids"]
+    top = max(gr, key=lambda x: x["best"] if np.isfinite(x["best"]) else -1)
+    reach = [x for x in gr if x["best"] >= v]
+    gain = 100 * (v - top["best"]) / top["best"]
+    if reach:
+        verdict = (f"grid {reach[0]['n']}^{len(b)} reaches it in {reach[0]['wall_s']:.1f} s "
+                   f"({'optimiser faster' if t < reach[0]['wall_s'] else 'grid faster'})")
+    else:
+        verdict = (f"no grid up to {gr[-1]['n']}^{len(b)} reaches it; that grid alone took "
+                   f"{gr[-1]['wall_s']:.1f} s = {gr[-1]['wall_s'] / t:.1f} x the optimiser")
+    row["verdict"] = verdict
+    print(f"  {row['gait']}: {v:.5f} ({t:.1f} s) | {top['best']:.5f} ({top['n']}^{len(b)}, "
+          f"{top['wall_s']:.1f} s) | {gain:+.3f} % | {verdict}")
+(out / "summary.json").write_text(json.dumps(rows, indent=2))
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+fig, axs = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 3.4), squeeze=False)
+for ax, row in zip(axs[0], rows):
+    gr = row["grids"]
+    ax.semilogx([x["wall_s"] for x in gr], [x["best"] for x in gr], "o-", label="grid (n^3)")
+    for x in gr:
+        ax.annotate(f"{x['n']}^3", (x["wall_s"], x["best"]), fontsize=7)
+    ax.plot([row["optimizer_s"]], [row["optimizer"]], "r*", ms=12, label="optimiser")
+    ax.set_title(row["gait"])
+    ax.set_xlabel("wall time [s]")
+axs[0][0].set_ylabel("best feasible speed [m/s]")
+axs[0][0].legend(fontsize=7)
+fig.tight_layout()
+fig.savefig(out / "optimizer_vs_grid.png", dpi=100)
+print(f"wrote {out / 'summary.json'} and optimizer_vs_grid.png")

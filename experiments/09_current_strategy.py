@@ -12,7 +12,7 @@ from crabgait_jax.optimize import optimize_gait, parse_optimize_config
 out = out_dir(__file__, x64=False)
 base = {
     "robot": "cr200", "gaits": ["5c", "4c", "3c"], "objective": "max_speed", "margin": "ssm_fluid",
-    "margin_floor": 0.35, "starts": 16, "steps": 80, "seed": 0, "samples_per_phase": 8,
+    "margin_floor": 0.35, "starts": 64, "steps": 80, "seed": 0, "samples_per_phase": 8,
     "dtype": "float32", "optimizer": {"name": "adam", "learning_rate": 0.08, "schedule": "cosine"},
     "fixed": {"lift": 0.2, "current_direction_deg": 180.0},
     "bounds": {"stride": [0.05, 0.8], "period": [0.6, 3.0], "body_height": [0.45, 0.8],

@@ -202,3 +202,53 @@ def test_all_margins_equals_individual_functions(robot):
     np.testing.assert_array_equal(allm["nesm"], nesm(feet, tr.contact, loads.com))
     np.testing.assert_array_equal(allm["force_angle"], force_angle(feet, tr.contact, loads.com, loads))
     assert float(jnp.min(allm["ssm_fluid"])) < float(jnp.min(allm["ssm"]))  # the current costs margin
+
+
+def test_static_support_patterns_equal_traced_contact(robot):
+    """The per-pattern fast path (NumPy contact schedule) and contact-as-data give the same
+    values, for gaits with 3, 4, 5 and 6 feet in support (float64, 1e-9)."""
+    from crabgait_jax.gaits import get_schedule
+    from crabgait_jax.loads import current
+    from crabgait_jax.pipeline import cycle_metrics
+    from crabgait_jax.trajectory import gait_params
+
+    for g in ("5d", "4c", "3c"):
+        for stride, h, v in ((0.3, 0.6, 0.0), (0.55, 0.7, 1.2)):
+            p = gait_params(stride=(stride, 0.08), body_height=h, posture=(0.03, -0.04, 0, 0.02, 0, 0))
+            cur = current(v, 2.5)
+            a = cycle_metrics(robot, get_schedule(g), p, cur, 4, static_support=True)
+            b = cycle_metrics(robot, get_schedule(g), p, cur, 4, static_support=False)
+            for k in a:
+                np.testing.assert_allclose(np.asarray(a[k], float), np.asarray(b[k], float), atol=1e-9,
+                                           err_msg=f"{g} {k}")
+
+
+def test_margins_agree_with_numpy_reference_on_random_supports():
+    """Random feet and random contact sets (2 to 6 feet, collinear pairs included) against the
+    independent NumPy implementation, which keeps both orientations of every foot pair."""
+    from crabgait_jax import _numpy_ref as ref
+    from crabgait_jax.margins import all_margins
+
+    rng = np.random.default_rng(5)
+    n = 400
+    feet = rng.uniform(-1.5, 1.5, (n, 6, 3))
+    feet[..., 2] = rng.uniform(-0.05, 0.05, (n, 6))
+    contact = rng.random((n, 6)) < 0.6
+    contact[:, :2] = True  # at least two feet
+    com = np.concatenate([rng.uniform(-1.0, 1.0, (n, 2)), rng.uniform(0.4, 0.9, (n, 1))], -1)
+    F = np.concatenate([rng.uniform(-300, 300, (n, 2)), -rng.uniform(500, 2000, (n, 1))], -1)
+    M = np.cross(com, F) + rng.uniform(-50, 50, (n, 3))
+    s0, sf, ne, fa = ref.margins(feet, contact, com, F, M)
+    loads = Loads(_f(F), _f(M), _f(com), _f(F), _f(F), _f(F))
+    d = jnp.broadcast_to(_f([1.0, 0.0]), (n, 2))
+    m = all_margins(_f(feet), jnp.asarray(contact), _f(com), loads, d)
+    np.testing.assert_allclose(m["ssm"], s0, atol=1e-9)
+    np.testing.assert_allclose(m["ssm_fluid"], sf, atol=1e-9)
+    np.testing.assert_allclose(m["nesm"], ne, atol=1e-9)
+    np.testing.assert_allclose(m["force_angle"], fa, atol=1e-7)
+    # a two-foot support is a segment: on it the margin is 0, beside it minus the distance
+    two = np.zeros(6, bool)
+    two[:2] = True
+    seg = np.array([[0, 0, 0], [2, 0, 0]] + [[9, 9, 0]] * 4, float)
+    assert float(ssm(_f(seg), jnp.asarray(two), _f([1.0, 0.0]))) == pytest.approx(0.0, abs=1e-9)
+    assert float(ssm(_f(seg), jnp.asarray(two), _f([1.0, 0.3]))) == pytest.approx(-0.3)

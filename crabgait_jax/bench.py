@@ -117,7 +117,8 @@ def bench_ik(robot, n, repeats, lm_iterations=30):
         return jnp.stack([jax.vmap(lambda x, i=i: lm_leg(x, i))(t[:, i]) for i in range(6)], 1)
 
     lmj = jax.jit(lm)
-    t_lm = _median_time(lambda: lmj(targets).block_until_ready(), repeats)
+    # the same batch, fewer repeats: the generic solver is ~500 x slower (tens of s per call)
+    t_lm = _median_time(lambda: lmj(targets).block_until_ready(), max(2, repeats // 3))
     ql = lmj(targets)
     err_lm = jnp.linalg.norm(foot_positions(robot, ql) - targets, axis=-1)
     conv_lm = float(jnp.mean(err_lm < 1e-6))

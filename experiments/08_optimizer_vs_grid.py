@@ -5,7 +5,7 @@ a grid costs more than GRID_TIME_CAP x the optimiser's wall time. Prints and plo
 
 Wall times: the optimiser's includes compiling its step; a grid's includes compiling the sweep
 kernel only for the first (coarsest) grid of a gait, later grids reuse it — the comparison is
-tilted towards the grid. Usage: python experiments/08_optimizer_vs_grid.py [gait ...]
+tilted towards the grid. Usage: python experiments/08_optimizer_vs_grid.py [gait ... | --plot]
 """
 
 import json
@@ -25,7 +25,10 @@ out = out_dir(__file__, x64=False)
 ocfg = load_optimize_config("speed")
 b = ocfg.bounds
 rows = []
-for g in (sys.argv[1:] or ocfg.gaits):  # optional: gait names to run a subset
+replot = sys.argv[1:] == ["--plot"]  # redraw the figure from summary.json
+if replot:
+    rows = json.loads((out / "summary.json").read_text())
+for g in ([] if replot else (sys.argv[1:] or ocfg.gaits)):  # optional: gait names to run a subset
     t0 = time.perf_counter()
     r = optimize_gait(ocfg, g)
     t_opt = time.perf_counter() - t0
@@ -67,24 +70,26 @@ for row in rows:
     row["verdict"] = verdict
     print(f"  {row['gait']}: {v:.5f} ({t:.1f} s) | {top['best']:.5f} ({top['n']}^{len(b)}, "
           f"{top['wall_s']:.1f} s) | {gain:+.3f} % | {verdict}")
-(out / "summary.json").write_text(json.dumps(rows, indent=2))
+if not replot:
+    (out / "summary.json").write_text(json.dumps(rows, indent=2))
 
 import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-fig, axs = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 3.4), squeeze=False)
+fig, axs = plt.subplots(1, len(rows), figsize=(3.3 * len(rows), 3.5), squeeze=False)
 for ax, row in zip(axs[0], rows):
     gr = row["grids"]
-    ax.semilogx([x["wall_s"] for x in gr], [x["best"] for x in gr], "o-", label="grid (n^3)")
+    ax.semilogx([x["sets"] for x in gr], [x["best"] for x in gr], "o-", label="grid best feasible")
     for x in gr:
-        ax.annotate(f"{x['n']}^3", (x["wall_s"], x["best"]), fontsize=7)
-    ax.plot([row["optimizer_s"]], [row["optimizer"]], "r*", ms=12, label="optimiser")
+        ax.annotate(f"{x['n']}^3\n{x['wall_s']:.0f} s", (x["sets"], x["best"]), fontsize=6,
+                    textcoords="offset points", xytext=(2, -14))
+    ax.axhline(row["optimizer"], color="r", ls="--", label=f"optimiser, {row['optimizer_s']:.0f} s")
     ax.set_title(row["gait"])
-    ax.set_xlabel("wall time [s]")
+    ax.set_xlabel("grid parameter sets")
+    ax.legend(fontsize=6, loc="lower right")
 axs[0][0].set_ylabel("best feasible speed [m/s]")
-axs[0][0].legend(fontsize=7)
 fig.tight_layout()
 fig.savefig(out / "optimizer_vs_grid.png", dpi=100)
 print(f"wrote {out / 'summary.json'} and optimizer_vs_grid.png")

@@ -206,14 +206,15 @@ def test_all_margins_equals_individual_functions(robot):
 
 def test_static_support_patterns_equal_traced_contact(robot):
     """The per-pattern fast path (NumPy contact schedule) and contact-as-data give the same
-    values, for gaits with 3, 4, 5 and 6 feet in support (float64, 1e-9)."""
+    values, for supports of 3 (3c), 5 and 6 feet (5d) (float64, 1e-9); 4 feet are covered by the
+    4c sweeps checked against the NumPy pipeline."""
     from crabgait_jax.gaits import get_schedule
     from crabgait_jax.loads import current
     from crabgait_jax.pipeline import cycle_metrics
     from crabgait_jax.trajectory import gait_params
 
-    for g in ("5d", "4c", "3c"):
-        for stride, h, v in ((0.3, 0.6, 0.0), (0.55, 0.7, 1.2)):
+    for g in ("5d", "3c"):
+        for stride, h, v in ((0.3, 0.6, 0.0), (0.55, 0.7, 1.2)):  # same shapes: one compile per gait
             p = gait_params(stride=(stride, 0.08), body_height=h, posture=(0.03, -0.04, 0, 0.02, 0, 0))
             cur = current(v, 2.5)
             a = cycle_metrics(robot, get_schedule(g), p, cur, 4, static_support=True)

@@ -65,7 +65,7 @@ def _version_text() -> str:
 # ------------------------------------------------------------------------------------------
 
 def cmd_demo(args) -> int:
-    jax = _setup_jax(True)
+    _setup_jax(True)
     import jax.numpy as jnp
 
     from . import forward_kinematics, load_robot, solve_ik, to_mjcf

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from ._batching import batched
 from .robot import Robot
-from .spatial import mm, mv
+from .spatial import mm
 
 __all__ = [
     "dh_transform",

@@ -4,6 +4,7 @@ under ssm_fluid_min >= 0.35 m (a floor the current can make binding); we print t
 surge it chose — the paper's crouch-and-lean-into-the-current strategy, found by gradient."""
 
 import copy
+import json
 
 from _common import out_dir
 
@@ -19,6 +20,7 @@ base = {
                "pitch_deg": [-8.0, 8.0], "surge": [-0.2, 0.2]},
 }
 print("current [m/s]  gait  speed [m/s]  body height [m]  pitch [deg]  surge [m]  ssm_fluid_min [m]")
+rows = []
 for v in (0.0, 0.5, 1.0, 1.5):
     raw = copy.deepcopy(base)
     raw["fixed"]["current_speed"] = v
@@ -26,6 +28,8 @@ for v in (0.0, 0.5, 1.0, 1.5):
     best = None
     for g in cfg.gaits:
         r = optimize_gait(cfg, g)
+        rows.append({"current_speed": v, "gait": g, "feasible": r["feasible"], "speed": r["speed"],
+                     "params": r["params"], "margins_hard_min": r["margins_hard_min"], "wall_s": r["wall_s"]})
         if r["feasible"] and (best is None or r["speed"] > best["speed"]):
             best = r
     if best is None:
@@ -34,3 +38,5 @@ for v in (0.0, 0.5, 1.0, 1.5):
     p = best["params"]
     print(f"{v:>13.1f}  {best['gait']:>4}  {best['speed']:>11.4f}  {p['body_height']:>15.3f}  "
           f"{p['pitch_deg']:>11.2f}  {p['surge']:>9.3f}  {best['margins_hard_min']['ssm_fluid']:>17.3f}")
+(out / "summary.json").write_text(json.dumps(rows, indent=2))
+print(f"wrote {out / 'summary.json'} (every gait at every current)")

@@ -41,10 +41,6 @@ class IKResult(NamedTuple):
     reachable: jax.Array
 
 
-def _wrap(x):
-    return wrap_angle(x)
-
-
 def _angle_diff(y1, x1, y2, x2):
     """``atan2(y1, x1) − atan2(y2, x2)`` modulo 2π, with one ``atan2``."""
     return jnp.arctan2(y1 * x2 - x1 * y2, x1 * x2 + y1 * y2)
@@ -110,7 +106,7 @@ def _closed_form_core(robot: Robot, p) -> IKResult:
     theta = jnp.stack([th1, th2, th3, th4], -1)
     q_raw = theta - (joint_thetas(robot, jnp.zeros_like(robot.q_nominal))).astype(dtype)
     qn = robot.q_nominal.astype(dtype)
-    q = qn + _wrap(q_raw - qn)
+    q = qn + wrap_angle(q_raw - qn)
     return _finish(robot, q, p, geom_ok)
 
 
@@ -128,7 +124,7 @@ def _constraint(robot: Robot, q):
     """Foot-angle rule residual ``(..., 6)`` in the leg plane."""
     theta = joint_thetas(robot, q)
     sig = jnp.sign(jnp.sin(robot.dh_alpha[:, 0]))
-    return _wrap(theta[..., 1] + theta[..., 2] + theta[..., 3] - sig * robot.foot_angle)
+    return wrap_angle(theta[..., 1] + theta[..., 2] + theta[..., 3] - sig * robot.foot_angle)
 
 
 @batched("(6,3)->(6,4)")
@@ -136,7 +132,7 @@ def _yaw_start(robot: Robot, p):
     """Cold start: the nominal stance with joint 1 turned towards the target (Fig 4's first guess)."""
     rel = p - robot.base_pos.astype(p.dtype)
     off = joint_thetas(robot, jnp.zeros_like(robot.q_nominal)).astype(p.dtype)
-    yaw = _wrap(jnp.arctan2(rel[:, 1], rel[:, 0]) - off[:, 0])
+    yaw = wrap_angle(jnp.arctan2(rel[:, 1], rel[:, 0]) - off[:, 0])
     qn = robot.q_nominal.astype(p.dtype)
     yaw = jnp.clip(yaw, robot.q_min[:, 0].astype(p.dtype), robot.q_max[:, 0].astype(p.dtype))
     return qn.at[:, 0].set(yaw)

@@ -65,10 +65,16 @@ def body_frame(body_pose):
     return rpy_matrix(body_pose[..., 3], body_pose[..., 4], body_pose[..., 5]), body_pose[..., :3]
 
 
+def _profile_speed(robot: Robot, speed, z):
+    """Current speed at heights ``z`` above the floor: ``v_ref (z / z_ref)^p``, with the power
+    written as ``exp(p log ·)`` (several times cheaper than ``pow`` on XLA CPU)."""
+    zc = jnp.maximum(z, _MIN_HEIGHT)
+    return speed * jnp.exp(robot.current_exponent * jnp.log(zc / robot.current_ref_height))
+
+
 def current_at_height(robot: Robot, cur: Current, z):
     """Current velocity ``(..., 3)`` in G at heights ``z (...)`` above the floor (power-law profile)."""
-    zc = jnp.maximum(z, _MIN_HEIGHT)
-    s = cur.speed * jnp.exp(robot.current_exponent * jnp.log(zc / robot.current_ref_height))  # power law
+    s = _profile_speed(robot, cur.speed, z)
     return jnp.stack([s * jnp.cos(cur.direction), s * jnp.sin(cur.direction), jnp.zeros_like(s)], -1)
 
 
@@ -120,8 +126,7 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     mx, my, mz = (0.5 * (c[:, 1:] + c[:, :-1]) for c in (ex, ey, ez))
     length = jnp.sqrt(sx * sx + sy * sy + sz * sz + 1e-24)
     ux, uy, uz = sx / length, sy / length, sz / length
-    v_leg = speed * jnp.exp(robot.current_exponent * jnp.log(
-        jnp.maximum(mz, _MIN_HEIGHT) / robot.current_ref_height))
+    v_leg = _profile_speed(robot, speed, mz)
     vx, vy = v_leg * jnp.cos(direction), v_leg * jnp.sin(direction)
     along = vx * ux + vy * uy
     px, py, pz = vx - along * ux, vy - along * uy, -along * uz

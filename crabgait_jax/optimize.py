@@ -26,7 +26,7 @@ import numpy as np
 import optax
 
 from .config import MISSING, Ctx, read_toml, resolve_config
-from .params import canonical_name, check_value, known_names, read_values, to_model
+from .params import canonical_name, check_value, read_values, resolve_name, to_model
 
 __all__ = ["OptimizeConfig", "load_optimize_config", "parse_optimize_config", "optimize_gait",
            "OBJECTIVES", "MARGINS"]
@@ -120,17 +120,12 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
         bc.fail(MISSING, "no parameter to tune: give at least one bounds entry")
     bounds, names = {}, {}
     for k, v in braw.items():
-        cn = canonical_name(k)
-        if cn is None:
-            bc.sub(k).fail(v, f"unknown parameter (expected one of {known_names()})")
-        canon, f = cn
+        canon, f = resolve_name(bc.sub(k), k, v, bounds, twice="bounded twice")
         lohi = bc.sub(k).vector(v, 2)
         if not lohi[0] < lohi[1]:
             bc.sub(k).fail(v, "bounds crossed or empty: expected [lower, upper] with lower < upper")
         check_value(bc.sub(k), canon, lohi[0] * f)
         check_value(bc.sub(k), canon, lohi[1] * f)
-        if canon in bounds:
-            bc.sub(k).fail(v, f"{canon} bounded twice")
         bounds[canon] = (lohi[0] * f, lohi[1] * f)
         names[canon] = k
     fixed = read_values(c.sub("fixed"), raw.get("fixed", {}))
@@ -236,15 +231,8 @@ class Problem:
         return obj + mu * jnp.sum(viol**2), (obj, viol, m["speed"], m[f"{self.cfg.margin}_soft"])
 
     def hard_objective(self, m: dict) -> np.ndarray:
-        """The objective of :meth:`terms` on the hard metrics, in NumPy over a batch ``(n,)``."""
-        cfg = self.cfg
-        speed = np.asarray(m["speed"], float)
-        margin = np.asarray(m[f"{cfg.margin}_min"], float)
-        if cfg.objective == "max_speed":
-            return -speed / cfg.speed_scale
-        if cfg.objective == "max_margin":
-            return -margin / 0.1
-        return -(cfg.weights[0] * speed / cfg.speed_scale + cfg.weights[1] * margin / 0.1)
+        """The objective of :meth:`terms` on the hard metrics, as NumPy, over a batch ``(n,)``."""
+        return np.asarray(self.terms(m, soft=False)[0], float)
 
     def verdict(self, m: dict) -> dict:
         """Hard re-check of one start: feasibility under the non-smooth metrics."""
@@ -416,6 +404,7 @@ def _polish(prob, metrics_fn, z_starts: list, objs, batch: int, iterations: int 
     names = list(z_starts[0])
     d = len(names)
     rng = np.random.default_rng(0)
+    fixed = _directions(d)
     st = [{"z": dict(z0), "obj": float(o), "h": 0.5, "m": None, "v": None} for z0, o in zip(z_starts, objs)]
     used = 0
     for _ in range(iterations):
@@ -424,7 +413,6 @@ def _polish(prob, metrics_fn, z_starts: list, objs, batch: int, iterations: int 
             break
         # the fixed moves plus as many random unit directions (seeded): kinks of the hard
         # max/min metrics can need a move that no axis or pair of axes makes
-        fixed = _directions(d)
         rand = rng.normal(size=(len(fixed), d))
         dirs = np.concatenate([fixed, rand / np.linalg.norm(rand, axis=1, keepdims=True)])
         cands = [(s, {k: s["z"][k] + s["h"] * e[n] for n, k in enumerate(names)}) for s in active for e in dirs]

@@ -19,7 +19,7 @@ from .loads import Current
 from .trajectory import GaitParams
 
 __all__ = ["ParamSpec", "PARAMS", "canonical_name", "to_model", "defaults", "check_value",
-           "read_values", "known_names", "from_model"]
+           "read_values", "known_names", "resolve_name", "from_model"]
 
 
 class ParamSpec(NamedTuple):
@@ -68,6 +68,17 @@ def known_names() -> list[str]:
     return sorted(list(PARAMS) + [f"{k}_deg" for k, s in PARAMS.items() if s.angle])
 
 
+def resolve_name(ctx, key: str, value, seen=(), kind: str = "parameter", twice: str = "is given twice"):
+    """:func:`canonical_name` of a config key, failing at ``ctx`` (naming ``value``) when the name is
+    unknown or its canonical name is already in ``seen``: ``(canonical name, factor to SI)``."""
+    cn = canonical_name(key)
+    if cn is None:
+        ctx.fail(value, f"unknown {kind} (expected one of {known_names()})")
+    if cn[0] in seen:
+        ctx.fail(value, f"{cn[0]} {twice}")
+    return cn
+
+
 def check_value(ctx: Ctx, name: str, value) -> float:
     """Validate one value of parameter ``name`` (canonical, SI) at ``ctx``; returns it as float."""
     spec = PARAMS[name]
@@ -94,12 +105,7 @@ def read_values(ctx: Ctx, table, skip=(), stride_vector: bool = False) -> dict[s
             out["stride"] = math.hypot(*xy)
             out["stride_direction"] = math.atan2(xy[1], xy[0])
             continue
-        cn = canonical_name(k)
-        if cn is None:
-            c.fail(v, f"unknown parameter (expected one of {known_names()})")
-        name, factor = cn
-        if name in out:
-            c.fail(v, f"{name} is given twice")
+        name, factor = resolve_name(c, k, v, out)
         out[name] = check_value(c, name, c.number(v) * factor)
     return out
 

@@ -33,7 +33,8 @@ def soft_max_excess(x, temperature):
 
 def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction):
     """Per-sample margins for ``q (..., 6, 4)``, ``body_pose (..., 6)``, ``feet_ground (..., 6, 3)``,
-    ``contact (..., 6)`` (a NumPy ``(K, 6)`` schedule takes the static fast path), motion ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
+    ``contact (..., 6)`` (a NumPy ``(K, 6)`` schedule takes the static fast path), motion
+    ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
     (``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``) and ``com_ground (..., 3)``.
     """
     loads = net_load(robot, q, body_pose, cur)

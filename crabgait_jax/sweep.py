@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 from .config import MISSING, ConfigError, Ctx, read_toml, resolve_config
-from .params import PARAMS, canonical_name, check_value, known_names, read_values
+from .params import PARAMS, check_value, read_values, resolve_name
 
 __all__ = ["SweepConfig", "load_sweep_config", "parse_sweep_config", "run_sweep", "expand"]
 
@@ -137,12 +137,8 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
     seen = set(fixed)
     for name, spec in araw.items():
         sc = ac.sub(name)
-        cn = canonical_name(name)
-        if cn is None:
-            sc.fail(spec, f"unknown axis (expected one of {known_names()})")
-        canon, factor = cn
-        if canon in seen:
-            sc.fail(spec, f"{canon} is given twice (in [fixed] or as another axis)")
+        canon, factor = resolve_name(sc, name, spec, seen, "axis",
+                                     "is given twice (in [fixed] or as another axis)")
         seen.add(canon)
         if not isinstance(spec, dict):
             sc.fail(spec, "expected a table with start/stop/num or values")

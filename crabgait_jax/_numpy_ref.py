@@ -104,29 +104,39 @@ def leg_points(r, q):
     return np.stack(origins, -2), np.stack(coms, -2)
 
 
-def loads(r, q, body, speed, direction):
-    """Net force, moment about G's origin and COM in G (body attitude level): (..., 3) each."""
+def loads(r, q, body, speed, direction, rot=None):
+    """Net force, moment about G's origin and COM in G: (..., 3) each. The body is at ``body
+    (..., 3)`` with attitude ``rot (..., 3, 3)`` (default level); every point is moved to G and
+    the drag is evaluated there (the JAX core works in B: an independent formulation)."""
     dt = q.dtype
     org, com_l = leg_points(r, q)
-    com_l = com_l + body[..., None, None, :]
-    org = org + body[..., None, None, :]
+    if rot is None:
+        rot = np.broadcast_to(np.eye(3, dtype=dt), body.shape[:-1] + (3, 3))
+
+    def to_g(x, lead):  # points (..., *lead, 3) in B -> G
+        R = rot.reshape(rot.shape[:-2] + (1,) * lead + (3, 3))
+        return np.einsum("...ij,...j->...i", R, x) + body.reshape(body.shape[:-1] + (1,) * lead + (3,))
+
+    com_l = to_g(com_l, 2)
+    org = to_g(org, 2)
     m = r.link_mass.astype(dt)
     mt = r.body_mass + m.sum()
-    com = (r.body_mass * (body + r.body_com) + np.einsum("...lkj,lk->...j", com_l, m)) / mt
+    com = (r.body_mass * to_g(r.body_com.astype(dt), 0) + np.einsum("...lkj,lk->...j", com_l, m)) / mt
     vol = r.link_volume.astype(dt)
     vt = r.body_volume + vol.sum()
-    cob = (r.body_volume * (body + r.body_cob) + np.einsum("...lkj,lk->...j", com_l, vol)) / vt
+    cob = (r.body_volume * to_g(r.body_cob.astype(dt), 0) + np.einsum("...lkj,lk->...j", com_l, vol)) / vt
     g, rho = float(r.gravity), float(r.water_density)
     zero = np.zeros(com.shape[:-1], dt)
     fg = np.stack([zero, zero, zero - mt * g], -1)
     fb = np.stack([zero, zero, zero + rho * g * vt], -1)
 
-    cop = body + r.body_cop.astype(dt)
+    cop = to_g(r.body_cop.astype(dt), 0)
     sb = speed * (np.maximum(cop[..., 2], 0.02) / r.current_ref_height) ** r.current_exponent
     vb = np.stack([sb * np.cos(direction), sb * np.sin(direction), zero], -1)
     L, W, H = r.body_size
     vh = vb / np.sqrt((vb**2).sum(-1, keepdims=True) + 1e-24)
-    area = np.abs(vh[..., 0]) * W * H + np.abs(vh[..., 1]) * L * H + np.abs(vh[..., 2]) * L * W
+    vh_b = np.einsum("...ji,...j->...i", rot, vh)  # the flow direction seen by the hull's faces
+    area = np.abs(vh_b[..., 0]) * W * H + np.abs(vh_b[..., 1]) * L * H + np.abs(vh_b[..., 2]) * L * W
     fbody = 0.5 * rho * r.body_cd * area[..., None] * np.sqrt((vb**2).sum(-1, keepdims=True) + 1e-24) * vb
     seg = org[..., 1:, :] - org[..., :-1, :]
     mid = 0.5 * (org[..., 1:, :] + org[..., :-1, :])

@@ -10,6 +10,11 @@
   leg link is a cylinder in cross-flow (``½ ρ C_d D L |v⊥| v⊥``) at its mid-point. Crouching lowers
   the hull into slower water; pitching changes the area the current sees.
 
+The core works in the body frame B, where the leg points are computed: the mass- and
+volume-weighted sums are moved to G once, only the heights of the link mid-points are taken in G
+(for the profile), and the leg drag is summed in B and rotated once. The NumPy reference
+(``_numpy_ref.loads``) moves every point to G instead; a test holds the two together at any attitude.
+
 Shapes: joint angles ``(..., 6, 4)``, body pose ``(..., 6)``; results ``(..., 3)``.
 """
 
@@ -93,47 +98,52 @@ def net_load(robot: Robot, q, body_pose, cur: Current) -> Loads:
 
 @batched("(6,4),(6),(),()->(3),(3),(3),(3),(3),(3)")
 def _net_load(robot: Robot, q, body_pose, speed, direction):
+    """Per-sample core, evaluated in the body frame B (the leg points never leave it): weighted
+    sums of link COMs are moved to G once, and the leg drag is summed in B and rotated once."""
     dt = q.dtype
-    cur = Current(speed, direction)
     R, p = body_frame(body_pose)
-    to_g = lambda x: mv(R[None], x) + p[None, :]  # noqa: E731  (n, 3) in B -> G
     origins, com_links_b = leg_points(robot, q)  # (6, 5, 3), (6, 4, 3) in B
-    com_links = to_g(com_links_b.reshape(24, 3))
-    body_com = to_g(robot.body_com.astype(dt)[None, :])[0]
-    m_links = robot.link_mass.astype(dt).reshape(24)
+    m_links = robot.link_mass.astype(dt)
+    v_links = robot.link_volume.astype(dt)
     m_tot = robot.body_mass + jnp.sum(m_links)
-    com = (robot.body_mass * body_com + jnp.sum(m_links[:, None] * com_links, 0)) / m_tot
+    v_tot = robot.body_volume + jnp.sum(v_links)
+    com_b = (robot.body_mass * robot.body_com.astype(dt)
+             + jnp.sum(m_links[..., None] * com_links_b, (0, 1))) / m_tot
+    cob_b = (robot.body_volume * robot.body_cob.astype(dt)
+             + jnp.sum(v_links[..., None] * com_links_b, (0, 1))) / jnp.maximum(v_tot, 1e-12)
+    com, cob = mv(R, com_b) + p, mv(R, cob_b) + p
+    cop = mv(R, robot.body_cop.astype(dt)) + p
     g, rho = robot.gravity, robot.water_density
     zero = jnp.zeros((), dt)
     f_grav = jnp.stack([zero, zero, -m_tot * g])
-    v_links = robot.link_volume.astype(dt).reshape(24)
-    v_tot = robot.body_volume + jnp.sum(v_links)
-    body_cob = to_g(robot.body_cob.astype(dt)[None, :])[0]
-    cob = (robot.body_volume * body_cob + jnp.sum(v_links[:, None] * com_links, 0)) / jnp.maximum(v_tot, 1e-12)
     f_buoy = jnp.stack([zero, zero, rho * g * v_tot])
     # hull drag: projected box area along the flow, at the centre of pressure
-    cop = to_g(robot.body_cop.astype(dt)[None, :])[0]
-    v_body = current_at_height(robot, cur, cop[2])
+    v_body = current_at_height(robot, Current(speed, direction), cop[2])
     vhat = v_body / jnp.sqrt(jnp.sum(v_body**2) + 1e-24)
     L, W, H = robot.body_size[0], robot.body_size[1], robot.body_size[2]
     face = jnp.stack([W * H, L * H, L * W]).astype(dt)  # areas normal to body x, y, z
     area = jnp.sum(jnp.abs(mtv(R, vhat)) * face)
     f_body = _drag(rho, robot.body_cd, area, v_body)
-    # leg drag: cylinders in cross-flow at link mid-points, one (6, 4) array per coordinate
-    ends = to_g(origins.reshape(30, 3)).reshape(6, 5, 3)
-    ex, ey, ez = ends[..., 0], ends[..., 1], ends[..., 2]  # (6, 5)
+    # leg drag, cylinders in cross-flow at link mid-points, in B: flow direction d = Rᵀ (cos ψ,
+    # sin ψ, 0), segment s, mid-point m (one (6, 4) array per coordinate), flow speed v(z_G(m)):
+    # v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
+    # f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)
+    cd, sd = jnp.cos(direction), jnp.sin(direction)
+    dx, dy, dz = (R[0, i] * cd + R[1, i] * sd for i in range(3))
+    ex, ey, ez = origins[..., 0], origins[..., 1], origins[..., 2]  # (6, 5)
     sx, sy, sz = (c[:, 1:] - c[:, :-1] for c in (ex, ey, ez))
     mx, my, mz = (0.5 * (c[:, 1:] + c[:, :-1]) for c in (ex, ey, ez))
-    length = jnp.sqrt(sx * sx + sy * sy + sz * sz + 1e-24)
-    ux, uy, uz = sx / length, sy / length, sz / length
-    v_leg = _profile_speed(robot, speed, mz)
-    vx, vy = v_leg * jnp.cos(direction), v_leg * jnp.sin(direction)
-    along = vx * ux + vy * uy
-    px, py, pz = vx - along * ux, vy - along * uy, -along * uz
-    c_leg = 0.5 * rho * robot.leg_cd * robot.leg_diameter * length * jnp.sqrt(px * px + py * py + pz * pz + 1e-24)
-    fx, fy, fz = c_leg * px, c_leg * py, c_leg * pz
-    f_leg = jnp.stack([jnp.sum(fx), jnp.sum(fy), jnp.sum(fz)])
-    m_leg = jnp.stack([jnp.sum(my * fz - mz * fy), jnp.sum(mz * fx - mx * fz), jnp.sum(mx * fy - my * fx)])
+    z_g = R[2, 0] * mx + R[2, 1] * my + R[2, 2] * mz + p[2]
+    ss = sx * sx + sy * sy + sz * sz + 1e-24
+    ds = dx * sx + dy * sy + dz * sz
+    v_leg = _profile_speed(robot, speed, z_g)
+    c_leg = (0.5 * rho * robot.leg_cd * robot.leg_diameter) * v_leg * v_leg \
+        * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24)
+    k = ds / ss
+    fx, fy, fz = c_leg * (dx - k * sx), c_leg * (dy - k * sy), c_leg * (dz - k * sz)
+    f_leg = mv(R, jnp.stack([jnp.sum(fx), jnp.sum(fy), jnp.sum(fz)]))
+    m_leg_b = jnp.stack([jnp.sum(my * fz - mz * fy), jnp.sum(mz * fx - mx * fz), jnp.sum(mx * fy - my * fx)])
+    m_leg = mv(R, m_leg_b) + jnp.cross(p, f_leg)  # about G's origin
     force = f_grav + f_buoy + f_body + f_leg
     moment = jnp.cross(com, f_grav) + jnp.cross(cob, f_buoy) + jnp.cross(cop, f_body) + m_leg
     return force, moment, com, f_grav, f_buoy, f_body + f_leg

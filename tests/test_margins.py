@@ -253,3 +253,25 @@ def test_margins_agree_with_numpy_reference_on_random_supports():
     seg = np.array([[0, 0, 0], [2, 0, 0]] + [[9, 9, 0]] * 4, float)
     assert float(ssm(_f(seg), jnp.asarray(two), _f([1.0, 0.0]))) == pytest.approx(0.0, abs=1e-9)
     assert float(ssm(_f(seg), jnp.asarray(two), _f([1.0, 0.3]))) == pytest.approx(-0.3)
+
+
+def test_loads_agree_with_numpy_reference_at_any_attitude(robot):
+    """The body-frame load core against the NumPy reference, which moves every point to G and
+    evaluates the drag there: random joint angles, poses with roll/pitch/yaw up to 0.5 rad,
+    currents of any direction (float64, relative 1e-10)."""
+    from crabgait_jax import _numpy_ref as ref
+    from crabgait_jax.ik import sample_workspace_q
+    from crabgait_jax.spatial import rpy_matrix
+
+    rng = np.random.default_rng(7)
+    n = 64
+    q = sample_workspace_q(robot, n, 3)
+    pose = np.concatenate([rng.uniform(-0.3, 0.3, (n, 2)), rng.uniform(0.3, 0.9, (n, 1)),
+                           rng.uniform(-0.5, 0.5, (n, 3))], -1)
+    speed, direction = rng.uniform(0.0, 1.5, n), rng.uniform(-np.pi, np.pi, n)
+    L = net_load(robot, q, _f(pose), Current(_f(speed), _f(direction)))
+    R = np.asarray(rpy_matrix(_f(pose[:, 3]), _f(pose[:, 4]), _f(pose[:, 5])))
+    F, M, com = ref.loads(ref._np(robot), np.asarray(q, np.float64), pose[:, :3], speed, direction, rot=R)
+    for got, want in ((L.force, F), (L.moment, M), (L.com, com)):
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+    assert np.abs(np.asarray(L.drag)).max() > 10.0  # the currents are strong enough to matter

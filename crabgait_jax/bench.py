@@ -138,21 +138,35 @@ def _pipeline_inputs(n):
 
 
 def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
+    """The sweep's own kernel (what ``crabgait sweep`` runs: calls of ``CALL_SETS`` sets, each a
+    loop over vmapped sub-batches) against the NumPy pipeline and the per-sample loop."""
     import jax
 
     from . import _numpy_ref as ref
-    from .params import to_model
-    from .pipeline import cycle_metrics
+    from .sweep import BLOCK, CALL_SETS, SweepConfig, make_kernel
 
+    n_sets = CALL_SETS * max(1, round(n_sets / CALL_SETS))  # whole kernel calls
     K = schedule.num_phases * spp
     x = _pipeline_inputs(n_sets)
-    gp, cur = to_model(x, np.float32)
-    f = jax.jit(jax.vmap(lambda p, c: cycle_metrics(robot, schedule, p, c, spp)))
+    cfg = SweepConfig("cr200", (schedule.gait,), "straight", spp, CALL_SETS, {}, (), dtype="float32")
+    blocks = [{k: jax.device_put(v[i:i + CALL_SETS]) for k, v in x.items()}
+              for i in range(0, n_sets, CALL_SETS)]
     t0 = time.perf_counter()
-    jax.block_until_ready(f(gp, cur))
+    kern = make_kernel(robot, schedule, cfg).lower(blocks[0]).compile()
     first = time.perf_counter() - t0
-    t_cg = _median_time(lambda: jax.block_until_ready(f(gp, cur)), repeats)
-    out = f(gp, cur)
+    cost = kern.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    # XLA's cost analysis counts a loop body once: the body is one vmapped sub-batch of BLOCK sets
+    per_sample = {name: float(cost.get(key, float("nan"))) / (BLOCK * K)
+                  for name, key in (("flops", "flops"), ("transcendentals", "transcendentals"),
+                                    ("bytes_accessed", "bytes accessed"))}
+
+    def run():
+        return jax.block_until_ready([kern(blk) for blk in blocks])
+
+    t_cg = _median_time(run, repeats)
+    res = run()
+    out = {k: np.concatenate([np.asarray(r[k]) for r in res]) for k in res[0]}
 
     def np_run(sl=slice(None)):
         return ref.pipeline(robot, schedule, spp, x["stride"][sl], x["period"][sl], x["lift"][sl],
@@ -184,26 +198,29 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
             "loop_per_s": k_loop * K / t_loop, "parameter_sets": n_sets, "samples_per_set": K,
             "gait": schedule.gait, "loop_parameter_sets_timed": k_loop,
             "loop_extrapolation": f"timed {k_loop} sets x {K} samples; rate per robot-sample",
-            "numpy_max_abs_difference": agree, "first_call_s": first}
+            "numpy_max_abs_difference": agree, "compile_s": first,
+            "kernel": f"the sweep kernel: calls of {CALL_SETS} sets, lax.map over vmapped sub-batches",
+            "xla_cost_per_sample": per_sample}
 
 
 def bench_compile(robot, schedule, spp):
     import jax
 
     from .params import PARAMS
-    from .sweep import BLOCK, SweepConfig, make_kernel, _KERNELS
+    from .sweep import CALL_SETS, SweepConfig, make_kernel, _KERNELS
 
-    cfg = SweepConfig("cr200", (schedule.gait,), "straight", spp, BLOCK, {}, (), dtype="float32")
+    cfg = SweepConfig("cr200", (schedule.gait,), "straight", spp, CALL_SETS, {}, (), dtype="float32")
     _KERNELS.clear()
     kern = make_kernel(robot, schedule, cfg)
-    ex = {k: jax.ShapeDtypeStruct((BLOCK,), np.float32) for k in PARAMS}
+    ex = {k: jax.ShapeDtypeStruct((CALL_SETS,), np.float32) for k in PARAMS}
     t0 = time.perf_counter()
     lowered = kern.lower(ex)
     t1 = time.perf_counter()
     lowered.compile()
     t2 = time.perf_counter()
     hlo = lowered.as_text()
-    return {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "stablehlo_lines": hlo.count("\n")}
+    return {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "stablehlo_lines": hlo.count("\n"),
+            "samples_per_phase": spp, "sets_per_call": CALL_SETS}
 
 
 _SCALING_SCRIPT = r"""
@@ -223,9 +240,11 @@ print(json.dumps({"n": n, "seconds": wall, "run_s": s["run_s"], "compile_s": sum
 """
 
 
-def _scaling_run(n, spp, extra_env=None):
+def _scaling_run(n, spp, extra_env=None, cache_dir=None):
     env = dict(os.environ)
     env.setdefault("JAX_PLATFORMS", "cpu")
+    if cache_dir:  # the runs share compiled kernels (their compile time is excluded anyway)
+        env.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir)
     env.pop("XLA_FLAGS", None)
     if extra_env:
         env.update(extra_env)
@@ -248,11 +267,11 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     robot = load_robot("cr200").astype("float32")
     sched = get_schedule("4c")
     if quick:
-        sizes = dict(fk=2048, ik=2048, sets=128, spp=4, rep=3, loop=2, loop_c=1000,
-                     scaling=[1000, 4000], scaling_spp=4, dev_n=8000)
+        sizes = dict(fk=2048, ik=2048, sets=512, spp=4, rep=3, loop=2, loop_c=1000,
+                     scaling=[1000, 4000], scaling_spp=4, dev_n=8000, compile_spp=4)
     else:
         sizes = dict(fk=65536, ik=65536, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
-                     scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=200000)
+                     scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=200000, compile_spp=16)
     res = {"quick": quick, "sizes": sizes}
     log("bench: FK ...")
     res["fk"] = bench_fk(robot, sizes["fk"], sizes["rep"], sizes["loop_c"])
@@ -261,19 +280,20 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     log("bench: pipeline ...")
     res["pipeline"] = bench_pipeline(robot, sched, sizes["sets"], sizes["spp"], sizes["rep"], sizes["loop"])
     log("bench: compile ...")
-    comp = bench_compile(robot, sched, 16)
+    comp = bench_compile(robot, sched, sizes["compile_spp"])
     res["compile_s"] = comp["compile_s"]
     res["compile"] = comp
-    log("bench: scaling ...")
-    res["scaling"] = []
-    for n in sizes["scaling"]:
-        r = _scaling_run(n, sizes["scaling_spp"])
-        res["scaling"].append(r)
-        log(f"  N = {n}: {r['seconds']:.1f} s ({r['run_s']:.1f} s run), peak RSS {r['peak_rss_mb']:.0f} MB")
-    log("bench: devices ...")
-    one = _scaling_run(sizes["dev_n"], sizes["scaling_spp"])
-    two = _scaling_run(sizes["dev_n"], sizes["scaling_spp"],
-                       {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    with tempfile.TemporaryDirectory(prefix="crabgait-bench-cache-") as cache:
+        log("bench: scaling ...")
+        res["scaling"] = []
+        for n in sizes["scaling"]:
+            r = _scaling_run(n, sizes["scaling_spp"], cache_dir=cache)
+            res["scaling"].append(r)
+            log(f"  N = {n}: {r['seconds']:.1f} s ({r['run_s']:.1f} s run), peak RSS {r['peak_rss_mb']:.0f} MB")
+        log("bench: devices ...")
+        one = _scaling_run(sizes["dev_n"], sizes["scaling_spp"], cache_dir=cache)
+        two = _scaling_run(sizes["dev_n"], sizes["scaling_spp"],
+                           {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}, cache_dir=cache)
     res["devices"] = {"one_device_s": one["run_s"], "two_devices_s": two["run_s"], "n": sizes["dev_n"],
                       "speedup": one["run_s"] / max(two["run_s"], 1e-9)}
     res["versions"] = versions()
@@ -318,6 +338,7 @@ def _scaling_plot(path, rows):
 
 def format_table(res: dict) -> str:
     fk, ik, pl, r = res["fk"], res["ik"], res["pipeline"], res["ratios"]
+    c = pl["xla_cost_per_sample"]
     lines = [
         "| what | crabgait_jax | other | ratio |",
         "|---|---|---|---|",
@@ -330,7 +351,10 @@ def format_table(res: dict) -> str:
         f"| pipeline (robot-samples/s) | {pl['crabgait_per_s']:.3g} | NumPy {pl['numpy_per_s']:.3g} | "
         f"{r['pipeline_vs_numpy']:.1f} x |",
         f"| pipeline | | per-sample loop {pl['loop_per_s']:.3g} | {r['pipeline_vs_loop']:.0f} x |",
-        f"| sweep kernel compile | {res['compile_s']:.1f} s | | |",
+        f"| pipeline, XLA cost per robot-sample | {c['flops']:.0f} flops, {c['transcendentals']:.0f} "
+        f"transcendentals, {c['bytes_accessed'] / 1e3:.1f} kB accessed | | |",
+        f"| sweep kernel compile ({res['compile']['samples_per_phase']} samples/phase) | "
+        f"{res['compile_s']:.1f} s | | |",
         f"| 2 vs 1 forced host devices | {res['devices']['two_devices_s']:.2f} s | "
         f"{res['devices']['one_device_s']:.2f} s | {r['two_vs_one_device']:.2f} x |",
     ]

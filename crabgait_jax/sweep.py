@@ -39,7 +39,13 @@ from .params import PARAMS, check_value, read_values, resolve_name
 
 __all__ = ["SweepConfig", "load_sweep_config", "parse_sweep_config", "run_sweep", "expand"]
 
-BLOCK = 256  # parameter sets per device per kernel call (a multiple of every SIMD width)
+BLOCK = 256  # parameter sets per vmapped sub-batch: the unit every set runs through
+# sub-batches per device per kernel call, run by ``lax.map`` inside the call: the loop reuses its
+# buffers from one sub-batch to the next (measured on 4096 sets: 2.4k page faults instead of
+# 87.6k for one vmap) and is 1.2 x faster than one call per sub-batch (4c, 16 samples per phase,
+# 2-core CPU; 4 sub-batches: 1.28 x, at twice the padding of the last call)
+CALL_BLOCKS = 2
+CALL_SETS = BLOCK * CALL_BLOCKS  # parameter sets per device per kernel call
 RESULT_METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min",
                   "longitudinal_min", "reachable", "within_limits", "joint_speed_max",
                   "joint_speed_ratio", "ik_residual_max", "feasible")
@@ -209,7 +215,8 @@ _KERNELS: dict = {}
 
 
 def make_kernel(robot, schedule, cfg: SweepConfig):
-    """``jit(vmap(params → metrics))`` for one gait; inputs ``{canonical name: (BLOCK,)}``.
+    """``jit(params → metrics)`` for one gait; inputs ``{canonical name: (CALL_SETS,)}``, evaluated
+    as ``lax.map`` over sub-batches of ``BLOCK`` sets, each a ``vmap`` of the pipeline.
 
     The driver runs this one program on every device, each on its shard of the batch (placed by
     a ``NamedSharding``): the same per-device code on one device or many, so results are
@@ -230,7 +237,7 @@ def make_kernel(robot, schedule, cfg: SweepConfig):
         m = cycle_metrics(robot, schedule, gp, cur, cfg.samples_per_phase, cfg.temperature)
         return {k: m[k] for k in RESULT_METRICS}
 
-    _KERNELS[key] = jax.jit(jax.vmap(one))
+    _KERNELS[key] = jax.jit(lambda flat: jax.lax.map(one, flat, batch_size=BLOCK))
     return _KERNELS[key]
 
 
@@ -357,10 +364,10 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
 
     devices = jax.devices()
     ndev = len(devices)
-    # Every kernel call sees the same static shape, BLOCK sets per device, whatever the chunk
+    # Every kernel call sees the same static shape, CALL_SETS sets per device, whatever the chunk
     # size, the grid or the device count: each parameter set then runs through the same compiled
     # code, so results are bit-identical across chunkings and device counts.
-    C = BLOCK * ndev
+    C = CALL_SETS * ndev
     mesh = Mesh(np.array(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
     nproc, pid = jax.process_count(), jax.process_index()

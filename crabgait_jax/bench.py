@@ -164,7 +164,13 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
     def run():
         return jax.block_until_ready([kern(blk) for blk in blocks])
 
+    import resource
+
+    r0, w0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     t_cg = _median_time(run, repeats)
+    r1, wall = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - w0
+    # cores kept busy by one JAX device: the headroom a second device on the same cores can use
+    cpu_per_wall = ((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)) / wall
     res = run()
     out = {k: np.concatenate([np.asarray(r[k]) for r in res]) for k in res[0]}
 
@@ -200,7 +206,7 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
             "loop_extrapolation": f"timed {k_loop} sets x {K} samples; rate per robot-sample",
             "numpy_max_abs_difference": agree, "compile_s": first,
             "kernel": f"the sweep kernel: calls of {CALL_SETS} sets, lax.map over vmapped sub-batches",
-            "xla_cost_per_sample": per_sample}
+            "xla_cost_per_sample": per_sample, "cpu_per_wall": cpu_per_wall}
 
 
 def bench_compile(robot, schedule, spp):
@@ -234,9 +240,18 @@ cfg = parse_sweep_config({"gaits": ["4c"], "samples_per_phase": spp, "chunk_size
 t0 = time.perf_counter()
 s = run_sweep(cfg, out, overwrite=True, progress=False)
 wall = time.perf_counter() - t0
+def peak_rss_mb():
+    # VmHWM: this process image's own high-water mark (ru_maxrss survives execve, so after a
+    # vfork/exec it can report the parent's peak instead)
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 print(json.dumps({"n": n, "seconds": wall, "run_s": s["run_s"], "compile_s": sum(s["compile_s"].values()),
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-                  "devices": s["devices"]}))
+                  "peak_rss_mb": peak_rss_mb(), "devices": s["devices"]}))
 """
 
 
@@ -271,7 +286,7 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
                      scaling=[1000, 4000], scaling_spp=4, dev_n=8000, compile_spp=4)
     else:
         sizes = dict(fk=65536, ik=65536, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
-                     scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=200000, compile_spp=16)
+                     scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=50000, compile_spp=16)
     res = {"quick": quick, "sizes": sizes}
     log("bench: FK ...")
     res["fk"] = bench_fk(robot, sizes["fk"], sizes["rep"], sizes["loop_c"])
@@ -291,11 +306,13 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
             res["scaling"].append(r)
             log(f"  N = {n}: {r['seconds']:.1f} s ({r['run_s']:.1f} s run), peak RSS {r['peak_rss_mb']:.0f} MB")
         log("bench: devices ...")
-        one = _scaling_run(sizes["dev_n"], sizes["scaling_spp"], cache_dir=cache)
-        two = _scaling_run(sizes["dev_n"], sizes["scaling_spp"],
+        # at the pipeline's samples per phase, so that its CPU time / wall time is the headroom
+        one = _scaling_run(sizes["dev_n"], sizes["spp"], cache_dir=cache)
+        two = _scaling_run(sizes["dev_n"], sizes["spp"],
                            {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}, cache_dir=cache)
     res["devices"] = {"one_device_s": one["run_s"], "two_devices_s": two["run_s"], "n": sizes["dev_n"],
-                      "speedup": one["run_s"] / max(two["run_s"], 1e-9)}
+                      "samples_per_phase": sizes["spp"], "speedup": one["run_s"] / max(two["run_s"], 1e-9),
+                      "headroom": (os.cpu_count() or 1) / max(res["pipeline"]["cpu_per_wall"], 1e-9)}
     res["versions"] = versions()
     res["machine"] = {**machine(), "python": platform.python_version()}
     res["ratios"] = {
@@ -351,6 +368,7 @@ def format_table(res: dict) -> str:
         f"| pipeline (robot-samples/s) | {pl['crabgait_per_s']:.3g} | NumPy {pl['numpy_per_s']:.3g} | "
         f"{r['pipeline_vs_numpy']:.1f} x |",
         f"| pipeline | | per-sample loop {pl['loop_per_s']:.3g} | {r['pipeline_vs_loop']:.0f} x |",
+        f"| pipeline, CPU time / wall time (one device) | {pl['cpu_per_wall']:.2f} | | |",
         f"| pipeline, XLA cost per robot-sample | {c['flops']:.0f} flops, {c['transcendentals']:.0f} "
         f"transcendentals, {c['bytes_accessed'] / 1e3:.1f} kB accessed | | |",
         f"| sweep kernel compile ({res['compile']['samples_per_phase']} samples/phase) | "

@@ -48,4 +48,8 @@ def test_bench_quick_smoke(tmp_path):
     assert res["scaling"] and all(r["n"] > 0 and r["seconds"] > 0 and r["peak_rss_mb"] > 0 for r in res["scaling"])
     assert res["versions"]["jax"] and res["machine"]["cpu_count"]
     assert res["pipeline"]["numpy_max_abs_difference"] < 1e-4
+    cost = res["pipeline"]["xla_cost_per_sample"]
+    assert set(cost) == {"flops", "transcendentals", "bytes_accessed"}
+    assert all(math.isfinite(v) and v > 0 for v in cost.values()), cost
+    assert 0 < res["pipeline"]["cpu_per_wall"] <= (res["machine"]["cpu_count"] or 1) + 0.5
     assert (tmp_path / "scaling.png").stat().st_size > 1000

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -143,19 +144,27 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
     import jax
 
     from . import _numpy_ref as ref
-    from .sweep import BLOCK, CALL_SETS, SweepConfig, make_kernel
+    from .params import PARAMS
+    from .sweep import _KERNELS, BLOCK, CALL_SETS, SweepConfig, make_kernel
 
     n_sets = CALL_SETS * max(1, round(n_sets / CALL_SETS))  # whole kernel calls
     K = schedule.num_phases * spp
     x = _pipeline_inputs(n_sets)
+    # every parameter an input, the rest at their defaults, as the sweep feeds its kernel
+    flat = {k: x.get(k, np.full(n_sets, s.default, np.float32)) for k, s in PARAMS.items()}
     cfg = SweepConfig("cr200", (schedule.gait,), "straight", spp, CALL_SETS, {}, (), dtype="float32")
-    blocks = [{k: jax.device_put(v[i:i + CALL_SETS]) for k, v in x.items()}
+    blocks = [{k: jax.device_put(v[i:i + CALL_SETS]) for k, v in flat.items()}
               for i in range(0, n_sets, CALL_SETS)]
+    _KERNELS.clear()  # trace and compile from scratch
     t0 = time.perf_counter()
-    kern = make_kernel(robot, schedule, cfg).lower(blocks[0]).compile()
-    first = time.perf_counter() - t0
+    lowered = make_kernel(robot, schedule, cfg).lower(blocks[0])
+    t1 = time.perf_counter()
+    kern = lowered.compile()
+    t2 = time.perf_counter()
+    compile_info = {"trace_lower_s": t1 - t0, "compile_s": t2 - t1,
+                    "stablehlo_lines": lowered.as_text().count("\n"),
+                    "samples_per_phase": spp, "sets_per_call": CALL_SETS}
     cost = kern.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     # XLA's cost analysis counts a loop body once: the body is one vmapped sub-batch of BLOCK sets
     per_sample = {name: float(cost.get(key, float("nan"))) / (BLOCK * K)
                   for name, key in (("flops", "flops"), ("transcendentals", "transcendentals"),
@@ -163,8 +172,6 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
 
     def run():
         return jax.block_until_ready([kern(blk) for blk in blocks])
-
-    import resource
 
     r0, w0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     t_cg = _median_time(run, repeats)
@@ -204,29 +211,9 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
             "loop_per_s": k_loop * K / t_loop, "parameter_sets": n_sets, "samples_per_set": K,
             "gait": schedule.gait, "loop_parameter_sets_timed": k_loop,
             "loop_extrapolation": f"timed {k_loop} sets x {K} samples; rate per robot-sample",
-            "numpy_max_abs_difference": agree, "compile_s": first,
+            "numpy_max_abs_difference": agree, "compile": compile_info,
             "kernel": f"the sweep kernel: calls of {CALL_SETS} sets, lax.map over vmapped sub-batches",
             "xla_cost_per_sample": per_sample, "cpu_per_wall": cpu_per_wall}
-
-
-def bench_compile(robot, schedule, spp):
-    import jax
-
-    from .params import PARAMS
-    from .sweep import CALL_SETS, SweepConfig, make_kernel, _KERNELS
-
-    cfg = SweepConfig("cr200", (schedule.gait,), "straight", spp, CALL_SETS, {}, (), dtype="float32")
-    _KERNELS.clear()
-    kern = make_kernel(robot, schedule, cfg)
-    ex = {k: jax.ShapeDtypeStruct((CALL_SETS,), np.float32) for k in PARAMS}
-    t0 = time.perf_counter()
-    lowered = kern.lower(ex)
-    t1 = time.perf_counter()
-    lowered.compile()
-    t2 = time.perf_counter()
-    hlo = lowered.as_text()
-    return {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "stablehlo_lines": hlo.count("\n"),
-            "samples_per_phase": spp, "sets_per_call": CALL_SETS}
 
 
 _SCALING_SCRIPT = r"""
@@ -283,10 +270,10 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     sched = get_schedule("4c")
     if quick:
         sizes = dict(fk=2048, ik=2048, sets=512, spp=4, rep=3, loop=2, loop_c=1000,
-                     scaling=[1000, 4000], scaling_spp=4, dev_n=8000, compile_spp=4)
+                     scaling=[1000, 4000], scaling_spp=4, dev_n=8000)
     else:
         sizes = dict(fk=65536, ik=65536, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
-                     scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=50000, compile_spp=16)
+                     scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=50000)
     res = {"quick": quick, "sizes": sizes}
     log("bench: FK ...")
     res["fk"] = bench_fk(robot, sizes["fk"], sizes["rep"], sizes["loop_c"])
@@ -294,10 +281,8 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     res["ik"] = bench_ik(robot, sizes["ik"], sizes["rep"])
     log("bench: pipeline ...")
     res["pipeline"] = bench_pipeline(robot, sched, sizes["sets"], sizes["spp"], sizes["rep"], sizes["loop"])
-    log("bench: compile ...")
-    comp = bench_compile(robot, sched, sizes["compile_spp"])
-    res["compile_s"] = comp["compile_s"]
-    res["compile"] = comp
+    res["compile"] = res["pipeline"].pop("compile")  # the sweep kernel's, measured there
+    res["compile_s"] = res["compile"]["compile_s"]
     with tempfile.TemporaryDirectory(prefix="crabgait-bench-cache-") as cache:
         log("bench: scaling ...")
         res["scaling"] = []

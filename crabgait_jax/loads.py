@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from ._batching import batched
 from .kinematics import leg_points
 from .robot import Robot
-from .spatial import mtv, mv, rpy_matrix
+from .spatial import mv, rpy_matrix
 
 __all__ = ["Current", "current", "Loads", "net_load", "current_at_height", "body_frame"]
 
@@ -117,19 +117,18 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     zero = jnp.zeros((), dt)
     f_grav = jnp.stack([zero, zero, -m_tot * g])
     f_buoy = jnp.stack([zero, zero, rho * g * v_tot])
-    # hull drag: projected box area along the flow, at the centre of pressure
-    v_body = current_at_height(robot, Current(speed, direction), cop[2])
-    vhat = v_body / jnp.sqrt(jnp.sum(v_body**2) + 1e-24)
-    L, W, H = robot.body_size[0], robot.body_size[1], robot.body_size[2]
-    face = jnp.stack([W * H, L * H, L * W]).astype(dt)  # areas normal to body x, y, z
-    area = jnp.sum(jnp.abs(mtv(R, vhat)) * face)
-    f_body = _drag(rho, robot.body_cd, area, v_body)
-    # leg drag, cylinders in cross-flow at link mid-points, in B: flow direction d = Rᵀ (cos ψ,
-    # sin ψ, 0), segment s, mid-point m (one (6, 4) array per coordinate), flow speed v(z_G(m)):
-    # v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
-    # f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)
+    # the flow direction in B: d = Rᵀ (cos ψ, sin ψ, 0)
     cd, sd = jnp.cos(direction), jnp.sin(direction)
     dx, dy, dz = (R[0, i] * cd + R[1, i] * sd for i in range(3))
+    # hull drag: projected box area along the flow, at the centre of pressure
+    v_body = _profile_speed(robot, speed, cop[2]) * jnp.stack([cd, sd, zero])
+    L, W, H = robot.body_size.astype(dt)
+    area = jnp.abs(dx) * (W * H) + jnp.abs(dy) * (L * H) + jnp.abs(dz) * (L * W)  # faces ⊥ body x, y, z
+    f_body = _drag(rho, robot.body_cd, area, v_body)
+    # leg drag, cylinders in cross-flow at link mid-points, in B: segment s, mid-point m (one
+    # (6, 4) array per coordinate), flow speed v(z_G(m)):
+    # v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
+    # f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)
     ex, ey, ez = origins[..., 0], origins[..., 1], origins[..., 2]  # (6, 5)
     sx, sy, sz = (c[:, 1:] - c[:, :-1] for c in (ex, ey, ez))
     mx, my, mz = (0.5 * (c[:, 1:] + c[:, :-1]) for c in (ex, ey, ez))

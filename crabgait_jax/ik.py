@@ -29,7 +29,7 @@ from ._batching import batched
 from .robot import Robot
 from .spatial import wrap_angle
 
-__all__ = ["IKResult", "solve_ik", "solve_ik_closed_form", "solve_ik_numerical", "analytic_jacobian",
+__all__ = ["IKResult", "solve_ik", "solve_ik_closed_form", "closed_form_soa", "solve_ik_numerical", "analytic_jacobian",
            "sample_workspace_q"]
 
 
@@ -46,21 +46,32 @@ def _angle_diff(y1, x1, y2, x2):
     return jnp.arctan2(y1 * x2 - x1 * y2, x1 * x2 + y1 * y2)
 
 
-def _within_limits(robot: Robot, q, tol):
-    return jnp.all((q >= (robot.q_min - tol).astype(q.dtype)) & (q <= (robot.q_max + tol).astype(q.dtype)), axis=-1)
+def ik_verdict(robot: Robot, qs, ds, extra_ok=True, legs_first: bool = False):
+    """Residual and reachable flag from joint angles and foot errors, per coordinate.
+
+    ``qs``: 4 joint-angle arrays, ``ds``: 3 foot-error arrays (reached − target), all of one shape
+    with the leg axis last (``(..., 6)``) or, with ``legs_first``, first (``(6, *batch)``, structure
+    of arrays). Returns ``residual`` (m; ``inf`` where not finite) and
+    ``reachable`` = residual ≤ tolerance ∧ within the joint limits ∧ ``extra_ok``.
+    """
+    ref = qs[0]
+    col = (lambda c: _col(c, ref)) if legs_first else (lambda c: jnp.asarray(c, ref.dtype))  # noqa: E731
+    ss = ds[0] * ds[0] + ds[1] * ds[1] + ds[2] * ds[2]
+    pos = ss > 0
+    res = jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)  # |d| with a finite gradient at 0
+    lim_tol = 1e-9 if ref.dtype == jnp.float64 else 1e-5
+    ok = (res <= robot.ik_tolerance) & extra_ok & jnp.isfinite(res)
+    for k, qk in enumerate(qs):
+        ok = ok & (qk >= col(robot.q_min[:, k] - lim_tol)) & (qk <= col(robot.q_max[:, k] + lim_tol))
+    return jnp.where(jnp.isfinite(res), res, jnp.inf), ok
 
 
 def _finish(robot: Robot, q, target, extra_ok=True):
-    """Residual, reachable flag, and NaN-free output for a candidate solution."""
+    """Residual, reachable flag, and NaN-free output for a candidate solution ``q (..., 6, 4)``."""
     q = jnp.where(jnp.isfinite(q), q, robot.q_nominal.astype(q.dtype))
     d = foot_positions(robot, q) - target
-    ss = jnp.sum(d * d, axis=-1)
-    pos = ss > 0
-    res = jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)  # |d| with a finite gradient at 0
-    tol = robot.ik_tolerance
-    lim_tol = jnp.asarray(1e-9, q.dtype) if q.dtype == jnp.float64 else jnp.asarray(1e-5, q.dtype)
-    ok = (res <= tol) & _within_limits(robot, q, lim_tol) & extra_ok & jnp.isfinite(res)
-    return IKResult(q, jnp.where(jnp.isfinite(res), res, jnp.inf), ok)
+    res, ok = ik_verdict(robot, [q[..., k] for k in range(4)], [d[..., i] for i in range(3)], extra_ok)
+    return IKResult(q, res, ok)
 
 
 @batched("(6,3)->(6,4),(6),(6)")
@@ -78,36 +89,54 @@ def solve_ik_closed_form(robot: Robot, feet_body) -> IKResult:
     return IKResult(*_closed_form(robot, feet_body))
 
 
-def _closed_form_core(robot: Robot, p) -> IKResult:
-    dtype = p.dtype
+def _col(c, like):
+    """A per-leg constant ``(6,)`` (or a scalar) shaped to broadcast against ``like (6, *batch)``."""
+    c = jnp.asarray(c, like.dtype)
+    return c.reshape(c.shape + (1,) * (like.ndim - c.ndim))
+
+
+def closed_form_soa(robot: Robot, x, y, z):
+    """The closed-form IK in structure-of-arrays form: target coordinates in B ``x, y, z
+    (6, *batch)`` → joint angles (a list of 4 ``(6, *batch)`` arrays, wrapped to within π of the
+    nominal stance) and the geometric feasibility ``(6, *batch)`` (the target is in the leg's
+    reach). No residual check: see :func:`solve_ik_closed_form`.
+    """
+    dtype = x.dtype
+    col = lambda c: _col(c, x)  # noqa: E731
     eps = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-6, dtype)
-    d, a = robot.dh_d.astype(dtype), robot.dh_a.astype(dtype)
-    sig = jnp.sign(jnp.sin(robot.dh_alpha[:, 0])).astype(dtype)  # (6,)
-    rel = p - robot.base_pos.astype(dtype)
-    lateral = d[:, 1] + d[:, 2] + d[:, 3]
-    rho2 = rel[..., 0] ** 2 + rel[..., 1] ** 2
-    radial2 = rho2 - lateral**2
+    d, a = robot.dh_d, robot.dh_a
+    sig = col(jnp.sign(jnp.sin(robot.dh_alpha[:, 0])))
+    rx, ry, rz = x - col(robot.base_pos[:, 0]), y - col(robot.base_pos[:, 1]), z - col(robot.base_pos[:, 2])
+    lateral = col(d[:, 1] + d[:, 2] + d[:, 3])
+    radial2 = rx * rx + ry * ry - lateral * lateral
     radial = jnp.sqrt(jnp.maximum(radial2, eps))  # a1 + x in the leg plane
-    th1 = _angle_diff(rel[..., 1], rel[..., 0], -sig * lateral, radial)
-    X = radial - a[:, 0]
-    Y = sig * (rel[..., 2] - d[:, 0])
-    phi = sig * robot.foot_angle.astype(dtype)
-    Xw = X - a[:, 3] * jnp.cos(phi)
-    Yw = Y - a[:, 3] * jnp.sin(phi)
-    c3 = (Xw**2 + Yw**2 - a[:, 1] ** 2 - a[:, 2] ** 2) / (2 * a[:, 1] * a[:, 2])
+    th1 = _angle_diff(ry, rx, -sig * lateral, radial)
+    X = radial - col(a[:, 0])
+    Y = sig * (rz - col(d[:, 0]))
+    phi = sig * col(robot.foot_angle)
+    Xw = X - col(a[:, 3]) * jnp.cos(phi)
+    Yw = Y - col(a[:, 3]) * jnp.sin(phi)
+    a1, a2 = col(a[:, 1]), col(a[:, 2])
+    c3 = (Xw * Xw + Yw * Yw - a1 * a1 - a2 * a2) / (2 * a1 * a2)
     geom_ok = (jnp.abs(c3) <= 1) & (radial2 > 0)
     c3c = jnp.clip(c3, -1 + eps, 1 - eps)
     th_nom = joint_thetas(robot, robot.q_nominal)
-    knee = jnp.where(jnp.sin(th_nom[:, 2]) < 0, -1.0, 1.0).astype(dtype)
+    knee = col(jnp.where(jnp.sin(th_nom[:, 2]) < 0, -1.0, 1.0))
     th3 = knee * jnp.arccos(c3c)
     s3 = knee * jnp.sqrt(1.0 - c3c * c3c)  # sin θ3 (cos θ3 = c3c)
-    th2 = _angle_diff(Yw, Xw, a[:, 2] * s3, a[:, 1] + a[:, 2] * c3c)
+    th2 = _angle_diff(Yw, Xw, a2 * s3, a1 + a2 * c3c)
     th4 = phi - th2 - th3
-    theta = jnp.stack([th1, th2, th3, th4], -1)
-    q_raw = theta - (joint_thetas(robot, jnp.zeros_like(robot.q_nominal))).astype(dtype)
-    qn = robot.q_nominal.astype(dtype)
-    q = qn + wrap_angle(q_raw - qn)
-    return _finish(robot, q, p, geom_ok)
+    off = joint_thetas(robot, jnp.zeros_like(robot.q_nominal))
+    q = []
+    for k, th in enumerate((th1, th2, th3, th4)):
+        qn = col(robot.q_nominal[:, k])
+        q.append(qn + wrap_angle(th - col(off[:, k]) - qn))
+    return q, geom_ok
+
+
+def _closed_form_core(robot: Robot, p) -> IKResult:
+    q, geom_ok = closed_form_soa(robot, p[:, 0], p[:, 1], p[:, 2])
+    return _finish(robot, jnp.stack(q, -1), p, geom_ok)
 
 
 @batched("(6,4)->(6,3,4)")

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from ._batching import batched
+from ._fusion import keep
 from .robot import Robot
 from .spatial import mm
 
@@ -25,6 +26,7 @@ __all__ = [
     "link_coms",
     "leg_points",
     "leg_points_soa",
+    "leg_chain_soa",
     "robot_com",
 ]
 
@@ -121,34 +123,45 @@ def leg_jacobian(robot: Robot, q):
 
 def leg_points_soa(robot: Robot, qf):
     """:func:`leg_points` in structure-of-arrays form for ``qf (n, 6, 4)``: lists of 5 origins and
-    4 link COMs, each ``[x, y, z]`` of ``(6, n)`` arrays (B frame).
+    4 link COMs, each ``[x, y, z]`` of ``(6, n)`` arrays (B frame); see :func:`leg_chain_soa`."""
+    off = robot.dh_theta.at[:, 0].add(robot.base_yaw).astype(qf.dtype)
+    theta = jnp.transpose(qf, (1, 2, 0)) + off[:, :, None]  # (6, 4, n)
+    return leg_chain_soa(robot, [theta[:, k] for k in range(4)])
+
+
+def leg_chain_soa(robot: Robot, theta, one=None):
+    """The rotation/position chain of eq 1-3 on DH angles ``theta``: a list of 4 ``(6, *batch)``
+    arrays (joint angle + DH offset, base yaw on joint 1). Returns 5 origins (base, joints 2-4,
+    foot) and 4 link COMs, each ``[x, y, z]`` of ``(6, *batch)`` arrays in B.
+
+    ``one``: a run-time 1.0 (:func:`crabgait_jax._fusion.runtime_one`) to have XLA keep the
+    joints' sines and cosines in memory instead of recomputing them in every consumer (the
+    batch-minor kernel passes it; the products of the chain are cheaper to recompute than to
+    store: measured).
 
     The batch is the minor axis of every intermediate (one array per matrix entry and
     coordinate), so XLA CPU evaluates the chain as wide element-wise loops instead of many tiny
     3x3 blocks.
     """
-    dt = qf.dtype
-    n = qf.shape[0]
-    off = robot.dh_theta.at[:, 0].add(robot.base_yaw).astype(dt)
-    theta = jnp.transpose(qf, (1, 2, 0)) + off[:, :, None]  # (6, 4, n)
-    ct, st = jnp.cos(theta), jnp.sin(theta)
+    t0 = theta[0]
+    dt, shape = t0.dtype, t0.shape
 
-    def col(x):  # per-leg constant (6,) -> (6, 1), broadcast against (6, n)
-        return x.astype(dt)[:, None]
+    def col(x):  # per-leg constant (6,) -> (6, 1, ...), broadcast against (6, *batch)
+        return jnp.asarray(x, dt).reshape((6,) + (1,) * (t0.ndim - 1))
 
     ca, sa = jnp.cos(robot.dh_alpha), jnp.sin(robot.dh_alpha)
     d, a, com = robot.dh_d, robot.dh_a, robot.link_com
-    p = [jnp.broadcast_to(col(robot.base_pos[:, i]), (6, n)) for i in range(3)]
+    p = [jnp.broadcast_to(col(robot.base_pos[:, i]), shape) for i in range(3)]
     origins, coms, R = [p], [], None
     for k in range(4):
-        c, s = ct[:, k], st[:, k]
+        c, s = keep((jnp.cos(theta[k]), jnp.sin(theta[k])), one)
         cak, sak = col(ca[:, k]), col(sa[:, k])
         # DH rotation of joint k (eq 3); its last row is (0, sin α, cos α)
         Rk = [[c, -cak * s, sak * s], [s, cak * c, -sak * c], [None, sak, cak]]
         local = [col(a[:, k]) * c, col(a[:, k]) * s, col(d[:, k])]
         if R is None:
             p = [p[i] + local[i] for i in range(3)]
-            R = [[jnp.zeros_like(c) if Rk[i][j] is None else jnp.broadcast_to(Rk[i][j], (6, n))
+            R = [[jnp.zeros_like(c) if Rk[i][j] is None else jnp.broadcast_to(Rk[i][j], shape)
                   for j in range(3)] for i in range(3)]
         else:
             p = [p[i] + R[i][0] * local[0] + R[i][1] * local[1] + R[i][2] * local[2] for i in range(3)]

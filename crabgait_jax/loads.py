@@ -27,11 +27,12 @@ import jax
 import jax.numpy as jnp
 
 from ._batching import batched
-from .kinematics import leg_points
+from ._fusion import keep
+from .kinematics import joint_thetas, leg_chain_soa
 from .robot import Robot
-from .spatial import mv, rpy_matrix
+from .spatial import rpy_matrix
 
-__all__ = ["Current", "current", "Loads", "net_load", "current_at_height", "body_frame"]
+__all__ = ["Current", "current", "Loads", "net_load", "loads_soa", "current_at_height", "body_frame"]
 
 _MIN_HEIGHT = 0.02  # m: the profile is evaluated no lower than this above the floor
 
@@ -83,11 +84,6 @@ def current_at_height(robot: Robot, cur: Current, z):
     return jnp.stack([s * jnp.cos(cur.direction), s * jnp.sin(cur.direction), jnp.zeros_like(s)], -1)
 
 
-def _drag(rho, cd, area, v):
-    speed = jnp.sqrt(jnp.sum(v * v, -1, keepdims=True) + 1e-24)
-    return 0.5 * rho * cd * area[..., None] * speed * v
-
-
 def net_load(robot: Robot, q, body_pose, cur: Current) -> Loads:
     """Gravity + buoyancy + drag on the robot at joint angles ``q (..., 6, 4)`` and pose ``(..., 6)``.
 
@@ -98,51 +94,98 @@ def net_load(robot: Robot, q, body_pose, cur: Current) -> Loads:
 
 @batched("(6,4),(6),(),()->(3),(3),(3),(3),(3),(3)")
 def _net_load(robot: Robot, q, body_pose, speed, direction):
-    """Per-sample core, evaluated in the body frame B (the leg points never leave it): weighted
-    sums of link COMs are moved to G once, and the leg drag is summed in B and rotated once."""
-    dt = q.dtype
+    """Per-sample core: :func:`loads_soa` on one configuration."""
     R, p = body_frame(body_pose)
-    origins, com_links_b = leg_points(robot, q)  # (6, 5, 3), (6, 4, 3) in B
-    m_links = robot.link_mass.astype(dt)
-    v_links = robot.link_volume.astype(dt)
+    theta = joint_thetas(robot, q)  # (6, 4)
+    origins, coms = leg_chain_soa(robot, [theta[:, k] for k in range(4)])  # (6,) per coordinate
+    out = loads_soa(robot, origins, coms, [[R[i, j] for j in range(3)] for i in range(3)],
+                    [p[i] for i in range(3)], speed, direction)
+    return tuple(jnp.stack(v) for v in out)
+
+
+def _legsum(x):
+    """Sum over the leading leg axis of ``(6, *batch)``, unrolled (stays element-wise for XLA)."""
+    out = x[0]
+    for i in range(1, x.shape[0]):
+        out = out + x[i]
+    return out
+
+
+def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, one=None) -> Loads:
+    """The load model in structure-of-arrays form, evaluated in the body frame B.
+
+    ``origins`` (5) and ``coms`` (4): lists of ``[x, y, z]`` of ``(6, *batch)`` arrays in B, as from
+    :func:`crabgait_jax.kinematics.leg_chain_soa`; ``R`` the body attitude as a 3 × 3 nested list
+    and ``p`` its position as a list of 3, of ``(*batch)`` arrays; ``speed``, ``direction``
+    ``(*batch)``. Returns :class:`Loads` whose fields are lists of 3 ``(*batch)`` arrays (in G).
+
+    The mass- and volume-weighted sums of the link COMs are moved to G once, only the heights of
+    the link mid-points are taken in G (for the profile), and the leg drag is summed in B and
+    rotated once. ``one``: a run-time 1.0 to have XLA keep the per-link drag terms in memory (see
+    :mod:`crabgait_jax._fusion`).
+    """
+    dt = origins[0][0].dtype
+
+    def to_g(v):  # R v + p
+        return [R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2] + p[i] for i in range(3)]
+
+    def rot(v):  # R v
+        return [R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2] for i in range(3)]
+
+    def cross(u, v):
+        return [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+
+    def col(x):
+        return jnp.asarray(x, dt).reshape((6,) + (1,) * (origins[0][0].ndim - 1))
+
+    m_links, v_links = robot.link_mass.astype(dt), robot.link_volume.astype(dt)
     m_tot = robot.body_mass + jnp.sum(m_links)
     v_tot = robot.body_volume + jnp.sum(v_links)
-    com_b = (robot.body_mass * robot.body_com.astype(dt)
-             + jnp.sum(m_links[..., None] * com_links_b, (0, 1))) / m_tot
-    cob_b = (robot.body_volume * robot.body_cob.astype(dt)
-             + jnp.sum(v_links[..., None] * com_links_b, (0, 1))) / jnp.maximum(v_tot, 1e-12)
-    com, cob = mv(R, com_b) + p, mv(R, cob_b) + p
-    cop = mv(R, robot.body_cop.astype(dt)) + p
+    bcom, bcob, bcop = (robot.body_com.astype(dt), robot.body_cob.astype(dt), robot.body_cop.astype(dt))
+    com_b = [(robot.body_mass * bcom[i] + _legsum(sum(col(m_links[:, k]) * coms[k][i] for k in range(4))))
+             / m_tot for i in range(3)]
+    cob_b = [(robot.body_volume * bcob[i] + _legsum(sum(col(v_links[:, k]) * coms[k][i] for k in range(4))))
+             / jnp.maximum(v_tot, 1e-12) for i in range(3)]
+    com_b, cob_b = keep((com_b, cob_b), one)
+    com, cob, cop = to_g(com_b), to_g(cob_b), to_g([bcop[i] for i in range(3)])
     g, rho = robot.gravity, robot.water_density
-    zero = jnp.zeros((), dt)
-    f_grav = jnp.stack([zero, zero, -m_tot * g])
-    f_buoy = jnp.stack([zero, zero, rho * g * v_tot])
+    zero = jnp.zeros_like(com[0])
+    f_grav = [zero, zero, zero - m_tot * g]
+    f_buoy = [zero, zero, zero + rho * g * v_tot]
     # the flow direction in B: d = Rᵀ (cos ψ, sin ψ, 0)
     cd, sd = jnp.cos(direction), jnp.sin(direction)
-    dx, dy, dz = (R[0, i] * cd + R[1, i] * sd for i in range(3))
-    # hull drag: projected box area along the flow, at the centre of pressure
-    v_body = _profile_speed(robot, speed, cop[2]) * jnp.stack([cd, sd, zero])
+    dx, dy, dz = (R[0][i] * cd + R[1][i] * sd for i in range(3))
+    # hull drag ½ ρ C_d A |v| v: projected box area along the flow, at the centre of pressure
+    v_hull = _profile_speed(robot, speed, cop[2])
     L, W, H = robot.body_size.astype(dt)
     area = jnp.abs(dx) * (W * H) + jnp.abs(dy) * (L * H) + jnp.abs(dz) * (L * W)  # faces ⊥ body x, y, z
-    f_body = _drag(rho, robot.body_cd, area, v_body)
-    # leg drag, cylinders in cross-flow at link mid-points, in B: segment s, mid-point m (one
-    # (6, 4) array per coordinate), flow speed v(z_G(m)):
-    # v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
+    c_hull = 0.5 * rho * robot.body_cd * area * jnp.sqrt(v_hull * v_hull + 1e-24) * v_hull
+    f_body = [c_hull * cd, c_hull * sd, zero]
+    # leg drag, cylinders in cross-flow at link mid-points, in B: segment s, mid-point m, flow
+    # speed v(z_G(m)): v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
     # f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)
-    ex, ey, ez = origins[..., 0], origins[..., 1], origins[..., 2]  # (6, 5)
-    sx, sy, sz = (c[:, 1:] - c[:, :-1] for c in (ex, ey, ez))
-    mx, my, mz = (0.5 * (c[:, 1:] + c[:, :-1]) for c in (ex, ey, ez))
-    z_g = R[2, 0] * mx + R[2, 1] * my + R[2, 2] * mz + p[2]
-    ss = sx * sx + sy * sy + sz * sz + 1e-24
-    ds = dx * sx + dy * sy + dz * sz
-    v_leg = _profile_speed(robot, speed, z_g)
-    c_leg = (0.5 * rho * robot.leg_cd * robot.leg_diameter) * v_leg * v_leg \
-        * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24)
-    k = ds / ss
-    fx, fy, fz = c_leg * (dx - k * sx), c_leg * (dy - k * sy), c_leg * (dz - k * sz)
-    f_leg = mv(R, jnp.stack([jnp.sum(fx), jnp.sum(fy), jnp.sum(fz)]))
-    m_leg_b = jnp.stack([jnp.sum(my * fz - mz * fy), jnp.sum(mz * fx - mx * fz), jnp.sum(mx * fy - my * fx)])
-    m_leg = mv(R, m_leg_b) + jnp.cross(p, f_leg)  # about G's origin
-    force = f_grav + f_buoy + f_body + f_leg
-    moment = jnp.cross(com, f_grav) + jnp.cross(cob, f_buoy) + jnp.cross(cop, f_body) + m_leg
-    return force, moment, com, f_grav, f_buoy, f_body + f_leg
+    f_b, m_b = [zero] * 3, [zero] * 3
+    c0 = 0.5 * rho * robot.leg_cd * robot.leg_diameter
+    # per-sample values meet the per-leg (6, *batch) arrays with an explicit leg axis
+    R2, p2, sp = [R[2][j][None] for j in range(3)], p[2][None], jnp.asarray(speed)[None]
+    dx, dy, dz = dx[None], dy[None], dz[None]
+    for k in range(4):
+        s_ = [origins[k + 1][i] - origins[k][i] for i in range(3)]
+        m_ = [0.5 * (origins[k + 1][i] + origins[k][i]) for i in range(3)]
+        z_g = R2[0] * m_[0] + R2[1] * m_[1] + R2[2] * m_[2] + p2
+        ss = s_[0] * s_[0] + s_[1] * s_[1] + s_[2] * s_[2] + 1e-24
+        ds = dx * s_[0] + dy * s_[1] + dz * s_[2]
+        v_leg = _profile_speed(robot, sp, z_g)
+        c_leg = c0 * v_leg * v_leg * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24)
+        c_leg, kk = keep((c_leg, ds / ss), one)
+        f_ = keep([c_leg * (dx - kk * s_[0]), c_leg * (dy - kk * s_[1]), c_leg * (dz - kk * s_[2])], one)
+        mf = cross(m_, f_)
+        f_b = [f_b[i] + _legsum(f_[i]) for i in range(3)]
+        m_b = [m_b[i] + _legsum(mf[i]) for i in range(3)]
+    f_b, m_b = keep((f_b, m_b), one)
+    f_leg = rot(f_b)
+    m_leg = [a + b for a, b in zip(rot(m_b), cross(p, f_leg))]  # about G's origin
+    force = [f_grav[i] + f_buoy[i] + f_body[i] + f_leg[i] for i in range(3)]
+    terms = [cross(com, f_grav), cross(cob, f_buoy), cross(cop, f_body), m_leg]
+    moment = [sum(t[i] for t in terms) for i in range(3)]
+    return keep(Loads(force, moment, com, f_grav, f_buoy, [f_body[i] + f_leg[i] for i in range(3)]), one)

@@ -9,13 +9,17 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from ._fusion import keep, runtime_one
 from .gaits import Schedule
-from .loads import Current, net_load
+from .ik import closed_form_soa, ik_verdict
+from .kinematics import joint_thetas, leg_chain_soa
+from .loads import Current, Loads, body_frame, loads_soa, net_load
 from .margins import SOFT_MIN_TEMPERATURE, all_margins, hard_min, soft_min
 from .robot import Robot
-from .trajectory import GaitParams, cycle_tables, gait_trajectory, joint_speeds_periodic, mean_speed
+from .trajectory import (GaitParams, cycle_kinematics, cycle_tables, gait_trajectory,
+                         joint_speeds_periodic, mean_speed)
 
-__all__ = ["sample_margins", "cycle_metrics", "METRIC_NAMES", "MARGIN_NAMES"]
+__all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "METRIC_NAMES", "MARGIN_NAMES"]
 
 MARGIN_NAMES = ("ssm", "ssm_fluid", "nesm", "force_angle", "longitudinal")
 METRIC_NAMES = (
@@ -56,7 +60,8 @@ def motion_direction(params: GaitParams, body_yaw):
 def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
                   samples_per_phase: int = 16, temperature: float = SOFT_MIN_TEMPERATURE,
                   ik: str = "auto", static_support: bool = True) -> dict:
-    """Scalar verdicts of one steady-state cycle (one parameter set; ``vmap`` for batches).
+    """Scalar verdicts of one steady-state cycle (one parameter set; ``vmap`` for batches, or
+    :func:`cycle_metrics_batch` for the same values, faster).
 
     ``*_min`` hard cycle minima, ``*_soft`` soft minima (temperature ``temperature``),
     ``reachable`` IK reachable at every sample, ``within_limits``, ``joint_speed_max`` rad/s,
@@ -74,10 +79,18 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
     if not static_support:
         contact = jnp.asarray(contact)
     m = sample_margins(robot, tr.q, tr.body_pose, tr.feet_ground, contact, cur, direction)
-    qd = joint_speeds_periodic(tr.q, params.period, samples_per_phase)
+    return _cycle_verdicts(robot, schedule, params, m, tr.q, tr.reachable, tr.residual,
+                           samples_per_phase, temperature)
+
+
+def _cycle_verdicts(robot: Robot, schedule: Schedule, params: GaitParams, m: dict, q, reachable,
+                    residual, samples_per_phase: int, temperature: float) -> dict:
+    """Cycle reductions of one parameter set: margins ``m`` of ``(K,)``, ``q (K, 6, 4)``,
+    ``reachable`` and ``residual (K, 6)`` → the scalar metrics of :func:`cycle_metrics`."""
+    qd = joint_speeds_periodic(q, params.period, samples_per_phase)
     qd_abs = jnp.max(jnp.abs(qd), axis=-3)  # (6, 4)
     ratio = jnp.max(qd_abs / robot.qd_max)
-    reachable = jnp.all(tr.reachable)
+    reachable = jnp.all(reachable)
     out = dict(
         speed=mean_speed(schedule, params),
         ssm_min=hard_min(m["ssm"]), ssm_fluid_min=hard_min(m["ssm_fluid"]),
@@ -87,16 +100,68 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
         nesm_soft=soft_min(m["nesm"], temperature),
         force_angle_soft=soft_min(m["force_angle"], temperature),
         reachable=reachable,
-        within_limits=jnp.all((tr.q >= robot.q_min[None]) & (tr.q <= robot.q_max[None])),
+        within_limits=jnp.all((q >= robot.q_min[None]) & (q <= robot.q_max[None])),
         joint_speed_max=jnp.max(qd_abs), joint_speed_ratio=ratio,
-        ik_residual_max=jnp.max(tr.residual),
+        ik_residual_max=jnp.max(residual),
     )
     # smooth companions for gradient-based tuning (soft maxima over the cycle)
-    over = jnp.maximum(tr.q - robot.q_max[None], 0.0) + jnp.maximum(robot.q_min[None] - tr.q, 0.0)
+    over = jnp.maximum(q - robot.q_max[None], 0.0) + jnp.maximum(robot.q_min[None] - q, 0.0)
     out["limit_violation_soft"] = soft_max_excess(over.reshape(-1), 0.01)
     ratio_all = (jnp.abs(qd) / robot.qd_max[None]).reshape(-1)
     out["joint_speed_ratio_soft"] = -soft_min(-ratio_all, 0.005)
-    out["ik_residual_soft"] = soft_max_excess(jnp.maximum(tr.residual - 1e-4, 0.0).reshape(-1), 0.01)
+    out["ik_residual_soft"] = soft_max_excess(jnp.maximum(residual - 1e-4, 0.0).reshape(-1), 0.01)
     out["feasible"] = (reachable & out["within_limits"] & (ratio <= 1.0) & (out["ssm_min"] > 0)
                        & (out["ssm_fluid_min"] > 0))
     return out
+
+
+def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
+                        samples_per_phase: int = 16,
+                        temperature: float = SOFT_MIN_TEMPERATURE) -> dict:
+    """:func:`cycle_metrics` of a batch of parameter sets (every leaf of ``params`` and ``cur``
+    with one leading batch axis ``B``) → a dict of ``(B,)`` arrays: the same metrics, computed
+    batch-minor (what the sweep kernel runs).
+
+    The per-sample chain — closed-form IK, the leg chain, the IK residual check and the loads —
+    runs in structure-of-arrays form on ``(6, B·K)`` arrays (one per coordinate, the samples as
+    the minor axis), so XLA CPU emits it as a few wide element-wise loops, and the leg chain is
+    evaluated once for the residual check and the loads (the per-set path evaluates it twice).
+    The cosine trajectories, the margins per support pattern and the cycle reductions are the
+    per-set code under ``vmap``. Robots without the closed-form IK take ``vmap(cycle_metrics)``.
+    Agrees with ``vmap(cycle_metrics)`` to float rounding (tested).
+    """
+    if not robot.closed_form:
+        return jax.vmap(lambda p, c: cycle_metrics(robot, schedule, p, c, samples_per_phase,
+                                                   temperature))(params, cur)
+    n = samples_per_phase
+    kin = jax.vmap(lambda p: cycle_kinematics(robot, schedule, p, n))(params)
+    fb, pose = kin["feet_body"], kin["body_pose"]  # (B, K, 6, 3), (B, K, 6)
+    B, K = fb.shape[:2]
+    N = B * K
+    one = runtime_one(fb)  # see crabgait_jax._fusion: what XLA keeps in memory
+    # one contiguous row per coordinate: (3, 6, N) targets, the attitude as (3, 3, N), position (3, N)
+    x, y, z = keep(jnp.transpose(fb.reshape(N, 6, 3), (2, 1, 0)), one)
+    q, geom_ok = closed_form_soa(robot, x, y, z)
+    qn = robot.q_nominal.astype(x.dtype)
+    q = keep([jnp.where(jnp.isfinite(qk), qk, qn[:, k, None]) for k, qk in enumerate(q)], one)
+    off = joint_thetas(robot, jnp.zeros_like(qn))
+    origins, coms = leg_chain_soa(robot, [qk + off[:, k, None] for k, qk in enumerate(q)], one)
+    foot = origins[4]
+    residual, reachable = ik_verdict(robot, q, [foot[0] - x, foot[1] - y, foot[2] - z], geom_ok,
+                                     legs_first=True)
+    Rm, p = body_frame(pose.reshape(N, 6))
+    Rm, p = keep((jnp.transpose(Rm, (1, 2, 0)), jnp.transpose(p)), one)
+    ld = loads_soa(robot, origins, coms, [[Rm[i, j] for j in range(3)] for i in range(3)],
+                   [p[i] for i in range(3)], jnp.repeat(cur.speed, K), jnp.repeat(cur.direction, K), one)
+    per_sample = lambda v: jnp.transpose(jnp.stack(v)).reshape(B, K, -1)  # noqa: E731
+    loads = Loads(*(per_sample(v) for v in ld))
+    yaw = pose[:, 0, 5] - params.posture[:, 2]
+    direction = jnp.broadcast_to(motion_direction(params, yaw)[:, None, :], (B, K, 2))
+    contact = cycle_tables(schedule, n).contact
+    feet_g = jnp.where(contact[..., None], kin["feet_ground"].at[..., 2].set(0.0), kin["feet_ground"])
+    m = all_margins(feet_g, contact, loads.com, loads, direction)
+    q_set = jnp.transpose(jnp.stack(q, 0).reshape(4, 6, B, K), (2, 3, 1, 0))  # (B, K, 6, 4)
+    legs = lambda v: jnp.transpose(v.reshape(6, B, K), (1, 2, 0))  # noqa: E731
+    return jax.vmap(lambda pp, mm, qq, rr, ee: _cycle_verdicts(robot, schedule, pp, mm, qq, rr, ee, n,
+                                                              temperature))(
+        params, m, q_set, legs(reachable), legs(residual))

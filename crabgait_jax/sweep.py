@@ -216,7 +216,8 @@ _KERNELS: dict = {}
 
 def make_kernel(robot, schedule, cfg: SweepConfig):
     """``jit(params → metrics)`` for one gait; inputs ``{canonical name: (CALL_SETS,)}``, evaluated
-    as ``lax.map`` over sub-batches of ``BLOCK`` sets, each a ``vmap`` of the pipeline.
+    as ``lax.map`` over ``CALL_BLOCKS`` sub-batches of ``BLOCK`` sets, each by
+    :func:`crabgait_jax.pipeline.cycle_metrics_batch`.
 
     The driver runs this one program on every device, each on its shard of the batch (placed by
     a ``NamedSharding``): the same per-device code on one device or many, so results are
@@ -225,19 +226,23 @@ def make_kernel(robot, schedule, cfg: SweepConfig):
     import jax
 
     from .params import to_model
-    from .pipeline import cycle_metrics
+    from .pipeline import cycle_metrics_batch
 
     key = (robot.fingerprint(), schedule, cfg.samples_per_phase, cfg.temperature, cfg.dtype)
     if key in _KERNELS:  # one compiled kernel per process for the same gait and settings
         return _KERNELS[key]
     dtype = np.dtype(cfg.dtype)
 
-    def one(flat):
+    def block(flat):  # {name: (BLOCK,)} -> {metric: (BLOCK,)}
         gp, cur = to_model(flat, dtype)
-        m = cycle_metrics(robot, schedule, gp, cur, cfg.samples_per_phase, cfg.temperature)
+        m = cycle_metrics_batch(robot, schedule, gp, cur, cfg.samples_per_phase, cfg.temperature)
         return {k: m[k] for k in RESULT_METRICS}
 
-    _KERNELS[key] = jax.jit(lambda flat: jax.lax.map(one, flat, batch_size=BLOCK))
+    def kernel(flat):  # {name: (CALL_SETS,)}
+        split = {k: v.reshape(-1, BLOCK) for k, v in flat.items()}
+        return {k: v.reshape(-1) for k, v in jax.lax.map(block, split).items()}
+
+    _KERNELS[key] = jax.jit(kernel)
     return _KERNELS[key]
 
 

@@ -1,0 +1,32 @@
+"""Control over what XLA CPU keeps in memory in the batch-minor (structure-of-arrays) kernels.
+
+XLA CPU fuses cheap element-wise producers — ``sin``, ``cos``, ``multiply``, ``add``, ``select`` —
+into *every* consumer fusion, so a value used by many consumers (a joint's sine, a rotation
+entry of the leg chain) is recomputed in each of them; with the chain's depth that is tens of
+times the arithmetic of the chain. It does not duplicate "expensive" ops such as ``divide``:
+their result is computed once and kept in memory. :func:`keep` divides by a run-time 1.0, so the
+values it is given are computed once, at the cost of one division per element.
+(``lax.optimization_barrier`` would say the same but XLA CPU removes it before fusion.)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["runtime_one", "keep"]
+
+
+def runtime_one(anchor):
+    """Exactly 1.0, computed at run time from an element of ``anchor`` (so XLA cannot fold it;
+    non-finite values are masked, so it is 1.0 whatever the data)."""
+    a = jnp.ravel(anchor)[0]
+    return 1.0 + 0.0 * jnp.where(jnp.isfinite(a), a, 0.0)
+
+
+def keep(tree, one):
+    """``tree`` unchanged in value (``x / 1.0``), materialised once by XLA; ``one`` ``None``: as is."""
+    if one is None:
+        return tree
+    return jax.tree.map(lambda v: v / one.astype(v.dtype), tree)
+

@@ -66,12 +66,21 @@ def ik_verdict(robot: Robot, qs, ds, extra_ok=True, legs_first: bool = False):
     return jnp.where(jnp.isfinite(res), res, jnp.inf), ok
 
 
+def _within_limits(robot: Robot, q, tol):
+    return jnp.all((q >= (robot.q_min - tol).astype(q.dtype)) & (q <= (robot.q_max + tol).astype(q.dtype)), axis=-1)
+
+
 def _finish(robot: Robot, q, target, extra_ok=True):
-    """Residual, reachable flag, and NaN-free output for a candidate solution ``q (..., 6, 4)``."""
+    """Residual, reachable flag, and NaN-free output for a candidate solution."""
     q = jnp.where(jnp.isfinite(q), q, robot.q_nominal.astype(q.dtype))
     d = foot_positions(robot, q) - target
-    res, ok = ik_verdict(robot, [q[..., k] for k in range(4)], [d[..., i] for i in range(3)], extra_ok)
-    return IKResult(q, res, ok)
+    ss = jnp.sum(d * d, axis=-1)
+    pos = ss > 0
+    res = jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)  # |d| with a finite gradient at 0
+    tol = robot.ik_tolerance
+    lim_tol = jnp.asarray(1e-9, q.dtype) if q.dtype == jnp.float64 else jnp.asarray(1e-5, q.dtype)
+    ok = (res <= tol) & _within_limits(robot, q, lim_tol) & extra_ok & jnp.isfinite(res)
+    return IKResult(q, jnp.where(jnp.isfinite(res), res, jnp.inf), ok)
 
 
 @batched("(6,3)->(6,4),(6),(6)")
@@ -135,8 +144,35 @@ def closed_form_soa(robot: Robot, x, y, z):
 
 
 def _closed_form_core(robot: Robot, p) -> IKResult:
-    q, geom_ok = closed_form_soa(robot, p[:, 0], p[:, 1], p[:, 2])
-    return _finish(robot, jnp.stack(q, -1), p, geom_ok)
+    dtype = p.dtype
+    eps = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-6, dtype)
+    d, a = robot.dh_d.astype(dtype), robot.dh_a.astype(dtype)
+    sig = jnp.sign(jnp.sin(robot.dh_alpha[:, 0])).astype(dtype)  # (6,)
+    rel = p - robot.base_pos.astype(dtype)
+    lateral = d[:, 1] + d[:, 2] + d[:, 3]
+    rho2 = rel[..., 0] ** 2 + rel[..., 1] ** 2
+    radial2 = rho2 - lateral**2
+    radial = jnp.sqrt(jnp.maximum(radial2, eps))  # a1 + x in the leg plane
+    th1 = _angle_diff(rel[..., 1], rel[..., 0], -sig * lateral, radial)
+    X = radial - a[:, 0]
+    Y = sig * (rel[..., 2] - d[:, 0])
+    phi = sig * robot.foot_angle.astype(dtype)
+    Xw = X - a[:, 3] * jnp.cos(phi)
+    Yw = Y - a[:, 3] * jnp.sin(phi)
+    c3 = (Xw**2 + Yw**2 - a[:, 1] ** 2 - a[:, 2] ** 2) / (2 * a[:, 1] * a[:, 2])
+    geom_ok = (jnp.abs(c3) <= 1) & (radial2 > 0)
+    c3c = jnp.clip(c3, -1 + eps, 1 - eps)
+    th_nom = joint_thetas(robot, robot.q_nominal)
+    knee = jnp.where(jnp.sin(th_nom[:, 2]) < 0, -1.0, 1.0).astype(dtype)
+    th3 = knee * jnp.arccos(c3c)
+    s3 = knee * jnp.sqrt(1.0 - c3c * c3c)  # sin θ3 (cos θ3 = c3c)
+    th2 = _angle_diff(Yw, Xw, a[:, 2] * s3, a[:, 1] + a[:, 2] * c3c)
+    th4 = phi - th2 - th3
+    theta = jnp.stack([th1, th2, th3, th4], -1)
+    q_raw = theta - (joint_thetas(robot, jnp.zeros_like(robot.q_nominal))).astype(dtype)
+    qn = robot.q_nominal.astype(dtype)
+    q = qn + wrap_angle(q_raw - qn)
+    return _finish(robot, q, p, geom_ok)
 
 
 @batched("(6,4)->(6,3,4)")

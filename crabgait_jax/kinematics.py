@@ -126,24 +126,30 @@ def leg_points_soa(robot: Robot, qf):
     4 link COMs, each ``[x, y, z]`` of ``(6, n)`` arrays (B frame); see :func:`leg_chain_soa`."""
     off = robot.dh_theta.at[:, 0].add(robot.base_yaw).astype(qf.dtype)
     theta = jnp.transpose(qf, (1, 2, 0)) + off[:, :, None]  # (6, 4, n)
-    return leg_chain_soa(robot, [theta[:, k] for k in range(4)])
+    return leg_chain_soa(robot, theta)
 
 
 def leg_chain_soa(robot: Robot, theta, one=None):
     """The rotation/position chain of eq 1-3 on DH angles ``theta``: a list of 4 ``(6, *batch)``
-    arrays (joint angle + DH offset, base yaw on joint 1). Returns 5 origins (base, joints 2-4,
-    foot) and 4 link COMs, each ``[x, y, z]`` of ``(6, *batch)`` arrays in B.
+    arrays, or one ``(6, 4, *batch)`` array (joint angle + DH offset, base yaw on joint 1).
+    Returns 5 origins (base, joints 2-4, foot) and 4 link COMs, each ``[x, y, z]`` of
+    ``(6, *batch)`` arrays in B.
 
     ``one``: a run-time 1.0 (:func:`crabgait_jax._fusion.runtime_one`) to have XLA keep the
-    joints' sines and cosines in memory instead of recomputing them in every consumer (the
-    batch-minor kernel passes it; the products of the chain are cheaper to recompute than to
-    store: measured).
+    joints' sines and cosines and the frame origins in memory instead of recomputing them in
+    every consumer (the batch-minor kernel passes it; the rotation products are cheaper to
+    recompute than to store: measured).
 
     The batch is the minor axis of every intermediate (one array per matrix entry and
     coordinate), so XLA CPU evaluates the chain as wide element-wise loops instead of many tiny
     3x3 blocks.
     """
-    t0 = theta[0]
+    if isinstance(theta, (list, tuple)):  # one array per joint
+        cos_sin = [keep((jnp.cos(t), jnp.sin(t)), one) for t in theta]
+    else:  # one (6, 4, *batch) array: its sines and cosines in one pass
+        ct, st = jnp.cos(theta), jnp.sin(theta)
+        cos_sin = [(ct[:, k], st[:, k]) for k in range(4)]
+    t0 = cos_sin[0][0]
     dt, shape = t0.dtype, t0.shape
 
     def col(x):  # per-leg constant (6,) -> (6, 1, ...), broadcast against (6, *batch)
@@ -154,7 +160,7 @@ def leg_chain_soa(robot: Robot, theta, one=None):
     p = [jnp.broadcast_to(col(robot.base_pos[:, i]), shape) for i in range(3)]
     origins, coms, R = [p], [], None
     for k in range(4):
-        c, s = keep((jnp.cos(theta[k]), jnp.sin(theta[k])), one)
+        c, s = cos_sin[k]
         cak, sak = col(ca[:, k]), col(sa[:, k])
         # DH rotation of joint k (eq 3); its last row is (0, sin α, cos α)
         Rk = [[c, -cak * s, sak * s], [s, cak * c, -sak * c], [None, sak, cak]]
@@ -167,6 +173,7 @@ def leg_chain_soa(robot: Robot, theta, one=None):
             p = [p[i] + R[i][0] * local[0] + R[i][1] * local[1] + R[i][2] * local[2] for i in range(3)]
             R = [[R[i][0] * Rk[0][j] + R[i][1] * Rk[1][j] + (0.0 if Rk[2][j] is None else R[i][2] * Rk[2][j])
                   for j in range(3)] for i in range(3)]
+        p = keep(p, one)
         origins.append(p)
         cm = [col(com[:, k, i]) for i in range(3)]
         coms.append([p[i] + R[i][0] * cm[0] + R[i][1] * cm[1] + R[i][2] * cm[2] for i in range(3)])

@@ -36,7 +36,7 @@ from .loads import Loads
 
 __all__ = [
     "ssm", "longitudinal_margin", "ssm_fluid", "nesm", "force_angle", "ground_point",
-    "all_margins", "hard_min", "soft_min", "NO_SUPPORT", "SOFT_MIN_TEMPERATURE",
+    "all_margins", "all_margins_soa", "hard_min", "soft_min", "NO_SUPPORT", "SOFT_MIN_TEMPERATURE",
 ]
 
 NO_SUPPORT = -1.0e3
@@ -86,12 +86,12 @@ def _edges(feet, contact) -> _Edges:
     ee = ex * ex + ey * ey
     tol = ((1e-9 if feet.dtype == jnp.float64 else 1e-5) * (ee + 1e-30))[:, None]
     if contact is None:
-        left, right = jnp.all(side >= -tol, -1), jnp.all(side <= tol, -1)
+        left, right = jnp.all(side >= -tol, 1), jnp.all(side <= tol, 1)
         both = ee > 0
     else:
         others = contact[oth]
-        left = jnp.all(jnp.where(others, side >= -tol, True), -1)
-        right = jnp.all(jnp.where(others, side <= tol, True), -1)
+        left = jnp.all(jnp.where(others, side >= -tol, True), 1)
+        right = jnp.all(jnp.where(others, side <= tol, True), 1)
         both = contact[i] & contact[j] & (ee > 0)
     flip = ~left
     pick = lambda u, v: jnp.where(flip, v, u)  # noqa: E731
@@ -102,17 +102,18 @@ def _edges(feet, contact) -> _Edges:
 
 
 def _n_contact(contact, n):
-    return n if contact is None else jnp.sum(contact)
+    return n if contact is None else jnp.sum(contact, 0)
 
 
 def _line_dist(ed: _Edges, px, py):
     """Signed distance of ``(px, py)`` to each edge line, positive on the interior (left) side."""
+    px, py = px[None], py[None]
     n = jnp.sqrt(ed.ex * ed.ex + ed.ey * ed.ey + 1e-30)
     return (ed.ex * (py - ed.ay) - ed.ey * (px - ed.ax)) / n
 
 
 def _seg_dist(ed: _Edges, px, py):
-    rx, ry = px - ed.ax, py - ed.ay
+    rx, ry = px[None] - ed.ax, py[None] - ed.ay
     t = jnp.clip((rx * ed.ex + ry * ed.ey) / (ed.ex * ed.ex + ed.ey * ed.ey + 1e-30), 0.0, 1.0)
     dx, dy = rx - t * ed.ex, ry - t * ed.ey
     return jnp.sqrt(dx * dx + dy * dy + 1e-30)
@@ -120,13 +121,13 @@ def _seg_dist(ed: _Edges, px, py):
 
 def _inside(ed: _Edges, ld):
     """Whether the point is inside the support polygon (never inside a degenerate segment)."""
-    return jnp.all(jnp.where(ed.valid, ld >= 0, True)) & ~jnp.any(ed.degenerate)
+    return jnp.all(jnp.where(ed.valid, ld >= 0, True), 0) & ~jnp.any(ed.degenerate, 0)
 
 
 def _ssm_edges(ed: _Edges, n_contact, p):
     ld = _line_dist(ed, p[0], p[1])
-    d_in = jnp.min(jnp.where(ed.valid, ld, _BIG))
-    d_out = jnp.min(jnp.where(ed.valid, _seg_dist(ed, p[0], p[1]), _BIG))
+    d_in = jnp.min(jnp.where(ed.valid, ld, _BIG), 0)
+    d_out = jnp.min(jnp.where(ed.valid, _seg_dist(ed, p[0], p[1]), _BIG), 0)
     out = jnp.where(_inside(ed, ld), d_in, -d_out)
     return jnp.where(n_contact >= 2, out, NO_SUPPORT), ld
 
@@ -143,16 +144,16 @@ def ssm(feet, contact, point):
 
 def _long_edges(ed: _Edges, p, direction, s):
     nd = jnp.sqrt(direction[0] ** 2 + direction[1] ** 2 + 1e-30)
-    dx, dy = direction[0] / nd, direction[1] / nd
+    dx, dy = (direction[0] / nd)[None], (direction[1] / nd)[None]
     den = dx * ed.ey - dy * ed.ex
     ok = ed.valid & (jnp.abs(den) > 1e-12)
-    rx, ry = ed.ax - p[0], ed.ay - p[1]
+    rx, ry = ed.ax - p[0][None], ed.ay - p[1][None]
     safe = jnp.where(ok, den, 1.0)
     t = (rx * ed.ey - ry * ed.ex) / safe
     lam = (rx * dy - ry * dx) / safe
     hit = ok & (lam >= -1e-12) & (lam <= 1 + 1e-12)
-    ahead = jnp.min(jnp.where(hit & (t >= 0), t, _BIG))
-    behind = jnp.min(jnp.where(hit & (t <= 0), -t, _BIG))
+    ahead = jnp.min(jnp.where(hit & (t >= 0), t, _BIG), 0)
+    behind = jnp.min(jnp.where(hit & (t <= 0), -t, _BIG), 0)
     return jnp.where(s >= 0, jnp.minimum(ahead, behind), s)
 
 
@@ -189,14 +190,14 @@ def _unit_axes(ed: _Edges):
 
 def _nesm_edges(ed: _Edges, ld, n_contact, com):
     ux, uy, uz = _unit_axes(ed)
-    rx, ry, rz = com[0] - ed.ax, com[1] - ed.ay, com[2] - ed.az
+    rx, ry, rz = com[0][None] - ed.ax, com[1][None] - ed.ay, com[2][None] - ed.az
     ru = rx * ux + ry * uy + rz * uz
     qx, qy, qz = rx - ru * ux, ry - ru * uy, rz - ru * uz  # from the axis to the COM, normal to it
     radius = jnp.sqrt(qx * qx + qy * qy + qz * qz + 1e-30)
     top = ed.az + ru * uz + radius * jnp.sqrt(jnp.maximum(1.0 - uz * uz, 0.0))
-    rise = top - com[2]
-    d_in = jnp.min(jnp.where(ed.valid, rise, _BIG))
-    d_out = jnp.min(jnp.where(ed.valid & ((ld < 0) | ed.degenerate), rise, _BIG))
+    rise = top - com[2][None]
+    d_in = jnp.min(jnp.where(ed.valid, rise, _BIG), 0)
+    d_out = jnp.min(jnp.where(ed.valid & ((ld < 0) | ed.degenerate), rise, _BIG), 0)
     out = jnp.where(_inside(ed, ld), d_in, -d_out)
     return jnp.where(n_contact >= 2, out, NO_SUPPORT)
 
@@ -219,6 +220,7 @@ def _fa_edges(ed: _Edges, n_contact, com, force, moment_com):
         vu = vx * ux + vy * uy + vz * uz
         return vx - vu * ux, vy - vu * uy, vz - vu * uz
 
+    com, force, moment_com = ([v[i][None] for i in range(3)] for v in (com, force, moment_com))
     lx, ly, lz = proj(ed.ax - com[0], ed.ay - com[1], ed.az - com[2])  # from the COM to the axis
     l_len = jnp.sqrt(lx * lx + ly * ly + lz * lz + 1e-30)
     lx, ly, lz = lx / l_len, ly / l_len, lz / l_len
@@ -238,10 +240,10 @@ def _fa_edges(ed: _Edges, n_contact, com, force, moment_com):
     # the signed angle is ±arccos(cos); order the edges by a key monotone in it, so that one
     # arccos per sample is taken instead of one per edge
     key = jnp.where(restoring, -cosang, cosang - 2.0)
-    kmin = jnp.min(jnp.where(ed.valid, key, _BIG))
+    kmin = jnp.min(jnp.where(ed.valid, key, _BIG), 0)
     out = jnp.where(kmin >= -1.0, jnp.arccos(jnp.clip(-kmin, -1.0, 1.0)),
                     -jnp.arccos(jnp.clip(kmin + 2.0, -1.0, 1.0)))
-    out = jnp.where(jnp.any(ed.valid), out, _BIG)
+    out = jnp.where(jnp.any(ed.valid, 0), out, _BIG)
     return jnp.where(n_contact >= 2, out, NO_SUPPORT)
 
 
@@ -289,49 +291,93 @@ def all_margins(feet, contact, com, loads: Loads, direction) -> dict:
     return dict(zip(_ORDER, out))
 
 
-def all_margins_static(feet, contact: np.ndarray, com, loads: Loads, direction) -> dict:
-    """:func:`all_margins` for a static support schedule ``contact (K, 6)`` (NumPy bool).
-
-    Samples are grouped by support pattern; each group is evaluated on its contact feet only
-    (``c (c − 1) / 2`` candidate edges instead of 15 with masks). Shapes: ``feet (..., K, 6, 3)``,
-    ``com (..., K, 3)``, ``direction (..., K, 2)``; results ``(..., K)``.
-    """
+def _support_groups(contact: np.ndarray):
+    """Samples of a static schedule ``contact (K, 6)`` grouped by support pattern: a list of
+    (legs in contact, contiguous runs ``[a, b)`` of samples), in order of first appearance."""
     contact = np.asarray(contact, bool)
-    K = contact.shape[0]
-    gpt, down = ground_point(loads)
-    moment_com = loads.moment - jnp.cross(com, loads.force)
-    per_k = [feet, com, gpt, down, direction[..., :2], loads.force, moment_com]
     patterns = {}
-    for k in range(K):  # contiguous runs of equal support, grouped by pattern
+    for k in range(contact.shape[0]):
         key = tuple(contact[k])
         runs = patterns.setdefault(key, [])
         if runs and runs[-1][1] == k:
             runs[-1][1] = k + 1
         else:
             runs.append([k, k + 1])
+    return [([i for i in range(6) if key[i]], runs) for key, runs in patterns.items()]
+
+
+def _reassemble(groups, results, axis: int) -> dict:
+    """Per-group margin tuples (samples along ``axis``) → the dict of :func:`all_margins` in
+    sample order."""
     pieces = {}
-    for key, runs in patterns.items():
-        legs = [i for i in range(6) if key[i]]
-        take = lambda x, nd: jnp.concatenate(  # noqa: E731
+    for (_, runs), res in zip(groups, results):
+        off = 0
+        for a, b in runs:
+            pieces[a] = [jax.lax.slice_in_dim(r, off, off + b - a, axis=axis % r.ndim) for r in res]
+            off += b - a
+    order = sorted(pieces)
+    return {name: jnp.concatenate([pieces[a][m] for a in order], axis)
+            for m, name in enumerate(_ORDER)}
+
+
+def all_margins_static(feet, contact: np.ndarray, com, loads: Loads, direction) -> dict:
+    """:func:`all_margins` for a static support schedule ``contact (K, 6)`` (NumPy bool).
+
+    Samples are grouped by support pattern; each group is evaluated on its contact feet only
+    (``c (c − 1) / 2`` candidate edges instead of 15 with masks). Shapes: ``feet (..., K, 6, 3)``,
+    ``com (..., K, 3)``, ``direction (..., K, 2)``; results ``(..., K)``. (For coordinates-first
+    arrays with the samples as the minor axis, :func:`all_margins_soa`: the same values.)
+    """
+    gpt, down = ground_point(loads)
+    moment_com = loads.moment - jnp.cross(com, loads.force)
+    per_k = [com, gpt, down, direction[..., :2], loads.force, moment_com]
+    groups = _support_groups(contact)
+    results = []
+    for legs, runs in groups:
+        take = lambda x, nd, runs=runs: jnp.concatenate(  # noqa: E731
             [jax.lax.slice_in_dim(x, a, b, axis=x.ndim - nd - 1) for a, b in runs], axis=x.ndim - nd - 1)
         if len(legs) < 2:
             n = sum(b - a for a, b in runs)
-            shape = feet.shape[:-3] + (n,)
-            res = [jnp.full(shape, NO_SUPPORT, feet.dtype)] * 5
-        else:
-            f_g = take(feet, 2)
-            f_g = jnp.stack([f_g[..., i, :] for i in legs], -2)
-            args = [take(x, nd) for x, nd in zip(per_k[1:], (1, 1, 0, 1, 1, 1))]
-            c = len(legs)
-            core = jnp.vectorize(lambda f, *a: _all_core(f, None, *a),
-                                 signature=f"({c},3),(3),(2),(),(2),(3),(3)->(),(),(),(),()")
-            res = core(f_g, *args)
-        off = 0
-        for a, b in runs:
-            pieces[a] = [r[..., off:off + b - a] for r in res]
-            off += b - a
-    order = sorted(pieces)
-    return {name: jnp.concatenate([pieces[a][m] for a in order], -1) for m, name in enumerate(_ORDER)}
+            results.append([jnp.full(feet.shape[:-3] + (n,), NO_SUPPORT, feet.dtype)] * 5)
+            continue
+        f_g = take(feet, 2)
+        f_g = jnp.stack([f_g[..., i, :] for i in legs], -2)
+        args = [take(x, nd) for x, nd in zip(per_k, (1, 1, 0, 1, 1, 1))]
+        c = len(legs)
+        core = jnp.vectorize(lambda f, *a: _all_core(f, None, *a),
+                             signature=f"({c},3),(3),(2),(),(2),(3),(3)->(),(),(),(),()")
+        results.append(core(f_g, *args))
+    return _reassemble(groups, results, -1)
+
+
+def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction) -> dict:
+    """Every margin of a static support schedule ``contact (K, 6)`` (NumPy bool), coordinates
+    first and the samples as the minor axis (structure of arrays): ``feet (6, 3, ..., K)`` in G,
+    ``com``, ``force``, ``moment`` (about G's origin) ``(3, ..., K)`` and ``direction (2, ..., K)``
+    — arrays or lists of ``(..., K)`` arrays. Returns the dict of :func:`all_margins`, ``(..., K)``:
+    the values of :func:`all_margins_static`, by the same per-sample cores on wide arrays.
+    """
+    F, M, C = force, moment, com
+    down = F[2] < -1e-9
+    fz = jnp.where(down, F[2], -1.0)
+    gpt = [-M[1] / fz, M[0] / fz]  # where the line of action meets the ground (see ground_point)
+    moment_com = [M[0] - (C[1] * F[2] - C[2] * F[1]), M[1] - (C[2] * F[0] - C[0] * F[2]),
+                  M[2] - (C[0] * F[1] - C[1] * F[0])]
+    groups = _support_groups(contact)
+    results = []
+    for legs, runs in groups:
+        def take(x, runs=runs):  # the group's samples of (..., K)
+            return jnp.concatenate([x[..., a:b] for a, b in runs], -1)
+
+        if len(legs) < 2:
+            n = sum(b - a for a, b in runs)
+            results.append([jnp.full(down.shape[:-1] + (n,), NO_SUPPORT, fz.dtype)] * 5)
+            continue
+        f_g = jnp.stack([jnp.stack([take(feet[i][c]) for c in range(3)]) for i in legs])
+        vec = lambda v, n: [take(v[c]) for c in range(n)]  # noqa: E731
+        results.append(_all_core(f_g, None, vec(C, 3), vec(gpt, 2), take(down), vec(direction, 2),
+                                 vec(F, 3), vec(moment_com, 3)))
+    return _reassemble(groups, results, -1)
 
 
 def hard_min(x, axis: int = -1):

@@ -13,8 +13,9 @@ from ._fusion import keep, runtime_one
 from .gaits import Schedule
 from .ik import closed_form_soa, ik_verdict
 from .kinematics import joint_thetas, leg_chain_soa
-from .loads import Current, Loads, body_frame, loads_soa, net_load
-from .margins import SOFT_MIN_TEMPERATURE, all_margins, hard_min, soft_min
+from .loads import Current, loads_soa, net_load
+from .spatial import rpy_matrix
+from .margins import SOFT_MIN_TEMPERATURE, all_margins, all_margins_soa, hard_min, soft_min
 from .robot import Robot
 from .trajectory import (GaitParams, cycle_kinematics, cycle_tables, gait_trajectory,
                          joint_speeds_periodic, mean_speed)
@@ -140,7 +141,9 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     N = B * K
     one = runtime_one(fb)  # see crabgait_jax._fusion: what XLA keeps in memory
     # one contiguous row per coordinate: (3, 6, N) targets, the attitude as (3, 3, N), position (3, N)
-    x, y, z = keep(jnp.transpose(fb.reshape(N, 6, 3), (2, 1, 0)), one)
+    # (a reshape after the transpose makes XLA copy it once; a plain transpose would be sunk
+    # into every consumer as strided reads)
+    x, y, z = keep(jnp.transpose(fb.reshape(N, 6, 3), (2, 1, 0)).reshape(3, 6 * N), one).reshape(3, 6, N)
     q, geom_ok = closed_form_soa(robot, x, y, z)
     qn = robot.q_nominal.astype(x.dtype)
     q = keep([jnp.where(jnp.isfinite(qk), qk, qn[:, k, None]) for k, qk in enumerate(q)], one)
@@ -149,17 +152,18 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     foot = origins[4]
     residual, reachable = ik_verdict(robot, q, [foot[0] - x, foot[1] - y, foot[2] - z], geom_ok,
                                      legs_first=True)
-    Rm, p = body_frame(pose.reshape(N, 6))
-    Rm, p = keep((jnp.transpose(Rm, (1, 2, 0)), jnp.transpose(p)), one)
-    ld = loads_soa(robot, origins, coms, [[Rm[i, j] for j in range(3)] for i in range(3)],
-                   [p[i] for i in range(3)], jnp.repeat(cur.speed, K), jnp.repeat(cur.direction, K), one)
-    per_sample = lambda v: jnp.transpose(jnp.stack(v)).reshape(B, K, -1)  # noqa: E731
-    loads = Loads(*(per_sample(v) for v in ld))
+    pose_n = pose.reshape(N, 6)
+    Rm = rpy_matrix(pose_n[:, 3], pose_n[:, 4], pose_n[:, 5])  # entries as (N,) arrays below
+    R_rows = keep([[Rm[:, i, j] for j in range(3)] for i in range(3)], one)
+    ld = loads_soa(robot, origins, coms, R_rows, keep([pose_n[:, i] for i in range(3)], one), *keep([jnp.repeat(cur.speed, K), jnp.repeat(cur.direction, K)], one), one)
+    sets = lambda v: [c.reshape(B, K) for c in v]  # noqa: E731
     yaw = pose[:, 0, 5] - params.posture[:, 2]
-    direction = jnp.broadcast_to(motion_direction(params, yaw)[:, None, :], (B, K, 2))
+    d = motion_direction(params, yaw)  # (B, 2)
+    direction = [jnp.broadcast_to(d[:, i, None], (B, K)) for i in range(2)]
     contact = cycle_tables(schedule, n).contact
     feet_g = jnp.where(contact[..., None], kin["feet_ground"].at[..., 2].set(0.0), kin["feet_ground"])
-    m = all_margins(feet_g, contact, loads.com, loads, direction)
+    m = all_margins_soa(jnp.transpose(feet_g, (2, 3, 0, 1)), contact, sets(ld.com), sets(ld.force),
+                        sets(ld.moment), direction)
     q_set = jnp.transpose(jnp.stack(q, 0).reshape(4, 6, B, K), (2, 3, 1, 0))  # (B, K, 6, 4)
     legs = lambda v: jnp.transpose(v.reshape(6, B, K), (1, 2, 0))  # noqa: E731
     return jax.vmap(lambda pp, mm, qq, rr, ee: _cycle_verdicts(robot, schedule, pp, mm, qq, rr, ee, n,

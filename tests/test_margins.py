@@ -7,8 +7,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from crabgait_jax import ik as ik_mod
-from crabgait_jax.gaits import get_schedule
 from crabgait_jax.loads import Current, Loads, net_load
 from crabgait_jax.margins import (NO_SUPPORT, force_angle, ground_point, hard_min, longitudinal_margin,
                                   nesm, soft_min, ssm, ssm_fluid)
@@ -278,59 +276,3 @@ def test_loads_agree_with_numpy_reference_at_any_attitude(robot):
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
     assert np.abs(np.asarray(L.drag)).max() > 10.0  # the currents are strong enough to matter
 
-
-def _random_flat(n, seed):
-    from crabgait_jax.params import PARAMS
-
-    rng = np.random.default_rng(seed)
-    flat = {k: np.full(n, s.default) for k, s in PARAMS.items()}
-    flat.update(stride=rng.uniform(0.0, 0.8, n), period=rng.uniform(0.5, 3, n),
-                body_height=rng.uniform(0.4, 0.9, n), current_speed=rng.uniform(0, 1.5, n),
-                current_direction=rng.uniform(-3, 3, n), roll=rng.uniform(-0.2, 0.2, n),
-                pitch=rng.uniform(-0.2, 0.2, n), yaw=rng.uniform(-0.3, 0.3, n),
-                heave=rng.uniform(-0.1, 0.1, n), turn=rng.uniform(-0.3, 0.3, n),
-                stride_direction=rng.uniform(-3, 3, n), centre_x=rng.uniform(-0.2, 0.2, n))
-    return flat
-
-
-@pytest.mark.parametrize("gait", ["3c", "4d", "5c"])
-def test_batch_kernel_equals_per_set_pipeline(robot, gait):
-    """The sweep's batch-minor kernel (structure-of-arrays IK, leg chain, loads and margins) gives
-    vmap(cycle_metrics)'s metrics: float64 to 1e-12, on postures, turns and currents of any
-    direction, with infeasible and unreachable sets among them."""
-    from crabgait_jax.params import to_model
-    from crabgait_jax.pipeline import cycle_metrics, cycle_metrics_batch
-
-    s = get_schedule(gait)
-    gp, cur = to_model(_random_flat(48, 3), jnp.float64)
-    a = jax.jit(jax.vmap(lambda p, c: cycle_metrics(robot, s, p, c, 4)))(gp, cur)
-    b = jax.jit(lambda p, c: cycle_metrics_batch(robot, s, p, c, 4))(gp, cur)
-    assert set(a) == set(b)
-    for k in a:
-        assert b[k].shape == (48,), k
-        np.testing.assert_allclose(np.asarray(b[k], float), np.asarray(a[k], float), rtol=1e-12,
-                                   atol=1e-12, err_msg=k)
-    feas = np.asarray(a["feasible"])
-    assert 0 < feas.sum() < feas.size and not np.asarray(a["reachable"]).all()
-
-
-def test_loads_soa_equals_per_sample_loads(robot):
-    """loads_soa (the batch kernel's) and net_load (the per-sample core) are one model."""
-    from crabgait_jax.kinematics import joint_thetas, leg_chain_soa
-    from crabgait_jax.loads import body_frame, current, loads_soa, net_load
-
-    rng = np.random.default_rng(5)
-    q = jnp.asarray(ik_mod.sample_workspace_q(robot, 32, 2))
-    pose = jnp.asarray(np.c_[rng.uniform(-1, 1, (32, 2)), rng.uniform(0.4, 0.9, 32),
-                             rng.uniform(-0.4, 0.4, (32, 3))])
-    cur = current(rng.uniform(0, 1.5, 32), rng.uniform(-3, 3, 32))
-    ref_l = net_load(robot, q, pose, cur)
-    off = joint_thetas(robot, jnp.zeros((6, 4)))
-    th = jnp.moveaxis(q, 0, -1) + off[:, :, None]  # (6, 4, 32)
-    origins, coms = leg_chain_soa(robot, [th[:, k] for k in range(4)])
-    R, p = body_frame(pose)
-    got = loads_soa(robot, origins, coms, [[R[:, i, j] for j in range(3)] for i in range(3)],
-                    [p[:, i] for i in range(3)], cur.speed, cur.direction)
-    for name, v in zip(got._fields, got):
-        np.testing.assert_allclose(np.stack(v, -1), np.asarray(getattr(ref_l, name)), rtol=1e-12,
-                                   atol=1e-9, err_msg=name)

@@ -4,8 +4,11 @@ XLA CPU fuses cheap element-wise producers — ``sin``, ``cos``, ``multiply``, `
 into *every* consumer fusion, so a value used by many consumers (a joint's sine, a rotation
 entry of the leg chain) is recomputed in each of them; with the chain's depth that is tens of
 times the arithmetic of the chain. It does not duplicate "expensive" ops such as ``divide``:
-their result is computed once and kept in memory. :func:`keep` divides by a run-time 1.0, so the
-values it is given are computed once, at the cost of one division per element.
+their result is computed once and kept in memory. :func:`keep` divides by a run-time 1.0 of the
+value's own shape, so the values it is given are computed once, at the cost of one division per
+element. (Dividing by a broadcast scalar 1.0 is not enough: XLA rewrites it as a multiplication by
+the reciprocal, which it duplicates again — measured: the load moments then re-summed all 24 link
+terms in each of their fusions, and the kernel ran 1.7 x slower.)
 (``lax.optimization_barrier`` would say the same but XLA CPU removes it before fusion.)
 """
 
@@ -28,5 +31,8 @@ def keep(tree, one):
     """``tree`` unchanged in value (``x / 1.0``), materialised once by XLA; ``one`` ``None``: as is."""
     if one is None:
         return tree
-    return jax.tree.map(lambda v: v / one.astype(v.dtype), tree)
+    def one_like(v):  # 1.0 of v's shape that XLA cannot rewrite as a broadcast scalar
+        return one.astype(v.dtype) + 0.0 * jnp.where(jnp.isfinite(v), v, 0.0)
+
+    return jax.tree.map(lambda v: v / one_like(v), tree)
 

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._fusion import keep
 from .loads import Loads
 
 __all__ = [
@@ -259,9 +260,10 @@ def force_angle(feet, contact, com, loads: Loads):
     return f(feet, contact, com, loads.force, moment_com)
 
 
-def _all_core(feet, contact, com, gpt, down, direction, force, moment_com):
-    """Every margin of one support state, sharing one edge search. ``contact`` may be ``None``."""
-    ed = _edges(feet, contact)
+def _all_core(feet, contact, com, gpt, down, direction, force, moment_com, one=None):
+    """Every margin of one support state, sharing one edge search. ``contact`` may be ``None``;
+    ``one``: a run-time 1.0 to have XLA keep the edges in memory (see :mod:`crabgait_jax._fusion`)."""
+    ed = keep(_edges(feet, contact), one)
     nc = _n_contact(contact, feet.shape[0])
     s, ld = _ssm_edges(ed, nc, com)
     return (s, _long_edges(ed, com, direction, s),
@@ -350,7 +352,7 @@ def all_margins_static(feet, contact: np.ndarray, com, loads: Loads, direction) 
     return _reassemble(groups, results, -1)
 
 
-def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction) -> dict:
+def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, one=None) -> dict:
     """Every margin of a static support schedule ``contact (K, 6)`` (NumPy bool), coordinates
     first and the samples as the minor axis (structure of arrays): ``feet (6, 3, ..., K)`` in G,
     ``com``, ``force``, ``moment`` (about G's origin) ``(3, ..., K)`` and ``direction (2, ..., K)``
@@ -376,7 +378,7 @@ def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction) ->
         f_g = jnp.stack([jnp.stack([take(feet[i][c]) for c in range(3)]) for i in legs])
         vec = lambda v, n: [take(v[c]) for c in range(n)]  # noqa: E731
         results.append(_all_core(f_g, None, vec(C, 3), vec(gpt, 2), take(down), vec(direction, 2),
-                                 vec(F, 3), vec(moment_com, 3)))
+                                 vec(F, 3), vec(moment_com, 3), one))
     return _reassemble(groups, results, -1)
 
 

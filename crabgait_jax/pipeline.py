@@ -163,7 +163,7 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     contact = cycle_tables(schedule, n).contact
     feet_g = jnp.where(contact[..., None], kin["feet_ground"].at[..., 2].set(0.0), kin["feet_ground"])
     m = all_margins_soa(jnp.transpose(feet_g, (2, 3, 0, 1)), contact, sets(ld.com), sets(ld.force),
-                        sets(ld.moment), direction)
+                        sets(ld.moment), direction, one)
     q_set = jnp.transpose(jnp.stack(q, 0).reshape(4, 6, B, K), (2, 3, 1, 0))  # (B, K, 6, 4)
     legs = lambda v: jnp.transpose(v.reshape(6, B, K), (1, 2, 0))  # noqa: E731
     return jax.vmap(lambda pp, mm, qq, rr, ee: _cycle_verdicts(robot, schedule, pp, mm, qq, rr, ee, n,

@@ -14,6 +14,8 @@ The core works in the body frame B, where the leg points are computed: the mass-
 volume-weighted sums are moved to G once, only the heights of the link mid-points are taken in G
 (for the profile), and the leg drag is summed in B and rotated once. The NumPy reference
 (``_numpy_ref.loads``) moves every point to G instead; a test holds the two together at any attitude.
+:func:`loads_soa` is the same model in structure-of-arrays form (one array per coordinate, the
+samples as the minor axis) for the sweep's batch-minor kernel; a test holds it to :func:`net_load`.
 
 Shapes: joint angles ``(..., 6, 4)``, body pose ``(..., 6)``; results ``(..., 3)``.
 """

@@ -10,7 +10,7 @@ import functools
 
 import jax.numpy as jnp
 
-__all__ = ["batched"]
+__all__ = ["batched", "per_leg"]
 
 
 def batched(signature: str):
@@ -26,3 +26,10 @@ def batched(signature: str):
         return wrapper
 
     return deco
+
+
+def per_leg(c, like):
+    """A per-leg constant ``(6,)`` (or a scalar) shaped to broadcast against a structure-of-arrays
+    value ``like (6, *batch)``, in its dtype."""
+    c = jnp.asarray(c, like.dtype)
+    return c.reshape(c.shape + (1,) * (like.ndim - c.ndim))

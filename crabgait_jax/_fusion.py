@@ -32,8 +32,8 @@ def keep(tree, one):
     Non-float leaves (masks) pass unchanged."""
     if one is None:
         return tree
+
     def one_like(v):  # 1.0 of v's shape that XLA cannot rewrite as a broadcast scalar
         return one.astype(v.dtype) + 0.0 * jnp.where(jnp.isfinite(v), v, 0.0)
 
     return jax.tree.map(lambda v: v / one_like(v) if jnp.issubdtype(v.dtype, jnp.floating) else v, tree)
-

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from .kinematics import foot_positions, joint_thetas, leg_frames
-from ._batching import batched
+from ._batching import batched, per_leg
 from .robot import Robot
 from .spatial import wrap_angle
 
@@ -55,7 +55,7 @@ def ik_verdict(robot: Robot, qs, ds, extra_ok=True, legs_first: bool = False):
     ``reachable`` = residual ≤ tolerance ∧ within the joint limits ∧ ``extra_ok``.
     """
     ref = qs[0]
-    col = (lambda c: _col(c, ref)) if legs_first else (lambda c: jnp.asarray(c, ref.dtype))  # noqa: E731
+    col = (lambda c: per_leg(c, ref)) if legs_first else (lambda c: jnp.asarray(c, ref.dtype))  # noqa: E731
     ss = ds[0] * ds[0] + ds[1] * ds[1] + ds[2] * ds[2]
     pos = ss > 0
     res = jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)  # |d| with a finite gradient at 0
@@ -100,12 +100,6 @@ def solve_ik_closed_form(robot: Robot, feet_body) -> IKResult:
     return IKResult(*_closed_form(robot, feet_body))
 
 
-def _col(c, like):
-    """A per-leg constant ``(6,)`` (or a scalar) shaped to broadcast against ``like (6, *batch)``."""
-    c = jnp.asarray(c, like.dtype)
-    return c.reshape(c.shape + (1,) * (like.ndim - c.ndim))
-
-
 def closed_form_soa(robot: Robot, x, y, z):
     """The closed-form IK in structure-of-arrays form: target coordinates in B ``x, y, z
     (6, *batch)`` → joint angles (a list of 4 ``(6, *batch)`` arrays, wrapped to within π of the
@@ -113,7 +107,7 @@ def closed_form_soa(robot: Robot, x, y, z):
     reach). No residual check: see :func:`solve_ik_closed_form`.
     """
     dtype = x.dtype
-    col = lambda c: _col(c, x)  # noqa: E731
+    col = lambda c: per_leg(c, x)  # noqa: E731
     eps = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-6, dtype)
     d, a = robot.dh_d, robot.dh_a
     sig = col(jnp.sign(jnp.sin(robot.dh_alpha[:, 0])))

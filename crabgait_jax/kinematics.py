@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._batching import batched
+from ._batching import batched, per_leg
 from ._fusion import keep
 from .robot import Robot
 from .spatial import mm
@@ -150,10 +150,10 @@ def leg_chain_soa(robot: Robot, theta, one=None):
         ct, st = jnp.cos(theta), jnp.sin(theta)
         cos_sin = [(ct[:, k], st[:, k]) for k in range(4)]
     t0 = cos_sin[0][0]
-    dt, shape = t0.dtype, t0.shape
+    shape = t0.shape
 
     def col(x):  # per-leg constant (6,) -> (6, 1, ...), broadcast against (6, *batch)
-        return jnp.asarray(x, dt).reshape((6,) + (1,) * (t0.ndim - 1))
+        return per_leg(x, t0)
 
     ca, sa = jnp.cos(robot.dh_alpha), jnp.sin(robot.dh_alpha)
     d, a, com = robot.dh_d, robot.dh_a, robot.link_com

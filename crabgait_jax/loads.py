@@ -28,7 +28,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._batching import batched
+from ._batching import batched, per_leg
 from ._fusion import keep
 from .kinematics import leg_points
 from .robot import Robot
@@ -186,7 +186,7 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, one=None) -> 
         return [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
 
     def col(x):
-        return jnp.asarray(x, dt).reshape((6,) + (1,) * (origins[0][0].ndim - 1))
+        return per_leg(x, origins[0][0])
 
     m_links, v_links = robot.link_mass.astype(dt), robot.link_volume.astype(dt)
     m_tot = robot.body_mass + jnp.sum(m_links)

@@ -14,9 +14,9 @@ from .gaits import Schedule
 from .ik import closed_form_soa, ik_verdict
 from .kinematics import joint_thetas, leg_chain_soa
 from .loads import Current, loads_soa, net_load
-from .spatial import rpy_matrix
 from .margins import SOFT_MIN_TEMPERATURE, all_margins, all_margins_soa, hard_min, soft_min
 from .robot import Robot
+from .spatial import rpy_matrix
 from .trajectory import (GaitParams, cycle_kinematics, cycle_tables, gait_trajectory,
                          joint_speeds_periodic, mean_speed)
 
@@ -125,10 +125,11 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
 
     The per-sample chain — closed-form IK, the leg chain, the IK residual check and the loads —
     runs in structure-of-arrays form on ``(6, B·K)`` arrays (one per coordinate, the samples as
-    the minor axis), so XLA CPU emits it as a few wide element-wise loops, and the leg chain is
-    evaluated once for the residual check and the loads (the per-set path evaluates it twice).
-    The cosine trajectories, the margins per support pattern and the cycle reductions are the
-    per-set code under ``vmap``. Robots without the closed-form IK take ``vmap(cycle_metrics)``.
+    the minor axis), so XLA CPU emits it as wide element-wise loops, and the leg chain is
+    evaluated once for the residual check and the loads (the per-set path evaluates it twice);
+    the margins per support pattern run on coordinates-first ``(..., B, K)`` arrays
+    (:func:`crabgait_jax.margins.all_margins_soa`). The cosine trajectories and the cycle
+    reductions are the per-set code under ``vmap``. Robots without the closed-form IK take ``vmap(cycle_metrics)``.
     Agrees with ``vmap(cycle_metrics)`` to float rounding (tested).
     """
     if not robot.closed_form:
@@ -140,9 +141,8 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     B, K = fb.shape[:2]
     N = B * K
     one = runtime_one(fb)  # see crabgait_jax._fusion: what XLA keeps in memory
-    # one contiguous row per coordinate: (3, 6, N) targets, the attitude as (3, 3, N), position (3, N)
-    # (a reshape after the transpose makes XLA copy it once; a plain transpose would be sunk
-    # into every consumer as strided reads)
+    # targets as one contiguous (6, N) row per coordinate (a reshape after the transpose makes
+    # XLA copy it once; a plain transpose would be sunk into every consumer as strided reads)
     x, y, z = keep(jnp.transpose(fb.reshape(N, 6, 3), (2, 1, 0)).reshape(3, 6 * N), one).reshape(3, 6, N)
     q, geom_ok = closed_form_soa(robot, x, y, z)
     qn = robot.q_nominal.astype(x.dtype)
@@ -153,9 +153,11 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     residual, reachable = ik_verdict(robot, q, [foot[0] - x, foot[1] - y, foot[2] - z], geom_ok,
                                      legs_first=True)
     pose_n = pose.reshape(N, 6)
-    Rm = rpy_matrix(pose_n[:, 3], pose_n[:, 4], pose_n[:, 5])  # entries as (N,) arrays below
+    Rm = rpy_matrix(pose_n[:, 3], pose_n[:, 4], pose_n[:, 5])  # the attitude's entries as (N,) rows
     R_rows = keep([[Rm[:, i, j] for j in range(3)] for i in range(3)], one)
-    ld = loads_soa(robot, origins, coms, R_rows, keep([pose_n[:, i] for i in range(3)], one), *keep([jnp.repeat(cur.speed, K), jnp.repeat(cur.direction, K)], one), one)
+    p_rows = keep([pose_n[:, i] for i in range(3)], one)
+    speed, flow = keep([jnp.repeat(cur.speed, K), jnp.repeat(cur.direction, K)], one)
+    ld = loads_soa(robot, origins, coms, R_rows, p_rows, speed, flow, one)
     sets = lambda v: [c.reshape(B, K) for c in v]  # noqa: E731
     yaw = pose[:, 0, 5] - params.posture[:, 2]
     d = motion_direction(params, yaw)  # (B, 2)

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._fastmath import arccos, atan2
 from .kinematics import foot_positions, joint_thetas, leg_frames
 from ._batching import batched, per_leg
 from .robot import Robot
@@ -43,7 +44,7 @@ class IKResult(NamedTuple):
 
 def _angle_diff(y1, x1, y2, x2):
     """``atan2(y1, x1) − atan2(y2, x2)`` modulo 2π, with one ``atan2``."""
-    return jnp.arctan2(y1 * x2 - x1 * y2, x1 * x2 + y1 * y2)
+    return atan2(y1 * x2 - x1 * y2, x1 * x2 + y1 * y2)
 
 
 def ik_verdict(robot: Robot, qs, ds, extra_ok=True, legs_first: bool = False):
@@ -127,7 +128,7 @@ def closed_form_soa(robot: Robot, x, y, z):
     c3c = jnp.clip(c3, -1 + eps, 1 - eps)
     th_nom = joint_thetas(robot, robot.q_nominal)
     knee = col(jnp.where(jnp.sin(th_nom[:, 2]) < 0, -1.0, 1.0))
-    th3 = knee * jnp.arccos(c3c)
+    th3 = knee * arccos(c3c)
     s3 = knee * jnp.sqrt(1.0 - c3c * c3c)  # sin θ3 (cos θ3 = c3c)
     th2 = _angle_diff(Yw, Xw, a2 * s3, a1 + a2 * c3c)
     th4 = phi - th2 - th3

@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._fastmath import sin_cos
 from ._batching import batched, per_leg
 from ._fusion import keep
 from .robot import Robot
@@ -38,7 +39,7 @@ def dh_transform(theta, d, a, alpha):
     (the paper prints α where ``a`` belongs in the last column; the digest settles it).
     """
     theta, d, a, alpha = jnp.broadcast_arrays(theta, d, a, alpha)
-    ct, st, ca, sa = jnp.cos(theta), jnp.sin(theta), jnp.cos(alpha), jnp.sin(alpha)
+    (st, ct), ca, sa = sin_cos(theta), jnp.cos(alpha), jnp.sin(alpha)
     z, o = jnp.zeros_like(theta), jnp.ones_like(theta)
     rows = [
         jnp.stack([ct, -ca * st, sa * st, a * ct], -1),
@@ -145,9 +146,9 @@ def leg_chain_soa(robot: Robot, theta, one=None):
     3x3 blocks.
     """
     if isinstance(theta, (list, tuple)):  # one array per joint
-        cos_sin = [keep((jnp.cos(t), jnp.sin(t)), one) for t in theta]
+        cos_sin = [keep(sin_cos(t)[::-1], one) for t in theta]
     else:  # one (6, 4, *batch) array: its sines and cosines in one pass
-        ct, st = jnp.cos(theta), jnp.sin(theta)
+        st, ct = sin_cos(theta)
         cos_sin = [(ct[:, k], st[:, k]) for k in range(4)]
     t0 = cos_sin[0][0]
     shape = t0.shape

@@ -28,6 +28,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._fastmath import sin_cos
 from ._batching import batched, per_leg
 from ._fusion import keep
 from .kinematics import leg_points
@@ -123,7 +124,7 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     f_grav = jnp.stack([zero, zero, -m_tot * g])
     f_buoy = jnp.stack([zero, zero, rho * g * v_tot])
     # the flow direction in B: d = Rᵀ (cos ψ, sin ψ, 0)
-    cd, sd = jnp.cos(direction), jnp.sin(direction)
+    sd, cd = sin_cos(direction)
     dx, dy, dz = (R[0, i] * cd + R[1, i] * sd for i in range(3))
     # hull drag: projected box area along the flow, at the centre of pressure
     v_body = _profile_speed(robot, speed, cop[2]) * jnp.stack([cd, sd, zero])
@@ -203,7 +204,7 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, one=None) -> 
     f_grav = [zero, zero, zero - m_tot * g]
     f_buoy = [zero, zero, zero + rho * g * v_tot]
     # the flow direction in B: d = Rᵀ (cos ψ, sin ψ, 0)
-    cd, sd = keep((jnp.cos(direction), jnp.sin(direction)), one)
+    cd, sd = keep(sin_cos(direction)[::-1], one)
     dx, dy, dz = keep([R[0][i] * cd + R[1][i] * sd for i in range(3)], one)
     # hull drag ½ ρ C_d A |v| v: projected box area along the flow, at the centre of pressure
     v_hull = _profile_speed(robot, speed, cop[2])

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._fastmath import arccos
 from ._fusion import keep
 from .loads import Loads
 
@@ -242,8 +243,8 @@ def _fa_edges(ed: _Edges, n_contact, com, force, moment_com):
     # arccos per sample is taken instead of one per edge
     key = jnp.where(restoring, -cosang, cosang - 2.0)
     kmin = jnp.min(jnp.where(ed.valid, key, _BIG), 0)
-    out = jnp.where(kmin >= -1.0, jnp.arccos(jnp.clip(-kmin, -1.0, 1.0)),
-                    -jnp.arccos(jnp.clip(kmin + 2.0, -1.0, 1.0)))
+    out = jnp.where(kmin >= -1.0, arccos(jnp.clip(-kmin, -1.0, 1.0)),
+                    -arccos(jnp.clip(kmin + 2.0, -1.0, 1.0)))
     out = jnp.where(jnp.any(ed.valid, 0), out, _BIG)
     return jnp.where(n_contact >= 2, out, NO_SUPPORT)
 

@@ -9,6 +9,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from ._batching import per_leg
+from ._fastmath import sin_cos
 from ._fusion import keep, runtime_one
 from .gaits import Schedule
 from .ik import closed_form_soa, ik_verdict
@@ -16,9 +18,8 @@ from .kinematics import joint_thetas, leg_chain_soa
 from .loads import Current, loads_soa, net_load
 from .margins import SOFT_MIN_TEMPERATURE, all_margins, all_margins_soa, hard_min, soft_min
 from .robot import Robot
-from .spatial import rpy_matrix
-from .trajectory import (GaitParams, cycle_kinematics, cycle_tables, gait_trajectory,
-                         joint_speeds_periodic, mean_speed)
+from .spatial import wrap_angle
+from .trajectory import GaitParams, cycle_kinematics_soa, cycle_tables, gait_trajectory, mean_speed
 
 __all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "METRIC_NAMES", "MARGIN_NAMES"]
 
@@ -49,7 +50,7 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
 
 def motion_direction(params: GaitParams, body_yaw):
     """Direction of motion in G ``(..., 2)``: the stride, or the heading when the stride is zero."""
-    c, s = jnp.cos(body_yaw), jnp.sin(body_yaw)
+    s, c = sin_cos(body_yaw)
     sx, sy = params.stride[..., 0], params.stride[..., 1]
     d = jnp.stack([c * sx - s * sy, s * sx + c * sy], -1)
     n = jnp.sqrt(jnp.sum(d * d, -1, keepdims=True))
@@ -87,11 +88,39 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
 def _cycle_verdicts(robot: Robot, schedule: Schedule, params: GaitParams, m: dict, q, reachable,
                     residual, samples_per_phase: int, temperature: float) -> dict:
     """Cycle reductions of one parameter set: margins ``m`` of ``(K,)``, ``q (K, 6, 4)``,
-    ``reachable`` and ``residual (K, 6)`` → the scalar metrics of :func:`cycle_metrics`."""
-    qd = joint_speeds_periodic(q, params.period, samples_per_phase)
-    qd_abs = jnp.max(jnp.abs(qd), axis=-3)  # (6, 4)
-    ratio = jnp.max(qd_abs / robot.qd_max)
-    reachable = jnp.all(reachable)
+    ``reachable`` and ``residual (K, 6)`` → the scalar metrics of :func:`cycle_metrics` (by
+    :func:`_cycle_verdicts_soa` on a batch of one)."""
+    legs = lambda v: jnp.swapaxes(v, 0, 1)[:, None, :]  # noqa: E731  (K, 6) -> (6, 1, K)
+    out = _cycle_verdicts_soa(robot, schedule, jax.tree.map(lambda v: v[None], params),
+                              {k: v[None] for k, v in m.items()}, [legs(q[..., k]) for k in range(4)],
+                              legs(reachable), legs(residual), samples_per_phase, temperature)
+    return {k: v[0] for k, v in out.items()}
+
+
+def _logsumexp(xs, axes):
+    """``log Σ exp`` over ``axes`` of every array in ``xs`` together (``jax.nn.logsumexp`` of
+    their concatenation, without concatenating)."""
+    hi = jax.lax.stop_gradient(jnp.max(jnp.stack([jnp.max(x, axes) for x in xs]), 0))
+    hi = jnp.where(jnp.isfinite(hi), hi, 0.0)
+    e = [jnp.sum(jnp.exp(x - jnp.expand_dims(hi, axes)), axes) for x in xs]
+    return hi + jnp.log(sum(e[1:], e[0]))
+
+
+def _cycle_verdicts_soa(robot: Robot, schedule: Schedule, params: GaitParams, m: dict, q, reachable,
+                        residual, samples_per_phase: int, temperature: float) -> dict:
+    """Cycle reductions of a batch of ``B`` parameter sets, legs first and the samples minor:
+    margins ``m`` of ``(B, K)``, ``q`` 4 joint arrays ``(6, B, K)``, ``reachable`` and ``residual
+    (6, B, K)`` → the metrics of :func:`cycle_metrics`, ``(B,)`` each."""
+    col = lambda c: per_leg(c, q[0])  # noqa: E731  per-leg constants (6,) -> (6, 1, 1)
+    red = (0, 2)  # legs and samples
+    dt = (params.period / samples_per_phase)[None, :, None]
+    # joint speeds by central differences; the steady-state cycle is periodic, sample K wraps to 0
+    qd = [wrap_angle(jnp.roll(qk, -1, -1) - jnp.roll(qk, 1, -1)) / (2.0 * dt) for qk in q]
+    rate = [jnp.abs(v) / col(robot.qd_max[:, k]) for k, v in enumerate(qd)]
+    ratio = jnp.max(jnp.stack([jnp.max(r, red) for r in rate]), 0)
+    within = jnp.all(jnp.stack([jnp.all((qk >= col(robot.q_min[:, k])) & (qk <= col(robot.q_max[:, k])), red)
+                                for k, qk in enumerate(q)]), 0)
+    reachable = jnp.all(reachable, red)
     out = dict(
         speed=mean_speed(schedule, params),
         ssm_min=hard_min(m["ssm"]), ssm_fluid_min=hard_min(m["ssm_fluid"]),
@@ -100,18 +129,19 @@ def _cycle_verdicts(robot: Robot, schedule: Schedule, params: GaitParams, m: dic
         ssm_soft=soft_min(m["ssm"], temperature), ssm_fluid_soft=soft_min(m["ssm_fluid"], temperature),
         nesm_soft=soft_min(m["nesm"], temperature),
         force_angle_soft=soft_min(m["force_angle"], temperature),
-        reachable=reachable,
-        within_limits=jnp.all((q >= robot.q_min[None]) & (q <= robot.q_max[None])),
-        joint_speed_max=jnp.max(qd_abs), joint_speed_ratio=ratio,
-        ik_residual_max=jnp.max(residual),
+        reachable=reachable, within_limits=within,
+        joint_speed_max=jnp.max(jnp.stack([jnp.max(jnp.abs(v), red) for v in qd]), 0),
+        joint_speed_ratio=ratio, ik_residual_max=jnp.max(residual, red),
     )
-    # smooth companions for gradient-based tuning (soft maxima over the cycle)
-    over = jnp.maximum(q - robot.q_max[None], 0.0) + jnp.maximum(robot.q_min[None] - q, 0.0)
-    out["limit_violation_soft"] = soft_max_excess(over.reshape(-1), 0.01)
-    ratio_all = (jnp.abs(qd) / robot.qd_max[None]).reshape(-1)
-    out["joint_speed_ratio_soft"] = -soft_min(-ratio_all, 0.005)
-    out["ik_residual_soft"] = soft_max_excess(jnp.maximum(residual - 1e-4, 0.0).reshape(-1), 0.01)
-    out["feasible"] = (reachable & out["within_limits"] & (ratio <= 1.0) & (out["ssm_min"] > 0)
+    # smooth companions for gradient-based tuning (soft maxima over the cycle; see soft_max_excess)
+    n_q = 4 * q[0].shape[0] * q[0].shape[2]
+    over = [jnp.maximum(qk - col(robot.q_max[:, k]), 0.0) + jnp.maximum(col(robot.q_min[:, k]) - qk, 0.0)
+            for k, qk in enumerate(q)]
+    out["limit_violation_soft"] = 0.01 * (_logsumexp([v / 0.01 for v in over], red) - jnp.log(n_q))
+    out["joint_speed_ratio_soft"] = 0.005 * _logsumexp([r / 0.005 for r in rate], red)
+    excess = jnp.maximum(residual - 1e-4, 0.0)
+    out["ik_residual_soft"] = 0.01 * (_logsumexp([excess / 0.01], red) - jnp.log(excess.shape[0] * excess.shape[2]))
+    out["feasible"] = (reachable & within & (ratio <= 1.0) & (out["ssm_min"] > 0)
                        & (out["ssm_fluid_min"] > 0))
     return out
 
@@ -136,14 +166,12 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
         return jax.vmap(lambda p, c: cycle_metrics(robot, schedule, p, c, samples_per_phase,
                                                    temperature))(params, cur)
     n = samples_per_phase
-    kin = jax.vmap(lambda p: cycle_kinematics(robot, schedule, p, n))(params)
-    fb, pose = kin["feet_body"], kin["body_pose"]  # (B, K, 6, 3), (B, K, 6)
-    B, K = fb.shape[:2]
+    B, K = params.period.shape[0], schedule.num_phases * n
     N = B * K
-    one = runtime_one(fb)  # see crabgait_jax._fusion: what XLA keeps in memory
-    # targets as one contiguous (6, N) row per coordinate (a reshape after the transpose makes
-    # XLA copy it once; a plain transpose would be sunk into every consumer as strided reads)
-    x, y, z = keep(jnp.transpose(fb.reshape(N, 6, 3), (2, 1, 0)).reshape(3, 6 * N), one).reshape(3, 6, N)
+    one = runtime_one(params.period)  # see crabgait_jax._fusion: what XLA keeps in memory
+    kin = cycle_kinematics_soa(robot, schedule, params, n, one)
+    # IK targets: one contiguous (6, N) row per coordinate, samples (set-major) as the minor axis
+    x, y, z = keep([c.reshape(6, N) for c in kin["feet_body"]], one)
     q, geom_ok = closed_form_soa(robot, x, y, z)
     qn = robot.q_nominal.astype(x.dtype)
     q = keep([jnp.where(jnp.isfinite(qk), qk, qn[:, k, None]) for k, qk in enumerate(q)], one)
@@ -152,22 +180,17 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     foot = origins[4]
     residual, reachable = ik_verdict(robot, q, [foot[0] - x, foot[1] - y, foot[2] - z], geom_ok,
                                      legs_first=True)
-    pose_n = pose.reshape(N, 6)
-    Rm = rpy_matrix(pose_n[:, 3], pose_n[:, 4], pose_n[:, 5])  # the attitude's entries as (N,) rows
-    R_rows = keep([[Rm[:, i, j] for j in range(3)] for i in range(3)], one)
-    p_rows = keep([pose_n[:, i] for i in range(3)], one)
+    R_rows = [[e.reshape(N) for e in row] for row in kin["R"]]
+    p_rows = [c.reshape(N) for c in kin["p"]]
     speed, flow = keep([jnp.repeat(cur.speed, K), jnp.repeat(cur.direction, K)], one)
     ld = loads_soa(robot, origins, coms, R_rows, p_rows, speed, flow, one)
     sets = lambda v: [c.reshape(B, K) for c in v]  # noqa: E731
-    yaw = pose[:, 0, 5] - params.posture[:, 2]
-    d = motion_direction(params, yaw)  # (B, 2)
+    d = motion_direction(params, kin["yaw"][:, 0])  # (B, 2)
     direction = [jnp.broadcast_to(d[:, i, None], (B, K)) for i in range(2)]
     contact = cycle_tables(schedule, n).contact
-    feet_g = jnp.where(contact[..., None], kin["feet_ground"].at[..., 2].set(0.0), kin["feet_ground"])
-    m = all_margins_soa(jnp.transpose(feet_g, (2, 3, 0, 1)), contact, sets(ld.com), sets(ld.force),
+    feet_g = jnp.stack(kin["feet_ground"], 1)  # (6, 3, B, K); z = 0 in contact by construction
+    m = all_margins_soa(feet_g, contact, sets(ld.com), sets(ld.force),
                         sets(ld.moment), direction, one)
-    q_set = jnp.transpose(jnp.stack(q, 0).reshape(4, 6, B, K), (2, 3, 1, 0))  # (B, K, 6, 4)
-    legs = lambda v: jnp.transpose(v.reshape(6, B, K), (1, 2, 0))  # noqa: E731
-    return jax.vmap(lambda pp, mm, qq, rr, ee: _cycle_verdicts(robot, schedule, pp, mm, qq, rr, ee, n,
-                                                              temperature))(
-        params, m, q_set, legs(reachable), legs(residual))
+    legs = lambda v: v.reshape(6, B, K)  # noqa: E731  (6, N) -> (6, B, K): no data movement
+    return _cycle_verdicts_soa(robot, schedule, params, m, [legs(qk) for qk in q], legs(reachable),
+                               legs(residual), n, temperature)

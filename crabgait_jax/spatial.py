@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ._fastmath import sin_cos
+
 __all__ = ["rot_x", "rot_y", "rot_z", "rpy_matrix", "matrix_rpy", "apply", "apply_inverse", "mm",
            "mv", "mtv", "wrap_angle"]
 
@@ -59,17 +61,17 @@ def _rot(c, s, axis):
 
 def rot_x(a):
     a = jnp.asarray(a)
-    return _rot(jnp.cos(a), jnp.sin(a), 0)
+    return _rot(*sin_cos(a)[::-1], 0)
 
 
 def rot_y(a):
     a = jnp.asarray(a)
-    return _rot(jnp.cos(a), jnp.sin(a), 1)
+    return _rot(*sin_cos(a)[::-1], 1)
 
 
 def rot_z(a):
     a = jnp.asarray(a)
-    return _rot(jnp.cos(a), jnp.sin(a), 2)
+    return _rot(*sin_cos(a)[::-1], 2)
 
 
 def rpy_matrix(roll, pitch, yaw):

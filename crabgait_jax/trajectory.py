@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._fastmath import sin_cos
 from .gaits import Schedule
 from .ik import solve_ik
 from .kinematics import foot_positions
@@ -34,7 +35,8 @@ from .spatial import wrap_angle
 
 __all__ = [
     "GaitParams", "gait_params", "Trajectory", "CycleTables", "cycle_tables",
-    "nominal_footprint", "gait_trajectory", "cycle_kinematics", "joint_speeds_periodic",
+    "nominal_footprint", "gait_trajectory", "cycle_kinematics", "cycle_kinematics_soa",
+    "joint_speeds_periodic",
     "mean_speed", "solve_trajectory_ik",
 ]
 
@@ -144,14 +146,14 @@ def nominal_footprint(robot: Robot):
 def _displace(beta, stride, turn, x):
     """D(β): the body's motion after a fraction β of the cycle, applied to points ``x (..., 3)``."""
     a = beta * turn
-    c, s = jnp.cos(a), jnp.sin(a)
+    s, c = sin_cos(a)
     xr = c * x[..., 0] - s * x[..., 1] + beta * stride[..., 0]
     yr = s * x[..., 0] + c * x[..., 1] + beta * stride[..., 1]
     return jnp.stack([xr, yr, x[..., 2]], -1)
 
 
 def _to_ground(walk_xy, walk_yaw, x):
-    c, s = jnp.cos(walk_yaw), jnp.sin(walk_yaw)
+    s, c = sin_cos(walk_yaw)
     return jnp.stack([walk_xy[..., 0] + c * x[..., 0] - s * x[..., 1],
                       walk_xy[..., 1] + s * x[..., 0] + c * x[..., 1], x[..., 2]], -1)
 
@@ -190,7 +192,7 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
     feet = feet.at[..., 2].set(params.lift * jnp.asarray(tabs.lift, dt))  # eq 6, n = 2 in z
     beta = jnp.asarray(tabs.beta, dt)
     # body: eq 6 with n = 1 in x, y and yaw (eq 10 about its own z axis), n = 0 in z
-    c, s = jnp.cos(walk_yaw), jnp.sin(walk_yaw)
+    s, c = sin_cos(walk_yaw)
     bx = beta * params.stride[0]
     by = beta * params.stride[1]
     wxy = jnp.stack([walk_xy[0] + c * bx - s * by, walk_xy[1] + s * bx + c * by], -1)
@@ -206,6 +208,50 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
                         walk_xy[1] + s * params.stride[0] + c * params.stride[1]])
     return dict(feet_ground=feet, feet_body=feet_b, body_pose=pose, t=t, walk_xy=end_xy,
                 walk_yaw=walk_yaw + params.turn, feet=post)
+
+
+def cycle_kinematics_soa(robot: Robot, schedule: Schedule, params: GaitParams, n: int, one=None):
+    """:func:`cycle_kinematics` (steady state, walking frame at the origin) of a batch of
+    parameter sets (every leaf with one leading axis ``B``), laid out legs- and coordinates-first
+    with the samples as the minor axis: what the batch-minor kernel consumes without transposes.
+
+    Returns ``dict`` with ``feet_body`` and ``feet_ground``: lists ``[x, y, z]`` of ``(6, B, K)``;
+    ``R``: the body attitude's entries ``R[i][j] (B, K)``; ``p``: ``[x, y, z]`` of the body
+    position ``(B, K)`` in G; ``yaw (B, K)``: the walking frame's heading. ``one``: see
+    :func:`crabgait_jax._fusion.keep` (the attitude entries are kept, not recomputed per use).
+    The same values as ``vmap(cycle_kinematics)`` to rounding (tested through the batch kernel).
+    """
+    from ._fusion import keep
+    from .posture import posture_transform
+
+    dt = params.period.dtype
+    tabs = cycle_tables(schedule, n)
+    nom = nominal_footprint(robot).astype(dt)
+    beta_mid = jnp.asarray(tabs.beta_mid, dt)
+    stride, turn = params.stride[:, None, :], params.turn[:, None]  # (B, 1, 2), (B, 1)
+    nom = jnp.broadcast_to(nom, (params.period.shape[0],) + nom.shape)
+    start = _displace(beta_mid[None], stride, turn, nom)  # (B, 6, 3): feet at the cycle start
+    post = _displace(jnp.ones((), dt), stride, turn, start)  # ... and after it
+    sigma = jnp.asarray(tabs.sigma.T, dt)[:, None, :]  # (6, 1, K)
+    # per set and leg (6, B), kept: XLA would otherwise recompute their cosines at every sample
+    a0, da = keep(([start[:, :, i].T for i in range(2)], [(post - start)[:, :, i].T for i in range(2)]), one)
+    fg = [a0[i][:, :, None] + sigma * da[i][:, :, None] for i in range(2)]  # eq 6, n = 1 in x, y: (6, B, K)
+    fg.append(params.lift[None, :, None] * jnp.asarray(tabs.lift.T, dt)[:, None, :])  # n = 2 in z
+    beta = jnp.asarray(tabs.beta, dt)[None]  # (1, K)
+    wx, wy = beta * params.stride[:, 0, None], beta * params.stride[:, 1, None]  # (B, K)
+    wyaw = beta * params.turn[:, None]
+    c, s = keep(list(sin_cos(wyaw)[::-1]), one)
+    Rp, pp = keep(posture_transform(params.posture, params.centre), one)  # (B, 3, 3), (B, 3): constant in K
+    col = lambda v: v[:, None]  # noqa: E731  (B,) -> (B, 1)
+    R = [[c * col(Rp[:, 0, j]) - s * col(Rp[:, 1, j]) for j in range(3)],
+         [s * col(Rp[:, 0, j]) + c * col(Rp[:, 1, j]) for j in range(3)],
+         [jnp.broadcast_to(col(Rp[:, 2, j]), wyaw.shape) for j in range(3)]]  # Rz(ψw) · R_posture
+    p = [wx + c * col(pp[:, 0]) - s * col(pp[:, 1]), wy + s * col(pp[:, 0]) + c * col(pp[:, 1]),
+         jnp.broadcast_to(col(params.body_height + pp[:, 2]), wyaw.shape)]
+    R, p = keep([R, p], one)
+    d = [fg[i] - p[i][None] for i in range(3)]
+    fb = [d[0] * R[0][i][None] + d[1] * R[1][i][None] + d[2] * R[2][i][None] for i in range(3)]  # Rᵀ (f − p)
+    return dict(feet_body=fb, feet_ground=fg, R=R, p=p, yaw=wyaw)
 
 
 def solve_trajectory_ik(robot: Robot, feet_body, method: str = "auto", q_init=None):

@@ -217,7 +217,9 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
 
 
 _SCALING_SCRIPT = r"""
-import json, resource, sys, time
+import json, os, resource, sys, time
+if os.environ.get("CRABGAIT_BENCH_CPUS"):  # pinned before JAX starts its thread pools
+    os.sched_setaffinity(0, {int(c) for c in os.environ["CRABGAIT_BENCH_CPUS"].split(",")})
 from crabgait_jax.sweep import parse_sweep_config, run_sweep
 n, out, spp = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 cfg = parse_sweep_config({"gaits": ["4c"], "samples_per_phase": spp, "chunk_size": 65536,
@@ -242,12 +244,48 @@ print(json.dumps({"n": n, "seconds": wall, "run_s": s["run_s"], "compile_s": sum
 """
 
 
-def _scaling_run(n, spp, extra_env=None, cache_dir=None):
+def bench_transcendentals(n, repeats):
+    """ns per float32 element of ``jnp``'s ``sin`` + ``cos``, ``arctan2`` and ``arccos`` against
+    :mod:`crabgait_jax._fastmath`'s (what the hot path uses), and of ``exp`` and a multiply for scale."""
+    import jax
+    import jax.numpy as jnp
+
+    from . import _fastmath as fm
+
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.uniform(-0.99, 0.99, n).astype(np.float32))
+    y = jnp.asarray(rng.uniform(-2.0, 2.0, n).astype(np.float32))
+    fns = {"multiply": lambda a, b: a * b, "exp": lambda a, b: jnp.exp(a),
+           "jnp_sin_cos": lambda a, b: (jnp.sin(b), jnp.cos(b)), "fast_sin_cos": lambda a, b: fm.sin_cos(b),
+           "jnp_arctan2": jnp.arctan2, "fast_atan2": fm.atan2,
+           "jnp_arccos": lambda a, b: jnp.arccos(a), "fast_arccos": lambda a, b: fm.arccos(a)}
+    out = {}
+    for name, f in fns.items():
+        g = jax.jit(f)
+        jax.block_until_ready(g(x, y))
+        out[name + "_ns"] = 1e9 * _median_time(lambda g=g: jax.block_until_ready(g(x, y)), repeats) / n
+    out["max_abs_error"] = {
+        "sin_cos": float(max(np.max(np.abs(np.asarray(v, np.float64) - w(np.asarray(y, np.float64))))
+                             for v, w in zip(fm.sin_cos(y), (np.sin, np.cos)))),
+        "atan2": float(np.max(np.abs(np.asarray(fm.atan2(x, y), np.float64)
+                                     - np.arctan2(np.asarray(x, np.float64), np.asarray(y, np.float64))))),
+        "arccos": float(np.max(np.abs(np.asarray(fm.arccos(x), np.float64) - np.arccos(np.asarray(x, np.float64)))))}
+    return out
+
+
+
+
+def _scaling_run(n, spp, extra_env=None, cache_dir=None, cores=None):
+    """One sweep of ``n`` random sets in a fresh interpreter; ``cores``: the CPU ids it is pinned
+    to (``sched_setaffinity`` before JAX starts)."""
     env = dict(os.environ)
     env.setdefault("JAX_PLATFORMS", "cpu")
     if cache_dir:  # the runs share compiled kernels (their compile time is excluded anyway)
         env.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir)
     env.pop("XLA_FLAGS", None)
+    env.pop("CRABGAIT_BENCH_CPUS", None)
+    if cores:
+        env["CRABGAIT_BENCH_CPUS"] = ",".join(str(c) for c in cores)
     if extra_env:
         env.update(extra_env)
     with tempfile.TemporaryDirectory() as d:
@@ -270,10 +308,11 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     sched = get_schedule("4c")
     if quick:
         sizes = dict(fk=2048, ik=2048, sets=512, spp=4, rep=3, loop=2, loop_c=1000,
-                     scaling=[1000, 4000], scaling_spp=4, dev_n=8000)
+                     scaling=[1000, 4000], scaling_spp=4, dev_n=8000, dev_rep=1, trans_n=1 << 18)
     else:
         sizes = dict(fk=65536, ik=65536, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
-                     scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=50000)
+                     scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=50000,
+                     dev_rep=3, trans_n=1 << 20)
     res = {"quick": quick, "sizes": sizes}
     log("bench: FK ...")
     res["fk"] = bench_fk(robot, sizes["fk"], sizes["rep"], sizes["loop_c"])
@@ -291,13 +330,30 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
             res["scaling"].append(r)
             log(f"  N = {n}: {r['seconds']:.1f} s ({r['run_s']:.1f} s run), peak RSS {r['peak_rss_mb']:.0f} MB")
         log("bench: devices ...")
-        # at the pipeline's samples per phase, so that its CPU time / wall time is the headroom
-        one = _scaling_run(sizes["dev_n"], sizes["spp"], cache_dir=cache)
-        two = _scaling_run(sizes["dev_n"], sizes["spp"],
-                           {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}, cache_dir=cache)
-    res["devices"] = {"one_device_s": one["run_s"], "two_devices_s": two["run_s"], "n": sizes["dev_n"],
-                      "samples_per_phase": sizes["spp"], "speedup": one["run_s"] / max(two["run_s"], 1e-9),
-                      "headroom": (os.cpu_count() or 1) / max(res["pipeline"]["cpu_per_wall"], 1e-9)}
+        # at the pipeline's samples per phase, so that its CPU time / wall time is the headroom;
+        # each a fresh interpreter, the four kinds interleaved, medians of dev_rep rounds
+        two_flags = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        kinds = {"one": ({}, None), "two": (two_flags, None)}
+        if len(cpus) >= 2:  # the same pair with one core per device: 1 device on 1 core, 2 on 2
+            kinds.update(one_core=({}, cpus[:1]), two_cores=(two_flags, cpus[:2]))
+        runs = {k: [] for k in kinds}
+        for _ in range(sizes["dev_rep"]):
+            for k, (env, cores) in kinds.items():
+                runs[k].append(_scaling_run(sizes["dev_n"], sizes["spp"], env, cache_dir=cache,
+                                            cores=cores)["run_s"])
+        t = {k: float(np.median(v)) for k, v in runs.items()}
+    per_core = None
+    if "one_core" in t:
+        per_core = {"one_device_one_core_s": t["one_core"], "two_devices_two_cores_s": t["two_cores"],
+                    "speedup": t["one_core"] / max(t["two_cores"], 1e-9),
+                    "one_device_all_cores_vs_one_core": t["one_core"] / max(t["one"], 1e-9)}
+    res["devices"] = {"one_device_s": t["one"], "two_devices_s": t["two"], "n": sizes["dev_n"],
+                      "samples_per_phase": sizes["spp"], "speedup": t["one"] / max(t["two"], 1e-9),
+                      "headroom": (os.cpu_count() or 1) / max(res["pipeline"]["cpu_per_wall"], 1e-9),
+                      "per_core": per_core, "repeats": sizes["dev_rep"], "runs_s": runs}
+    log("bench: transcendentals ...")
+    res["transcendentals"] = bench_transcendentals(sizes["trans_n"], sizes["rep"])
     res["versions"] = versions()
     res["machine"] = {**machine(), "python": platform.python_version()}
     res["ratios"] = {
@@ -308,6 +364,10 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
         "pipeline_vs_numpy": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["numpy_per_s"],
         "pipeline_vs_loop": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["loop_per_s"],
         "two_vs_one_device": res["devices"]["speedup"],
+        "two_vs_one_device_one_core_each": (res["devices"]["per_core"] or {}).get("speedup", float("nan")),
+        "atan2_jnp_vs_fast": res["transcendentals"]["jnp_arctan2_ns"] / res["transcendentals"]["fast_atan2_ns"],
+        "arccos_jnp_vs_fast": res["transcendentals"]["jnp_arccos_ns"] / res["transcendentals"]["fast_arccos_ns"],
+        "sin_cos_jnp_vs_fast": res["transcendentals"]["jnp_sin_cos_ns"] / res["transcendentals"]["fast_sin_cos_ns"],
     }
     (out / "bench.json").write_text(json.dumps(res, indent=2))
     _scaling_plot(out / "scaling.png", res["scaling"])
@@ -361,6 +421,14 @@ def format_table(res: dict) -> str:
         f"| 2 vs 1 forced host devices | {res['devices']['two_devices_s']:.2f} s | "
         f"{res['devices']['one_device_s']:.2f} s | {r['two_vs_one_device']:.2f} x |",
     ]
+    pc = res["devices"].get("per_core")
+    if pc:
+        lines.append(f"| 2 devices on 2 cores vs 1 device on 1 core | {pc['two_devices_two_cores_s']:.2f} s | "
+                     f"{pc['one_device_one_core_s']:.2f} s | {pc['speedup']:.2f} x |")
+    t = res["transcendentals"]
+    for name, a, b in (("sin + cos", "jnp_sin_cos_ns", "fast_sin_cos_ns"), ("atan2", "jnp_arctan2_ns", "fast_atan2_ns"),
+                       ("arccos", "jnp_arccos_ns", "fast_arccos_ns")):
+        lines.append(f"| float32 {name} (ns/element) | {t[b]:.2f} (_fastmath) | jnp {t[a]:.2f} | {t[a] / t[b]:.1f} x |")
     for s in res["scaling"]:
         lines.append(f"| sweep N = {s['n']} | {s['run_s']:.2f} s run | peak RSS {s['peak_rss_mb']:.0f} MB | |")
     return "\n".join(lines)

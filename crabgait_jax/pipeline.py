@@ -153,14 +153,17 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     with one leading batch axis ``B``) → a dict of ``(B,)`` arrays: the same metrics, computed
     batch-minor (what the sweep kernel runs).
 
-    The per-sample chain — closed-form IK, the leg chain, the IK residual check and the loads —
-    runs in structure-of-arrays form on ``(6, B·K)`` arrays (one per coordinate, the samples as
-    the minor axis), so XLA CPU emits it as wide element-wise loops, and the leg chain is
-    evaluated once for the residual check and the loads (the per-set path evaluates it twice);
-    the margins per support pattern run on coordinates-first ``(..., B, K)`` arrays
-    (:func:`crabgait_jax.margins.all_margins_soa`). The cosine trajectories and the cycle
-    reductions are the per-set code under ``vmap``. Robots without the closed-form IK take ``vmap(cycle_metrics)``.
-    Agrees with ``vmap(cycle_metrics)`` to float rounding (tested).
+    Every stage runs in structure-of-arrays form, legs and coordinates first and the samples as
+    the minor axis, so XLA CPU emits it as wide element-wise loops without transposes: the cosine
+    trajectories (:func:`crabgait_jax.trajectory.cycle_kinematics_soa`, ``(6, B, K)`` per
+    coordinate), the closed-form IK, the leg chain (evaluated once for the IK residual check and
+    the loads; the per-set path evaluates it twice) and the loads on ``(6, B·K)`` rows, the
+    margins per support pattern on ``(..., B, K)`` arrays
+    (:func:`crabgait_jax.margins.all_margins_soa`) and the cycle reductions over the leg and
+    sample axes (:func:`_cycle_verdicts_soa`, which the per-set path shares). In float32 the
+    sines, cosines, ``atan2`` and ``arccos`` are :mod:`crabgait_jax._fastmath`'s vectorisable
+    forms. Robots without the closed-form IK take ``vmap(cycle_metrics)``.
+    Agrees with ``vmap(cycle_metrics)`` to float rounding (tested, float64).
     """
     if not robot.closed_form:
         return jax.vmap(lambda p, c: cycle_metrics(robot, schedule, p, c, samples_per_phase,

@@ -246,11 +246,9 @@ def make_kernel(robot, schedule, cfg: SweepConfig):
     return _KERNELS[key]
 
 
-def _run_sharded(kernel, arrays: dict) -> dict:
-    """Apply ``kernel`` to every addressable shard of the sharded inputs (asynchronously, one
-    dispatch per device) and reassemble the outputs in batch order (this process's part)."""
-    import jax
-
+def _dispatch_sharded(kernel, arrays: dict) -> list:
+    """Apply ``kernel`` to every addressable shard of the sharded inputs: one asynchronous
+    dispatch per device; returns the per-device outputs in batch order (not yet waited for)."""
     first = next(iter(arrays.values()))
     shards = sorted(first.addressable_shards, key=lambda sh: sh.index[0].start or 0)
     outs = []
@@ -258,7 +256,11 @@ def _run_sharded(kernel, arrays: dict) -> dict:
         part = {k: next(s for s in v.addressable_shards if s.device == sh.device).data
                 for k, v in arrays.items()}
         outs.append(kernel(part))
-    outs = jax.block_until_ready(outs)
+    return outs
+
+
+def _gather(outs: list) -> dict:
+    """Wait for :func:`_dispatch_sharded`'s outputs and reassemble them (this process's part)."""
     return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
 
 
@@ -398,7 +400,8 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
                 if kernel is None:
                     kernel = make_kernel(robot, sched, cfg)
                 t0 = time.perf_counter()
-                parts = []
+                pending = []  # every call of the chunk is dispatched before the first is awaited,
+                # so the host prepares call i + 1 while the devices compute call i
                 for blo in range(lo, hi, C):
                     idx = np.minimum(np.arange(blo, blo + C), hi - 1)  # pad with the last set
                     per = C // nproc
@@ -407,16 +410,23 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
                     arr = {k: jax.make_array_from_process_local_data(sharding, v)
                            for k, v in local.items()}
                     tc = time.perf_counter()
-                    res = _run_sharded(kernel, arr)
-                    block_times.setdefault(g, []).append(time.perf_counter() - tc)
+                    outs = _dispatch_sharded(kernel, arr)
+                    if g not in block_times:  # a gait's first call compiles: timed on its own
+                        jax.block_until_ready(outs)
+                        block_times[g] = [time.perf_counter() - tc]
+                    pending.append((outs, min(C, hi - blo)))
+                parts = []
+                for outs, n in pending:
+                    res = _gather(outs)
                     if nproc > 1:
                         from jax.experimental import multihost_utils
 
                         res = multihost_utils.process_allgather(res, tiled=True)
-                    n = min(C, hi - blo)
                     parts.append({k: np.asarray(v)[:n] for k, v in res.items()})
                 got = {k: np.concatenate([p_[k] for p_ in parts]) for k in RESULT_METRICS}
-                run_s += time.perf_counter() - t0
+                dt_chunk = time.perf_counter() - t0
+                run_s += dt_chunk
+                block_times[g].append((dt_chunk, len(pending)))
                 computed += 1
                 if is_main:
                     _atomic_savez(path, **got)
@@ -428,9 +438,11 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
         if stopped:
             break
     bar.close()
-    for g, ts in block_times.items():
+    for g, (first, *chunks) in block_times.items():
         # the first call of a gait compiles its kernel (per device): its excess over a steady call
-        compile_s[g] = max(ts[0] - (float(np.median(ts[1:])) if len(ts) > 1 else 0.0), 0.0)
+        calls = sum(n for _, n in chunks) - 1
+        steady = (sum(t for t, _ in chunks) - first) / calls if calls > 0 else 0.0
+        compile_s[g] = max(first - max(steady, 0.0), 0.0)
     run_s = max(run_s - sum(compile_s.values()), 0.0)  # evaluation time, compilation excluded
     if stopped:
         return {"stopped": True, "computed_chunks": computed}

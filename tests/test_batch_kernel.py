@@ -65,3 +65,25 @@ def test_loads_soa_equals_per_sample_loads(robot):
     for name, v in zip(got._fields, got):
         np.testing.assert_allclose(np.stack(v, -1), np.asarray(getattr(ref_l, name)), rtol=1e-12,
                                    atol=1e-9, err_msg=name)
+
+
+@pytest.mark.parametrize("gait", ["4c", "3d"])
+def test_cycle_kinematics_soa_equals_per_set(robot, gait):
+    """The batch kernel's legs-first trajectories are vmap(cycle_kinematics)'s, transposed:
+    feet in G and in B, the body attitude and position (float64, 1e-12), on turns and postures."""
+    from crabgait_jax.params import to_model
+    from crabgait_jax.spatial import rpy_matrix
+    from crabgait_jax.trajectory import cycle_kinematics, cycle_kinematics_soa
+
+    s = get_schedule(gait)
+    gp, _ = to_model(_random_flat(16, 7), jnp.float64)
+    ref = jax.vmap(lambda p: cycle_kinematics(robot, s, p, 4))(gp)
+    soa = cycle_kinematics_soa(robot, s, gp, 4)
+    tol = dict(rtol=1e-12, atol=1e-12)
+    for name in ("feet_ground", "feet_body"):  # (B, K, 6, 3) against [x, y, z] of (6, B, K)
+        got = np.moveaxis(np.stack([np.asarray(c) for c in soa[name]], -1), 0, 2)
+        np.testing.assert_allclose(got, np.asarray(ref[name]), err_msg=name, **tol)
+    pose = np.asarray(ref["body_pose"])
+    R = np.asarray(rpy_matrix(pose[..., 3], pose[..., 4], pose[..., 5]))
+    np.testing.assert_allclose(np.stack([np.stack(r, -1) for r in soa["R"]], -2), R, **tol)
+    np.testing.assert_allclose(np.stack(soa["p"], -1), pose[..., :3], **tol)

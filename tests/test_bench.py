@@ -3,6 +3,7 @@ assertions), and the NumPy reference pipeline it races agrees with the JAX pipel
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -52,4 +53,12 @@ def test_bench_quick_smoke(tmp_path):
     assert set(cost) == {"flops", "transcendentals", "bytes_accessed"}
     assert all(math.isfinite(v) and v > 0 for v in cost.values()), cost
     assert 0 < res["pipeline"]["cpu_per_wall"] <= (res["machine"]["cpu_count"] or 1) + 0.5
+    t = res["transcendentals"]
+    assert all(math.isfinite(v) and v > 0 for k, v in t.items() if k.endswith("_ns")), t
+    assert t["max_abs_error"]["atan2"] < 1e-6 and t["max_abs_error"]["arccos"] < 1e-6
+    assert t["max_abs_error"]["sin_cos"] < 1e-6
+    if len(os.sched_getaffinity(0)) >= 2:  # one device per core: both runs pinned
+        pc = res["devices"]["per_core"]
+        assert all(math.isfinite(pc[k]) and pc[k] > 0 for k in
+                   ("one_device_one_core_s", "two_devices_two_cores_s", "speedup")), pc
     assert (tmp_path / "scaling.png").stat().st_size > 1000

@@ -137,6 +137,21 @@ def test_two_forced_host_devices_identical(tmp_path):
     assert two.returncode == 0, two.stderr
     assert "on 2 device(s)" in two.stdout and "on 1 device(s)" in one.stdout
     _same(_results(tmp_path / "one"), _results(tmp_path / "two"))
+    # --host-devices splits the CPU the same way (and XLA_FLAGS, when set, wins)
+    three = subprocess.run(_sweep_cmd(cfg, tmp_path / "three") + ["--host-devices", "2"],
+                           env=_env(tmp_path), capture_output=True, text=True)
+    assert three.returncode == 0, three.stderr
+    assert "on 2 device(s)" in three.stdout, three.stdout
+    _same(_results(tmp_path / "one"), _results(tmp_path / "three"))
+
+
+@pytest.mark.parametrize("value", ["0", "two", "-1"])
+def test_host_devices_bad_value(tmp_path, value):
+    cfg = tmp_path / "d.toml"
+    cfg.write_text(_toml(_cfg(gaits=["4c"])))
+    p = subprocess.run(_sweep_cmd(cfg, tmp_path / "o") + ["--host-devices", value], env=_env(tmp_path),
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and f"--host-devices = {value!r}" in p.stderr, (p.returncode, p.stderr)
 
 
 BAD = [

@@ -10,10 +10,11 @@ Here they are written from multiplies, adds, selects, one division and one squar
 vectorises and fuses: Cody–Waite range reduction by π/2 and minimax polynomials on [−π/4, π/4]
 (Cephes ``sinf``/``cosf``), and ``atan`` on [0, tan π/8] after the octant reduction (Cephes
 ``atanf``). Accuracy, float32 (tested against NumPy float64): ``sin_cos`` ≤ 2.5e-7 absolute for
-|x| ≤ 100, ``atan2`` ≤ 4e-7 rad, ``arccos`` ≤ 5e-7 rad. NaN in, NaN out; ``atan2(±0, x)`` and the
-signs of the quadrants follow NumPy (subnormal inputs are flushed to zero, as XLA CPU does). Float64 inputs take ``jnp``'s own functions (exact to
-rounding), so float64 results (and tests) are unchanged. All are differentiable (autodiff
-through the polynomial, exact to the same relative accuracy).
+|x| ≤ 100, ``atan2`` ≤ 4e-7 rad, ``arccos`` ≤ 5e-7 rad. NaN in, NaN out; ``atan2(±0, x)`` and
+the signs of the quadrants follow NumPy (subnormal inputs are flushed to zero, as XLA CPU
+does). Float64 inputs take ``jnp``'s own functions (exact to rounding), so float64 results (and
+tests) are unchanged. All are differentiable (autodiff through the polynomials: the derivatives
+to the same relative accuracy, tested).
 """
 
 from __future__ import annotations

@@ -26,10 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._fastmath import sin_cos
+from ._fusion import keep
 from .gaits import Schedule
 from .ik import solve_ik
 from .kinematics import foot_positions
-from .posture import body_pose_vector, feet_in_body
+from .posture import body_pose_vector, feet_in_body, posture_transform
 from .robot import Robot
 from .spatial import wrap_angle
 
@@ -219,11 +220,8 @@ def cycle_kinematics_soa(robot: Robot, schedule: Schedule, params: GaitParams, n
     ``R``: the body attitude's entries ``R[i][j] (B, K)``; ``p``: ``[x, y, z]`` of the body
     position ``(B, K)`` in G; ``yaw (B, K)``: the walking frame's heading. ``one``: see
     :func:`crabgait_jax._fusion.keep` (the attitude entries are kept, not recomputed per use).
-    The same values as ``vmap(cycle_kinematics)`` to rounding (tested through the batch kernel).
+    The same values as ``vmap(cycle_kinematics)`` to rounding (tested, float64).
     """
-    from ._fusion import keep
-    from .posture import posture_transform
-
     dt = params.period.dtype
     tabs = cycle_tables(schedule, n)
     nom = nominal_footprint(robot).astype(dt)
@@ -234,14 +232,17 @@ def cycle_kinematics_soa(robot: Robot, schedule: Schedule, params: GaitParams, n
     post = _displace(jnp.ones((), dt), stride, turn, start)  # ... and after it
     sigma = jnp.asarray(tabs.sigma.T, dt)[:, None, :]  # (6, 1, K)
     # per set and leg (6, B), kept: XLA would otherwise recompute their cosines at every sample
-    a0, da = keep(([start[:, :, i].T for i in range(2)], [(post - start)[:, :, i].T for i in range(2)]), one)
-    fg = [a0[i][:, :, None] + sigma * da[i][:, :, None] for i in range(2)]  # eq 6, n = 1 in x, y: (6, B, K)
+    a0, da = keep(([start[:, :, i].T for i in range(2)],
+                   [(post - start)[:, :, i].T for i in range(2)]), one)
+    # eq 6, n = 1 in x, y: (6, B, K)
+    fg = [a0[i][:, :, None] + sigma * da[i][:, :, None] for i in range(2)]
     fg.append(params.lift[None, :, None] * jnp.asarray(tabs.lift.T, dt)[:, None, :])  # n = 2 in z
     beta = jnp.asarray(tabs.beta, dt)[None]  # (1, K)
     wx, wy = beta * params.stride[:, 0, None], beta * params.stride[:, 1, None]  # (B, K)
     wyaw = beta * params.turn[:, None]
     c, s = keep(list(sin_cos(wyaw)[::-1]), one)
-    Rp, pp = keep(posture_transform(params.posture, params.centre), one)  # (B, 3, 3), (B, 3): constant in K
+    # (B, 3, 3), (B, 3): constant over the cycle
+    Rp, pp = keep(posture_transform(params.posture, params.centre), one)
     col = lambda v: v[:, None]  # noqa: E731  (B,) -> (B, 1)
     R = [[c * col(Rp[:, 0, j]) - s * col(Rp[:, 1, j]) for j in range(3)],
          [s * col(Rp[:, 0, j]) + c * col(Rp[:, 1, j]) for j in range(3)],
@@ -250,7 +251,8 @@ def cycle_kinematics_soa(robot: Robot, schedule: Schedule, params: GaitParams, n
          jnp.broadcast_to(col(params.body_height + pp[:, 2]), wyaw.shape)]
     R, p = keep([R, p], one)
     d = [fg[i] - p[i][None] for i in range(3)]
-    fb = [d[0] * R[0][i][None] + d[1] * R[1][i][None] + d[2] * R[2][i][None] for i in range(3)]  # Rᵀ (f − p)
+    fb = [d[0] * R[0][i][None] + d[1] * R[1][i][None] + d[2] * R[2][i][None]
+          for i in range(3)]  # Rᵀ (f − p)
     return dict(feet_body=fb, feet_ground=fg, R=R, p=p, yaw=wyaw)
 
 

@@ -62,8 +62,9 @@ def _atan_unit(a):
 
 
 def atan2(y, x):
-    """``atan2(y, x)`` in [−π, π] (broadcasting). Finite inputs only: an infinite one gives NaN
-    (NumPy gives a multiple of π/4), which the kernel's finiteness checks then catch."""
+    """``atan2(y, x)`` in [−π, π] (broadcasting). One infinite input is handled as NumPy does;
+    both infinite give NaN (NumPy: an odd multiple of π/4), which the kernel's finiteness checks
+    then catch."""
     if not (_fast(x) and _fast(y)):
         return jnp.arctan2(y, x)
     y, x = jnp.broadcast_arrays(y, x)

@@ -57,6 +57,12 @@ def test_nan_and_inf_propagate():
     assert np.all(np.isnan(np.asarray(fm.atan2(np.full(3, np.nan, F32), np.ones(3, F32)))))
     assert np.all(np.isnan(np.asarray(fm.atan2(np.ones(3, F32), np.full(3, np.nan, F32)))))
     assert np.isnan(float(fm.arccos(F32(np.nan))))
+    # one infinite input as NumPy; both infinite: NaN (documented)
+    inf = F32(np.inf)
+    assert float(fm.atan2(inf, F32(1))) == np.float32(np.pi / 2)
+    assert float(fm.atan2(F32(1), -inf)) == np.float32(np.pi)
+    assert float(fm.atan2(F32(-2), inf)) == 0.0
+    assert np.isnan(float(fm.atan2(inf, inf)))
 
 
 def test_float64_is_jax_own():

@@ -273,8 +273,6 @@ def bench_transcendentals(n, repeats):
     return out
 
 
-
-
 def _scaling_run(n, spp, extra_env=None, cache_dir=None, cores=None):
     """One sweep of ``n`` random sets in a fresh interpreter; ``cores``: the CPU ids it is pinned
     to (``sched_setaffinity`` before JAX starts)."""

@@ -43,8 +43,13 @@ def _positive(x: float, flag: str, strict=True) -> float:
     return x
 
 
+def _platform() -> str:
+    """The JAX platform the CLI runs on: ``JAX_PLATFORMS``, else ``CRABGAIT_PLATFORM``, else cpu."""
+    return os.environ.get("JAX_PLATFORMS", os.environ.get("CRABGAIT_PLATFORM", "cpu"))
+
+
 def _setup_jax(x64: bool, cpu_devices: int | None = None):
-    os.environ.setdefault("JAX_PLATFORMS", os.environ.get("CRABGAIT_PLATFORM", "cpu"))
+    os.environ.setdefault("JAX_PLATFORMS", _platform())
     import jax
 
     jax.config.update("jax_enable_x64", bool(x64))
@@ -71,8 +76,7 @@ def _host_devices(value: str, chunk_size: int) -> int | None:
         return None
     if n is not None:
         return n
-    platform = os.environ.get("JAX_PLATFORMS", os.environ.get("CRABGAIT_PLATFORM", "cpu"))
-    if platform != "cpu" or os.environ.get("CRABGAIT_COORDINATOR"):
+    if _platform() != "cpu" or os.environ.get("CRABGAIT_COORDINATOR"):
         return None
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     # one device per core, but no more devices than a chunk has blocks of CALL_SETS sets

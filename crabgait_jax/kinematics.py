@@ -10,8 +10,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._fastmath import sin_cos
 from ._batching import batched, per_leg
+from ._fastmath import sin_cos
 from ._fusion import keep
 from .robot import Robot
 from .spatial import mm

@@ -28,8 +28,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._fastmath import sin_cos
 from ._batching import batched, per_leg
+from ._fastmath import sin_cos
 from ._fusion import keep
 from .kinematics import leg_points
 from .robot import Robot

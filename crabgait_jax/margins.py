@@ -309,17 +309,17 @@ def _support_groups(contact: np.ndarray):
     return [([i for i in range(6) if key[i]], runs) for key, runs in patterns.items()]
 
 
-def _reassemble(groups, results, axis: int) -> dict:
-    """Per-group margin tuples (samples along ``axis``) → the dict of :func:`all_margins` in
-    sample order."""
+def _reassemble(groups, results) -> dict:
+    """Per-group margin tuples (samples along the last axis) → the dict of :func:`all_margins`
+    in sample order."""
     pieces = {}
     for (_, runs), res in zip(groups, results):
         off = 0
         for a, b in runs:
-            pieces[a] = [jax.lax.slice_in_dim(r, off, off + b - a, axis=axis % r.ndim) for r in res]
+            pieces[a] = [r[..., off:off + b - a] for r in res]
             off += b - a
     order = sorted(pieces)
-    return {name: jnp.concatenate([pieces[a][m] for a in order], axis)
+    return {name: jnp.concatenate([pieces[a][m] for a in order], -1)
             for m, name in enumerate(_ORDER)}
 
 
@@ -350,7 +350,7 @@ def all_margins_static(feet, contact: np.ndarray, com, loads: Loads, direction) 
         core = jnp.vectorize(lambda f, *a: _all_core(f, None, *a),
                              signature=f"({c},3),(3),(2),(),(2),(3),(3)->(),(),(),(),()")
         results.append(core(f_g, *args))
-    return _reassemble(groups, results, -1)
+    return _reassemble(groups, results)
 
 
 def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, one=None) -> dict:
@@ -380,7 +380,7 @@ def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, on
         vec = lambda v, n: [take(v[c]) for c in range(n)]  # noqa: E731
         results.append(_all_core(f_g, None, vec(C, 3), vec(gpt, 2), take(down), vec(direction, 2),
                                  vec(F, 3), vec(moment_com, 3), one))
-    return _reassemble(groups, results, -1)
+    return _reassemble(groups, results)
 
 
 def hard_min(x, axis: int = -1):

@@ -4,6 +4,7 @@ margins → cycle reductions. Pure functions of arrays; ``vmap`` them over param
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import jax
@@ -18,8 +19,8 @@ from .kinematics import joint_thetas, leg_chain_soa
 from .loads import Current, loads_soa, net_load
 from .margins import SOFT_MIN_TEMPERATURE, all_margins, all_margins_soa, hard_min, soft_min
 from .robot import Robot
-from .spatial import wrap_angle
-from .trajectory import GaitParams, cycle_kinematics_soa, cycle_tables, gait_trajectory, mean_speed
+from .trajectory import (GaitParams, cycle_kinematics_soa, cycle_tables, gait_trajectory, mean_speed,
+                         periodic_rate)
 
 __all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "METRIC_NAMES", "MARGIN_NAMES"]
 
@@ -29,12 +30,6 @@ METRIC_NAMES = (
     "ssm_soft", "ssm_fluid_soft", "nesm_soft", "force_angle_soft", "reachable",
     "within_limits", "joint_speed_max", "joint_speed_ratio", "ik_residual_max", "feasible",
 )
-
-
-def soft_max_excess(x, temperature):
-    """Smooth maximum of non-negative excesses ``x (n,)``: ``τ (log Σ exp(x/τ) − log n)``, which is 0
-    when nothing is exceeded and within ``τ log n`` below the hard maximum otherwise."""
-    return temperature * (jax.nn.logsumexp(x / temperature) - jnp.log(x.shape[0]))
 
 
 def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction):
@@ -106,6 +101,17 @@ def _logsumexp(xs, axes):
     return hi + jnp.log(sum(e[1:], e[0]))
 
 
+def soft_max_excess(x, temperature, axes=None):
+    """Smooth maximum of non-negative excesses: ``τ (log Σ exp(x/τ) − log n)`` over the ``n``
+    values of ``x`` — an array (over all its axes), or a list of arrays reduced together over
+    ``axes`` — which is 0 when nothing is exceeded and within ``τ log n`` below the hard maximum
+    otherwise."""
+    xs = list(x) if isinstance(x, (list, tuple)) else [x]
+    axes = tuple(range(xs[0].ndim)) if axes is None else tuple(axes)
+    n = sum(math.prod(v.shape[a] for a in axes) for v in xs)
+    return temperature * (_logsumexp([v / temperature for v in xs], axes) - jnp.log(n))
+
+
 def _cycle_verdicts_soa(robot: Robot, schedule: Schedule, params: GaitParams, m: dict, q, reachable,
                         residual, samples_per_phase: int, temperature: float) -> dict:
     """Cycle reductions of a batch of ``B`` parameter sets, legs first and the samples minor:
@@ -114,8 +120,7 @@ def _cycle_verdicts_soa(robot: Robot, schedule: Schedule, params: GaitParams, m:
     col = lambda c: per_leg(c, q[0])  # noqa: E731  per-leg constants (6,) -> (6, 1, 1)
     red = (0, 2)  # legs and samples
     dt = (params.period / samples_per_phase)[None, :, None]
-    # joint speeds by central differences; the steady-state cycle is periodic, sample K wraps to 0
-    qd = [wrap_angle(jnp.roll(qk, -1, -1) - jnp.roll(qk, 1, -1)) / (2.0 * dt) for qk in q]
+    qd = [periodic_rate(qk, dt, -1) for qk in q]  # joint speeds, as joint_speeds_periodic
     rate = [jnp.abs(v) / col(robot.qd_max[:, k]) for k, v in enumerate(qd)]
     ratio = jnp.max(jnp.stack([jnp.max(r, red) for r in rate]), 0)
     within = jnp.all(jnp.stack([jnp.all((qk >= col(robot.q_min[:, k])) & (qk <= col(robot.q_max[:, k])), red)
@@ -133,14 +138,12 @@ def _cycle_verdicts_soa(robot: Robot, schedule: Schedule, params: GaitParams, m:
         joint_speed_max=jnp.max(jnp.stack([jnp.max(jnp.abs(v), red) for v in qd]), 0),
         joint_speed_ratio=ratio, ik_residual_max=jnp.max(residual, red),
     )
-    # smooth companions for gradient-based tuning (soft maxima over the cycle; see soft_max_excess)
-    n_q = 4 * q[0].shape[0] * q[0].shape[2]
+    # smooth companions for gradient-based tuning (soft maxima over the cycle)
     over = [jnp.maximum(qk - col(robot.q_max[:, k]), 0.0) + jnp.maximum(col(robot.q_min[:, k]) - qk, 0.0)
             for k, qk in enumerate(q)]
-    out["limit_violation_soft"] = 0.01 * (_logsumexp([v / 0.01 for v in over], red) - jnp.log(n_q))
+    out["limit_violation_soft"] = soft_max_excess(over, 0.01, red)
     out["joint_speed_ratio_soft"] = 0.005 * _logsumexp([r / 0.005 for r in rate], red)
-    excess = jnp.maximum(residual - 1e-4, 0.0)
-    out["ik_residual_soft"] = 0.01 * (_logsumexp([excess / 0.01], red) - jnp.log(excess.shape[0] * excess.shape[2]))
+    out["ik_residual_soft"] = soft_max_excess([jnp.maximum(residual - 1e-4, 0.0)], 0.01, red)
     out["feasible"] = (reachable & within & (ratio <= 1.0) & (out["ssm_min"] > 0)
                        & (out["ssm_fluid_min"] > 0))
     return out

@@ -37,7 +37,7 @@ from .spatial import wrap_angle
 __all__ = [
     "GaitParams", "gait_params", "Trajectory", "CycleTables", "cycle_tables",
     "nominal_footprint", "gait_trajectory", "cycle_kinematics", "cycle_kinematics_soa",
-    "joint_speeds_periodic",
+    "joint_speeds_periodic", "periodic_rate",
     "mean_speed", "solve_trajectory_ik",
 ]
 
@@ -294,10 +294,15 @@ def joint_speeds_periodic(q, period, samples_per_phase: int):
 
     The steady-state cycle is periodic in the body frame, so sample K wraps to sample 0.
     """
-    dt = period / samples_per_phase
-    dq = jnp.roll(q, -1, axis=-3) - jnp.roll(q, 1, axis=-3)
-    dq = wrap_angle(dq)
-    return dq / (2.0 * jnp.asarray(dt)[..., None, None, None])
+    dt = jnp.asarray(period / samples_per_phase)[..., None, None, None]
+    return periodic_rate(q, dt, -3)
+
+
+def periodic_rate(angles, dt, axis: int):
+    """Central differences of ``angles`` along the sample ``axis`` of a periodic cycle (the last
+    sample wraps to the first; differences wrapped to [−π, π]) over ``2 dt``; ``dt`` broadcasts
+    against ``angles`` (any layout: :func:`joint_speeds_periodic` and the batch-minor kernel)."""
+    return wrap_angle(jnp.roll(angles, -1, axis) - jnp.roll(angles, 1, axis)) / (2.0 * dt)
 
 
 def mean_speed(schedule: Schedule, params: GaitParams):

@@ -24,7 +24,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._fastmath import arccos, atan2
+from ._fastmath import arccos, atan2, sin_cos
+from ._fusion import keep, runtime_one
 from .kinematics import foot_positions, joint_thetas, leg_frames
 from ._batching import batched, per_leg
 from .robot import Robot
@@ -60,7 +61,7 @@ def ik_verdict(robot: Robot, qs, ds, extra_ok=True, legs_first: bool = False):
     ss = ds[0] * ds[0] + ds[1] * ds[1] + ds[2] * ds[2]
     pos = ss > 0
     res = jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)  # |d| with a finite gradient at 0
-    lim_tol = 1e-9 if ref.dtype == jnp.float64 else 1e-5
+    lim_tol = _limit_tol(ref.dtype)
     ok = (res <= robot.ik_tolerance) & extra_ok & jnp.isfinite(res)
     for k, qk in enumerate(qs):
         ok = ok & (qk >= col(robot.q_min[:, k] - lim_tol)) & (qk <= col(robot.q_max[:, k] + lim_tol))
@@ -68,7 +69,9 @@ def ik_verdict(robot: Robot, qs, ds, extra_ok=True, legs_first: bool = False):
 
 
 def _within_limits(robot: Robot, q, tol):
-    return jnp.all((q >= (robot.q_min - tol).astype(q.dtype)) & (q <= (robot.q_max + tol).astype(q.dtype)), axis=-1)
+    lo, hi = (jnp.broadcast_to((b + s * tol).astype(q.dtype), q.shape)
+              for b, s in ((robot.q_min, -1), (robot.q_max, 1)))
+    return jnp.all((q >= lo) & (q <= hi), axis=-1)
 
 
 def _finish(robot: Robot, q, target, extra_ok=True):
@@ -81,68 +84,225 @@ def _finish(robot: Robot, q, target, extra_ok=True):
     pos = ss > 0
     res = jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)  # |d| with a finite gradient at 0
     tol = robot.ik_tolerance
-    lim_tol = jnp.asarray(1e-9, q.dtype) if q.dtype == jnp.float64 else jnp.asarray(1e-5, q.dtype)
+    lim_tol = jnp.asarray(_limit_tol(q.dtype), q.dtype)
     ok = (res <= tol) & _within_limits(robot, q, lim_tol) & extra_ok & jnp.isfinite(res)
     return IKResult(q, jnp.where(jnp.isfinite(res), res, jnp.inf), ok)
 
 
-@batched("(6,3)->(6,4),(6),(6)")
-def _closed_form(robot: Robot, p):
-    return tuple(_closed_form_core(robot, p))
-
-
 @jax.jit
 def solve_ik_closed_form(robot: Robot, feet_body) -> IKResult:
-    """Closed-form IK for the ``foot_angle`` rule on legs with ``alpha = [±π/2, 0, 0, 0]``.
+    """The complete, limit-aware closed-form IK (rule ``foot_angle``, legs with
+    ``alpha = [±π/2, 0, 0, 0]``): see :func:`closed_form_soa`.
 
-    ``feet_body (..., 6, 3)`` → :class:`IKResult`. The knee branch is the nominal stance's.
-    Angles are wrapped to within π of the nominal stance.
+    ``feet_body (..., 6, 3)`` → :class:`IKResult`; angles wrapped to within π of the nominal
+    stance. The whole batch is solved as one structure-of-arrays problem (legs first, every
+    target of a leg in one row), so the search for the few targets the rule leaves unsolved is
+    shared by the batch.
     """
-    return IKResult(*_closed_form(robot, feet_body))
+    p = jnp.asarray(feet_body)
+    batch = p.shape[:-2]
+    rows = jnp.moveaxis(p.reshape((-1, 6, 3)), 0, -1)  # (6, 3, N)
+    q, found = closed_form_soa(robot, rows[:, 0], rows[:, 1], rows[:, 2])
+    q = jnp.moveaxis(jnp.stack(q, 1), -1, 0).reshape(batch + (6, 4))
+    return _finish(robot, q, p, jnp.moveaxis(found, -1, 0).reshape(batch + (6,)))
 
 
-def closed_form_soa(robot: Robot, x, y, z):
-    """The closed-form IK in structure-of-arrays form: target coordinates in B ``x, y, z
-    (6, *batch)`` → joint angles (a list of 4 ``(6, *batch)`` arrays, wrapped to within π of the
-    nominal stance) and the geometric feasibility ``(6, *batch)`` (the target is in the leg's
-    reach). No residual check: see :func:`solve_ik_closed_form`.
+def _limit_tol(dtype):
+    """Tolerance (rad) of every joint-limit test — the IK's candidate check, its verdict and the
+    cycle's ``within_limits`` — so that a solution on a limit passes all three alike."""
+    return 1e-9 if dtype == jnp.float64 else 1e-5
+
+
+def _safe_sqrt(x):
+    """``√x`` for ``x > 0``, 0 otherwise, with a finite gradient everywhere (0 where ``x ≤ 0``)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _circle_cut(cx, cy, dist, c):
+    """The unit vectors at ``± arccos(c)`` from the direction of ``(cx, cy)`` (length ``dist``),
+    as two ``(cos, sin)`` pairs; they exist where ``|c| ≤ 1``."""
+    s = _safe_sqrt(1.0 - c * c)
+    ux, uy = cx / dist, cy / dist
+    return (ux * c - uy * s, uy * c + ux * s), (ux * c + uy * s, uy * c - ux * s)
+
+
+def _planar_candidates(X, Y, a1, a2, a3, phi0, knee, bounds, one=None, full=True):
+    """Candidate solutions of the planar 3R chain of joints 2-4 (links ``a1, a2, a3``, DH angles
+    ``θ2, θ3, θ4``, foot angle ``φ = θ2 + θ3 + θ4``) that put the foot at ``(X, Y)``:
+
+    - (a) the preferred foot angle ``phi0`` on both knee branches;
+    - (b) θ3 on a bound: the wrist at a fixed distance from joint 2, the foot link's far end on a
+      circle round the foot (2 solutions per bound);
+    - (c) θ2 on a bound: the knee fixed, the wrist on its circle of radius ``a2`` (2 each);
+    - (d) θ4 on a bound: tibia and foot link one rigid link from the knee (2 each).
+
+    ``bounds``: per joint 2-4 the DH angles θ of its limits (joint 3 also 0 and π, the stretched
+    and folded knee, where the two knee branches meet). The foot angles at which a target is
+    reachable within the limits form intervals whose ends are points where some joint is on a
+    bound, so the feasible foot angle nearest ``phi0`` is ``phi0`` itself or one of (b)-(d).
+
+    Returns a list of ``(θ2, θ3, θ4, φ, exists)``, each ``(6, *batch)``; ``full`` False: the
+    first only (the preferred foot angle on the preferred knee branch).
     """
-    dtype = x.dtype
+    tiny = jnp.asarray(1e-30 if X.dtype == jnp.float64 else 1e-20, X.dtype)
+    rho2 = X * X + Y * Y
+    rho = jnp.sqrt(rho2 + tiny)
+    rho2, rho = keep((rho2, rho), one)
+    zero = jnp.zeros_like(X)
+    out = []
+    cp, sp = jnp.cos(phi0), jnp.sin(phi0)  # (a)
+    Wx, Wy = X - a3 * cp, Y - a3 * sp
+    c3 = (Wx * Wx + Wy * Wy - a1 * a1 - a2 * a2) / (2 * a1 * a2)
+    s3 = knee * _safe_sqrt(1.0 - c3 * c3)
+    for s3k in (s3, -s3):
+        th3 = atan2(s3k, c3 + zero)
+        th2 = _angle_diff(Wy, Wx, a2 * s3k, a1 + a2 * c3)
+        out.append((th2, th3, phi0 - th2 - th3, phi0 + zero, jnp.abs(c3) <= 1.0))
+        if not full:  # the rule's own solution only
+            return out
+    for t in bounds[1]:  # (b)
+        ct, st = jnp.cos(t), jnp.sin(t)
+        c = (rho2 + a3 * a3 - (a1 * a1 + a2 * a2 + 2 * a1 * a2 * ct)) / (2 * a3 * rho)
+        for cf, sf in _circle_cut(X, Y, rho, c):
+            th2 = _angle_diff(Y - a3 * sf, X - a3 * cf, a2 * st, a1 + a2 * ct)
+            phi = atan2(sf, cf)
+            out.append((th2, t + zero, phi - th2 - t, phi, jnp.abs(c) <= 1.0))
+    for t in bounds[0]:  # (c)
+        ct, st = jnp.cos(t), jnp.sin(t)
+        Dx, Dy = X - a1 * ct, Y - a1 * st
+        dd = Dx * Dx + Dy * Dy
+        dist = jnp.sqrt(dd + tiny)
+        c = (dd + a3 * a3 - a2 * a2) / (2 * a3 * dist)
+        for cf, sf in _circle_cut(Dx, Dy, dist, c):
+            th3 = _angle_diff(Dy - a3 * sf, Dx - a3 * cf, st + zero, ct + zero)
+            phi = atan2(sf, cf)
+            out.append((t + zero, th3, phi - t - th3, phi, jnp.abs(c) <= 1.0))
+    for t in bounds[2]:  # (d)
+        ct, st = jnp.cos(t), jnp.sin(t)
+        c = (rho2 + a1 * a1 - (a2 * a2 + a3 * a3 + 2 * a2 * a3 * ct)) / (2 * a1 * rho)
+        for c2, s2 in _circle_cut(X, Y, rho, c):
+            th2 = atan2(s2, c2)
+            # the tibia's direction: knee → foot, turned back by the rigid link's bend
+            th23 = _angle_diff(Y - a1 * s2, X - a1 * c2, a3 * st + zero, a2 + a3 * ct + zero)
+            out.append((th2, th23 - th2, t + zero, th23 + t, jnp.abs(c) <= 1.0))
+    return out
+
+
+#: the search buffer holds this share of a batch's targets (one pass; more passes as needed)
+_SEARCH_SHARE = 32
+#: tie-breaks between candidates of equal foot-angle distance (rad): the nominal stance's knee
+#: branch, then its yaw branch (joint 1 facing the target rather than away from it)
+_KNEE_TIE, _YAW_TIE = 1e-6, 2e-6
+
+
+def closed_form_soa(robot: Robot, x, y, z, one=None):
+    """The complete, limit-aware closed-form IK in structure-of-arrays form: target coordinates in
+    B ``x, y, z (6, *batch)`` → joint angles (a list of 4 ``(6, *batch)`` arrays, wrapped to
+    within π of the nominal stance) and ``found (6, *batch)``: a solution within the joint limits
+    exists. No residual check: see :func:`solve_ik_closed_form`.
+
+    The leg is a yaw joint and three parallel pitch joints, so a 3-D target leaves one free
+    variable, the foot angle ``φ = θ2 + θ3 + θ4`` in the leg plane. The configured rule's angle
+    (``robot.foot_angle``) is the preference: where its solution (on the nominal stance's knee
+    branch) is within the limits, it is the answer. Otherwise the feasible foot angle nearest
+    to it is taken, over both knee branches and both yaw branches (joint 1 facing the target, or
+    turned by π with the leg reaching back): every candidate of :func:`_planar_candidates` is
+    solved in closed form and checked against all four joint ranges, and the feasible one with
+    the smallest ``|φ − φ_rule|`` wins (ties: the nominal knee, then the facing yaw). A target
+    is flagged only when no foot angle on any branch is within the limits. Differentiable where
+    the chosen candidate is smooth in the target; NaN-free everywhere (unreachable targets
+    return the rule's solution on the nominal branches with ``found`` False).
+
+    The search is the costly part (36 closed-form candidates instead of one), and almost every
+    target of a gait is solved by the rule itself: so the rule's solution is computed for all
+    targets, and the search only for those it leaves unsolved, gathered into a buffer of an
+    32nd of the targets (``jnp.nonzero`` with a static size) and scattered back, pass after
+    pass until none is left (a ``lax.scan`` of ``lax.cond``, so passes with nothing left cost
+    nothing; the same values as searching every target, by the same code). ``one``: see :mod:`crabgait_jax._fusion`.
+    """
     col = lambda c: per_leg(c, x)  # noqa: E731
-    eps = jnp.asarray(1e-12 if dtype == jnp.float64 else 1e-6, dtype)
+    q, found = _search(robot, col, x, y, z, False, one)
+    shape, n = x.shape, x.size
+    legs = shape[0]
+    per = n // legs
+    cap = min(n, max(64, -(-n // _SEARCH_SHARE)))
+    passes = -(-n // cap)
+    flat = [v.reshape(n) for v in (x, y, z)]
+
+    def work(carry):
+        qf, fd, todo = carry
+        idx = jnp.nonzero(todo, size=cap, fill_value=n)[0]  # n: out of range, dropped below
+        safe = jnp.minimum(idx, n - 1)
+        leg = safe // per
+        col_g = lambda c: jnp.broadcast_to(jnp.asarray(c, x.dtype), (legs,))[leg]  # noqa: E731
+        qs, ok = _search(robot, col_g, *(v[safe] for v in flat), True, one)
+        qf = [qk.at[idx].set(v, mode="drop") for qk, v in zip(qf, qs)]
+        return qf, fd.at[idx].set(ok, mode="drop"), todo.at[idx].set(False, mode="drop")
+
+    def step(carry, _):
+        return jax.lax.cond(jnp.any(carry[2]), work, lambda c: c, carry), None
+
+    init = ([qk.reshape(n) for qk in q], found.reshape(n), ~found.reshape(n))
+    (qf, fd, _), _ = jax.lax.scan(step, init, None, length=passes)
+    return [qk.reshape(shape) for qk in qf], fd.reshape(shape)
+
+
+def _search(robot: Robot, col, x, y, z, full: bool, one=None):
+    """:func:`closed_form_soa` on targets ``x, y, z`` of any one shape, per-leg constants shaped
+    by ``col``: ``full`` False the rule's solution, True the search over every candidate."""
+    dtype = x.dtype
+    tol = _limit_tol(dtype)
     d, a = robot.dh_d, robot.dh_a
     sig = col(jnp.sign(jnp.sin(robot.dh_alpha[:, 0])))
     rx, ry, rz = x - col(robot.base_pos[:, 0]), y - col(robot.base_pos[:, 1]), z - col(robot.base_pos[:, 2])
     lateral = col(d[:, 1] + d[:, 2] + d[:, 3])
     radial2 = rx * rx + ry * ry - lateral * lateral
-    radial = jnp.sqrt(jnp.maximum(radial2, eps))  # a1 + x in the leg plane
-    th1 = _angle_diff(ry, rx, -sig * lateral, radial)
-    X = radial - col(a[:, 0])
+    radial = _safe_sqrt(radial2)  # a1 + x in the leg plane
     Y = sig * (rz - col(d[:, 0]))
-    phi = sig * col(robot.foot_angle)
-    Xw = X - col(a[:, 3]) * jnp.cos(phi)
-    Yw = Y - col(a[:, 3]) * jnp.sin(phi)
-    a1, a2 = col(a[:, 1]), col(a[:, 2])
-    c3 = (Xw * Xw + Yw * Yw - a1 * a1 - a2 * a2) / (2 * a1 * a2)
-    geom_ok = (jnp.abs(c3) <= 1) & (radial2 > 0)
-    c3c = jnp.clip(c3, -1 + eps, 1 - eps)
+    rx, ry, radial2, radial, Y = keep((rx, ry, radial2, radial, Y), one)
+    phi0 = sig * col(robot.foot_angle)
+    a0, a1, a2, a3 = (col(a[:, k]) for k in range(4))
     th_nom = joint_thetas(robot, robot.q_nominal)
     knee = col(jnp.where(jnp.sin(th_nom[:, 2]) < 0, -1.0, 1.0))
-    th3 = knee * arccos(c3c)
-    s3 = knee * jnp.sqrt(1.0 - c3c * c3c)  # sin θ3 (cos θ3 = c3c)
-    th2 = _angle_diff(Yw, Xw, a2 * s3, a1 + a2 * c3c)
-    th4 = phi - th2 - th3
     off = joint_thetas(robot, jnp.zeros_like(robot.q_nominal))
-    q = []
-    for k, th in enumerate((th1, th2, th3, th4)):
-        qn = col(robot.q_nominal[:, k])
-        q.append(qn + wrap_angle(th - col(off[:, k]) - qn))
-    return q, geom_ok
+    qn = [col(robot.q_nominal[:, k]) for k in range(4)]
+    lo = [col(robot.q_min[:, k]) - tol for k in range(4)]
+    hi = [col(robot.q_max[:, k]) + tol for k in range(4)]
+    offs = [col(off[:, k]) for k in range(4)]
+    bounds = [[col(robot.q_min[:, k] + off[:, k]), col(robot.q_max[:, k] + off[:, k])] for k in (1, 2, 3)]
+    bounds[1] += [col(jnp.zeros(6)), col(jnp.full(6, jnp.pi))]
 
+    def to_q(k, th):
+        return qn[k] + wrap_angle(th - offs[k] - qn[k])
 
-def _closed_form_core(robot: Robot, p) -> IKResult:
-    q, geom_ok = closed_form_soa(robot, p[:, 0], p[:, 1], p[:, 2])
-    return _finish(robot, jnp.stack(q, -1), p, geom_ok)
+    best = None
+    for flip, r in ((0, radial), (1, -radial))[:2 if full else 1]:  # joint 1 facing the target, or turned by π
+        q1 = keep(to_q(0, _angle_diff(ry, rx, -sig * lateral, r)), one)
+        q1_ok = (q1 >= lo[0]) & (q1 <= hi[0]) & (radial2 >= 0)
+        X = r - a0
+        cands = _planar_candidates(X, Y, a1, a2, a3, phi0, knee, bounds, one, full)
+        for th2, th3, th4, phi, exists in cands:
+            q = [q1, to_q(1, th2), to_q(2, th3), to_q(3, th4)]
+            ok = q1_ok & exists
+            if full:  # near a tangency a rounded |c| ≤ 1 can pass: check the planar foot itself
+                (s2, c2), (s23, c23), (sf, cf) = sin_cos(th2), sin_cos(th2 + th3), sin_cos(phi)
+                ex, ey = a1 * c2 + a2 * c23 + a3 * cf - X, a1 * s2 + a2 * s23 + a3 * sf - Y
+                ok = ok & (ex * ex + ey * ey <= robot.ik_tolerance ** 2)
+            for k in (1, 2, 3):
+                ok = ok & (q[k] >= lo[k]) & (q[k] <= hi[k])
+            cost = (jnp.abs(wrap_angle(phi - phi0)) + _KNEE_TIE * (wrap_angle(th3) * knee < 0)
+                    + _YAW_TIE * flip)
+            cost = jnp.where(ok, cost, jnp.inf)
+            cost, q = keep((cost, q), one)
+            ok = cost < jnp.inf
+            if best is None:  # the rule's own solution: the answer where nothing is feasible
+                best = (cost, q, ok)
+                continue
+            take = ok & (cost < best[0])
+            best = keep((jnp.where(take, cost, best[0]),
+                         [jnp.where(take, qc, qb) for qc, qb in zip(q, best[1])], best[2] | ok), one)
+    return best[1], best[2]
 
 
 @batched("(6,4)->(6,3,4)")
@@ -237,12 +397,15 @@ def _lm_core(robot: Robot, p, q0, n_iter: int) -> IKResult:
     return _finish(robot, q, p)
 
 
-def solve_ik(robot: Robot, feet_body, q_init=None, method: str = "numerical") -> IKResult:
+def solve_ik(robot: Robot, feet_body, q_init=None, method: str = "auto") -> IKResult:
     """IK for all six legs: feet in B ``(..., 6, 3)`` → :class:`IKResult` (``q (..., 6, 4)``).
 
-    ``method``: ``"numerical"`` (Levenberg-Marquardt, any DH structure and rule, warm-startable
-    with ``q_init``), ``"closed_form"`` (the fast path; rule ``foot_angle`` only) or ``"auto"``
-    (closed form where the robot admits it).
+    ``method``: ``"auto"`` (default: the complete closed form where the robot admits it, else
+    numerical), ``"closed_form"`` (rule ``foot_angle`` on a yaw + three pitch joints leg: the
+    rule's solution where it is within the joint limits, else the feasible foot angle nearest
+    to it; see :func:`closed_form_soa`) or ``"numerical"`` (Levenberg-Marquardt, any DH
+    structure and rule, warm-startable with ``q_init``; it keeps the rule exactly and so does
+    not search other foot angles).
     """
     if method == "auto":
         method = "closed_form" if robot.closed_form else "numerical"

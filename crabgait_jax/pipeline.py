@@ -14,7 +14,7 @@ from ._batching import per_leg
 from ._fastmath import sin_cos
 from ._fusion import keep, runtime_one
 from .gaits import Schedule
-from .ik import closed_form_soa, ik_verdict
+from .ik import _limit_tol, closed_form_soa, ik_verdict
 from .kinematics import joint_thetas, leg_chain_soa
 from .loads import Current, loads_soa, net_load
 from .margins import SOFT_MIN_TEMPERATURE, all_margins, all_margins_soa, hard_min, soft_min
@@ -123,7 +123,9 @@ def _cycle_verdicts_soa(robot: Robot, schedule: Schedule, params: GaitParams, m:
     qd = [periodic_rate(qk, dt, -1) for qk in q]  # joint speeds, as joint_speeds_periodic
     rate = [jnp.abs(v) / col(robot.qd_max[:, k]) for k, v in enumerate(qd)]
     ratio = jnp.max(jnp.stack([jnp.max(r, red) for r in rate]), 0)
-    within = jnp.all(jnp.stack([jnp.all((qk >= col(robot.q_min[:, k])) & (qk <= col(robot.q_max[:, k])), red)
+    tol = _limit_tol(q[0].dtype)  # the IK's own: a solution on a limit is within it
+    within = jnp.all(jnp.stack([jnp.all((qk >= col(robot.q_min[:, k] - tol))
+                                        & (qk <= col(robot.q_max[:, k] + tol)), red)
                                 for k, qk in enumerate(q)]), 0)
     reachable = jnp.all(reachable, red)
     out = dict(
@@ -178,7 +180,7 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     kin = cycle_kinematics_soa(robot, schedule, params, n, one)
     # IK targets: one contiguous (6, N) row per coordinate, samples (set-major) as the minor axis
     x, y, z = keep([c.reshape(6, N) for c in kin["feet_body"]], one)
-    q, geom_ok = closed_form_soa(robot, x, y, z)
+    q, geom_ok = closed_form_soa(robot, x, y, z, one)
     qn = robot.q_nominal.astype(x.dtype)
     q = keep([jnp.where(jnp.isfinite(qk), qk, qn[:, k, None]) for k, qk in enumerate(q)], one)
     off = joint_thetas(robot, jnp.zeros_like(qn))

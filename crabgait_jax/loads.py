@@ -33,7 +33,7 @@ from ._fastmath import sin_cos
 from ._fusion import keep
 from .kinematics import leg_points
 from .robot import Robot
-from .spatial import mv, rpy_matrix
+from .spatial import mm, mv, rpy_matrix
 
 __all__ = ["Current", "current", "Loads", "net_load", "loads_soa", "current_at_height", "body_frame"]
 
@@ -59,7 +59,12 @@ def current(speed=0.0, direction=0.0, dtype=None) -> Current:
 
 class Loads(NamedTuple):
     """Net non-contact load in G: ``force (..., 3)`` N, ``moment (..., 3)`` N m about G's origin,
-    ``com (..., 3)`` the centre of mass, and the parts (``gravity``, ``buoyancy``, ``drag`` forces)."""
+    ``com (..., 3)`` the centre of mass, the parts (``gravity``, ``buoyancy``, ``drag`` forces),
+    and ``tensor (..., 3, 3)`` N m: ``Σ_k p_k ⊗ F_k`` over every load ``F_k`` and the point
+    ``p_k`` in G where it acts (gravity at the COM, buoyancy at the centre of buoyancy, hull drag
+    at the centre of pressure, each link's drag at its mid-point). The moment is its
+    antisymmetric part; the energy margin under these loads needs the rest
+    (:func:`crabgait_jax.margins.energy_margin`)."""
 
     force: jax.Array
     moment: jax.Array
@@ -67,6 +72,7 @@ class Loads(NamedTuple):
     gravity: jax.Array
     buoyancy: jax.Array
     drag: jax.Array
+    tensor: jax.Array
 
 
 def body_frame(body_pose):
@@ -100,7 +106,7 @@ def net_load(robot: Robot, q, body_pose, cur: Current) -> Loads:
     return Loads(*_net_load(robot, q, body_pose, cur.speed, cur.direction))
 
 
-@batched("(6,4),(6),(),()->(3),(3),(3),(3),(3),(3)")
+@batched("(6,4),(6),(),()->(3),(3),(3),(3),(3),(3),(3,3)")
 def _net_load(robot: Robot, q, body_pose, speed, direction):
     """Per-sample core, evaluated in the body frame B (the leg points never leave it): weighted
     sums of link COMs are moved to G once, and the leg drag is summed in B and rotated once.
@@ -151,7 +157,11 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     m_leg = mv(R, m_leg_b) + jnp.cross(p, f_leg)  # about G's origin
     force = f_grav + f_buoy + f_body + f_leg
     moment = jnp.cross(com, f_grav) + jnp.cross(cob, f_buoy) + jnp.cross(cop, f_body) + m_leg
-    return force, moment, com, f_grav, f_buoy, f_body + f_leg
+    # Σ p ⊗ F: the leg terms summed in B, Σ (R m + p) ⊗ (R f) = R (Σ m ⊗ f) Rᵀ + p ⊗ F_leg
+    x_b = jnp.stack([jnp.stack([jnp.sum(mi * fj) for fj in (fx, fy, fz)]) for mi in (mx, my, mz)])
+    tensor = (jnp.outer(com, f_grav) + jnp.outer(cob, f_buoy) + jnp.outer(cop, f_body)
+              + mm(mm(R, x_b), R.T) + jnp.outer(p, f_leg))
+    return force, moment, com, f_grav, f_buoy, f_body + f_leg, tensor
 
 
 def _legsum(x):
@@ -168,7 +178,8 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, one=None) -> 
     ``origins`` (5) and ``coms`` (4): lists of ``[x, y, z]`` of ``(6, *batch)`` arrays in B, as from
     :func:`crabgait_jax.kinematics.leg_chain_soa`; ``R`` the body attitude as a 3 × 3 nested list
     and ``p`` its position as a list of 3, of ``(*batch)`` arrays; ``speed``, ``direction``
-    ``(*batch)``. Returns :class:`Loads` whose fields are lists of 3 ``(*batch)`` arrays (in G).
+    ``(*batch)``. Returns :class:`Loads` whose fields are lists of 3 ``(*batch)`` arrays (in G;
+    ``tensor`` a 3 × 3 nested list).
 
     The mass- and volume-weighted sums of the link COMs are moved to G once, only the heights of
     the link mid-points are taken in G (for the profile), and the leg drag is summed in B and
@@ -216,6 +227,7 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, one=None) -> 
     # speed v(z_G(m)): v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
     # f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)
     f_b, m_b = [zero] * 3, [zero] * 3
+    x_b = [[zero] * 3 for _ in range(3)]  # Σ m ⊗ f of the links, in B
     c0 = 0.5 * rho * robot.leg_cd * robot.leg_diameter
     # per-sample values meet the per-leg (6, *batch) arrays with an explicit leg axis
     R2, p2, sp = [R[2][j][None] for j in range(3)], p[2][None], jnp.asarray(speed)[None]
@@ -236,10 +248,18 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, one=None) -> 
         mf = cross(m_, f_)
         f_b = [f_b[i] + _legsum(f_[i]) for i in range(3)]
         m_b = [m_b[i] + _legsum(mf[i]) for i in range(3)]
-    f_b, m_b = keep((f_b, m_b), one)
+        x_b = [[x_b[i][j] + _legsum(m_[i] * f_[j]) for j in range(3)] for i in range(3)]
+    f_b, m_b, x_b = keep((f_b, m_b, x_b), one)
     f_leg = rot(f_b)
     m_leg = [a + b for a, b in zip(rot(m_b), cross(p, f_leg))]  # about G's origin
     force = [f_grav[i] + f_buoy[i] + f_body[i] + f_leg[i] for i in range(3)]
     terms = [cross(com, f_grav), cross(cob, f_buoy), cross(cop, f_body), m_leg]
     moment = [sum(t[i] for t in terms) for i in range(3)]
-    return keep(Loads(force, moment, com, f_grav, f_buoy, [f_body[i] + f_leg[i] for i in range(3)]), one)
+    # Σ p ⊗ F (see Loads): R (Σ m ⊗ f) Rᵀ + p ⊗ F_leg for the links; gravity and buoyancy are vertical
+    rx = [rot([x_b[0][j], x_b[1][j], x_b[2][j]]) for j in range(3)]  # columns of R X
+    rxr = [[sum(rx[k][i] * R[j][k] for k in range(3)) for j in range(3)] for i in range(3)]
+    tensor = [[rxr[i][j] + p[i] * f_leg[j] + cop[i] * f_body[j]
+               + (com[i] * f_grav[2] + cob[i] * f_buoy[2] if j == 2 else 0.0)
+               for j in range(3)] for i in range(3)]
+    return keep(Loads(force, moment, com, f_grav, f_buoy, [f_body[i] + f_leg[i] for i in range(3)],
+                      tensor), one)

@@ -37,7 +37,7 @@ from ._fusion import keep
 from .loads import Loads
 
 __all__ = [
-    "ssm", "longitudinal_margin", "ssm_fluid", "nesm", "force_angle", "ground_point",
+    "ssm", "longitudinal_margin", "ssm_fluid", "nesm", "energy_margin", "force_angle", "ground_point",
     "all_margins", "all_margins_soa", "hard_min", "soft_min", "NO_SUPPORT", "SOFT_MIN_TEMPERATURE",
 ]
 
@@ -103,10 +103,6 @@ def _edges(feet, contact) -> _Edges:
                   valid, valid & left & right)
 
 
-def _n_contact(contact, n):
-    return n if contact is None else jnp.sum(contact, 0)
-
-
 def _line_dist(ed: _Edges, px, py):
     """Signed distance of ``(px, py)`` to each edge line, positive on the interior (left) side."""
     px, py = px[None], py[None]
@@ -121,21 +117,27 @@ def _seg_dist(ed: _Edges, px, py):
     return jnp.sqrt(dx * dx + dy * dy + 1e-30)
 
 
+def _has_support(ed: _Edges):
+    """Whether the contact feet span a support at all: at least one hull edge of non-zero length
+    (none: fewer than two distinct contact feet — no feet, one foot, or coincident feet)."""
+    return jnp.any(ed.valid, 0)
+
+
 def _inside(ed: _Edges, ld):
     """Whether the point is inside the support polygon (never inside a degenerate segment)."""
     return jnp.all(jnp.where(ed.valid, ld >= 0, True), 0) & ~jnp.any(ed.degenerate, 0)
 
 
-def _ssm_edges(ed: _Edges, n_contact, p):
+def _ssm_edges(ed: _Edges, p):
     ld = _line_dist(ed, p[0], p[1])
     d_in = jnp.min(jnp.where(ed.valid, ld, _BIG), 0)
     d_out = jnp.min(jnp.where(ed.valid, _seg_dist(ed, p[0], p[1]), _BIG), 0)
     out = jnp.where(_inside(ed, ld), d_in, -d_out)
-    return jnp.where(n_contact >= 2, out, NO_SUPPORT), ld
+    return jnp.where(_has_support(ed), out, NO_SUPPORT), ld
 
 
 def _ssm_core(xy, contact, p):
-    return _ssm_edges(_edges(xy, contact), _n_contact(contact, 6), p)[0]
+    return _ssm_edges(_edges(xy, contact), p)[0]
 
 
 def ssm(feet, contact, point):
@@ -161,7 +163,7 @@ def _long_edges(ed: _Edges, p, direction, s):
 
 def _long_core(xy, contact, p, direction):
     ed = _edges(xy, contact)
-    return _long_edges(ed, p, direction, _ssm_edges(ed, _n_contact(contact, 6), p)[0])
+    return _long_edges(ed, p, direction, _ssm_edges(ed, p)[0])
 
 
 def longitudinal_margin(feet, contact, point, direction):
@@ -190,7 +192,7 @@ def _unit_axes(ed: _Edges):
     return ed.ex / n, ed.ey / n, ed.ez / n
 
 
-def _nesm_edges(ed: _Edges, ld, n_contact, com):
+def _nesm_edges(ed: _Edges, ld, com):
     ux, uy, uz = _unit_axes(ed)
     rx, ry, rz = com[0][None] - ed.ax, com[1][None] - ed.ay, com[2][None] - ed.az
     ru = rx * ux + ry * uy + rz * uz
@@ -201,12 +203,12 @@ def _nesm_edges(ed: _Edges, ld, n_contact, com):
     d_in = jnp.min(jnp.where(ed.valid, rise, _BIG), 0)
     d_out = jnp.min(jnp.where(ed.valid & ((ld < 0) | ed.degenerate), rise, _BIG), 0)
     out = jnp.where(_inside(ed, ld), d_in, -d_out)
-    return jnp.where(n_contact >= 2, out, NO_SUPPORT)
+    return jnp.where(_has_support(ed), out, NO_SUPPORT)
 
 
 def _nesm_core(feet, contact, com):
     ed = _edges(feet, contact)
-    return _nesm_edges(ed, _line_dist(ed, com[0], com[1]), _n_contact(contact, 6), com)
+    return _nesm_edges(ed, _line_dist(ed, com[0], com[1]), com)
 
 
 def nesm(feet, contact, com):
@@ -215,7 +217,7 @@ def nesm(feet, contact, com):
     return f(feet, contact, com)
 
 
-def _fa_edges(ed: _Edges, n_contact, com, force, moment_com):
+def _fa_edges(ed: _Edges, com, force, moment_com):
     ux, uy, uz = _unit_axes(ed)
 
     def proj(vx, vy, vz):  # the part normal to the axis
@@ -245,12 +247,11 @@ def _fa_edges(ed: _Edges, n_contact, com, force, moment_com):
     kmin = jnp.min(jnp.where(ed.valid, key, _BIG), 0)
     out = jnp.where(kmin >= -1.0, arccos(jnp.clip(-kmin, -1.0, 1.0)),
                     -arccos(jnp.clip(kmin + 2.0, -1.0, 1.0)))
-    out = jnp.where(jnp.any(ed.valid, 0), out, _BIG)
-    return jnp.where(n_contact >= 2, out, NO_SUPPORT)
+    return jnp.where(_has_support(ed), out, NO_SUPPORT)
 
 
 def _fa_core(feet, contact, com, force, moment_com):
-    return _fa_edges(_edges(feet, contact), _n_contact(contact, 6), com, force, moment_com)
+    return _fa_edges(_edges(feet, contact), com, force, moment_com)
 
 
 def force_angle(feet, contact, com, loads: Loads):
@@ -261,19 +262,79 @@ def force_angle(feet, contact, com, loads: Loads):
     return f(feet, contact, com, loads.force, moment_com)
 
 
-def _all_core(feet, contact, com, gpt, down, direction, force, moment_com, one=None):
+def _energy_edges(ed: _Edges, force, tensor, down):
+    """Energy margin per support state from the loads' resultant ``force`` (3) and moment tensor
+    ``tensor`` (3 × 3, ``Σ p_k ⊗ F_k`` about G's origin; entries broadcast against the edges).
+
+    Per edge (unit axis u through a): with r_k = p_k − a, ``A = Σ F_k · r⊥_k`` and
+    ``B = Σ F_k · (u × r_k) = u · (M − a × F)``, the work against the loads of a rigid rotation
+    θ about the edge is ``W(θ) = (1 − cos θ) A − sin θ B``, whose barrier is
+    ``E = A + √(A² + B²)``; ``A = tr T − F·a − uᵀ T u + (F·u)(a·u)`` from the tensor. The
+    loads hold the robot down about the edge when ``B ≤ 0`` (``W'(0) = −B ≥ 0``).
+    """
+    ux, uy, uz = _unit_axes(ed)
+    u, a = (ux, uy, uz), (ed.ax, ed.ay, ed.az)
+    F = [force[i][None] for i in range(3)]
+    T = [[tensor[i][j][None] for j in range(3)] for i in range(3)]
+    trace = T[0][0] + T[1][1] + T[2][2]
+    moment = (T[1][2] - T[2][1], T[2][0] - T[0][2], T[0][1] - T[1][0])  # Σ p × F
+    fa = F[0] * a[0] + F[1] * a[1] + F[2] * a[2]
+    fu = F[0] * u[0] + F[1] * u[1] + F[2] * u[2]
+    au = a[0] * u[0] + a[1] * u[1] + a[2] * u[2]
+    utu = sum(u[i] * (T[i][0] * u[0] + T[i][1] * u[1] + T[i][2] * u[2]) for i in range(3))
+    A = trace - fa - utu + fu * au
+    m_a = [moment[0] - (a[1] * F[2] - a[2] * F[1]), moment[1] - (a[2] * F[0] - a[0] * F[2]),
+           moment[2] - (a[0] * F[1] - a[1] * F[0])]
+    B = u[0] * m_a[0] + u[1] * m_a[1] + u[2] * m_a[2]
+    tiny = 1e-30
+    E = A + jnp.sqrt(A * A + B * B + tiny)
+    norm = jnp.sqrt(F[0] * F[0] + F[1] * F[1] + F[2] * F[2] + tiny)
+    m = E / norm
+    holds = jnp.all(jnp.where(ed.valid, B <= 0, True), 0) & ~jnp.any(ed.degenerate, 0)
+    d_in = jnp.min(jnp.where(ed.valid, m, _BIG), 0)
+    d_out = jnp.min(jnp.where(ed.valid & ((B > 0) | ed.degenerate), m, _BIG), 0)
+    out = jnp.where(holds, d_in, -d_out)
+    return jnp.where(_has_support(ed) & down, out, NO_SUPPORT)
+
+
+def _energy_core(feet, contact, forces, points):
+    force = jnp.sum(forces, 0)
+    tensor = jnp.sum(points[:, :, None] * forces[:, None, :], 0)
+    return _energy_edges(_edges(feet, contact), force, tensor, force[2] < -1e-9)
+
+
+def energy_margin(feet, contact, forces, points):
+    """Energy stability margin ``(...)`` m under any constant loads: feet ``(..., 6, 3)``,
+    ``contact (..., 6)``, ``forces (..., L, 3)`` N in G and ``points (..., L, 3)`` m in G where each
+    acts.
+
+    Per support edge i (the axis through two adjacent hull feet, unit ``u_i``, through ``a_i``)
+    the robot is turned rigidly about the edge with every load held constant in G; the work done
+    against the loads is ``W_i(θ) = (1 − cos θ) A_i − sin θ B_i``, ``A_i = Σ_k F_k · r⊥_k``,
+    ``B_i = Σ_k F_k · (u_i × r_k)``, ``r_k = p_k − a_i``, and ``E_i = A_i + √(A_i² + B_i²)`` is its
+    barrier. The margin is ``min_i E_i / |Σ_k F_k|`` when the loads hold the robot down about
+    every edge (``B_i ≤ 0``), else ``−min E_i / |Σ F|`` over the edges it tips about. With the
+    weight alone at the COM it is Hirose's :func:`nesm`. ``NO_SUPPORT`` when the feet span no
+    support or the loads do not press the robot down (``Σ F_z ≥ 0``); never positive on a
+    segment (collinear feet).
+    """
+    f = jnp.vectorize(_energy_core, signature="(6,3),(6),(l,3),(l,3)->()")
+    return f(feet, contact, forces, points)
+
+
+def _all_core(feet, contact, com, gpt, down, direction, force, moment_com, tensor, one=None):
     """Every margin of one support state, sharing one edge search. ``contact`` may be ``None``;
     ``one``: a run-time 1.0 to have XLA keep the edges in memory (see :mod:`crabgait_jax._fusion`)."""
     ed = keep(_edges(feet, contact), one)
-    nc = _n_contact(contact, feet.shape[0])
-    s, ld = _ssm_edges(ed, nc, com)
+    s, ld = _ssm_edges(ed, com)
     return (s, _long_edges(ed, com, direction, s),
-            jnp.where(down, _ssm_edges(ed, nc, gpt)[0], NO_SUPPORT),
-            _nesm_edges(ed, ld, nc, com),
-            _fa_edges(ed, nc, com, force, moment_com))
+            jnp.where(down, _ssm_edges(ed, gpt)[0], NO_SUPPORT),
+            _nesm_edges(ed, ld, com),
+            _fa_edges(ed, com, force, moment_com),
+            _energy_edges(ed, force, tensor, down))
 
 
-_ORDER = ("ssm", "longitudinal", "ssm_fluid", "nesm", "force_angle")
+_ORDER = ("ssm", "longitudinal", "ssm_fluid", "nesm", "force_angle", "nesm_fluid")
 
 
 def all_margins(feet, contact, com, loads: Loads, direction) -> dict:
@@ -289,8 +350,8 @@ def all_margins(feet, contact, com, loads: Loads, direction) -> dict:
         return all_margins_static(feet, contact, com, loads, direction)
     gpt, down = ground_point(loads)
     moment_com = loads.moment - jnp.cross(com, loads.force)
-    f = jnp.vectorize(_all_core, signature="(6,3),(6),(3),(2),(),(2),(3),(3)->(),(),(),(),()")
-    out = f(feet, contact, com, gpt, down, direction[..., :2], loads.force, moment_com)
+    f = jnp.vectorize(_all_core, signature="(6,3),(6),(3),(2),(),(2),(3),(3),(3,3)->(),(),(),(),(),()")
+    out = f(feet, contact, com, gpt, down, direction[..., :2], loads.force, moment_com, loads.tensor)
     return dict(zip(_ORDER, out))
 
 
@@ -333,7 +394,7 @@ def all_margins_static(feet, contact: np.ndarray, com, loads: Loads, direction) 
     """
     gpt, down = ground_point(loads)
     moment_com = loads.moment - jnp.cross(com, loads.force)
-    per_k = [com, gpt, down, direction[..., :2], loads.force, moment_com]
+    per_k = [com, gpt, down, direction[..., :2], loads.force, moment_com, loads.tensor]
     groups = _support_groups(contact)
     results = []
     for legs, runs in groups:
@@ -341,22 +402,24 @@ def all_margins_static(feet, contact: np.ndarray, com, loads: Loads, direction) 
             [jax.lax.slice_in_dim(x, a, b, axis=x.ndim - nd - 1) for a, b in runs], axis=x.ndim - nd - 1)
         if len(legs) < 2:
             n = sum(b - a for a, b in runs)
-            results.append([jnp.full(feet.shape[:-3] + (n,), NO_SUPPORT, feet.dtype)] * 5)
+            results.append([jnp.full(feet.shape[:-3] + (n,), NO_SUPPORT, feet.dtype)] * len(_ORDER))
             continue
         f_g = take(feet, 2)
         f_g = jnp.stack([f_g[..., i, :] for i in legs], -2)
-        args = [take(x, nd) for x, nd in zip(per_k, (1, 1, 0, 1, 1, 1))]
+        args = [take(x, nd) for x, nd in zip(per_k, (1, 1, 0, 1, 1, 1, 2))]
         c = len(legs)
         core = jnp.vectorize(lambda f, *a: _all_core(f, None, *a),
-                             signature=f"({c},3),(3),(2),(),(2),(3),(3)->(),(),(),(),()")
+                             signature=f"({c},3),(3),(2),(),(2),(3),(3),(3,3)->(),(),(),(),(),()")
         results.append(core(f_g, *args))
     return _reassemble(groups, results)
 
 
-def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, one=None) -> dict:
+def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, tensor,
+                    one=None) -> dict:
     """Every margin of a static support schedule ``contact (K, 6)`` (NumPy bool), coordinates
     first and the samples as the minor axis (structure of arrays): ``feet (6, 3, ..., K)`` in G,
-    ``com``, ``force``, ``moment`` (about G's origin) ``(3, ..., K)`` and ``direction (2, ..., K)``
+    ``com``, ``force``, ``moment`` (about G's origin) ``(3, ..., K)``, ``direction (2, ..., K)``
+    and the loads' ``tensor`` (3 × 3 of ``(..., K)``; see :class:`crabgait_jax.loads.Loads`)
     — arrays or lists of ``(..., K)`` arrays. Returns the dict of :func:`all_margins`, ``(..., K)``:
     the values of :func:`all_margins_static`, by the same per-sample cores on wide arrays.
     """
@@ -374,12 +437,12 @@ def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, on
 
         if len(legs) < 2:
             n = sum(b - a for a, b in runs)
-            results.append([jnp.full(down.shape[:-1] + (n,), NO_SUPPORT, fz.dtype)] * 5)
+            results.append([jnp.full(down.shape[:-1] + (n,), NO_SUPPORT, fz.dtype)] * len(_ORDER))
             continue
         f_g = jnp.stack([jnp.stack([take(feet[i][c]) for c in range(3)]) for i in legs])
         vec = lambda v, n: [take(v[c]) for c in range(n)]  # noqa: E731
         results.append(_all_core(f_g, None, vec(C, 3), vec(gpt, 2), take(down), vec(direction, 2),
-                                 vec(F, 3), vec(moment_com, 3), one))
+                                 vec(F, 3), vec(moment_com, 3), [vec(row, 3) for row in tensor], one))
     return _reassemble(groups, results)
 
 

@@ -32,7 +32,7 @@ __all__ = ["OptimizeConfig", "load_optimize_config", "parse_optimize_config", "o
            "OBJECTIVES", "MARGINS"]
 
 OBJECTIVES = ("max_speed", "max_margin", "weighted")
-MARGINS = ("ssm", "ssm_fluid", "nesm", "force_angle")
+MARGINS = ("ssm", "ssm_fluid", "nesm", "force_angle", "nesm_fluid")
 OPTIMIZERS = ("adam", "adamw", "sgd")
 SCHEDULES = ("constant", "cosine", "exponential")
 POLISH_STARTS = 8  # feasible starts refined on the hard metrics after the gradient phase
@@ -364,7 +364,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         "params_si": full,
         "speed": float(m["speed"]),
         "margins_hard_min": {k: float(m[f"{k}_min"]) for k in ("ssm", "ssm_fluid", "nesm", "force_angle",
-                                                                "longitudinal")},
+                                                                "longitudinal", "nesm_fluid")},
         "joint_speed_max": float(m["joint_speed_max"]), "joint_speed_ratio": float(m["joint_speed_ratio"]),
         "reachable": bool(m["reachable"]),
         "slack": verdicts[best]["slack"], "objective_hard": float(hard_obj[best]),

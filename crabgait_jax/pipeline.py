@@ -24,11 +24,12 @@ from .trajectory import (GaitParams, cycle_kinematics_soa, cycle_tables, gait_tr
 
 __all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "METRIC_NAMES", "MARGIN_NAMES"]
 
-MARGIN_NAMES = ("ssm", "ssm_fluid", "nesm", "force_angle", "longitudinal")
+MARGIN_NAMES = ("ssm", "ssm_fluid", "nesm", "force_angle", "longitudinal", "nesm_fluid")
 METRIC_NAMES = (
     "speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "longitudinal_min",
     "ssm_soft", "ssm_fluid_soft", "nesm_soft", "force_angle_soft", "reachable",
     "within_limits", "joint_speed_max", "joint_speed_ratio", "ik_residual_max", "feasible",
+    "nesm_fluid_min", "nesm_fluid_soft",
 )
 
 
@@ -36,7 +37,8 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     """Per-sample margins for ``q (..., 6, 4)``, ``body_pose (..., 6)``, ``feet_ground (..., 6, 3)``,
     ``contact (..., 6)`` (a NumPy ``(K, 6)`` schedule takes the static fast path), motion
     ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
-    (``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``) and ``com_ground (..., 3)``.
+    (``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid``) and
+    ``com_ground (..., 3)``.
     """
     loads = net_load(robot, q, body_pose, cur)
     feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
@@ -135,6 +137,7 @@ def _cycle_verdicts_soa(robot: Robot, schedule: Schedule, params: GaitParams, m:
         longitudinal_min=hard_min(m["longitudinal"]),
         ssm_soft=soft_min(m["ssm"], temperature), ssm_fluid_soft=soft_min(m["ssm_fluid"], temperature),
         nesm_soft=soft_min(m["nesm"], temperature),
+        nesm_fluid_min=hard_min(m["nesm_fluid"]), nesm_fluid_soft=soft_min(m["nesm_fluid"], temperature),
         force_angle_soft=soft_min(m["force_angle"], temperature),
         reachable=reachable, within_limits=within,
         joint_speed_max=jnp.max(jnp.stack([jnp.max(jnp.abs(v), red) for v in qd]), 0),
@@ -198,7 +201,7 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     contact = cycle_tables(schedule, n).contact
     feet_g = jnp.stack(kin["feet_ground"], 1)  # (6, 3, B, K); z = 0 in contact by construction
     m = all_margins_soa(feet_g, contact, sets(ld.com), sets(ld.force),
-                        sets(ld.moment), direction, one)
+                        sets(ld.moment), direction, [sets(row) for row in ld.tensor], one)
     legs = lambda v: v.reshape(6, B, K)  # noqa: E731  (6, N) -> (6, B, K): no data movement
     return _cycle_verdicts_soa(robot, schedule, params, m, [legs(qk) for qk in q], legs(reachable),
                                legs(residual), n, temperature)

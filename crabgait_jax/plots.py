@@ -111,7 +111,7 @@ def stick_figure(ax, legs_k, hull_k, contact_k=None, view="top", com=None, suppo
 
 
 def margin_traces(ax, t, arrays):
-    for name in ("ssm", "ssm_fluid", "nesm", "longitudinal"):
+    for name in ("ssm", "ssm_fluid", "nesm", "nesm_fluid", "longitudinal"):
         if name in arrays:
             ax.plot(t, arrays[name], label=name)
     ax.axhline(0.0, color="k", lw=0.8)

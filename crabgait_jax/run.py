@@ -32,7 +32,7 @@ __all__ = ["Segment", "RunResult", "simulate_run", "unreachable_report", "save_r
 
 NPZ_FIELDS = ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_ground", "body_pose", "q",
               "reachable", "ik_residual", "com_ground", "ssm", "ssm_fluid", "nesm", "force_angle",
-              "longitudinal")
+              "longitudinal", "nesm_fluid")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,7 +86,7 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     ``gait_names``, −1 for posture phases), ``segment (K,)``, ``phase (K,)`` (−1 posture),
     ``contact (K, 6)``, ``feet_body``/``feet_ground (K, 6, 3)``, ``body_pose (K, 6)``,
     ``q (K, 6, 4)``, ``reachable``/``ik_residual (K, 6)``, ``com_ground (K, 3)`` and the margins
-    ``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal (K,)``.
+    ``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid (K,)``.
     """
     if not segments:
         raise ValueError("a run needs at least one segment")

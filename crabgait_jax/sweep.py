@@ -48,7 +48,7 @@ CALL_BLOCKS = 2
 CALL_SETS = BLOCK * CALL_BLOCKS  # parameter sets per device per kernel call
 RESULT_METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min",
                   "longitudinal_min", "reachable", "within_limits", "joint_speed_max",
-                  "joint_speed_ratio", "ik_residual_max", "feasible")
+                  "joint_speed_ratio", "ik_residual_max", "feasible", "nesm_fluid_min")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -482,7 +482,7 @@ def best_feasible(cfg: SweepConfig, arrays: dict) -> dict:
         entry = {a.name: float(arrays[a.name][j]) for a in cfg.axes}
         entry.update({k: float(arrays[k][j]) for k in ("speed", "ssm_min", "ssm_fluid_min",
                                                         "nesm_min", "force_angle_min",
-                                                        "joint_speed_max")})
+                                                        "joint_speed_max", "nesm_fluid_min")})
         entry["index"] = int(j)
         out[g] = entry
     return out
@@ -495,7 +495,7 @@ def write_plots(cfg: SweepConfig, arrays: dict, out: Path):
     hm.mkdir(exist_ok=True)
     grid_axes = [a for a in cfg.axes if a.values is not None and len(a.values) > 1] \
         if cfg.sampling == "grid" else []
-    margins = ("ssm_fluid_min", "ssm_min", "nesm_min", "force_angle_min")
+    margins = ("ssm_fluid_min", "ssm_min", "nesm_min", "nesm_fluid_min", "force_angle_min")
     M = cfg.per_gait
     for gi, g in enumerate(cfg.gaits if grid_axes else ()):
         sl = slice(gi * M, (gi + 1) * M)
@@ -529,7 +529,8 @@ def write_plots(cfg: SweepConfig, arrays: dict, out: Path):
 
 
 def format_best_table(summary: dict) -> str:
-    rows = ["gait  feasible  best speed [m/s]  ssm_min [m]  ssm_fluid_min [m]  nesm_min [m]  parameters"]
+    rows = ["gait  feasible  best speed [m/s]  ssm_min [m]  ssm_fluid_min [m]  nesm_min [m]  "
+            "nesm_fluid_min [m]  parameters"]
     for g, b in summary["best_feasible"].items():
         n = summary["feasible_count"][g]
         if b is None:
@@ -537,7 +538,9 @@ def format_best_table(summary: dict) -> str:
             continue
         extras = ", ".join(f"{k}={v:.4g}" for k, v in b.items()
                            if k not in ("speed", "ssm_min", "ssm_fluid_min", "nesm_min",
-                                        "force_angle_min", "joint_speed_max", "index"))
+                                        "force_angle_min", "joint_speed_max", "index",
+                                        "nesm_fluid_min"))
         rows.append(f"{g:<5} {n:>8}  {b['speed']:>16.4f}  {b['ssm_min']:>11.3f}  "
-                    f"{b['ssm_fluid_min']:>17.3f}  {b['nesm_min']:>12.3f}  {extras}")
+                    f"{b['ssm_fluid_min']:>17.3f}  {b['nesm_min']:>12.3f}  "
+                    f"{b.get('nesm_fluid_min', float('nan')):>18.3f}  {extras}")
     return "\n".join(rows)

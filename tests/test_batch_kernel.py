@@ -63,7 +63,8 @@ def test_loads_soa_equals_per_sample_loads(robot):
     got = loads_soa(robot, origins, coms, [[R[:, i, j] for j in range(3)] for i in range(3)],
                     [p[:, i] for i in range(3)], cur.speed, cur.direction)
     for name, v in zip(got._fields, got):
-        np.testing.assert_allclose(np.stack(v, -1), np.asarray(getattr(ref_l, name)), rtol=1e-12,
+        v = np.stack([np.stack(row, -1) for row in v], -2) if name == "tensor" else np.stack(v, -1)
+        np.testing.assert_allclose(v, np.asarray(getattr(ref_l, name)), rtol=1e-12,
                                    atol=1e-9, err_msg=name)
 
 

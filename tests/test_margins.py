@@ -91,7 +91,7 @@ def test_nesm_flat_and_tilted():
 def _gravity_loads(com, m=100.0, g=9.81):
     com = _f(com)
     F = _f([0.0, 0.0, -m * g])
-    return Loads(F, jnp.cross(com, F), com, F, jnp.zeros(3), jnp.zeros(3))
+    return Loads(F, jnp.cross(com, F), com, F, jnp.zeros(3), jnp.zeros(3), jnp.outer(com, F))
 
 
 def test_force_angle_geometric_picture():
@@ -106,7 +106,7 @@ def test_force_angle_geometric_picture():
     assert float(force_angle(_f(SQUARE), c, _f(out), _gravity_loads(out))) == pytest.approx(-math.atan2(0.3, 0.8))
     # a sideways push tilts the force towards one edge
     F = _f([50.0, 0.0, -981.0])
-    push = Loads(F, jnp.cross(_f(com), F), _f(com), F, jnp.zeros(3), jnp.zeros(3))
+    push = Loads(F, jnp.cross(_f(com), F), _f(com), F, jnp.zeros(3), jnp.zeros(3), jnp.outer(_f(com), F))
     expect = math.atan2(0.75, 0.8) - math.atan2(50.0, 981.0)
     assert float(force_angle(_f(SQUARE), c, _f(com), push)) == pytest.approx(expect, abs=1e-9)
 
@@ -238,9 +238,15 @@ def test_margins_agree_with_numpy_reference_on_random_supports():
     contact[:, :2] = True  # at least two feet
     com = np.concatenate([rng.uniform(-1.0, 1.0, (n, 2)), rng.uniform(0.4, 0.9, (n, 1))], -1)
     F = np.concatenate([rng.uniform(-300, 300, (n, 2)), -rng.uniform(500, 2000, (n, 1))], -1)
-    M = np.cross(com, F) + rng.uniform(-50, 50, (n, 3))
-    s0, sf, ne, fa = ref.margins(feet, contact, com, F, M)
-    loads = Loads(_f(F), _f(M), _f(com), _f(F), _f(F), _f(F))
+    dm = rng.uniform(-50, 50, (n, 3))
+    M = np.cross(com, F) + dm
+    s0, sf, ne, fa = ref.margins(feet, contact, com, F, M)[:4]
+    # a tensor Σ p ⊗ F whose antisymmetric part is M (a couple dm beside the force at the COM)
+    couple = 0.5 * np.stack([np.stack([0 * dm[:, 0], dm[:, 2], -dm[:, 1]], -1),
+                             np.stack([-dm[:, 2], 0 * dm[:, 0], dm[:, 0]], -1),
+                             np.stack([dm[:, 1], -dm[:, 0], 0 * dm[:, 0]], -1)], -2)
+    tensor = com[:, :, None] * F[:, None, :] + couple
+    loads = Loads(_f(F), _f(M), _f(com), _f(F), _f(F), _f(F), _f(tensor))
     d = jnp.broadcast_to(_f([1.0, 0.0]), (n, 2))
     m = all_margins(_f(feet), jnp.asarray(contact), _f(com), loads, d)
     np.testing.assert_allclose(m["ssm"], s0, atol=1e-9)

@@ -1,17 +1,21 @@
 """An independent, vectorised NumPy implementation of the straight-walking pipeline (no posture
-offset): trajectory → closed-form IK → leg points → loads → margins → cycle minima.
+offset): schedule tables → trajectory → complete closed-form IK → leg points → loads → margins →
+cycle minima.
 
 It exists for the benchmark (the "NumPy script" users would otherwise write) and as a second
-implementation the JAX pipeline is checked against. Shapes: ``N`` parameter sets × ``K`` samples.
+implementation the JAX pipeline is checked against, so it imports nothing of the implementation
+but the robot's arrays and the gait vectors (``L_pair``, ``S``, continuous or not): its schedule
+tables, IK (planar geometry in complex numbers, the limit-aware candidates as circle
+intersections), loads (every load and the point where it acts) and margins (the energy margin
+summed load by load) are written again here. Shapes: ``N`` parameter sets × ``K`` samples.
 """
 
 from __future__ import annotations
 
 import itertools
+from types import SimpleNamespace
 
 import numpy as np
-
-from .trajectory import cycle_tables
 
 PAIRS = np.array(list(itertools.combinations(range(6), 2)))
 
@@ -22,9 +26,36 @@ def _np(robot):
     return jax.tree_util.tree_map(lambda x: np.asarray(x), robot)
 
 
+def tables(schedule, n):
+    """The cycle tables of a gait from its vectors alone: each phase of ``S`` swings the legs of
+    its ``L_pair`` row (the row past the last is the body phase); the body moves in every phase
+    of a continuous gait, in the body phases of a discontinuous one; eq 6 profiles at
+    ``u = j / n``."""
+    P, body_row = len(schedule.S), len(schedule.L_pair) + 1
+    swing = np.zeros((P, 6), bool)
+    for p, row in enumerate(schedule.S):
+        if row != body_row:
+            swing[p, [leg - 1 for leg in schedule.L_pair[row - 1]]] = True
+    moves = np.ones(P) if schedule.continuous else np.array([row == body_row for row in schedule.S], float)
+    frac = moves / moves.sum()
+    u = np.tile(np.arange(n) / n, P)
+    phase = np.repeat(np.arange(P), n)
+    start = np.cumsum(frac) - frac
+    beta = start[phase] + frac[phase] * 0.5 * (1 - np.cos(np.pi * u))
+    leg_phase = swing.argmax(0)
+    sigma = np.clip(phase[:, None] - leg_phase[None, :] + 0.5 * (1 - np.cos(np.pi * u))[:, None], 0, 1)
+    sigma = np.where(phase[:, None] == leg_phase[None], 0.5 * (1 - np.cos(np.pi * u))[:, None], sigma)
+    lift = np.where(swing[phase], 0.5 * (1 - np.cos(2 * np.pi * u))[:, None], 0.0)
+    # each foot is seen at its nominal place half-way through its stance (the previous cycle's
+    # body progress: the stance runs from the end of its swing phase round to its start)
+    beta_mid = (2 * start[leg_phase] + frac[leg_phase] - 1.0) / 2.0
+    return SimpleNamespace(u=u, phase=phase, beta=beta, sigma=sigma, lift=lift,
+                           contact=~swing[phase], beta_mid=beta_mid)
+
+
 def trajectory(r, schedule, n, stride, period, lift, height):
     """Feet in G and body position for straight walking: (N, K, 6, 3), (N, K, 3), t (N, K)."""
-    tabs = cycle_tables(schedule, n)
+    tabs = tables(schedule, n)
     N = stride.shape[0]
     dt = stride.dtype
     nom = _nominal(r).astype(dt)
@@ -51,34 +82,101 @@ def _nominal(r):
     return f
 
 
+def _wrap(x):
+    return np.angle(np.exp(1j * x))
+
+
+def _circles(c1, r1, c2, r2):
+    """Both intersections of the circles (centre ``c1``, radius ``r1``) and (``c2``, ``r2``),
+    complex; NaN where they do not meet."""
+    d = np.abs(c2 - c1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = (r1**2 - r2**2 + d**2) / (2 * d)
+        h = np.sqrt(r1**2 - a**2)
+        e = (c2 - c1) / d
+    mid = c1 + a * e
+    return mid + 1j * h * e, mid - 1j * h * e
+
+
 def ik(r, p):
-    """Closed-form IK (foot-angle rule) for feet in B ``(..., 6, 3)`` → q, reachable."""
+    """Complete, limit-aware closed-form IK (foot-angle rule) for feet in B ``(..., 6, 3)`` → q,
+    reachable: the rule's solution where it is within the limits, else the feasible foot angle
+    nearest to it over both knee and both yaw branches (see :func:`_search`)."""
     dt = p.dtype
-    sig = np.sign(np.sin(r.dh_alpha[:, 0])).astype(dt)
-    rel = p - r.base_pos.astype(dt)
-    d, a = r.dh_d.astype(dt), r.dh_a.astype(dt)
-    lat = d[:, 1] + d[:, 2] + d[:, 3]
-    rad2 = rel[..., 0] ** 2 + rel[..., 1] ** 2 - lat**2
-    rad = np.sqrt(np.maximum(rad2, 1e-6))
-    th1 = np.arctan2(rel[..., 1], rel[..., 0]) - np.arctan2(-sig * lat, rad)
-    X = rad - a[:, 0]
-    Y = sig * (rel[..., 2] - d[:, 0])
-    phi = sig * r.foot_angle.astype(dt)
-    Xw, Yw = X - a[:, 3] * np.cos(phi), Y - a[:, 3] * np.sin(phi)
-    c3 = (Xw**2 + Yw**2 - a[:, 1] ** 2 - a[:, 2] ** 2) / (2 * a[:, 1] * a[:, 2])
-    ok = (np.abs(c3) <= 1) & (rad2 > 0)
-    th_off = r.dh_theta.copy()
-    th_off[:, 0] += r.base_yaw
-    knee = np.where(np.sin(r.q_nominal[:, 2] + th_off[:, 2]) < 0, -1.0, 1.0).astype(dt)
-    th3 = knee * np.arccos(np.clip(c3, -1 + 1e-6, 1 - 1e-6))
-    th2 = np.arctan2(Yw, Xw) - np.arctan2(a[:, 2] * np.sin(th3), a[:, 1] + a[:, 2] * np.cos(th3))
-    th4 = phi - th2 - th3
-    q = np.stack([th1, th2, th3, th4], -1) - th_off.astype(dt)
-    qn = r.q_nominal.astype(dt)
-    dq = q - qn
-    q = qn + np.arctan2(np.sin(dq), np.cos(dq))
-    ok &= np.all((q >= r.q_min - 1e-5) & (q <= r.q_max + 1e-5), -1)
+    lim = 1e-5 if dt == np.float32 else 1e-9
+    q, ok = _search(r, p.reshape(-1, 6, 3), np.tile(np.arange(6), (p.size // 18, 1)), preferred=True)
+    q, ok = q.reshape(p.shape[:-1] + (4,)), ok.reshape(p.shape[:-1])
+    need = ~ok
+    if need.any():
+        legs = np.broadcast_to(np.arange(6), p.shape[:-1])[need]
+        q2, ok2 = _search(r, p[need][:, None], legs[:, None], preferred=False)
+        q[need] = np.where(ok2[:, 0, None], q2[:, 0], q[need])
+        ok[need] = ok2[:, 0]
+    # the verdict, as the implementation's: foot within tolerance and joints within limits
+    err = np.linalg.norm(leg_points(r, q.astype(np.float64))[0][..., 4, :] - p, axis=-1)
+    ok &= (err <= float(r.ik_tolerance)) & np.all((q >= r.q_min - lim) & (q <= r.q_max + lim), -1)
     return q.astype(dt), ok
+
+
+def _search(r, p, legs, preferred):
+    """IK of targets ``p (M, L, 3)`` of legs ``legs (M, L)``; ``preferred``: the rule's solution
+    only, else every candidate: the rule's foot angle on both knees, and each foot angle at which
+    a joint of 2-4 sits on a limit (joint 3 also at 0 and π), found as a circle intersection."""
+    dt = p.dtype
+    lim = 1e-5 if dt == np.float32 else 1e-9
+    L = lambda a: np.asarray(a, np.float64)[legs]  # noqa: E731  per-leg constant per target
+    sig = np.sign(np.sin(L(r.dh_alpha[:, 0])))
+    off = L(r.dh_theta + np.stack([r.base_yaw, *([np.zeros(6)] * 3)], -1))
+    qn, qlo, qhi = L(r.q_nominal), L(r.q_min) - lim, L(r.q_max) + lim
+    a0, a1, a2, a3 = (L(r.dh_a[:, k]) for k in range(4))
+    lat = L(r.dh_d[:, 1] + r.dh_d[:, 2] + r.dh_d[:, 3])
+    rel = p.astype(np.float64) - L(r.base_pos)
+    rad2 = rel[..., 0] ** 2 + rel[..., 1] ** 2 - lat**2
+    phi0 = sig * L(np.broadcast_to(r.foot_angle, (6,)))
+    knee = np.where(np.sin(L(r.q_nominal[:, 2]) + off[..., 2]) < 0, -1.0, 1.0)
+    th_lim = [(qlo[..., k] + lim + off[..., k], qhi[..., k] - lim + off[..., k]) for k in range(4)]
+    best_cost = np.full(p.shape[:-1], np.inf)
+    best_q = None
+    for flip in ((0,) if preferred else (0, 1)):
+        rad = (-1.0) ** flip * np.sqrt(np.maximum(rad2, 0.0))
+        th1 = np.arctan2(rel[..., 1], rel[..., 0]) - np.arctan2(-sig * lat, rad)
+        P = (rad - a0) + 1j * sig * (rel[..., 2] - L(r.dh_d[:, 0]))
+        cands = []  # (θ2, θ3 + θ2, φ) in the leg plane
+        for s in ((1.0,) if preferred else (1.0, -1.0)):  # the rule's foot angle, each knee
+            W = P - a3 * np.exp(1j * phi0)
+            with np.errstate(invalid="ignore"):
+                t3 = s * knee * np.arccos((np.abs(W) ** 2 - a1**2 - a2**2) / (2 * a1 * a2))
+            t2 = np.angle(W) - np.angle(a1 + a2 * np.exp(1j * t3))
+            cands.append((t2, t2 + t3, phi0))
+        if not preferred:
+            for t in (*th_lim[2], 0.0 * a1, np.pi + 0.0 * a1):  # θ3 on a bound
+                for W in _circles(0 * P, np.abs(a1 + a2 * np.exp(1j * t)), P, a3):
+                    t2 = np.angle(W) - np.angle(a1 + a2 * np.exp(1j * t))
+                    cands.append((t2, t2 + t, np.angle(P - W)))
+            for t in th_lim[1]:  # θ2 on a bound
+                E = a1 * np.exp(1j * t)
+                for W in _circles(E, a2, P, a3):
+                    cands.append((t, np.angle(W - E), np.angle(P - W)))
+            for t in th_lim[3]:  # θ4 on a bound
+                link = a2 + a3 * np.exp(1j * t)
+                for E in _circles(0 * P, a1, P, np.abs(link)):
+                    t23 = np.angle(P - E) - np.angle(link)
+                    cands.append((np.angle(E), t23, t23 + t))
+        for t2, t23, phi in cands:
+            th = np.stack([th1, t2, t23 - t2, phi - t23], -1)
+            q = qn + _wrap(th - off - qn)
+            tip = a1 * np.exp(1j * t2) + a2 * np.exp(1j * t23) + a3 * np.exp(1j * phi)
+            with np.errstate(invalid="ignore"):
+                ok = (np.all((q >= qlo) & (q <= qhi), -1) & (rad2 >= 0)
+                      & (np.abs(tip - P) <= float(r.ik_tolerance)))
+            cost = np.abs(_wrap(phi - phi0)) + 1e-6 * (_wrap(t23 - t2) * knee < 0) + 2e-6 * flip
+            cost = np.where(ok, cost, np.inf)
+            if best_q is None:
+                best_q = np.nan_to_num(q)
+            take = cost < best_cost
+            best_cost = np.where(take, cost, best_cost)
+            best_q = np.where(take[..., None], q, best_q)
+    return best_q.astype(dt), np.isfinite(best_cost)
 
 
 def leg_points(r, q):
@@ -104,10 +202,13 @@ def leg_points(r, q):
     return np.stack(origins, -2), np.stack(coms, -2)
 
 
-def loads(r, q, body, speed, direction, rot=None):
+def loads(r, q, body, speed, direction, rot=None, parts=False):
     """Net force, moment about G's origin and COM in G: (..., 3) each. The body is at ``body
     (..., 3)`` with attitude ``rot (..., 3, 3)`` (default level); every point is moved to G and
-    the drag is evaluated there (the JAX core works in B: an independent formulation)."""
+    the drag is evaluated there (the JAX core works in B: an independent formulation).
+    ``parts``: also every load and where it acts, ``forces``, ``points (..., 27, 3)`` (gravity at
+    the COM, buoyancy at the centre of buoyancy, hull drag at the centre of pressure, the 24
+    link drags at the link mid-points)."""
     dt = q.dtype
     org, com_l = leg_points(r, q)
     if rot is None:
@@ -149,11 +250,18 @@ def loads(r, q, body, speed, direction, rot=None):
     fleg = 0.5 * rho * r.leg_cd * (r.leg_diameter * length)[..., None] * np.sqrt((vp**2).sum(-1, keepdims=True) + 1e-24) * vp
     F = fg + fb + fbody + fleg.sum((-3, -2))
     M = np.cross(com, fg) + np.cross(cob, fb) + np.cross(cop, fbody) + np.cross(mid, fleg).sum((-3, -2))
-    return F, M, com
+    if not parts:
+        return F, M, com
+    lead = fleg.shape[:-3]
+    forces = np.concatenate([np.stack([fg, fb, fbody], -2), fleg.reshape(lead + (24, 3))], -2)
+    points = np.concatenate([np.stack([com, cob, cop], -2), mid.reshape(lead + (24, 3))], -2)
+    return F, M, com, forces, points
 
 
-def margins(feet, contact, com, F, M):
-    """ssm, ssm_fluid, nesm, force_angle per sample (..., K) by the same hull-edge rule."""
+def margins(feet, contact, com, F, M, forces=None, points=None):
+    """ssm, ssm_fluid, nesm, force_angle per sample (..., K) by the same hull-edge rule; with
+    ``forces``, ``points (..., K, L, 3)`` also the energy margin under them (``nesm_fluid``),
+    summed load by load."""
     dt = feet.dtype
     i, j = PAIRS[:, 0], PAIRS[:, 1]
     xy = feet[..., :2]
@@ -166,7 +274,7 @@ def margins(feet, contact, com, F, M):
     others = contact[..., None, :] & (idx[None, :] != i[:, None]) & (idx[None, :] != j[:, None])
     left = np.all(np.where(others, s >= -tol, True), -1)
     right = np.all(np.where(others, s <= tol, True), -1)
-    both = contact[..., i] & contact[..., j]
+    both = contact[..., i] & contact[..., j] & ((e**2).sum(-1) > 0)
     A = np.concatenate([a, b], -2)
     E = np.concatenate([e, -e], -2)
     valid = np.concatenate([both & left, both & right], -1)
@@ -209,18 +317,35 @@ def margins(feet, contact, com, F, M):
     th = np.arccos(np.clip((fh * lh).sum(-1), -1 + 1e-12, 1 - 1e-12))
     mx = (np.cross(com[..., None, :] - a3, fs) * u).sum(-1)
     fa = np.min(np.where(valid, np.where(mx <= 0, th, -th), 1e6), -1)
-    return s0, sf, ne, fa
+    support = np.any(valid, -1)  # no hull edge: no feet, one foot, coincident feet
+    s0, sf, ne, fa = (np.where(support, x, -1e3) for x in (s0, sf, ne, fa))
+    if forces is None:
+        return s0, sf, ne, fa
+    # each edge turned by θ with the loads fixed: W(θ) = (1 − cos θ) A − sin θ B
+    rk = points[..., None, :, :] - a3[..., :, None, :]  # (..., 30, L, 3)
+    uk = u[..., :, None, :]
+    r_perp = rk - (rk * uk).sum(-1, keepdims=True) * uk
+    Fk = forces[..., None, :, :]
+    A = (Fk * r_perp).sum((-2, -1))
+    B = (Fk * np.cross(uk, rk)).sum((-2, -1))
+    E = (A + np.sqrt(A**2 + B**2)) / np.linalg.norm(forces.sum(-2), axis=-1)[..., None]
+    degenerate = np.concatenate([both & left & right] * 2, -1)
+    holds = np.all(np.where(valid, B <= 0, True), -1) & ~np.any(degenerate & valid, -1)
+    nf = np.where(holds, np.min(np.where(valid, E, 1e6), -1),
+                  -np.min(np.where(valid & ((B > 0) | degenerate), E, 1e6), -1))
+    nf = np.where(support & down, nf, -1e3)
+    return s0, sf, ne, fa, nf
 
 
 def pipeline(robot, schedule, n, stride, period, lift, height, speed, direction):
-    """Cycle minima (N,) of ssm, ssm_fluid, nesm, force_angle, and reachable (N,)."""
+    """Cycle minima (N,) of ssm, ssm_fluid, nesm, force_angle, nesm_fluid, and reachable (N,)."""
     r = _np(robot)
     feet, body, t, contact = trajectory(r, schedule, n, stride, period, lift, height)
     fb = feet - body[:, :, None, :]
     q, ok = ik(r, fb)
-    F, M, com = loads(r, q, body, speed[:, None], direction[:, None])
+    F, M, com, forces, points = loads(r, q, body, speed[:, None], direction[:, None], parts=True)
     c = np.broadcast_to(contact, feet.shape[:-1])
     fg = np.where(c[..., None], np.concatenate([feet[..., :2], np.zeros_like(feet[..., 2:])], -1), feet)
-    s0, sf, ne, fa = margins(fg, c, com, F, M)
+    s0, sf, ne, fa, nf = margins(fg, c, com, F, M, forces, points)
     return {"ssm_min": s0.min(-1), "ssm_fluid_min": sf.min(-1), "nesm_min": ne.min(-1),
-            "force_angle_min": fa.min(-1), "reachable": ok.all((-2, -1))}
+            "force_angle_min": fa.min(-1), "nesm_fluid_min": nf.min(-1), "reachable": ok.all((-2, -1))}

@@ -79,21 +79,68 @@ def bench_fk(robot, n, repeats, loop_n):
             "numpy_per_s": n / t_np, "batch": n, "mujoco_c_loop_samples": k}
 
 
+def ik_targets(robot, n, seed=1, share=0.6):
+    """``n`` robots' foot targets ``(n, 6, 3)`` (float64 NumPy) from random joint vectors drawn
+    uniformly inside the middle ``share`` of every joint range: reachable within the limits by
+    construction, and mostly off the IK rule's foot angle."""
+    import jax
+    import jax.numpy as jnp
+
+    from .kinematics import foot_positions
+
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(robot.q_min, np.float64), np.asarray(robot.q_max, np.float64)
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 * share
+    q = rng.uniform(mid - half, mid + half, (n, 6, 4))
+    r64 = robot.astype(jnp.float64) if jax.config.jax_enable_x64 else robot
+    return np.asarray(jax.jit(lambda x: foot_positions(r64, x))(jnp.asarray(q)), np.float64)
+
+
+def ik_verdicts(n, seed=1):
+    """The IK's verdicts on ``n`` robots of reachable targets (:func:`ik_targets`) and on the
+    same targets moved 10 m away, in float64 (a subprocess: the bench itself runs float32):
+    solved share (residual ≤ 1e-6 m and within the limits), false "reachable" flags (checked by
+    forward kinematics and the limits), and the share of far targets flagged."""
+    code = f"""
+import json, jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+from crabgait_jax import load_robot, solve_ik, forward_kinematics
+from crabgait_jax.bench import ik_targets
+r = load_robot("cr200")
+t = jnp.asarray(ik_targets(r, {n}, {seed}))
+out = {{}}
+for name, tgt in (("reachable_targets", t), ("far_targets", t + 10.0)):
+    res = solve_ik(r, tgt)
+    err = jnp.linalg.norm(forward_kinematics(r, res.q) - tgt, axis=-1)
+    inside = jnp.all((res.q >= r.q_min - 1e-9) & (res.q <= r.q_max + 1e-9), -1)
+    true_ok = (err <= 1e-6) & inside
+    out[name] = {{"flagged_reachable": float(jnp.mean(res.reachable)),
+                  "solved_within_limits": float(jnp.mean(true_ok & res.reachable)),
+                  "false_reachable": int(jnp.sum(res.reachable & ~true_ok))}}
+print(json.dumps(out))
+"""
+    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    out.update(leg_targets=6 * n, dtype="float64", tolerance_m=1e-6, joint_share=0.6)
+    return out
+
+
 def bench_ik(robot, n, repeats, lm_iterations=30):
+    """The default ``solve_ik(robot, feet)`` (float32) against a generic jacfwd
+    Levenberg-Marquardt on the same ``n`` robots of reachable targets (:func:`ik_targets`)."""
     import jax
     import jax.numpy as jnp
 
     from .ik import solve_ik
     from .kinematics import foot_positions
 
-    q = jnp.asarray(_random_q(robot, n, seed=1))
-    targets = jax.jit(lambda x: foot_positions(robot, x))(q)
-    cg = jax.jit(lambda t: solve_ik(robot, t, method="closed_form"))
+    targets = jnp.asarray(ik_targets(robot, n), robot.q_min.dtype)
+    cg = jax.jit(lambda t: solve_ik(robot, t))
     t_cg = _median_time(lambda: cg(targets).q.block_until_ready(), repeats)
     res = cg(targets)
     err = jnp.linalg.norm(foot_positions(robot, res.q) - targets, axis=-1)
-    conv_cg = float(jnp.mean(err < 1e-6))
-
+    conv_cg = float(jnp.mean((err < 1e-6) & res.reachable))
     # a generic Levenberg-Marquardt: jacfwd Jacobian of each leg's foot, minimum-norm damped steps
     def leg_fk(qi, leg):
         full = jnp.broadcast_to(robot.q_nominal.astype(qi.dtype), (6, 4)).at[leg].set(qi)
@@ -125,7 +172,8 @@ def bench_ik(robot, n, repeats, lm_iterations=30):
     conv_lm = float(jnp.mean(err_lm < 1e-6))
     return {"crabgait_per_s": n / t_cg, "generic_lm_per_s": n / t_lm, "crabgait_converged": conv_cg,
             "generic_lm_converged": conv_lm, "batch": n, "generic_lm_iterations": lm_iterations,
-            "tolerance_m": 1e-6}
+            "tolerance_m": 1e-6, "method": "solve_ik default (complete closed form)",
+            "targets": "FK of random joints in the middle 60 % of every range"}
 
 
 def _pipeline_inputs(n):
@@ -188,7 +236,7 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
     t_np = _median_time(np_run, max(3, repeats // 2))
     o_np = np_run()
     agree = max(float(np.max(np.abs(np.asarray(out[k], np.float64) - o_np[k]))) for k in
-                ("ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min"))
+                ("ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "nesm_fluid_min"))
     # the per-sample loop a MATLAB-style user writes: one parameter set, one time instant at a time
     k_loop = min(loop_sets, n_sets)
 
@@ -201,10 +249,10 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
             for k in range(K):
                 fb = feet[:, k:k + 1] - body[:, k:k + 1, None, :]
                 q, _ = ref.ik(r, fb)
-                F, M, com = ref.loads(r, q, body[:, k:k + 1], x["current_speed"][sl, None],
-                                      x["current_direction"][sl, None])
+                F, M, com, forces, points = ref.loads(r, q, body[:, k:k + 1], x["current_speed"][sl, None],
+                                                      x["current_direction"][sl, None], parts=True)
                 c = contact[k:k + 1][None]
-                ref.margins(feet[:, k:k + 1], c, com, F, M)
+                ref.margins(feet[:, k:k + 1], c, com, F, M, forces, points)
 
     t_loop = _median_time(loop, 3)
     return {"crabgait_per_s": n_sets * K / t_cg, "numpy_per_s": n_sets * K / t_np,
@@ -305,10 +353,10 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     robot = load_robot("cr200").astype("float32")
     sched = get_schedule("4c")
     if quick:
-        sizes = dict(fk=2048, ik=2048, sets=512, spp=4, rep=3, loop=2, loop_c=1000,
+        sizes = dict(fk=2048, ik=2048, ik_verdicts=1024, sets=512, spp=4, rep=3, loop=2, loop_c=1000,
                      scaling=[1000, 4000], scaling_spp=4, dev_n=8000, dev_rep=1, trans_n=1 << 18)
     else:
-        sizes = dict(fk=65536, ik=65536, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
+        sizes = dict(fk=65536, ik=4096, ik_verdicts=4096, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
                      scaling=[1000, 10000, 100000, 1000000], scaling_spp=4, dev_n=100000,
                      dev_rep=5, trans_n=1 << 20)
     res = {"quick": quick, "sizes": sizes}
@@ -316,6 +364,12 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     res["fk"] = bench_fk(robot, sizes["fk"], sizes["rep"], sizes["loop_c"])
     log("bench: IK ...")
     res["ik"] = bench_ik(robot, sizes["ik"], sizes["rep"])
+    res["ik"]["verdicts"] = ik_verdicts(sizes["ik_verdicts"])
+    v = res["ik"]["verdicts"]
+    log(f"  IK verdicts (float64, {v['leg_targets']} leg targets): "
+        f"{100 * v['reachable_targets']['solved_within_limits']:.3f} % solved within limits, "
+        f"{v['reachable_targets']['false_reachable'] + v['far_targets']['false_reachable']} false 'reachable', "
+        f"{100 * (1 - v['far_targets']['flagged_reachable']):.1f} % of 10 m targets flagged")
     log("bench: pipeline ...")
     res["pipeline"] = bench_pipeline(robot, sched, sizes["sets"], sizes["spp"], sizes["rep"], sizes["loop"])
     res["compile"] = res["pipeline"].pop("compile")  # the sweep kernel's, measured there
@@ -408,6 +462,10 @@ def format_table(res: dict) -> str:
         f"| IK (robot-samples/s) | {ik['crabgait_per_s']:.3g} ({100 * ik['crabgait_converged']:.1f} % conv.) "
         f"| generic LM {ik['generic_lm_per_s']:.3g} ({100 * ik['generic_lm_converged']:.1f} % conv.) "
         f"| {r['ik_vs_generic_lm']:.1f} x |",
+        f"| IK verdicts, float64, {ik['verdicts']['leg_targets']} reachable leg targets | "
+        f"{100 * ik['verdicts']['reachable_targets']['solved_within_limits']:.3f} % solved within limits, "
+        f"{ik['verdicts']['reachable_targets']['false_reachable']} false 'reachable' | "
+        f"10 m away: {100 * (1 - ik['verdicts']['far_targets']['flagged_reachable']):.1f} % flagged | |",
         f"| pipeline (robot-samples/s) | {pl['crabgait_per_s']:.3g} | NumPy {pl['numpy_per_s']:.3g} | "
         f"{r['pipeline_vs_numpy']:.1f} x |",
         f"| pipeline | | per-sample loop {pl['loop_per_s']:.3g} | {r['pipeline_vs_loop']:.0f} x |",

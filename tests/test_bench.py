@@ -28,7 +28,7 @@ def test_numpy_reference_agrees_with_jax_pipeline(robot):
     m = jax.jit(jax.vmap(lambda p, c: cycle_metrics(robot, s, p, c, 4)))(gp, cur)
     o = ref.pipeline(robot, s, 4, *(x[k] for k in ("stride", "period", "lift", "body_height",
                                                    "current_speed", "current_direction")))
-    for k in ("ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min"):
+    for k in ("ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "nesm_fluid_min"):
         np.testing.assert_allclose(np.asarray(m[k]), o[k], atol=1e-9, err_msg=k)
     np.testing.assert_array_equal(np.asarray(m["reachable"]), o["reachable"])
 

@@ -128,3 +128,159 @@ def test_property_small_offsets_round_trip(robot, offset):
     err = jnp.linalg.norm(cg.forward_kinematics(robot, r.q) - f, axis=-1)
     assert bool(jnp.all(jnp.where(r.reachable, err < 1e-9, True)))
     assert bool(jnp.all(r.reachable))
+
+
+# ---------------------------------------------------------------------------------------------
+# the complete, limit-aware IK (the default)
+# ---------------------------------------------------------------------------------------------
+
+def _mid_range_targets(robot, n, seed, share=0.6):
+    """FK of random joints in the middle ``share`` of every range: reachable within the limits
+    by construction, mostly off the rule's foot angle."""
+    from crabgait_jax.bench import ik_targets
+
+    return jnp.asarray(ik_targets(robot, n, seed, share))
+
+
+def test_complete_ik_solves_every_reachable_target(robot):
+    """Float64, 6 x 2000 leg targets from joints inside the middle 60 % of every range: every one
+    solved within the limits to 1e-9 m (the rule alone flags ~4 % of them), and every
+    'reachable' flag true by forward kinematics and the limits."""
+    t = _mid_range_targets(robot, 2000, seed=11)
+    res = cg.solve_ik(robot, t)
+    err = jnp.linalg.norm(cg.forward_kinematics(robot, res.q) - t, axis=-1)
+    q, lo, hi = np.asarray(res.q), np.asarray(robot.q_min), np.asarray(robot.q_max)
+    assert float(jnp.mean(res.reachable)) == 1.0
+    assert float(jnp.max(err)) < 1e-9 and np.all((q >= lo - 1e-9) & (q <= hi + 1e-9))
+    rule = cg.solve_ik_numerical(robot, t)  # the rule kept exactly: misses the off-rule targets
+    assert float(jnp.mean(rule.reachable)) < 0.99
+
+
+def test_complete_ik_issue_example(robot):
+    """Leg 1, target [1.219, 0.99, -0.302] in B: the foot-vertical solution breaks joint 2's
+    limit, q = [0.0198, 1.2434, -2.0590, -1.2858] reaches it within every limit."""
+    q = robot.q_nominal.at[0].set(jnp.array([0.0198, 1.2434, -2.0590, -1.2858]))
+    f = cg.forward_kinematics(robot, q)
+    np.testing.assert_allclose(f[0], [1.219, 0.99, -0.302], atol=1e-3)
+    res = cg.solve_ik(robot, f)
+    assert bool(jnp.all(res.reachable))
+    assert float(res.residual[0]) < 1e-12
+    assert float(res.q[0, 1]) == pytest.approx(1.4, abs=1e-9)  # joint 2 on its upper limit
+    # the rule-only solution is outside the limits
+    rule = cg.solve_ik_numerical(robot, f)
+    assert not bool(rule.reachable[0])
+
+
+def _scan_oracle(robot, t, n_phi=7200):
+    """Independent oracle by brute force: for each leg target, every foot angle on a grid of
+    ``n_phi`` (and both knee and yaw branches) solved by 2-link IK in NumPy; returns whether
+    some grid angle is within the limits with a 0.01 rad margin on every joint, and the least
+    foot-angle distance to the rule's angle among the grid angles within the limits."""
+    r = {k: np.asarray(getattr(robot, k), np.float64) for k in
+         ("base_pos", "dh_a", "dh_theta", "base_yaw", "q_min", "q_max", "q_nominal", "foot_angle")}
+    t = np.asarray(t, np.float64)
+    phis = np.linspace(-np.pi, np.pi, n_phi, endpoint=False)
+    robust = np.zeros(t.shape[:-1], bool)
+    dmin = np.full(t.shape[:-1], np.inf)
+    for leg in range(6):
+        a0, a1, a2, a3 = r["dh_a"][leg]
+        rel = t[:, leg] - r["base_pos"][leg]
+        off = r["dh_theta"][leg] + np.array([r["base_yaw"][leg], 0, 0, 0])
+        for flip in (1.0, -1.0):
+            rad = flip * np.hypot(rel[:, 0], rel[:, 1])
+            th1 = np.arctan2(rel[:, 1], rel[:, 0]) - np.arctan2(0.0, rad)
+            X, Y = rad - a0, rel[:, 2]
+            for knee in (1.0, -1.0):
+                wx = X[:, None] - a3 * np.cos(phis)[None]
+                wy = Y[:, None] - a3 * np.sin(phis)[None]
+                c3 = (wx**2 + wy**2 - a1**2 - a2**2) / (2 * a1 * a2)
+                th3 = knee * np.arccos(np.clip(c3, -1, 1))
+                th2 = np.arctan2(wy, wx) - np.arctan2(a2 * np.sin(th3), a1 + a2 * np.cos(th3))
+                th = np.stack([np.broadcast_to(th1[:, None], th2.shape), th2, th3, phis[None] - th2 - th3], -1)
+                qn = r["q_nominal"][leg]
+                q = qn + np.angle(np.exp(1j * (th - off - qn)))
+                ok = (np.abs(c3) <= 1)
+                ok_r = ok & np.all((q >= r["q_min"][leg] + 0.01) & (q <= r["q_max"][leg] - 0.01), -1)
+                ok_l = ok & np.all((q >= r["q_min"][leg]) & (q <= r["q_max"][leg]), -1)
+                robust[:, leg] |= ok_r.any(1)
+                d = np.abs(np.angle(np.exp(1j * (phis[None] - r["foot_angle"][leg]))))
+                dmin[:, leg] = np.minimum(dmin[:, leg], np.where(ok_l, d, np.inf).min(1))
+    return robust, dmin
+
+
+def test_complete_ik_against_brute_force_scan(robot):
+    """Targets scattered over and past the workspace (mid-range stances moved by up to ±0.4 m):
+    wherever a brute-force foot-angle scan finds a solution with 0.01 rad to spare on every
+    joint, the IK says reachable; every 'reachable' is true by FK and limits; and its foot angle
+    is never farther from the rule's than the scan's nearest feasible grid angle."""
+    rng = np.random.default_rng(12)
+    t = np.asarray(_mid_range_targets(robot, 300, seed=13)) + rng.uniform(-0.4, 0.4, (300, 6, 3))
+    res = cg.solve_ik(robot, jnp.asarray(t))
+    robust, dmin = _scan_oracle(robot, t)
+    reach = np.asarray(res.reachable)
+    assert 0.3 < robust.mean() < 0.95  # the sample straddles the workspace boundary
+    assert np.all(reach[robust])
+    err = np.linalg.norm(np.asarray(cg.forward_kinematics(robot, res.q)) - t, axis=-1)
+    assert np.all(err[reach] < 1e-9)
+    th = np.asarray(res.q) + np.asarray(robot.dh_theta)
+    phi = th[..., 1] + th[..., 2] + th[..., 3]
+    d = np.abs(np.angle(np.exp(1j * (phi - np.asarray(robot.foot_angle)))))
+    finite = np.isfinite(dmin) & reach
+    assert np.all(d[finite] <= dmin[finite] + 1e-9)
+
+
+def test_complete_ik_equals_independent_numpy_reference(robot):
+    """The NumPy reference (complex planar geometry, circle intersections) gives the same
+    verdicts and joint angles on targets across the workspace boundary."""
+    from crabgait_jax import _numpy_ref as ref
+
+    rng = np.random.default_rng(14)
+    t = np.asarray(_mid_range_targets(robot, 400, seed=15)) + rng.normal(0, 0.15, (400, 6, 3))
+    res = cg.solve_ik(robot, jnp.asarray(t))
+    q_ref, ok_ref = ref.ik(ref._np(robot), t)
+    np.testing.assert_array_equal(np.asarray(res.reachable), ok_ref)
+    both = ok_ref[..., None] & np.ones(4, bool)
+    np.testing.assert_allclose(np.where(both, np.asarray(res.q), 0), np.where(both, q_ref, 0), atol=1e-9)
+
+
+def test_complete_ik_float32_agrees_with_float64(robot, robot32):
+    t = _mid_range_targets(robot, 1000, seed=16, share=0.8)
+    a = cg.solve_ik(robot, t)
+    b = cg.solve_ik(robot32, t.astype(jnp.float32))
+    agree = np.asarray(a.reachable) == np.asarray(b.reachable)
+    assert agree.mean() > 0.999
+    both = np.asarray(a.reachable & b.reachable)
+    dq = np.abs(np.asarray(a.q) - np.asarray(b.q, np.float64))[both]
+    assert np.median(dq) < 1e-5 and np.mean(dq.max(-1) < 1e-3) > 0.999
+    err = np.linalg.norm(np.asarray(cg.forward_kinematics(robot, jnp.asarray(b.q, jnp.float64))) - np.asarray(t),
+                         axis=-1)
+    assert err[np.asarray(b.reachable)].max() < 1e-6
+
+
+def test_complete_ik_gradients_on_an_active_limit(robot):
+    """Where a joint sits on its limit (the issue's example), the solution is smooth in the
+    target: gradients check in both modes, the limited joint's derivative is zero."""
+    q = robot.q_nominal.at[0].set(jnp.array([0.0198, 1.2434, -2.0590, -1.2858]))
+    f = cg.forward_kinematics(robot, q)
+    fn = lambda t: cg.solve_ik(robot, t).q  # noqa: E731
+    check_grads(fn, (f,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
+    J = jax.jacfwd(fn)(f)
+    np.testing.assert_allclose(J[0, 1], 0.0, atol=1e-12)  # joint 2 of leg 1 stays on its limit
+    assert float(jnp.max(jnp.abs(J[0, 2]))) > 0.1
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(-2.0, 1.0), st.integers(0, 5))
+def test_property_complete_ik_finite_and_truthful(robot, x, y, z, leg):
+    """Any target anywhere: finite angles, residual and gradient; 'reachable' only when FK puts
+    the foot there within the limits."""
+    f = cg.forward_kinematics(robot, robot.q_nominal).at[leg].set(jnp.array([x, y, z]))
+    res = cg.solve_ik(robot, f)
+    assert bool(jnp.all(jnp.isfinite(res.q))) and bool(jnp.all(jnp.isfinite(res.residual)))
+    if bool(res.reachable[leg]):
+        err = jnp.linalg.norm(cg.forward_kinematics(robot, res.q)[leg] - f[leg])
+        assert float(err) < 1e-9
+        ql = np.asarray(res.q[leg])
+        assert np.all((ql >= np.asarray(robot.q_min[leg]) - 1e-9) & (ql <= np.asarray(robot.q_max[leg]) + 1e-9))
+    g = _ik_jacobian(robot, "auto")(f)
+    assert bool(jnp.all(jnp.isfinite(g)))

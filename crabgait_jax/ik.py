@@ -137,13 +137,14 @@ def _planar_candidates(X, Y, a1, a2, a3, phi0, knee, bounds, one=None, full=True
     - (c) θ2 on a bound: the knee fixed, the wrist on its circle of radius ``a2`` (2 each);
     - (d) θ4 on a bound: tibia and foot link one rigid link from the knee (2 each).
 
-    ``bounds``: per joint 2-4 the DH angles θ of its limits (joint 3 also 0 and π, the stretched
-    and folded knee, where the two knee branches meet). The foot angles at which a target is
+    ``bounds``: per joint 2-4 the DH angles θ of its limits stacked on a leading axis (joint 3
+    also 0 and π, the stretched and folded knee, where the two knee branches meet). The foot angles at which a target is
     reachable within the limits form intervals whose ends are points where some joint is on a
     bound, so the feasible foot angle nearest ``phi0`` is ``phi0`` itself or one of (b)-(d).
 
-    Returns a list of ``(θ2, θ3, θ4, φ, exists)``, each ``(6, *batch)``; ``full`` False: the
-    first only (the preferred foot angle on the preferred knee branch).
+    Returns a list of ``(θ2, θ3, θ4, φ, exists)``, each of the targets' shape, or for (b)-(d)
+    with the bounds' leading axis; ``full`` False: the first only (the preferred foot angle on
+    the preferred knee branch).
     """
     tiny = jnp.asarray(1e-30 if X.dtype == jnp.float64 else 1e-20, X.dtype)
     rho2 = X * X + Y * Y
@@ -161,14 +162,16 @@ def _planar_candidates(X, Y, a1, a2, a3, phi0, knee, bounds, one=None, full=True
         out.append((th2, th3, phi0 - th2 - th3, phi0 + zero, jnp.abs(c3) <= 1.0))
         if not full:  # the rule's own solution only
             return out
-    for t in bounds[1]:  # (b)
+    t = bounds[1]  # (b), every bound at once along a leading axis
+    if True:
         ct, st = jnp.cos(t), jnp.sin(t)
         c = (rho2 + a3 * a3 - (a1 * a1 + a2 * a2 + 2 * a1 * a2 * ct)) / (2 * a3 * rho)
         for cf, sf in _circle_cut(X, Y, rho, c):
             th2 = _angle_diff(Y - a3 * sf, X - a3 * cf, a2 * st, a1 + a2 * ct)
             phi = atan2(sf, cf)
             out.append((th2, t + zero, phi - th2 - t, phi, jnp.abs(c) <= 1.0))
-    for t in bounds[0]:  # (c)
+    t = bounds[0]  # (c)
+    if True:
         ct, st = jnp.cos(t), jnp.sin(t)
         Dx, Dy = X - a1 * ct, Y - a1 * st
         dd = Dx * Dx + Dy * Dy
@@ -178,7 +181,8 @@ def _planar_candidates(X, Y, a1, a2, a3, phi0, knee, bounds, one=None, full=True
             th3 = _angle_diff(Dy - a3 * sf, Dx - a3 * cf, st + zero, ct + zero)
             phi = atan2(sf, cf)
             out.append((t + zero, th3, phi - t - th3, phi, jnp.abs(c) <= 1.0))
-    for t in bounds[2]:  # (d)
+    t = bounds[2]  # (d)
+    if True:
         ct, st = jnp.cos(t), jnp.sin(t)
         c = (rho2 + a1 * a1 - (a2 * a2 + a3 * a3 + 2 * a2 * a3 * ct)) / (2 * a1 * rho)
         for c2, s2 in _circle_cut(X, Y, rho, c):
@@ -270,39 +274,44 @@ def _search(robot: Robot, col, x, y, z, full: bool, one=None):
     lo = [col(robot.q_min[:, k]) - tol for k in range(4)]
     hi = [col(robot.q_max[:, k]) + tol for k in range(4)]
     offs = [col(off[:, k]) for k in range(4)]
-    bounds = [[col(robot.q_min[:, k] + off[:, k]), col(robot.q_max[:, k] + off[:, k])] for k in (1, 2, 3)]
-    bounds[1] += [col(jnp.zeros(6)), col(jnp.full(6, jnp.pi))]
+    bounds = [jnp.stack([col(robot.q_min[:, k] + off[:, k]), col(robot.q_max[:, k] + off[:, k])])
+              for k in (1, 2, 3)]
+    bounds[1] = jnp.concatenate([bounds[1], jnp.stack([col(jnp.zeros(6)), col(jnp.full(6, jnp.pi))])])
+    bounds = [jnp.broadcast_to(b, b.shape[:1] + x.shape) for b in bounds]
 
     def to_q(k, th):
         return qn[k] + wrap_angle(th - offs[k] - qn[k])
 
-    best = None
+    def lead(v):  # a candidate's value with a leading candidate axis
+        return v if v.ndim > x.ndim else v[None]
+
+    cols = None
     for flip, r in ((0, radial), (1, -radial))[:2 if full else 1]:  # joint 1 facing the target, or turned by π
         q1 = keep(to_q(0, _angle_diff(ry, rx, -sig * lateral, r)), one)
         q1_ok = (q1 >= lo[0]) & (q1 <= hi[0]) & (radial2 >= 0)
         X = r - a0
         cands = _planar_candidates(X, Y, a1, a2, a3, phi0, knee, bounds, one, full)
-        for th2, th3, th4, phi, exists in cands:
-            q = [q1, to_q(1, th2), to_q(2, th3), to_q(3, th4)]
-            ok = q1_ok & exists
-            if full:  # near a tangency a rounded |c| ≤ 1 can pass: check the planar foot itself
-                (s2, c2), (s23, c23), (sf, cf) = sin_cos(th2), sin_cos(th2 + th3), sin_cos(phi)
-                ex, ey = a1 * c2 + a2 * c23 + a3 * cf - X, a1 * s2 + a2 * s23 + a3 * sf - Y
-                ok = ok & (ex * ex + ey * ey <= robot.ik_tolerance ** 2)
-            for k in (1, 2, 3):
-                ok = ok & (q[k] >= lo[k]) & (q[k] <= hi[k])
-            cost = (jnp.abs(wrap_angle(phi - phi0)) + _KNEE_TIE * (wrap_angle(th3) * knee < 0)
-                    + _YAW_TIE * flip)
-            cost = jnp.where(ok, cost, jnp.inf)
-            cost, q = keep((cost, q), one)
-            ok = cost < jnp.inf
-            if best is None:  # the rule's own solution: the answer where nothing is feasible
-                best = (cost, q, ok)
-                continue
-            take = ok & (cost < best[0])
-            best = keep((jnp.where(take, cost, best[0]),
-                         [jnp.where(take, qc, qb) for qc, qb in zip(q, best[1])], best[2] | ok), one)
-    return best[1], best[2]
+        # every candidate of this yaw branch along one leading axis: (C, *targets)
+        th2, th3, th4, phi, exists = (jnp.concatenate([lead(jnp.broadcast_to(c[i], jnp.shape(c[i])))
+                                                       for c in cands]) for i in range(5))
+        q = [jnp.broadcast_to(q1, th2.shape), to_q(1, th2), to_q(2, th3), to_q(3, th4)]
+        ok = q1_ok & exists
+        if full:  # near a tangency a rounded |c| ≤ 1 can pass: check the planar foot itself
+            (s2, c2), (s23, c23), (sf, cf) = sin_cos(th2), sin_cos(th2 + th3), sin_cos(phi)
+            ex, ey = a1 * c2 + a2 * c23 + a3 * cf - X, a1 * s2 + a2 * s23 + a3 * sf - Y
+            ok = ok & (ex * ex + ey * ey <= robot.ik_tolerance ** 2)
+        for k in (1, 2, 3):
+            ok = ok & (q[k] >= lo[k]) & (q[k] <= hi[k])
+        cost = (jnp.abs(wrap_angle(phi - phi0)) + _KNEE_TIE * (wrap_angle(th3) * knee < 0)
+                + _YAW_TIE * flip)
+        part = [jnp.where(ok, cost, jnp.inf)] + q
+        cols = part if cols is None else [jnp.concatenate([u, v]) for u, v in zip(cols, part)]
+    # the first candidate is the rule's own solution: the answer where nothing is feasible
+    best = jnp.argmin(cols[0], axis=0)
+    pick = lambda v: jnp.take_along_axis(v, best[None], 0)[0]  # noqa: E731
+    q = [pick(v) for v in cols[1:]]
+    found = jnp.isfinite(pick(cols[0]))
+    return keep(q, one), found
 
 
 @batched("(6,4)->(6,3,4)")

@@ -6,9 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from crabgait_jax.loads import Current, Loads, net_load
-from crabgait_jax.margins import (NO_SUPPORT, force_angle, ground_point, hard_min, longitudinal_margin,
+from crabgait_jax.margins import (NO_SUPPORT, all_margins, force_angle, ground_point, hard_min, longitudinal_margin,
                                   nesm, soft_min, ssm, ssm_fluid)
 
 SQUARE = np.array([[1.0, 1.0, 0], [-1.0, 1.0, 0], [-1.0, -1.0, 0], [1.0, -1.0, 0], [0.0, 0.0, 0], [0.0, 0.0, 0]])
@@ -282,3 +284,171 @@ def test_loads_agree_with_numpy_reference_at_any_attitude(robot):
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
     assert np.abs(np.asarray(L.drag)).max() > 10.0  # the currents are strong enough to matter
 
+
+
+# ---------------------------------------------------------------------------------------------
+# the energy margin under water loads, and no false stability
+# ---------------------------------------------------------------------------------------------
+
+def _random_support(rng, tilt=0.3):
+    """Six feet on a tilted, bumpy patch and a contact set of at least three feet."""
+    xy = rng.uniform(-1.2, 1.2, (6, 2))
+    z = tilt * (xy[:, 0] * rng.uniform(-1, 1) + xy[:, 1] * rng.uniform(-1, 1)) + rng.uniform(-0.05, 0.05, 6)
+    contact = rng.random(6) < 0.7
+    contact[rng.choice(6, 3, replace=False)] = True
+    return np.c_[xy, z], contact
+
+
+def test_energy_margin_equals_nesm_for_the_weight_alone():
+    from crabgait_jax.margins import energy_margin
+
+    rng = np.random.default_rng(21)
+    for _ in range(40):
+        feet, contact = _random_support(rng)
+        com = np.r_[rng.uniform(-0.8, 0.8, 2), rng.uniform(0.4, 1.0)]
+        w = np.array([[0.0, 0.0, -rng.uniform(500, 6000)]])
+        e = float(energy_margin(_f(feet), jnp.asarray(contact), _f(w), _f(com[None])))
+        assert e == pytest.approx(float(nesm(_f(feet), jnp.asarray(contact), _f(com))), abs=1e-12)
+
+
+def _theta_scan_margin(feet, contact, forces, points, n_theta=20001):
+    """Independent: every hull edge of the contact feet by brute force (all other contact feet
+    on one side), the robot turned rigidly about it by θ ∈ [0, π] (Rodrigues) with the loads
+    fixed in G, the work done against them W(θ) = −Σ F·Δp; the barrier is its maximum."""
+    idx = np.flatnonzero(contact)
+    best, tips = np.inf, []
+    F = forces.sum(0)
+    th = np.linspace(0, np.pi, n_theta)
+    for i in idx:
+        for j in idx:
+            if i == j:
+                continue
+            a, b = feet[i], feet[j]
+            e2 = b[:2] - a[:2]
+            side = [e2[0] * (feet[k, 1] - a[1]) - e2[1] * (feet[k, 0] - a[0]) for k in idx if k not in (i, j)]
+            if not all(s > 1e-12 for s in side):  # counter-clockwise edges only, interior on the left
+                continue
+            u = (b - a) / np.linalg.norm(b - a)
+            r = points - a
+            rot = (r[None] * np.cos(th)[:, None, None] + np.cross(u, r)[None] * np.sin(th)[:, None, None]
+                   + (r @ u)[None, :, None] * u * (1 - np.cos(th))[:, None, None])
+            W = -np.sum(forces[None] * (rot - r[None]), axis=(1, 2))
+            dW0 = W[1] - W[0]
+            if dW0 > 0:  # the loads hold the robot down about this edge
+                best = min(best, W.max() / np.linalg.norm(F))
+            else:  # it tips: the barrier of turning it back the other way
+                Wn = -np.sum(forces[None] * ((r[None] * np.cos(th)[:, None, None] - np.cross(u, r)[None] * np.sin(th)[:, None, None]
+                                              + (r @ u)[None, :, None] * u * (1 - np.cos(th))[:, None, None]) - r[None]), axis=(1, 2))
+                tips.append(Wn.max() / np.linalg.norm(F))
+    return -min(tips) if tips else best
+
+
+def test_energy_margin_against_a_rigid_rotation_scan():
+    """Tilted supports, gravity at a COM, buoyancy at a centre above it and sideways drags at
+    three points: the closed form equals a θ scan of the rigid rotation to the scan's
+    resolution."""
+    from crabgait_jax.margins import energy_margin
+
+    rng = np.random.default_rng(22)
+    checked = 0
+    for _ in range(30):
+        feet, contact = _random_support(rng)
+        com = np.r_[rng.uniform(-0.5, 0.5, 2), rng.uniform(0.4, 0.9)]
+        pts = np.array([com, com + [0, 0, 0.1], *(com + rng.uniform(-0.6, 0.6, (3, 3)))])
+        forces = np.array([[0, 0, -6000.0], [0, 0, 4300.0], *rng.uniform(-250, 250, (3, 3))])
+        e = float(energy_margin(_f(feet), jnp.asarray(contact), _f(forces), _f(pts)))
+        scan = _theta_scan_margin(feet, contact, forces, pts)
+        assert e == pytest.approx(scan, abs=2e-6), (e, scan)
+        checked += e > 0
+    assert checked >= 5  # stable and tipping cases both seen
+
+
+def test_energy_margin_buoyancy_hand_values():
+    """Square support (edges 1 m from the centre), weight 6082 N at 0.6 m, buoyancy 4300 N at
+    0.7 m: per edge A = −6082·0.6 + 4300·0.7 = −639.4 J, B = −(6082 − 4300)·1 = −1782 J, so
+    E = A + √(A² + B²) = 1253.8 J — less energy to tip than dry (6082 (√1.36 − 0.6) = 3443 J),
+    but more per newton of net weight (0.7036 m against 0.5662 m): buoyancy acting above the
+    COM is a lower effective centre of gravity."""
+    from crabgait_jax.margins import energy_margin
+
+    c = jnp.asarray(SQ_CONTACT)
+    com = _f([0.0, 0.0, 0.6])
+    dry = float(energy_margin(_f(SQUARE), c, _f([[0, 0, -6082.0]]), com[None]))
+    wet = float(energy_margin(_f(SQUARE), c, _f([[0, 0, -6082.0], [0, 0, 4300.0]]),
+                              jnp.stack([com, com + _f([0, 0, 0.1])])))
+    assert dry == pytest.approx(float(nesm(_f(SQUARE), c, com)), abs=1e-12)
+    A, B = -6082 * 0.6 + 4300 * 0.7, -(6082 - 4300.0)
+    assert wet == pytest.approx((A + math.hypot(A, B)) / 1782.0, abs=1e-12)
+    assert wet * 1782.0 < dry * 6082.0 and wet > dry
+
+
+def test_degenerate_supports_never_read_stable():
+    """Two contact feet at one point with the COM 3.2 m away (the issue's case), one foot, no
+    foot: NO_SUPPORT for every margin; two distinct feet: minus the distance to the segment."""
+    from crabgait_jax.margins import NO_SUPPORT, energy_margin
+
+    feet = np.array(SQUARE, float)
+    feet[1] = feet[0]
+    com = _f([feet[0, 0] + 3.2, feet[0, 1], 0.6])
+    L = _gravity_loads(com)
+    for contact in ([True, True, False, False, False, False], [True] + [False] * 5, [False] * 6):
+        c = jnp.asarray(contact)
+        m = all_margins(_f(feet), c, com, L, _f([1.0, 0.0]))
+        for name, v in m.items():
+            assert float(v) == NO_SUPPORT, (contact, name, float(v))
+        assert float(energy_margin(_f(feet), c, L.force[None], com[None])) == NO_SUPPORT
+    two = jnp.asarray([True, False, True, False, False, False])
+    m = all_margins(_f(SQUARE), two, _f([0.1, 0.3, 0.6]), _gravity_loads([0.1, 0.3, 0.6]), _f([1.0, 0.0]))
+    assert all(float(v) <= 0 for v in m.values()), m
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_property_no_margin_positive_unless_strictly_inside(seed):
+    """Random supports (2-6 feet, some collinear or coincident) and random points: every margin
+    is ≤ 0 whenever the point is not strictly inside the hull of the contact feet (the fluid
+    margins judged at the loads' ground point, the others at the COM)."""
+    from crabgait_jax.margins import energy_margin, ground_point
+
+    rng = np.random.default_rng(seed)
+    feet = np.c_[rng.uniform(-1, 1, (6, 2)), np.zeros(6)]
+    kind = rng.integers(0, 4)
+    if kind == 1:  # collinear
+        t = rng.uniform(-1, 1, 6)
+        feet[:, :2] = np.outer(t, rng.normal(size=2)) + rng.normal(size=2)
+    elif kind == 2:  # coincident pairs
+        feet[1::2] = feet[0::2]
+    contact = rng.random(6) < rng.uniform(0.2, 1.0)
+    com = np.r_[rng.uniform(-1.5, 1.5, 2), rng.uniform(0.3, 1.0)]
+    if kind == 3 and contact.any():  # on a contact foot: on the hull, not strictly inside
+        com[:2] = feet[np.flatnonzero(contact)[0], :2]
+    F = np.r_[rng.uniform(-400, 400, 2), -rng.uniform(500, 3000)]
+    loads = Loads(_f(F), _f(np.cross(com, F)), _f(com), _f(F), _f(F), _f(F), _f(np.outer(com, F)))
+    m = all_margins(_f(feet), jnp.asarray(contact), _f(com), loads, _f([1.0, 0.0]))
+    m["energy"] = energy_margin(_f(feet), jnp.asarray(contact), _f(F[None]), _f(com[None]))
+
+    def strictly_inside(p):
+        pts = feet[contact, :2]
+        if len(pts) < 3:
+            return False
+        from itertools import combinations
+        # inside every hull edge by more than rounding, and the hull has area
+        edges = 0
+        for i, j in combinations(range(len(pts)), 2):
+            e = pts[j] - pts[i]
+            if np.hypot(*e) < 1e-9:
+                continue
+            s = e[0] * (pts[:, 1] - pts[i, 1]) - e[1] * (pts[:, 0] - pts[i, 0])
+            if np.all(s >= -1e-12) or np.all(s <= 1e-12):
+                sp = e[0] * (p[1] - pts[i, 1]) - e[1] * (p[0] - pts[i, 0])
+                inward = 1 if np.all(s >= -1e-12) else -1
+                if np.all(np.abs(s) <= 1e-12) or inward * sp <= 1e-9 * np.hypot(*e):
+                    return False
+                edges += 1
+        return edges >= 3
+
+    gp = np.asarray(ground_point(loads)[0])
+    for name, v in m.items():
+        p = gp if name in ("ssm_fluid", "nesm_fluid", "energy") else com[:2]
+        if not strictly_inside(p):
+            assert float(v) <= 0.0, (name, float(v), kind, contact)

@@ -239,8 +239,9 @@ def closed_form_soa(robot: Robot, x, y, z, one=None):
         idx = jnp.nonzero(todo, size=cap, fill_value=n)[0]  # n: out of range, dropped below
         safe = jnp.minimum(idx, n - 1)
         leg = safe // per
-        col_g = lambda c: jnp.broadcast_to(jnp.asarray(c, x.dtype), (legs,))[leg]  # noqa: E731
-        qs, ok = _search(robot, col_g, *(v[safe] for v in flat), True, one)
+        # per-leg constants per gathered target, with a leading candidate axis of 1
+        col_g = lambda c: jnp.broadcast_to(jnp.asarray(c, x.dtype), (legs,))[leg][None]  # noqa: E731
+        qs, ok = _search(robot, col_g, *(v[safe][None] for v in flat), True, one)
         qf = [qk.at[idx].set(v, mode="drop") for qk, v in zip(qf, qs)]
         return qf, fd.at[idx].set(ok, mode="drop"), todo.at[idx].set(False, mode="drop")
 
@@ -253,8 +254,9 @@ def closed_form_soa(robot: Robot, x, y, z, one=None):
 
 
 def _search(robot: Robot, col, x, y, z, full: bool, one=None):
-    """:func:`closed_form_soa` on targets ``x, y, z`` of any one shape, per-leg constants shaped
-    by ``col``: ``full`` False the rule's solution, True the search over every candidate."""
+    """:func:`closed_form_soa` on targets ``x, y, z``, per-leg constants shaped by ``col``:
+    ``full`` False the rule's solution (targets ``(6, *batch)``), True the search over every
+    candidate (targets ``(1, M)``, candidates along the leading axis; returns ``(M,)``)."""
     dtype = x.dtype
     tol = _limit_tol(dtype)
     d, a = robot.dh_d, robot.dh_a
@@ -274,16 +276,14 @@ def _search(robot: Robot, col, x, y, z, full: bool, one=None):
     lo = [col(robot.q_min[:, k]) - tol for k in range(4)]
     hi = [col(robot.q_max[:, k]) + tol for k in range(4)]
     offs = [col(off[:, k]) for k in range(4)]
-    bounds = [jnp.stack([col(robot.q_min[:, k] + off[:, k]), col(robot.q_max[:, k] + off[:, k])])
-              for k in (1, 2, 3)]
-    bounds[1] = jnp.concatenate([bounds[1], jnp.stack([col(jnp.zeros(6)), col(jnp.full(6, jnp.pi))])])
-    bounds = [jnp.broadcast_to(b, b.shape[:1] + x.shape) for b in bounds]
+    bounds = None
+    if full:  # targets (1, M): the bounds along the leading candidate axis, (n_bounds, M)
+        bounds = [jnp.concatenate([col(robot.q_min[:, k] + off[:, k]), col(robot.q_max[:, k] + off[:, k])])
+                  for k in (1, 2, 3)]
+        bounds[1] = jnp.concatenate([bounds[1], col(jnp.zeros(6)), col(jnp.full(6, jnp.pi))])
 
     def to_q(k, th):
         return qn[k] + wrap_angle(th - offs[k] - qn[k])
-
-    def lead(v):  # a candidate's value with a leading candidate axis
-        return v if v.ndim > x.ndim else v[None]
 
     cols = None
     for flip, r in ((0, radial), (1, -radial))[:2 if full else 1]:  # joint 1 facing the target, or turned by π
@@ -292,8 +292,8 @@ def _search(robot: Robot, col, x, y, z, full: bool, one=None):
         X = r - a0
         cands = _planar_candidates(X, Y, a1, a2, a3, phi0, knee, bounds, one, full)
         # every candidate of this yaw branch along one leading axis: (C, *targets)
-        th2, th3, th4, phi, exists = (jnp.concatenate([lead(jnp.broadcast_to(c[i], jnp.shape(c[i])))
-                                                       for c in cands]) for i in range(5))
+        th2, th3, th4, phi, exists = (jnp.concatenate([jnp.broadcast_to(c[i], c[0].shape) for c in cands])
+                                      for i in range(5))
         q = [jnp.broadcast_to(q1, th2.shape), to_q(1, th2), to_q(2, th3), to_q(3, th4)]
         ok = q1_ok & exists
         if full:  # near a tangency a rounded |c| ≤ 1 can pass: check the planar foot itself
@@ -306,6 +306,8 @@ def _search(robot: Robot, col, x, y, z, full: bool, one=None):
                 + _YAW_TIE * flip)
         part = [jnp.where(ok, cost, jnp.inf)] + q
         cols = part if cols is None else [jnp.concatenate([u, v]) for u, v in zip(cols, part)]
+    if not full:  # the rule's own solution, (6, *batch)
+        return keep(cols[1:], one), jnp.isfinite(cols[0])
     # the first candidate is the rule's own solution: the answer where nothing is feasible
     best = jnp.argmin(cols[0], axis=0)
     pick = lambda v: jnp.take_along_axis(v, best[None], 0)[0]  # noqa: E731

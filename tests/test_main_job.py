@@ -24,7 +24,7 @@ def test_main_job_default_sweep(tmp_path):
     # the continuous tripod is the fastest feasible gait, as the paper's conclusion expects
     best = {g: b["speed"] for g, b in s["best_feasible"].items()}
     assert max(best, key=best.get) == "3c"
-    assert len(list((out / "heatmaps").glob("*.png"))) == 24 and (out / "pareto.png").exists()
+    assert len(list((out / "heatmaps").glob("*.png"))) == 30 and (out / "pareto.png").exists()
     # running it again resumes: nothing is recomputed
     p2 = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", "default", "--out", str(out)],
                         capture_output=True, text=True)

@@ -107,7 +107,8 @@ def test_simulate_cli_npz(tmp_path):
     K = z["t"].shape[0]
     shapes = {"t": (K,), "gait": (K,), "phase": (K,), "contact": (K, 6), "feet_body": (K, 6, 3),
               "feet_ground": (K, 6, 3), "body_pose": (K, 6), "q": (K, 6, 4), "reachable": (K, 6),
-              "com_ground": (K, 3), "ssm": (K,), "ssm_fluid": (K,), "nesm": (K,), "force_angle": (K,)}
+              "com_ground": (K, 3), "ssm": (K,), "ssm_fluid": (K,), "nesm": (K,), "force_angle": (K,),
+              "nesm_fluid": (K,)}
     for k, s in shapes.items():
         assert z[k].shape == s, k
     assert z["contact"].dtype == bool
@@ -117,6 +118,18 @@ def test_simulate_cli_npz(tmp_path):
     assert "versions" in meta and "git_revision" in meta and meta["config"]["segments"][2]["motion"] == "rotation"
     assert meta["config"]["current"]["speed"] == 0.4
     assert np.all(np.isfinite(z["ssm_fluid"]))
+
+
+def test_simulate_cli_crouched_pitched_run_walks(tmp_path):
+    """Issue 13's run: 4c with the posture held at pitch 8 deg and heave -0.1 m; the foot-vertical
+    rule breaks joint 2's limit on leg 1 here, the complete IK finds a feasible foot angle."""
+    out = tmp_path / "run.npz"
+    p = _cli("simulate", "--gait", "4c", "--cycles", "2", "--stride", "0.25,0", "--period", "2",
+             "--lift", "0.15", "--hold-posture", "0,8,0,0,0,-0.1", "--dt", "0.05", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    z = np.load(out, allow_pickle=False)
+    assert z["reachable"].all() and np.all(np.isfinite(z["nesm_fluid"]))
+    assert z["ik_residual"].max() < 1e-5
 
 
 def test_simulate_cli_posture_and_config(tmp_path):

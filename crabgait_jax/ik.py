@@ -24,8 +24,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._fastmath import arccos, atan2, sin_cos
-from ._fusion import keep, runtime_one
+from ._fastmath import atan2, sin_cos
+from ._fusion import keep
 from .kinematics import foot_positions, joint_thetas, leg_frames
 from ._batching import batched, per_leg
 from .robot import Robot

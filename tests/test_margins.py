@@ -449,6 +449,6 @@ def test_property_no_margin_positive_unless_strictly_inside(seed):
 
     gp = np.asarray(ground_point(loads)[0])
     for name, v in m.items():
-        p = gp if name in ("ssm_fluid", "nesm_fluid", "energy") else com[:2]
+        p = gp if name in ("ssm_fluid", "nesm_fluid", "energy", "force_angle") else com[:2]  # force angle: the net force line
         if not strictly_inside(p):
             assert float(v) <= 0.0, (name, float(v), kind, contact)

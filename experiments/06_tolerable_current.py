@@ -1,6 +1,8 @@
 """The paper's question, quantified: how strong a head-on current can CR200 walk in (4c, 0.3 m
-stride, T = 2 s) before the fluid stability margin reaches 0 — as a function of body height
-(crouching) and pitch (leaning into the current)?"""
+stride, T = 2 s) before a fluid stability margin reaches 0 — as a function of body height
+(crouching) and pitch (leaning into the current)? Judged twice: by ``ssm_fluid_min`` (the
+support-polygon margin of the net load line) and by ``nesm_fluid_min`` (the energy margin of the
+weight, buoyancy and drags, each acting where it acts), on the complete, limit-aware IK."""
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -19,30 +21,43 @@ cfg = parse_sweep_config({
              "pitch_deg": {"values": pitches}},
 }, "06_tolerable_current")
 run_sweep(cfg, out / "sweep", overwrite=True)
+shape = (len(speeds), len(heights), len(pitches))
 with np.load(out / "sweep" / "results.npz") as z:
-    ok = (z["ssm_fluid_min"] > 0) & z["reachable"] & z["within_limits"]
-    ok = ok.reshape(len(speeds), len(heights), len(pitches))
-    margin0 = z["ssm_fluid_min"].reshape(len(speeds), len(heights), len(pitches))[0]
-# tolerable current: the largest speed such that every speed up to it is safe
-safe_prefix = np.cumprod(ok, axis=0).astype(bool)
-tol = np.where(safe_prefix.any(0), np.array(speeds)[:, None, None].repeat(len(heights), 1).repeat(len(pitches), 2)
-               .__mul__(safe_prefix).max(0), np.nan)
-tol = np.where(safe_prefix[0], tol, np.nan)
-print("tolerable head-on current [m/s] (rows: body height [m], columns: pitch [deg], + = nose down)")
-print("height  " + "  ".join(f"{p:>5.0f}" for p in pitches))
-for i, h in enumerate(heights):
-    print(f"{h:>6.2f}  " + "  ".join(f"{v:>5.2f}" if np.isfinite(v) else "   --" for v in tol[i]))
-best = np.unravel_index(np.nanargmax(tol), tol.shape)
-base = tol[heights.index(0.6), pitches.index(0.0)] if 0.6 in heights else np.nan
-print(f"upright at 0.6 m: {base:.2f} m/s; best: {np.nanmax(tol):.2f} m/s at body height "
-      f"{heights[best[0]]} m, pitch {pitches[best[1]]} deg")
-fig, ax = plt.subplots(figsize=(6, 4.5))
-m = ax.pcolormesh(pitches, heights, np.ma.masked_invalid(tol), shading="nearest", cmap="viridis")
-fig.colorbar(m, ax=ax, label="tolerable current [m/s]")
-ax.set_xlabel("pitch [deg] (+ nose down, into the current)")
-ax.set_ylabel("body height [m]")
-ax.set_title("4c in a head-on current: speed where ssm_fluid_min reaches 0", fontsize=9)
-fig.tight_layout()
+    walkable = (z["reachable"] & z["within_limits"]).reshape(shape)
+    margins = {k: z[f"{k}_min"].reshape(shape) for k in ("ssm_fluid", "nesm_fluid")}
+    reach_share = z["reachable"].mean()
+
+
+def tolerable(ok):
+    """The largest speed such that every speed up to it is safe; NaN where still water is not."""
+    prefix = np.cumprod(ok, axis=0).astype(bool)
+    v = (np.array(speeds)[:, None, None] * prefix).max(0)
+    return np.where(prefix[0], v, np.nan)
+
+
+tol = {k: tolerable(walkable & (m > 0)) for k, m in margins.items()}
+print(f"reachable within limits (complete IK): {100 * reach_share:.1f} % of {walkable.size} sets")
+for k, t in tol.items():
+    print(f"\ntolerable head-on current [m/s] by {k}_min > 0 "
+          "(rows: body height [m], columns: pitch [deg], + = nose down)")
+    print("height  " + "  ".join(f"{p:>5.0f}" for p in pitches))
+    for i, h in enumerate(heights):
+        print(f"{h:>6.2f}  " + "  ".join(f"{v:>5.2f}" if np.isfinite(v) else "   --" for v in t[i]))
+    best = np.unravel_index(np.nanargmax(t), t.shape)
+    base = t[heights.index(0.6), pitches.index(0.0)]
+    print(f"{k}: upright at 0.6 m: {base:.2f} m/s; best: {np.nanmax(t):.2f} m/s at body height "
+          f"{heights[best[0]]} m, pitch {pitches[best[1]]} deg")
+fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+vmax = max(np.nanmax(t) for t in tol.values())
+for ax, (k, t) in zip(axes, tol.items()):
+    m = ax.pcolormesh(pitches, heights, np.ma.masked_invalid(t), shading="nearest", cmap="viridis",
+                      vmin=0.0, vmax=vmax)
+    ax.set_xlabel("pitch [deg] (+ nose down, into the current)")
+    ax.set_title(f"4c, head-on current: speed where {k}_min reaches 0", fontsize=9)
+axes[0].set_ylabel("body height [m]")
+fig.colorbar(m, ax=axes, label="tolerable current [m/s]")
 fig.savefig(out / "tolerable_current.png", dpi=110)
-np.savez(out / "tolerable_current.npz", tolerable=tol, body_height=heights, pitch_deg=pitches, margin_still=margin0)
+np.savez(out / "tolerable_current.npz", tolerable=tol["ssm_fluid"], tolerable_nesm_fluid=tol["nesm_fluid"],
+         body_height=heights, pitch_deg=pitches, margin_still=margins["ssm_fluid"][0],
+         nesm_fluid_still=margins["nesm_fluid"][0])
 print(f"wrote {out / 'tolerable_current.png'}")

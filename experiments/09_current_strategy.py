@@ -1,7 +1,10 @@
 """The fastest safe walk as the head-on current rises from 0 to 1.5 m/s (CR200's design current):
 for each current the optimiser tunes stride, period, body height, pitch and surge of 5c, 4c and 3c
 under ssm_fluid_min >= 0.35 m (a floor the current can make binding); we print the fastest feasible gait and the body height, pitch and
-surge it chose — the paper's crouch-and-lean-into-the-current strategy, found by gradient."""
+surge it chose — the paper's crouch-and-lean-into-the-current strategy, found by gradient. Run
+twice: under the ``ssm_fluid`` floor and under the same floor on ``nesm_fluid`` (the energy margin
+of the weight, buoyancy and drags), both on the complete, limit-aware IK; each row prints both
+margins of the optimum."""
 
 import copy
 import json
@@ -19,24 +22,27 @@ base = {
     "bounds": {"stride": [0.05, 0.8], "period": [0.6, 3.0], "body_height": [0.45, 0.8],
                "pitch_deg": [-8.0, 8.0], "surge": [-0.2, 0.2]},
 }
-print("current [m/s]  gait  speed [m/s]  body height [m]  pitch [deg]  surge [m]  ssm_fluid_min [m]")
+print("margin      current [m/s]  gait  speed [m/s]  body height [m]  pitch [deg]  surge [m]  "
+      "ssm_fluid_min [m]  nesm_fluid_min [m]")
 rows = []
-for v in (0.0, 0.5, 1.0, 1.5):
+for margin, v in [(mg, v) for mg in ("ssm_fluid", "nesm_fluid") for v in (0.0, 0.5, 1.0, 1.5)]:
     raw = copy.deepcopy(base)
+    raw["margin"] = margin
     raw["fixed"]["current_speed"] = v
-    cfg = parse_optimize_config(raw, f"current_{v}")
+    cfg = parse_optimize_config(raw, f"{margin}_current_{v}")
     best = None
     for g in cfg.gaits:
         r = optimize_gait(cfg, g)
-        rows.append({"current_speed": v, "gait": g, "feasible": r["feasible"], "speed": r["speed"],
+        rows.append({"margin": margin, "current_speed": v, "gait": g, "feasible": r["feasible"], "speed": r["speed"],
                      "params": r["params"], "margins_hard_min": r["margins_hard_min"], "wall_s": r["wall_s"]})
         if r["feasible"] and (best is None or r["speed"] > best["speed"]):
             best = r
     if best is None:
-        print(f"{v:>13.1f}  no feasible gait")
+        print(f"{margin:<10}  {v:>13.1f}  no feasible gait")
         continue
     p = best["params"]
-    print(f"{v:>13.1f}  {best['gait']:>4}  {best['speed']:>11.4f}  {p['body_height']:>15.3f}  "
-          f"{p['pitch_deg']:>11.2f}  {p['surge']:>9.3f}  {best['margins_hard_min']['ssm_fluid']:>17.3f}")
+    print(f"{margin:<10}  {v:>13.1f}  {best['gait']:>4}  {best['speed']:>11.4f}  {p['body_height']:>15.3f}  "
+          f"{p['pitch_deg']:>11.2f}  {p['surge']:>9.3f}  {best['margins_hard_min']['ssm_fluid']:>17.3f}  "
+          f"{best['margins_hard_min']['nesm_fluid']:>18.3f}")
 (out / "summary.json").write_text(json.dumps(rows, indent=2))
 print(f"wrote {out / 'summary.json'} (every gait at every current)")

@@ -69,7 +69,7 @@ def test_chunk_sizes_give_identical_results(tmp_path):
         assert k in s
     assert (tmp_path / "a" / "pareto.png").stat().st_size > 1000
     heat = sorted(p.name for p in (tmp_path / "a" / "heatmaps").glob("*.png"))
-    assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 8
+    assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 10
 
 
 def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):

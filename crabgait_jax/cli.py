@@ -43,18 +43,44 @@ def _positive(x: float, flag: str, strict=True) -> float:
     return x
 
 
+_PLATFORMS = ("cpu", "cuda", "gpu", "rocm", "tpu", "metal")
+_STATE = {"cache": True, "cache_dir": None}
+
+
 def _platform() -> str:
-    """The JAX platform the CLI runs on: ``JAX_PLATFORMS``, else ``CRABGAIT_PLATFORM``, else cpu."""
-    return os.environ.get("JAX_PLATFORMS", os.environ.get("CRABGAIT_PLATFORM", "cpu"))
+    """The JAX platform(s) the CLI runs on: ``JAX_PLATFORMS``, else ``CRABGAIT_PLATFORM``, else
+    cpu (a comma-separated list is JAX's order of preference)."""
+    env = "JAX_PLATFORMS" if os.environ.get("JAX_PLATFORMS") else "CRABGAIT_PLATFORM"
+    value = os.environ.get(env) or "cpu"
+    names = [v.strip() for v in value.split(",")]
+    if not all(names) or any(n not in _PLATFORMS for n in names):
+        raise ConfigError(f"{env} = {value!r}: expected one of {list(_PLATFORMS)} "
+                          "(or a comma-separated list of them)")
+    return ",".join(names)
 
 
 def _setup_jax(x64: bool, cpu_devices: int | None = None):
-    os.environ.setdefault("JAX_PLATFORMS", _platform())
+    """Apply the platform choice, precision, CPU device count and the compile cache — all before
+    JAX starts a backend (the package imports JAX, but a backend starts only on first use, so a
+    configuration update still takes effect here; an environment variable set now would not)."""
     import jax
 
+    plat = _platform()
+    if jax.config.jax_platforms != plat:
+        jax.config.update("jax_platforms", plat)
     jax.config.update("jax_enable_x64", bool(x64))
     if cpu_devices:
         jax.config.update("jax_num_cpu_devices", int(cpu_devices))
+    if _STATE["cache"]:
+        from .compile_cache import enable
+
+        _STATE["cache_dir"] = enable()
+    try:
+        jax.devices()
+    except (RuntimeError, AssertionError, ValueError) as e:  # JAX ends an unusable choice either way
+        why = (str(e).splitlines() or ["not installed or no device"])[0]
+        raise ConfigError(f"platform {plat!r} (JAX_PLATFORMS / CRABGAIT_PLATFORM): no such JAX "
+                          f"backend here ({why})") from None
     return jax
 
 
@@ -84,11 +110,18 @@ def _host_devices(value: str, chunk_size: int) -> int | None:
 
 
 def _version_text() -> str:
+    from .compile_cache import cache_dir, describe
     from .provenance import git_revision, versions
 
     v = versions()
     lines = [f"crabgait_jax {v.get('crabgait_jax')} (git {git_revision()})"]
     lines += [f"  {k} {val}" for k, val in v.items() if k != "crabgait_jax"]
+    try:
+        plat = _platform()
+    except ConfigError as e:
+        plat = f"invalid: {e}"
+    lines.append(f"platform: {plat}")
+    lines.append(describe(cache_dir() if _STATE["cache"] else None))
     return "\n".join(lines)
 
 
@@ -361,23 +394,34 @@ def cmd_plot(args) -> int:
 
 # ------------------------------------------------------------------------------------------
 
+def _common() -> argparse.ArgumentParser:
+    """Options every subcommand takes (after its name as well as before it)."""
+    c = argparse.ArgumentParser(add_help=False)
+    c.add_argument("--no-cache", dest="sub_no_cache", action="store_true",
+                   help="do not use the persistent compilation cache (also CRABGAIT_CACHE_DIR=off)")
+    return c
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="crabgait", description="Static gaits of the subsea hexapod Crabster (CR200): "
                 "kinematics, gaits, stability margins, sweeps, tuning, benchmarks.")
-    p.add_argument("--version", action="store_true", help="print package and dependency versions")
+    p.add_argument("--version", action="store_true",
+                   help="print package and dependency versions, the platform and the compile cache")
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not use the persistent compilation cache (also CRABGAIT_CACHE_DIR=off)")
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser, metavar="COMMAND")
 
-    d = sub.add_parser("demo", help="kinematics demo: FK of the nominal stance, IK round trip, MJCF export")
+    d = sub.add_parser("demo", parents=[_common()], help="kinematics demo: FK of the nominal stance, IK round trip, MJCF export")
     d.add_argument("--robot", default="cr200")
     d.add_argument("--out", default="results/demo")
     d.set_defaults(func=cmd_demo)
 
-    e = sub.add_parser("export-mjcf", help="write the robot as a MuJoCo MJCF model")
+    e = sub.add_parser("export-mjcf", parents=[_common()], help="write the robot as a MuJoCo MJCF model")
     e.add_argument("--robot", default="cr200")
     e.add_argument("--out", default="cr200.xml")
     e.set_defaults(func=cmd_export_mjcf)
 
-    s = sub.add_parser("schedule", help="print a gait's expanded cycle")
+    s = sub.add_parser("schedule", parents=[_common()], help="print a gait's expanded cycle")
     s.add_argument("gait")
     s.add_argument("--motion", default="straight", choices=["straight", "rotation"])
     s.add_argument("--json", action="store_true", help="print exactly one JSON object")
@@ -385,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gaits", default=None, help="gaits TOML (default configs/gaits.toml)")
     s.set_defaults(func=cmd_schedule)
 
-    m = sub.add_parser("simulate", help="simulate a run (segments of gaits, posture) to .npz")
+    m = sub.add_parser("simulate", parents=[_common()], help="simulate a run (segments of gaits, posture) to .npz")
     m.add_argument("--config", help="run TOML with [[segments]] (see configs/runs/)")
     m.add_argument("--robot", default="cr200")
     m.add_argument("--gaits", default=None)
@@ -412,7 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--allow-unreachable", action="store_true")
     m.set_defaults(func=cmd_simulate)
 
-    pl = sub.add_parser("plot", help="plot a run .npz: gait diagram, joint 2, stick figures, GIF")
+    pl = sub.add_parser("plot", parents=[_common()], help="plot a run .npz: gait diagram, joint 2, stick figures, GIF")
     pl.add_argument("run")
     pl.add_argument("--out", default="plots")
     pl.add_argument("--robot", default=None)
@@ -441,6 +485,9 @@ def cmd_sweep(args) -> int:
     print(f"done: {summary['computed_chunks']} of {summary['chunks']} chunks computed "
           f"({summary['chunks'] - summary['computed_chunks']} resumed), compile {comp:.1f} s, "
           f"run {summary['run_s']:.1f} s, wall {summary['wall_s']:.1f} s on {summary['devices']} device(s)")
+    from .compile_cache import describe
+
+    print(describe(_STATE["cache_dir"]))
     print(format_best_table(summary))
     print(f"wrote {Path(args.out) / 'results.npz'}, summary.json, heatmaps/, pareto.png")
     return 0
@@ -458,7 +505,7 @@ def _setup_distributed():
 
 
 def _register_sweep(sub):
-    w = sub.add_parser("sweep", help="run (or resume) a parameter sweep: margins, heatmaps, Pareto fronts")
+    w = sub.add_parser("sweep", parents=[_common()], help="run (or resume) a parameter sweep: margins, heatmaps, Pareto fronts")
     w.add_argument("config", help="sweep TOML, or a shipped name (default, smoke)")
     w.add_argument("--out", required=True, help="results folder (resumes what is there)")
     w.add_argument("--overwrite", action="store_true", help="replace a sweep of another config in --out")
@@ -528,7 +575,7 @@ def cmd_optimize(args) -> int:
 
 
 def _register_optimize(sub):
-    o = sub.add_parser("optimize", help="tune gait parameters with optax under margin and joint constraints")
+    o = sub.add_parser("optimize", parents=[_common()], help="tune gait parameters with optax under margin and joint constraints")
     o.add_argument("config", help="optimisation TOML, or a shipped name (speed, smoke)")
     o.add_argument("--out", required=True)
     o.add_argument("--quiet", action="store_true")
@@ -548,7 +595,7 @@ def cmd_bench(args) -> int:
 
 
 def _register_bench(sub):
-    b = sub.add_parser("bench", help="side-by-side benchmark: FK, IK, pipeline, compile, scaling, devices")
+    b = sub.add_parser("bench", parents=[_common()], help="side-by-side benchmark: FK, IK, pipeline, compile, scaling, devices")
     b.add_argument("--quick", action="store_true", help="small sizes, under 2 minutes")
     b.add_argument("--out", default="results/bench")
     b.set_defaults(func=cmd_bench)
@@ -560,6 +607,7 @@ _EXTRA: list = [_register_sweep, _register_optimize, _register_bench]
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _STATE["cache"] = not (args.no_cache or getattr(args, "sub_no_cache", False))
     if args.version:
         print(_version_text())
         return 0

@@ -22,12 +22,16 @@ base = {
     "bounds": {"stride": [0.05, 0.8], "period": [0.6, 3.0], "body_height": [0.45, 0.8],
                "pitch_deg": [-8.0, 8.0], "surge": [-0.2, 0.2]},
 }
+# the floors: ssm_fluid 0.35 m; nesm_fluid 0.15 m, about the same share of the default sweep's
+# best margins (3c: ssm_fluid_min 0.384 m, nesm_fluid_min 0.178 m)
+FLOORS = {"ssm_fluid": 0.35, "nesm_fluid": 0.15}
 print("margin      current [m/s]  gait  speed [m/s]  body height [m]  pitch [deg]  surge [m]  "
       "ssm_fluid_min [m]  nesm_fluid_min [m]")
 rows = []
 for margin, v in [(mg, v) for mg in ("ssm_fluid", "nesm_fluid") for v in (0.0, 0.5, 1.0, 1.5)]:
     raw = copy.deepcopy(base)
     raw["margin"] = margin
+    raw["margin_floor"] = FLOORS[margin]
     raw["fixed"]["current_speed"] = v
     cfg = parse_optimize_config(raw, f"{margin}_current_{v}")
     best = None

@@ -41,9 +41,11 @@ def _random_q(robot, n, seed=0):
 def bench_fk(robot, n, repeats, loop_n):
     import jax
     import jax.numpy as jnp
-    import mujoco
 
     from . import _numpy_ref as ref
+    from ._optional import require
+
+    mujoco = require("mujoco", "the FK benchmark's MuJoCo rows")
     from .kinematics import forward_kinematics
     from .mjcf import _import_mjx, mjx_model
 
@@ -427,8 +429,11 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
 
 
 def _scaling_plot(path, rows):
-    import matplotlib
+    from ._optional import require
 
+    mujoco = require("mujoco", "the FK benchmark's MuJoCo rows")
+
+    matplotlib = require("matplotlib", "the benchmark's scaling plot")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

@@ -9,15 +9,22 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from ._optional import require
 from .config import ConfigError
 
-EXIT_BAD_INPUT = 2
+EXIT_DONE, EXIT_NOT_A_SUCCESS, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_CODES = """exit codes:
+  0  done
+  1  a result that is not a success (an infeasible optimum, an unreachable run)
+  2  bad input (a file, field, flag or value; one line on stderr names it), or a missing
+     optional dependency"""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -35,6 +42,57 @@ def _floats(text: str, n: int | None, flag: str) -> list[float]:
     if not all(math.isfinite(v) for v in vals):
         raise ConfigError(f"{flag} = {text!r}: numbers must be finite")
     return vals
+
+
+def _out_dir(path, flag: str = "--out", create: bool = True) -> Path:
+    """Make (or reuse) the output folder ``path`` (``create=False``: only check that it could
+    be); every way that can fail is one line naming the flag and the value."""
+    p = Path(path)
+    _no_file_above(p, flag, path)
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{flag} = {str(path)!r}: is a file, expected a folder")
+    if not create:
+        return p
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"{flag} = {str(path)!r}: cannot create the folder ({e.strerror or e})") from None
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag} = {str(path)!r}: the folder is not writable")
+    return p
+
+
+def _no_file_above(p: Path, flag: str, shown) -> None:
+    for parent in p.parents:
+        if parent.exists() and not parent.is_dir():
+            raise ConfigError(f"{flag} = {str(shown)!r}: lies below the file {parent}, expected a folder there")
+
+
+def _out_file(path, flag: str = "--out") -> Path:
+    """Check that ``path`` can be written as a file (its folder made); one line otherwise."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{flag} = {str(path)!r}: is a directory, expected a file name")
+    if p.name in ("", ".", ".."):
+        raise ConfigError(f"{flag} = {str(path)!r}: expected a file name")
+    _no_file_above(p, flag, path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"{flag} = {str(path)!r}: cannot create its folder ({e.strerror or e})") from None
+    if not os.access(p.parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise ConfigError(f"{flag} = {str(path)!r}: not writable")
+    return p
+
+
+def _atomic_write_text(path: Path, text: str):
+    """Write ``text`` to ``path`` through a temporary name and a rename: never half a file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _positive(x: float, flag: str, strict=True) -> float:
@@ -130,6 +188,7 @@ def _version_text() -> str:
 # ------------------------------------------------------------------------------------------
 
 def cmd_demo(args) -> int:
+    out = _out_dir(args.out)
     _setup_jax(True)
     import jax.numpy as jnp
 
@@ -153,33 +212,29 @@ def cmd_demo(args) -> int:
     rate = float(jnp.mean(res.reachable))
     print(f"IK round trip q -> FK -> IK -> FK on {q.shape[0]} random stances: max foot error "
           f"{err:.2e} m, reachable {100 * rate:.1f} %")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     xml = to_mjcf(robot)
-    (out / f"{robot.name}.xml").write_text(xml)
-    import mujoco
+    _atomic_write_text(out / f"{robot.name}.xml", xml)
+    mujoco = require("mujoco", "checking the exported MJCF")
 
     m = mujoco.MjModel.from_xml_string(xml)
     print(f"MJCF: {out / (robot.name + '.xml')} ({m.njnt} joints, {m.nsite} foot sites, "
           f"{float(np.sum(m.body_mass)):.1f} kg)")
     summary = {"feet_nominal": feet, "ik_round_trip_max_error_m": err, "ik_reachable": rate,
                "mjcf": str(out / f"{robot.name}.xml"), "seconds": time.perf_counter() - t0}
-    (out / "demo.json").write_text(to_json(summary))
+    _atomic_write_text(out / "demo.json", to_json(summary))
     return 0
 
 
 def cmd_export_mjcf(args) -> int:
+    out = _out_file(args.out)
     _setup_jax(True)
     from . import load_robot, to_mjcf
 
     robot = load_robot(args.robot)
     xml = to_mjcf(robot)
-    import mujoco
-
+    mujoco = require("mujoco", "checking the exported MJCF")
     mujoco.MjModel.from_xml_string(xml)  # refuse to write a model MuJoCo cannot load
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(xml)
+    _atomic_write_text(out, xml)
     print(f"wrote {out}")
     return 0
 
@@ -315,6 +370,7 @@ def _run_from_config(path, args):
 
 
 def cmd_simulate(args) -> int:
+    out = _out_file(args.out)
     _setup_jax(True)
     import jax.numpy as jnp
 
@@ -354,7 +410,7 @@ def cmd_simulate(args) -> int:
     if bad and not args.allow_unreachable:
         print("crabgait simulate: unreachable poses (no file written; --allow-unreachable writes it "
               "anyway)", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return EXIT_NOT_A_SUCCESS
     config = {"robot": robot_name, "robot_fingerprint": robot.fingerprint(),
               "samples_per_phase": spp, "argv": sys.argv[1:], "run_config": cfg_raw,
               "segments": [{"kind": s.kind, "gait": s.gait, "motion": s.motion, "cycles": s.cycles,
@@ -363,7 +419,6 @@ def cmd_simulate(args) -> int:
               "current": None if cur is None else {"speed": float(cur.speed),
                                                     "direction_rad": float(cur.direction)}}
     a = res.arrays
-    out = Path(args.out)
     save_run_npz(out, robot, res, config)
     print(f"wrote {out}: {len(a['t'])} samples over {a['t'][-1]:.2f} s ({wall:.2f} s wall); "
           f"min ssm {np.min(a['ssm']):.3f} m, min ssm_fluid {np.min(a['ssm_fluid']):.3f} m, "
@@ -377,15 +432,15 @@ def cmd_plot(args) -> int:
     from . import load_robot
     from .plots import plot_run
 
-    path = Path(args.run)
-    if not path.exists():
-        raise ConfigError(f"{path}: no such file")
-    with np.load(path, allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    meta = json.loads(str(arrays.get("meta", "{}")))
+    from .run import load_run_npz
+
+    _out_dir(args.out, create=False)
+    arrays = load_run_npz(args.run)
+    meta = arrays.pop("meta")
     robot_name = args.robot or (meta.get("config") or {}).get("robot") or "cr200"
     robot = load_robot(robot_name)
-    paths = plot_run(robot, arrays, [str(x) for x in arrays["gait_names"]], args.out,
+    out = _out_dir(args.out)
+    paths = plot_run(robot, arrays, [str(x) for x in arrays["gait_names"]], out,
                      animate=not args.no_animation)
     for p in paths:
         print(f"wrote {p}")
@@ -393,6 +448,34 @@ def cmd_plot(args) -> int:
 
 
 # ------------------------------------------------------------------------------------------
+
+class _Version(argparse._VersionAction):
+    """argparse's version action, its text made when asked (it runs git and reads the cache)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if getattr(namespace, "no_cache", False):
+            _STATE["cache"] = False
+        parser._print_message(_version_text() + "\n", sys.stdout)
+        parser.exit()
+
+
+_LIST_FLAGS = ("--current", "--stride", "--hold-posture", "--posture", "--centre")
+
+
+def _join_negative_lists(argv: list[str]) -> list[str]:
+    """``--current -1,0`` → ``--current=-1,0``: argparse takes a value that starts with ``-``
+    and holds a comma for a flag; a comma-separated list of numbers never is one."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a in _LIST_FLAGS and i + 1 < len(argv) and re.match(r"^-\.?\d", argv[i + 1]):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
 
 def _common() -> argparse.ArgumentParser:
     """Options every subcommand takes (after its name as well as before it)."""
@@ -404,26 +487,28 @@ def _common() -> argparse.ArgumentParser:
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="crabgait", description="Static gaits of the subsea hexapod Crabster (CR200): "
-                "kinematics, gaits, stability margins, sweeps, tuning, benchmarks.")
-    p.add_argument("--version", action="store_true",
+                "kinematics, gaits, stability margins, sweeps, tuning, benchmarks.",
+                epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action=_Version,
                    help="print package and dependency versions, the platform and the compile cache")
     p.add_argument("--no-cache", action="store_true",
                    help="do not use the persistent compilation cache (also CRABGAIT_CACHE_DIR=off)")
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser, metavar="COMMAND")
 
     d = sub.add_parser("demo", parents=[_common()], help="kinematics demo: FK of the nominal stance, IK round trip, MJCF export")
-    d.add_argument("--robot", default="cr200")
-    d.add_argument("--out", default="results/demo")
+    d.add_argument("--robot", default="cr200", help="robot TOML, or a shipped name (default cr200)")
+    d.add_argument("--out", default="results/demo", help="output folder (default results/demo)")
     d.set_defaults(func=cmd_demo)
 
     e = sub.add_parser("export-mjcf", parents=[_common()], help="write the robot as a MuJoCo MJCF model")
-    e.add_argument("--robot", default="cr200")
-    e.add_argument("--out", default="cr200.xml")
+    e.add_argument("--robot", default="cr200", help="robot TOML, or a shipped name (default cr200)")
+    e.add_argument("--out", default="cr200.xml", help="MJCF file to write (default cr200.xml)")
     e.set_defaults(func=cmd_export_mjcf)
 
     s = sub.add_parser("schedule", parents=[_common()], help="print a gait's expanded cycle")
-    s.add_argument("gait")
-    s.add_argument("--motion", default="straight", choices=["straight", "rotation"])
+    s.add_argument("gait", help="gait name: 5d, 5c, 4d, 4c, 3d, 3c (or one of --gaits)")
+    s.add_argument("--motion", default="straight", choices=["straight", "rotation"],
+                   help="straight (omni-directional) or rotation walking (default straight)")
     s.add_argument("--json", action="store_true", help="print exactly one JSON object")
     s.add_argument("--period", type=float, default=2.0, help="phase time T [s] (default 2)")
     s.add_argument("--gaits", default=None, help="gaits TOML (default configs/gaits.toml)")
@@ -431,11 +516,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     m = sub.add_parser("simulate", parents=[_common()], help="simulate a run (segments of gaits, posture) to .npz")
     m.add_argument("--config", help="run TOML with [[segments]] (see configs/runs/)")
-    m.add_argument("--robot", default="cr200")
-    m.add_argument("--gaits", default=None)
-    m.add_argument("--gait")
-    m.add_argument("--motion", default="straight", choices=["straight", "rotation"])
-    m.add_argument("--cycles", type=int, default=1)
+    m.add_argument("--robot", default="cr200", help="robot TOML, or a shipped name (default cr200)")
+    m.add_argument("--gaits", default=None, help="gaits TOML (default configs/gaits.toml)")
+    m.add_argument("--gait", help="gait of the first segment: 5d, 5c, 4d, 4c, 3d, 3c")
+    m.add_argument("--motion", default="straight", choices=["straight", "rotation"],
+                   help="motion of the first segment (default straight)")
+    m.add_argument("--cycles", type=int, default=1, help="cycles of the first segment (default 1)")
     m.add_argument("--then", action="append", metavar="G:N[:MOTION]",
                    help="a further segment (repeatable), e.g. 4c:1 or 3c:2:rotation")
     m.add_argument("--stride", default="0.3,0.0", metavar="X,Y", help="m per cycle (default 0.3,0)")
@@ -452,15 +538,16 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--current", default=None, metavar="SPEED,DIR_DEG",
                    help="current speed [m/s] and direction it flows to [deg from +x, CCW]")
     m.add_argument("--dt", type=float, default=None, help="sample interval [s] (default T/16)")
-    m.add_argument("--out", default="run.npz")
-    m.add_argument("--allow-unreachable", action="store_true")
+    m.add_argument("--out", default="run.npz", help="run file to write (default run.npz)")
+    m.add_argument("--allow-unreachable", action="store_true",
+                   help="write the run even where the IK finds no pose (exit 0 then)")
     m.set_defaults(func=cmd_simulate)
 
     pl = sub.add_parser("plot", parents=[_common()], help="plot a run .npz: gait diagram, joint 2, stick figures, GIF")
-    pl.add_argument("run")
-    pl.add_argument("--out", default="plots")
-    pl.add_argument("--robot", default=None)
-    pl.add_argument("--no-animation", action="store_true")
+    pl.add_argument("run", help="a run .npz written by crabgait simulate")
+    pl.add_argument("--out", default="plots", help="output folder (default plots)")
+    pl.add_argument("--robot", default=None, help="robot TOML or name (default: the run's own)")
+    pl.add_argument("--no-animation", action="store_true", help="skip the GIF (the slowest part)")
     pl.set_defaults(func=cmd_plot)
 
     for register in _EXTRA:
@@ -472,6 +559,7 @@ def cmd_sweep(args) -> int:
     from .sweep import format_best_table, load_sweep_config, run_sweep
 
     cfg = load_sweep_config(args.config)
+    _out_dir(args.out)
     cpu_devices = _host_devices(args.host_devices, cfg.chunk_size)
     _setup_distributed()
     _setup_jax(cfg.dtype == "float64", cpu_devices)
@@ -489,7 +577,10 @@ def cmd_sweep(args) -> int:
 
     print(describe(_STATE["cache_dir"]))
     print(format_best_table(summary))
-    print(f"wrote {Path(args.out) / 'results.npz'}, summary.json, heatmaps/, pareto.png")
+    plots = ", heatmaps/, pareto.png" if summary.get("plots") == "written" else ""
+    if plots == "":
+        print(f"crabgait sweep: {summary.get('plots')}", file=sys.stderr)
+    print(f"wrote {Path(args.out) / 'results.npz'}, summary.json{plots}")
     return 0
 
 
@@ -524,6 +615,7 @@ def cmd_optimize(args) -> int:
     from .optimize import load_optimize_config
 
     cfg = load_optimize_config(args.config)
+    out = _out_dir(args.out)
     _setup_jax(cfg.dtype == "float64")
     import jax.numpy as jnp
 
@@ -534,8 +626,6 @@ def cmd_optimize(args) -> int:
     from .robot import load_robot
     from .run import Segment, save_run_npz, simulate_run
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     quiet = args.quiet or bool(os.environ.get("CI"))
     log = (lambda s: None) if quiet else (lambda s: print(s, flush=True))
     print(f"optimize {cfg.file}: {cfg.objective} on {cfg.margin}, {len(cfg.gaits)} gait(s), "
@@ -567,7 +657,7 @@ def cmd_optimize(args) -> int:
                      {"robot": cfg.robot, "from": "optimize", "gait": g, "params_si": r["params_si"],
                       "optimize_config": cfg.canonical(), "samples_per_phase": cfg.samples_per_phase})
     best = {"results": results, **provenance(cfg.canonical())}
-    (out / "best.json").write_text(to_json(best))
+    _atomic_write_text(out / "best.json", to_json(best))
     np.savez(out / "history.npz", **hist)
     convergence(out / "convergence.png", hist, list(cfg.gaits))
     print(f"wrote {out / 'best.json'}, history.npz, convergence.png, best_<gait>.npz")
@@ -577,12 +667,13 @@ def cmd_optimize(args) -> int:
 def _register_optimize(sub):
     o = sub.add_parser("optimize", parents=[_common()], help="tune gait parameters with optax under margin and joint constraints")
     o.add_argument("config", help="optimisation TOML, or a shipped name (speed, smoke)")
-    o.add_argument("--out", required=True)
-    o.add_argument("--quiet", action="store_true")
+    o.add_argument("--out", required=True, help="results folder: best.json, history.npz, plots")
+    o.add_argument("--quiet", action="store_true", help="no per-step progress lines")
     o.set_defaults(func=cmd_optimize)
 
 
 def cmd_bench(args) -> int:
+    _out_dir(args.out)
     _setup_jax(False)
     from .bench import format_table, run_bench
 
@@ -597,7 +688,7 @@ def cmd_bench(args) -> int:
 def _register_bench(sub):
     b = sub.add_parser("bench", parents=[_common()], help="side-by-side benchmark: FK, IK, pipeline, compile, scaling, devices")
     b.add_argument("--quick", action="store_true", help="small sizes, under 2 minutes")
-    b.add_argument("--out", default="results/bench")
+    b.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
     b.set_defaults(func=cmd_bench)
 
 
@@ -606,11 +697,8 @@ _EXTRA: list = [_register_sweep, _register_optimize, _register_bench]
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_join_negative_lists(list(sys.argv[1:] if argv is None else argv)))
     _STATE["cache"] = not (args.no_cache or getattr(args, "sub_no_cache", False))
-    if args.version:
-        print(_version_text())
-        return 0
     if not getattr(args, "cmd", None):
         parser.print_help()
         return EXIT_BAD_INPUT
@@ -618,6 +706,11 @@ def main(argv=None) -> int:
         return int(args.func(args) or 0)
     except ConfigError as e:
         print(f"crabgait {args.cmd}: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as e:  # what the checks up front cannot see coming: a full disk, a lost mount
+        what = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"crabgait {args.cmd}: {what}{e.strerror or e} (nothing half-written is kept)",
+              file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"crabgait {args.cmd}: interrupted", file=sys.stderr)

@@ -41,26 +41,35 @@ def config_dir() -> Path:
 def resolve_config(name_or_path: str | Path, kind: str) -> Path:
     """A config given by path, or by short name under ``configs/<kind>/`` (``"cr200"``)."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" and p.exists():
-        return p
-    if p.exists() and p.is_file():
+    if p.exists() and not p.is_dir():
         return p
     cand = config_dir() / kind / f"{name_or_path}.toml"
-    if cand.exists():
+    if p.suffix != ".toml" and cand.is_file():
         return cand
+    if p.is_dir():
+        raise ConfigError(f"{p}: is a directory, expected a {kind} TOML file")
     known = sorted(q.stem for q in (config_dir() / kind).glob("*.toml"))
     raise ConfigError(f"{name_or_path}: no such file, and not a shipped {kind} config (known: {known})")
 
 
 def read_toml(path: str | Path) -> dict:
+    """Parse a TOML file; every way reading it can fail is one :class:`ConfigError` line."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, expected a TOML file") from None
+    except PermissionError:
+        raise ConfigError(f"{path}: permission denied") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start}); TOML files are UTF-8") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path.name}: not valid TOML: {e}") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot be read ({e.strerror or e})") from None
 
 
 def _fmt(v: Any) -> str:
@@ -108,7 +117,10 @@ class Ctx:
         return v
 
     # -- scalars ---------------------------------------------------------------------------
-    def number(self, v: Any, *, positive=False, nonneg=False, lo=None, hi=None) -> float:
+    def number(self, v: Any, *, positive=False, nonneg=False, lo=None, hi=None,
+               why: str | None = None) -> float:
+        """A finite number, optionally positive / non-negative / within ``[lo, hi]``; ``why``
+        (the reason for the range) is added to the message when the range is broken."""
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             self.fail(v, "expected a number")
         x = float(v)
@@ -118,10 +130,11 @@ class Ctx:
             self.fail(v, "expected a positive number")
         if nonneg and x < 0:
             self.fail(v, "expected a non-negative number")
+        tail = f" ({why})" if why else ""
         if lo is not None and x < lo:
-            self.fail(v, f"expected at least {lo}")
+            self.fail(v, f"expected at least {lo!r}{tail}")
         if hi is not None and x > hi:
-            self.fail(v, f"expected at most {hi}")
+            self.fail(v, f"expected at most {hi!r}{tail}")
         return x
 
     def integer(self, v: Any, *, lo=None, hi=None) -> int:

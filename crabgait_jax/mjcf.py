@@ -120,18 +120,19 @@ def _import_mjx():
     import contextlib
     import io
 
+    from ._optional import require
+
     with contextlib.redirect_stdout(io.StringIO()):
-        from mujoco import mjx
-    return mjx
+        return require("mujoco.mjx", "the MJX backend")
 
 
 def mjx_model(robot: Robot):
     """(mujoco.MjModel, mjx.Model, qpos addresses (24,), foot site ids (6,)) for a concrete robot."""
     key = robot.fingerprint()
     if key not in _MJX_CACHE:
+        mjx = _import_mjx()
         import mujoco
 
-        mjx = _import_mjx()
         m = mujoco.MjModel.from_xml_string(to_mjcf(robot))
         qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in joint_names()])
         sids = np.array([m.site(n).id for n in site_names()])

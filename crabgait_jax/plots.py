@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+from ._optional import require
 
+matplotlib = require("matplotlib", "plotting")  # the 'plots' extra
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402

@@ -27,6 +27,34 @@ NUM_JOINTS = 4
 LEG_NAMES = ("L1", "L2", "L3", "R4", "R5", "R6")
 IK_RULES = ("foot_angle", "nominal")
 
+# Physical plausibility: every robot quantity must lie in a range wide enough for any legged
+# machine from a desk model to a large subsea crawler and narrow enough that float32 keeps its
+# digits through FK, IK, loads and margins, so no accepted robot yields a NaN (property-tested in
+# tests/test_config.py). (lo, hi, reason), SI units.
+PLAUSIBLE = {
+    "mass": (1e-3, 1e5, "kg: 1 g to 100 t; heavier, the load sums lose float32's digits"),
+    "link_mass": (0.0, 1e4, "kg: a massless link up to 10 t"),
+    "position": (-50.0, 50.0, "m: a point of the robot within 50 m of its body origin"),
+    "length": (0.0, 20.0, "m: a link up to 20 m; longer, float32 feet lose millimetres"),
+    "size": (1e-3, 100.0, "m: a hull edge from 1 mm to 100 m"),
+    "inertia": (0.0, 1e7, "kg m^2: up to 100 t at 10 m"),
+    "volume": (0.0, 1e3, "m^3: a hull displacing up to 1000 m^3"),
+    "link_volume": (0.0, 10.0, "m^3: a link displacing up to 10 m^3"),
+    "density": (0.1, 2000.0, "kg/m^3: from a gas to the densest brine"),
+    "gravity": (0.1, 30.0, "m/s^2: from a small moon to beyond Jupiter"),
+    "cd": (0.0, 10.0, "a drag coefficient: bluff bodies stay below about 2"),
+    "diameter": (0.0, 5.0, "m: a leg up to 5 m thick"),
+    "ref_height": (0.01, 100.0, "m above the floor where the current is measured"),
+    "angle": (-2 * math.pi, 2 * math.pi, "rad: one turn either way"),
+    "joint_speed": (1e-3, 100.0, "rad/s: from a crawl to a fast servo"),
+}
+
+
+def _r(kind: str, **kw) -> dict:
+    """The :meth:`Ctx.number` keywords of a plausibility range (and any further checks)."""
+    lo, hi, why = PLAUSIBLE[kind]
+    return dict(lo=lo, hi=hi, why=why, **kw)
+
 _ARRAY_FIELDS = (
     "base_pos", "base_yaw", "dh_theta", "dh_d", "dh_a", "dh_alpha", "q_min", "q_max", "qd_max",
     "q_nominal", "body_mass", "body_com", "body_inertia", "body_size", "body_volume", "body_cob",
@@ -147,27 +175,27 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
     body_c = top.sub("body")
     body = body_c.table(raw["body"], required=("mass", "com", "inertia", "size", "volume",
                                                "centre_of_buoyancy"))
-    body_mass = body_c.sub("mass").number(body["mass"], positive=True)
-    body_com = body_c.sub("com").vector(body["com"], 3)
-    body_inertia = body_c.sub("inertia").vector(body["inertia"], 3, positive=True)
-    body_size = body_c.sub("size").vector(body["size"], 3, positive=True)
-    body_volume = body_c.sub("volume").number(body["volume"], nonneg=True)
-    body_cob = body_c.sub("centre_of_buoyancy").vector(body["centre_of_buoyancy"], 3)
+    body_mass = body_c.sub("mass").number(body["mass"], **_r("mass", positive=True))
+    body_com = body_c.sub("com").vector(body["com"], 3, **_r("position"))
+    body_inertia = body_c.sub("inertia").vector(body["inertia"], 3, **_r("inertia", positive=True))
+    body_size = body_c.sub("size").vector(body["size"], 3, **_r("size", positive=True))
+    body_volume = body_c.sub("volume").number(body["volume"], **_r("volume", nonneg=True))
+    body_cob = body_c.sub("centre_of_buoyancy").vector(body["centre_of_buoyancy"], 3, **_r("position"))
 
     water_c = top.sub("water")
     water = water_c.table(raw["water"], required=("density", "gravity"))
-    density = water_c.sub("density").number(water["density"], positive=True)
-    gravity = water_c.sub("gravity").number(water["gravity"], positive=True)
+    density = water_c.sub("density").number(water["density"], **_r("density", positive=True))
+    gravity = water_c.sub("gravity").number(water["gravity"], **_r("gravity", positive=True))
 
     drag_c = top.sub("drag")
     drag = drag_c.table(raw["drag"], required=("body_cd", "centre_of_pressure", "leg_cd",
                                                "leg_diameter", "reference_height",
                                                "profile_exponent"))
-    body_cd = drag_c.sub("body_cd").number(drag["body_cd"], nonneg=True)
-    body_cop = drag_c.sub("centre_of_pressure").vector(drag["centre_of_pressure"], 3)
-    leg_cd = drag_c.sub("leg_cd").number(drag["leg_cd"], nonneg=True)
-    leg_diameter = drag_c.sub("leg_diameter").number(drag["leg_diameter"], nonneg=True)
-    ref_h = drag_c.sub("reference_height").number(drag["reference_height"], positive=True)
+    body_cd = drag_c.sub("body_cd").number(drag["body_cd"], **_r("cd", nonneg=True))
+    body_cop = drag_c.sub("centre_of_pressure").vector(drag["centre_of_pressure"], 3, **_r("position"))
+    leg_cd = drag_c.sub("leg_cd").number(drag["leg_cd"], **_r("cd", nonneg=True))
+    leg_diameter = drag_c.sub("leg_diameter").number(drag["leg_diameter"], **_r("diameter", nonneg=True))
+    ref_h = drag_c.sub("reference_height").number(drag["reference_height"], **_r("ref_height", positive=True))
     expo = drag_c.sub("profile_exponent").number(drag["profile_exponent"], nonneg=True, hi=1.0)
 
     ik_c = top.sub("ik")
@@ -207,7 +235,7 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
                                    "(L1-L3 left, R4-R6 right, front to rear)")
         seen_ids[lid] = i + 1
         names.append(lc.sub("name").string(leg.get("name", LEG_NAMES[i])))
-        per_leg["base_pos"].append(lc.sub("base_position").vector(leg["base_position"], 3))
+        per_leg["base_pos"].append(lc.sub("base_position").vector(leg["base_position"], 3, **_r("position")))
         per_leg["base_yaw"].append(lc.sub("base_yaw").number(leg["base_yaw"], lo=-2 * math.pi,
                                                              hi=2 * math.pi))
         for f in _LEG_FIELDS:
@@ -257,23 +285,26 @@ def _leg_field(c: Ctx, f: str, v: Any):
         for j, r in enumerate(rows):
             if r[2] < 0:
                 c.sub(j + 1).fail(r, "negative link length a (expected [theta_offset, d, a >= 0, alpha])")
+            rc = c.sub(j + 1)
+            for k, kind in enumerate(("angle", "position", "length", "angle")):
+                rc.sub(k + 1).number(r[k], **_r(kind))
         return rows
     if f == "joint_limits":
-        rows = c.matrix(v, NUM_JOINTS, 2)
+        rows = c.matrix(v, NUM_JOINTS, 2, **_r("angle"))
         for j, r in enumerate(rows):
             if r[0] > r[1]:
                 c.sub(j + 1).fail(r, "lower limit above upper")
         return rows
     if f == "joint_speed_limits":
-        return c.vector(v, NUM_JOINTS, positive=True)
+        return c.vector(v, NUM_JOINTS, **_r("joint_speed", positive=True))
     if f == "nominal_q":
-        return c.vector(v, NUM_JOINTS)
+        return c.vector(v, NUM_JOINTS, **_r("angle"))
     if f == "link_masses":
-        return c.vector(v, NUM_JOINTS, nonneg=True)
+        return c.vector(v, NUM_JOINTS, **_r("link_mass", nonneg=True))
     if f == "link_volumes":
-        return c.vector(v, NUM_JOINTS, nonneg=True)
+        return c.vector(v, NUM_JOINTS, **_r("link_volume", nonneg=True))
     if f == "link_coms":
-        return c.matrix(v, NUM_JOINTS, 3)
+        return c.matrix(v, NUM_JOINTS, 3, **_r("position"))
     if f == "link_inertias":
-        return c.matrix(v, NUM_JOINTS, 3, nonneg=True)
+        return c.matrix(v, NUM_JOINTS, 3, **_r("inertia", nonneg=True))
     raise AssertionError(f)

@@ -28,7 +28,8 @@ from .robot import Robot
 from .trajectory import (GaitParams, cycle_kinematics, cycle_tables, nominal_footprint,
                          solve_trajectory_ik)
 
-__all__ = ["Segment", "RunResult", "simulate_run", "unreachable_report", "save_run_npz", "NPZ_FIELDS"]
+__all__ = ["Segment", "RunResult", "simulate_run", "unreachable_report", "save_run_npz", "load_run_npz",
+           "NPZ_FIELDS"]
 
 NPZ_FIELDS = ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_ground", "body_pose", "q",
               "reachable", "ik_residual", "com_ground", "ssm", "ssm_fluid", "nesm", "force_angle",
@@ -210,3 +211,65 @@ def save_run_npz(path, robot: Robot, result: RunResult, config: dict):
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, **payload)
     os.replace(tmp, path)
+
+
+def load_run_npz(path) -> dict:
+    """Read a ``crabgait simulate`` run file back as a dict of arrays (``meta`` as a dict).
+
+    Never loads pickles. Anything that is not such a file — missing, a directory, not a zip,
+    truncated, holding object arrays, a sweep's ``results.npz``, missing run arrays or with
+    arrays of the wrong shape — is one :class:`~crabgait_jax.config.ConfigError` line naming the
+    file and what is wrong.
+    """
+    import json
+    import zipfile
+    from pathlib import Path
+
+    from .config import ConfigError
+
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"{path}: no such file")
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a directory, expected a run .npz written by crabgait simulate")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot be read ({e.strerror or e})") from None
+    if head != b"PK\x03\x04":  # every .npz is a zip archive
+        raise ConfigError(f"{path}: not a readable .npz (not a zip archive); expected a run written "
+                          "by crabgait simulate")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except ConfigError:
+        raise
+    except ValueError as e:
+        if "pickle" in str(e):
+            raise ConfigError(f"{path}: holds object arrays (pickles), which are never loaded") from None
+        raise ConfigError(f"{path}: not a run .npz ({str(e).splitlines()[0]})") from None
+    except (zipfile.BadZipFile, EOFError, OSError) as e:
+        raise ConfigError(f"{path}: not a readable .npz (truncated or not a zip archive: "
+                          f"{str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    if "heatmap" in arrays or ("feasible" in arrays and "t" not in arrays):
+        raise ConfigError(f"{path}: is a sweep's results.npz, not a run written by crabgait simulate "
+                          "(a sweep's plots are in its heatmaps/ and pareto.png)")
+    missing = [k for k in (*NPZ_FIELDS, "gait_names") if k not in arrays]
+    if missing:
+        raise ConfigError(f"{path}: not a run written by crabgait simulate (missing arrays {missing})")
+    K = arrays["t"].shape[0] if arrays["t"].ndim == 1 else -1
+    shapes = {"t": (K,), "contact": (K, 6), "feet_ground": (K, 6, 3), "body_pose": (K, 6),
+              "q": (K, 6, 4), "ssm": (K,)}
+    for k, shp in shapes.items():
+        if K < 1 or arrays[k].shape != shp:
+            raise ConfigError(f"{path}: array {k!r} has shape {arrays[k].shape}, expected {shp} "
+                              "for a run of K samples")
+    for k in ("t", "feet_ground", "body_pose", "q"):
+        if arrays[k].dtype.kind not in "fiu":
+            raise ConfigError(f"{path}: array {k!r} has dtype {arrays[k].dtype}, expected numbers")
+    try:
+        arrays["meta"] = json.loads(str(arrays.get("meta", "{}")))
+    except json.JSONDecodeError:
+        raise ConfigError(f"{path}: its 'meta' entry is not JSON") from None
+    return arrays

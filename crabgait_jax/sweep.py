@@ -173,8 +173,13 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
         num = spec["num"]
         if isinstance(num, bool) or not isinstance(num, int) or num <= 0:
             sc.sub("num").fail(num, "expected a positive integer")
-        if num > 1 and hi == lo:
-            sc.fail(spec, "empty range: start equals stop with num > 1")
+        # one rule for grids and random sampling: start < stop (a descending grid is written
+        # as values = [...]); start = stop only for a single point
+        if num > 1 and not hi > lo:
+            sc.fail(spec, "empty range: stop must be above start (num > 1; list descending "
+                          "values with values = [...])")
+        if num == 1 and hi < lo:
+            sc.fail(spec, "stop below start")
         check_value(sc.sub("start"), canon, lo * factor)
         check_value(sc.sub("stop"), canon, hi * factor)
         axes.append(Axis(name, canon, factor, tuple(np.linspace(lo, hi, num).tolist())))
@@ -462,10 +467,16 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
         "hash": h, **provenance(cfg.canonical()),
     }
     if is_main:
+        from ._optional import MissingExtra
+
+        try:
+            write_plots(cfg, arrays, out)
+            summary["plots"] = "written"
+        except MissingExtra as e:  # the results stand without their pictures
+            summary["plots"] = f"plots skipped: {e}"
         arrays["meta"] = np.array(to_json(summary))
         _atomic_savez(out / "results.npz", **arrays)
         _atomic_write_text(out / "summary.json", to_json(summary))
-        write_plots(cfg, arrays, out)
     return summary
 
 

@@ -99,3 +99,94 @@ def test_cli_bad_config_one_line_exit_2(tmp_path):
     lines = [ln for ln in p.stderr.strip().splitlines() if ln]
     assert len(lines) == 1, p.stderr
     assert "cr200.toml: leg_defaults.joint_limits[2] = [1.2, 0.4]: lower limit above upper" in lines[0]
+
+
+@pytest.mark.parametrize("path,value,needle", [
+    (("body", "mass"), 1e308, "body.mass = 1e+308: expected at most 100000.0 (kg: 1 g to 100 t"),
+    (("leg_defaults", "dh"), [[0.0, 0.0, 0.15, 1.5707963267948966], [0.0, 0.0, 1e6, 0.0],
+                              [0.0, 0.0, 0.75, 0.0], [0.0, 0.0, 0.15, 0.0]],
+     "leg_defaults.dh[2][3] = 1000000.0: expected at most 20.0 (m: a link up to 20 m"),
+    (("water", "gravity"), 1000.0, "water.gravity = 1000.0: expected at most 30.0"),
+    (("water", "density"), 1e-9, "water.density = 1e-09: expected at least 0.1"),
+    (("drag", "body_cd"), 50.0, "drag.body_cd = 50.0: expected at most 10.0"),
+    (("body", "volume"), 1e9, "body.volume = 1000000000.0: expected at most 1000.0"),
+    (("leg_defaults", "joint_speed_limits"), [0.8, 0.8, 0.8, 1e9],
+     "leg_defaults.joint_speed_limits[4] = 1000000000.0: expected at most 100.0"),
+])
+def test_physically_absurd_robot_refused(path, value, needle):
+    with pytest.raises(ConfigError) as e:
+        robot_from_dict(_mutate(_set(path, value)), file="cr200.toml")
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+def _random_robot(draw):
+    """A robot with every quantity drawn within its plausibility range (log-uniform for the
+    scales), keeping the nominal stance within the joint limits."""
+    from hypothesis import strategies as st
+
+    from crabgait_jax.robot import PLAUSIBLE
+
+    def log(kind, lo=None):
+        a, b, _ = PLAUSIBLE[kind]
+        a = max(a, lo or 1e-6)
+        return min(b, max(a, math.exp(draw(st.floats(math.log(a), math.log(b))))))
+
+    raw = copy.deepcopy(RAW)
+    raw["body"]["mass"] = log("mass")
+    raw["body"]["volume"] = log("volume", 1e-4)
+    raw["body"]["inertia"] = [log("inertia", 1e-6) for _ in range(3)]
+    raw["body"]["com"] = [draw(st.floats(-0.5, 0.5)) for _ in range(3)]
+    raw["water"]["density"] = log("density")
+    raw["water"]["gravity"] = log("gravity")
+    raw["drag"]["body_cd"] = draw(st.floats(*PLAUSIBLE["cd"][:2]))
+    raw["drag"]["leg_cd"] = draw(st.floats(*PLAUSIBLE["cd"][:2]))
+    raw["drag"]["leg_diameter"] = draw(st.floats(*PLAUSIBLE["diameter"][:2]))
+    scale = math.exp(draw(st.floats(math.log(0.05), math.log(10.0))))  # the whole leg's size
+    d = raw["leg_defaults"]
+    d["dh"] = [[r[0], r[1], r[2] * scale, r[3]] for r in d["dh"]]
+    d["link_masses"] = [log("link_mass", 1e-6) for _ in range(4)]
+    d["link_volumes"] = [log("link_volume", 1e-6) for _ in range(4)]
+    d["link_coms"] = [[c * scale for c in row] for row in d["link_coms"]]
+    for leg in raw["legs"]:
+        leg["base_position"] = [c * min(scale, 5.0) for c in leg["base_position"]]
+    return robot_from_dict(raw, file="random.toml")
+
+
+def test_property_every_in_range_robot_is_finite_everywhere():
+    """FK, IK, loads, margins and the cycle verdicts of random in-range robots never give NaN."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from crabgait_jax import forward_kinematics, solve_ik
+    from crabgait_jax.gaits import get_schedule
+    from crabgait_jax.loads import Current, net_load
+    from crabgait_jax.pipeline import cycle_metrics
+    from crabgait_jax.trajectory import gait_params
+
+    sched = get_schedule("3c", "straight")
+    gp = gait_params(stride=[0.3, 0.0], period=2.0, lift=0.2, body_height=0.6)
+    cur = Current(jnp.asarray(1.0), jnp.asarray(math.pi))
+
+    @settings(max_examples=20, deadline=None, derandomize=True)
+    @given(st.data())
+    def check(data):
+        robot = data.draw(st.builds(lambda: None).flatmap(lambda _: st.composite(
+            lambda draw: _random_robot(draw))()))
+        feet = forward_kinematics(robot, robot.q_nominal)
+        assert np.all(np.isfinite(feet))
+        far = feet + jnp.asarray([[0.0, 0.0, -1e3]])  # unreachable: flagged, still finite
+        for target in (feet, far):
+            res = solve_ik(robot, target)
+            assert np.all(np.isfinite(res.q)) and np.all(np.isfinite(res.residual))
+        pose = jnp.asarray([0.0, 0.0, 0.6, 0.05, -0.05, 0.1])
+        ld = net_load(robot, robot.q_nominal, pose, cur)
+        for leaf in jax.tree.leaves(ld):
+            assert np.all(np.isfinite(leaf))
+        m = cycle_metrics(robot, sched, gp, cur, 4)
+        bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
+        assert not bad, (bad, float(robot.body_mass), float(robot.water_density))
+
+    check()

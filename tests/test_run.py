@@ -167,8 +167,8 @@ def test_simulate_cli_bad_input(tmp_path, args, msg):
 
 def test_simulate_cli_unreachable_stride(tmp_path):
     p = _cli("simulate", "--gait", "3c", "--stride", "3.0,0", "--dt", "0.5", "--out", str(tmp_path / "x.npz"))
-    assert p.returncode == 2
-    assert "Traceback" not in p.stderr
+    assert p.returncode == 1  # a result that is not a success, not bad input
+    assert "Traceback" not in p.stderr and not (tmp_path / "x.npz").exists()
     assert "unreachable at t =" in p.stderr and "leg 1 (L1)" in p.stderr
 
 

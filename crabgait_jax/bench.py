@@ -344,6 +344,61 @@ def _scaling_run(n, spp, extra_env=None, cache_dir=None, cores=None):
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+_OTHER_VALUES = {"period": 1.5, "lift": 0.15, "current_speed": 0.8}  # the "second sweep"
+
+
+def bench_time_to_answer(quick: bool, log=print) -> dict:
+    """What a user waits for: ``crabgait sweep`` as a fresh process with an empty compile cache
+    (cold), then a sweep of other values with the same gaits and shapes (warm: the kernels come
+    from the cache), wall time each and the compile / run split per gait. Quick: one gait of the
+    smoke sweep; full: the default sweep (the main job)."""
+    from .config import config_dir, read_toml
+
+    name = "smoke" if quick else "default"
+    raw = read_toml(config_dir() / "sweeps" / f"{name}.toml")
+    if quick:
+        raw["gaits"] = raw["gaits"][-1:]
+    other = {**raw, "fixed": {**raw.get("fixed", {}), **_OTHER_VALUES}}
+    out = {"config": name, "gaits": list(raw["gaits"])}
+    with tempfile.TemporaryDirectory(prefix="crabgait-bench-tta-") as d:
+        env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "XLA_FLAGS")}
+        env.update(CRABGAIT_CACHE_DIR=str(Path(d) / "cache"), JAX_PLATFORMS="cpu")
+        for label, cfg in (("cold", raw), ("warm", other)):
+            path = Path(d) / f"{label}.toml"
+            path.write_text(_to_toml(cfg))
+            t0 = time.perf_counter()
+            p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", str(path), "--out",
+                                str(Path(d) / label), "--quiet"], capture_output=True, text=True, env=env)
+            wall = time.perf_counter() - t0
+            if p.returncode != 0:
+                raise RuntimeError(f"time-to-answer sweep ({label}) failed: {p.stderr[-2000:]}")
+            summ = json.loads((Path(d) / label / "summary.json").read_text())
+            out[label] = {"wall_s": wall, "sweep_wall_s": summ["wall_s"], "run_s": summ["run_s"],
+                          "compile_s": sum(summ["compile_s"].values()),
+                          "compile_s_per_gait": summ["compile_s"]}
+            log(f"  {label}: {wall:.1f} s wall (compile {out[label]['compile_s']:.1f} s, run "
+                f"{summ['run_s']:.2f} s)")
+    return out
+
+
+def _to_toml(d: dict, prefix: str = "") -> str:
+    """A sweep config dict as TOML (scalars, lists of scalars and nested tables)."""
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    lines = [f"{k} = {val(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{prefix}{k}]", _to_toml(v, f"{prefix}{k}.")]
+    return "\n".join(lines)
+
+
 def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
 
     from .gaits import get_schedule
@@ -406,6 +461,8 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
                       "samples_per_phase": sizes["spp"], "speedup": t["one"] / max(t["two"], 1e-9),
                       "headroom": (os.cpu_count() or 1) / max(res["pipeline"]["cpu_per_wall"], 1e-9),
                       "per_core": per_core, "repeats": sizes["dev_rep"], "runs_s": runs}
+    log("bench: time to the first answer ...")
+    res["time_to_answer"] = bench_time_to_answer(quick, log)
     log("bench: transcendentals ...")
     res["transcendentals"] = bench_transcendentals(sizes["trans_n"], sizes["rep"])
     res["versions"] = versions()
@@ -486,6 +543,14 @@ def format_table(res: dict) -> str:
     if pc:
         lines.append(f"| 2 devices on 2 cores vs 1 device on 1 core | {pc['two_devices_two_cores_s']:.2f} s | "
                      f"{pc['one_device_one_core_s']:.2f} s | {pc['speedup']:.2f} x |")
+    tta = res.get("time_to_answer")
+    if tta:
+        c_, w_ = tta["cold"], tta["warm"]
+        lines.append(f"| `crabgait sweep {tta['config']}` ({len(tta['gaits'])} gaits), empty compile cache | "
+                     f"{c_['wall_s']:.1f} s wall (compile {c_['compile_s']:.1f} s, run {c_['run_s']:.2f} s) | | |")
+        lines.append(f"| the same shapes, other values, cache warm | {w_['wall_s']:.1f} s wall (compile "
+                     f"{w_['compile_s']:.1f} s, run {w_['run_s']:.2f} s) | cold {c_['wall_s']:.1f} s | "
+                     f"{c_['wall_s'] / max(w_['wall_s'], 1e-9):.1f} x |")
     t = res["transcendentals"]
     for name, a, b in (("sin + cos", "jnp_sin_cos_ns", "fast_sin_cos_ns"), ("atan2", "jnp_arctan2_ns", "fast_atan2_ns"),
                        ("arccos", "jnp_arccos_ns", "fast_arccos_ns")):

@@ -88,3 +88,34 @@ def test_cycle_kinematics_soa_equals_per_set(robot, gait):
     R = np.asarray(rpy_matrix(pose[..., 3], pose[..., 4], pose[..., 5]))
     np.testing.assert_allclose(np.stack([np.stack(r, -1) for r in soa["R"]], -2), R, **tol)
     np.testing.assert_allclose(np.stack(soa["p"], -1), pose[..., :3], **tol)
+
+
+def test_float32_kernel_agrees_with_float64(robot, robot32):
+    """A float32 sweep gives the float64 verdicts: on a varied random sample (postures, turns,
+    currents, crouched bodies where the complete IK's limit search runs) the margins agree to
+    2e-6 m (measured: ≈ 3e-7 m) and reachability, limits and feasibility are the same set for set,
+    except where float64 puts a margin within 1e-5 m of its threshold."""
+    from crabgait_jax.params import to_model
+    from crabgait_jax.pipeline import cycle_metrics_batch
+
+    s = get_schedule("4c")
+    flat = _random_flat(256, 11)
+    flat["body_height"] = np.random.default_rng(12).uniform(0.35, 0.9, 256)  # crouched too
+    out = {}
+    for name, rb, dt in (("f64", robot, jnp.float64), ("f32", robot32, jnp.float32)):
+        gp, cur = to_model({k: np.asarray(v, dt) for k, v in flat.items()}, dt)
+        out[name] = jax.jit(lambda p, c, rb=rb: cycle_metrics_batch(rb, s, p, c, 4))(gp, cur)
+    a, b = out["f64"], out["f32"]
+    both = np.asarray(a["reachable"]) & np.asarray(b["reachable"])
+    assert both.mean() > 0.5  # the comparison is not vacuous
+    worst = 0.0
+    for k in ("ssm_min", "ssm_fluid_min", "nesm_min", "nesm_fluid_min", "longitudinal_min"):
+        d = np.abs(np.asarray(a[k], np.float64) - np.asarray(b[k], np.float64))[both]
+        worst = max(worst, float(d.max()))
+    assert worst < 2e-6, worst
+    near = np.zeros(256, bool)
+    for k in ("ssm_min", "ssm_fluid_min"):
+        near |= np.abs(np.asarray(a[k])) < 1e-5
+    for k in ("reachable", "within_limits", "feasible"):
+        diff = np.asarray(a[k]) != np.asarray(b[k])
+        assert not np.any(diff & ~near), (k, np.nonzero(diff & ~near))

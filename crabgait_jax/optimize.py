@@ -15,6 +15,7 @@ margin``, both floors as constraints).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -270,7 +271,11 @@ def _make_step(prob, opt, loss1):
     return step, jax.jit(jax.vmap(prob.metrics)), jax.jit(jax.vmap(prob.params))
 
 
-_STEPS: dict = {}
+# The compiled functions of the last problems solved in this process (one per gait of a config):
+# a bounded cache, since every problem is its own program and a long script (experiment 09: 24
+# problems) would otherwise keep every executable alive — measured 5.5 GB of RSS before this bound.
+_STEPS: "collections.OrderedDict" = collections.OrderedDict()
+_STEPS_KEPT = 6
 
 
 def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
@@ -295,6 +300,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     t_start = time.perf_counter()
     mu0 = jnp.asarray(mu_at(0), cfg.dtype)
     if key in _STEPS:  # the same problem in this process: reuse the compiled functions
+        _STEPS.move_to_end(key)
         step, metrics_fn, params_fn = _STEPS[key]
     else:
         step, metrics_fn, params_fn = _make_step(prob, opt, loss1)
@@ -306,6 +312,8 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
             fm = ex.submit(lambda: metrics_fn.lower(z0).compile())
             step, metrics_fn = fs.result(), fm.result()
         _STEPS[key] = (step, metrics_fn, params_fn)
+        while len(_STEPS) > _STEPS_KEPT:
+            _STEPS.popitem(last=False)
     t_compile = time.perf_counter() - t_start
     log(f"  {gait}: compiled in {t_compile:.1f} s")
 

@@ -4,20 +4,25 @@ in fixed-size chunks (bounded memory), sharded over every JAX device, checkpoint
 Layout of ``DIR``::
 
     sweep.json          the canonical config and its hash (a different config is refused)
-    chunks/<gait>_<i>.npz   one finished chunk each, written atomically (temp file + rename)
-    results.npz         every parameter set: axis values, gait, metrics
+    results.zarr/       the labelled results store, written chunk by chunk: the checkpoint and
+                        the result (see crabgait_jax.store; xarray.open_zarr reads it)
+    results.npz         every parameter set: axis values, gait, metrics (up to 10^6 sets)
     summary.json        config, versions, git revision, N, timings, best feasible set per gait
     heatmaps/*.png      margins over each pair of grid axes per gait (infeasible cells grey)
     pareto.png          speed against ssm_fluid_min, one front per gait
 
-Resuming re-runs only the missing chunks; every chunk is computed with the same static shapes,
-so a resumed sweep is bit-identical to an uninterrupted one.
+The sets of a chunk are computed from its index range (grid index → values, or a counter-based
+seeded random stream), never the whole table, so memory is bounded by the chunk size. Resuming
+re-runs only the chunks that are not provably this config's; every chunk is computed with the
+same static shapes, so a resumed sweep is bit-identical to an uninterrupted one.
 
 Several hosts: start every process with ``jax.distributed.initialize(...)`` (or the
 ``CRABGAIT_COORDINATOR``/``CRABGAIT_NUM_PROCESSES``/``CRABGAIT_PROCESS_ID`` environment variables
-read by the CLI). The device mesh then spans all hosts' devices; each process feeds its slice of
-every chunk (``jax.make_array_from_process_local_data``), results are gathered, and only process 0
-writes files.
+read by the CLI). The device mesh then spans all hosts' devices. Process 0 decides which chunks
+remain and broadcasts the list, so every process makes the same collective calls; each process
+feeds its slice of every kernel call (``jax.make_array_from_process_local_data``), the results
+are gathered to every process, and only process 0 writes — no shared file system is needed, and
+one writer keeps the store's markers and metadata consistent.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -190,20 +196,11 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
 
 
 def expand(cfg: SweepConfig) -> dict[str, np.ndarray]:
-    """The parameter sets of one gait: ``{axis name (config units): (M,)}`` in a fixed order."""
-    if cfg.sampling == "random":
-        rng = np.random.default_rng(cfg.seed)
-        out = {}
-        for a in cfg.axes:
-            if a.values is not None:
-                out[a.name] = np.asarray(a.values)[rng.integers(0, len(a.values), cfg.num_samples)]
-            else:
-                out[a.name] = rng.uniform(a.low, a.high, cfg.num_samples)
-        return out
-    if not cfg.axes:
-        return {}
-    grids = np.meshgrid(*[np.asarray(a.values, np.float64) for a in cfg.axes], indexing="ij")
-    return {a.name: g.reshape(-1) for a, g in zip(cfg.axes, grids)}
+    """The parameter sets of one gait: ``{axis name (config units): (M,)}`` in a fixed order
+    (:func:`crabgait_jax.store.sets_for` of the whole range; the sweep itself never builds it)."""
+    from .store import sets_for
+
+    return sets_for(cfg, 0, cfg.per_gait)
 
 
 def config_hash(cfg: SweepConfig, robot_fp: str, schedules: list) -> str:
@@ -270,30 +267,24 @@ def _gather(outs: list) -> dict:
 
 
 class _Progress:
-    def __init__(self, total: int, enabled: bool, stream=sys.stderr):
-        self.total, self.enabled, self.stream = total, enabled, stream
-        self.done = 0
-        self.t0 = time.perf_counter()
-        self.sets = 0
+    """Sets done, rate and ETA (tqdm) over the whole sweep; resumed chunks count as done."""
 
-    def update(self, chunks: int, sets: int, label: str):
-        self.done += chunks
-        self.sets += sets
-        if not self.enabled:
-            return
-        el = time.perf_counter() - self.t0
-        rate = self.sets / el if el > 0 else 0.0
-        eta = (self.total - self.done) * (el / max(self.done, 1))
-        w = 30
-        fill = int(w * self.done / max(self.total, 1))
-        self.stream.write(f"\r[{'#' * fill}{'.' * (w - fill)}] {self.done}/{self.total} chunks "
-                          f"{label:>4} {rate:,.0f} sets/s ETA {eta:5.1f}s ")
-        self.stream.flush()
+    def __init__(self, total_sets: int, enabled: bool, stream=sys.stderr):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total_sets, unit="sets", unit_scale=True, file=stream,
+                            dynamic_ncols=True, smoothing=0.1)
+
+    def update(self, sets: int, label: str):
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"gait {label}", refresh=False)
+            self.bar.update(sets)
 
     def close(self):
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _atomic_savez(path: Path, **arrays):
@@ -314,15 +305,7 @@ def _atomic_write_text(path: Path, text: str):
     os.replace(tmp, path)
 
 
-def _load_chunk(path: Path, expected: int):
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            out = {k: z[k] for k in z.files}
-        if all(k in out and out[k].shape == (expected,) for k in RESULT_METRICS):
-            return out
-    except Exception:  # a torn or foreign file: recompute it
-        pass
-    return None
+NPZ_MAX_SETS = 10**6  # results.npz is written up to this many sets; the store holds any size
 
 
 def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
@@ -330,6 +313,8 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
               stop_after_chunks: int | None = None) -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the summary dict.
 
+    ``DIR/results.zarr`` (:mod:`crabgait_jax.store`) is written chunk by chunk and is the
+    checkpoint: a resumed run recomputes exactly the chunks that are not provably this config's.
     ``stop_after_chunks`` stops after computing that many new chunks (for tests of resuming).
     """
     import jax
@@ -338,41 +323,57 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
     from .gaits import get_schedule
     from .provenance import provenance, to_json
     from .robot import load_robot
+    from .store import STORE_NAME, ResultsStore, sets_for
 
     log = log or (lambda s: None)
     out = Path(out_dir)
-    chunks_dir = out / "chunks"
     robot = load_robot(cfg.robot).astype(cfg.dtype)
     gaits_file = cfg.raw.get("gaits_file")
     schedules = [get_schedule(g, cfg.motion, gaits_file) for g in cfg.gaits]
     h = config_hash(cfg, robot.fingerprint(), schedules)
-    is_main = jax.process_index() == 0
+    nproc, pid = jax.process_count(), jax.process_index()
+    is_main = pid == 0
+    prov = provenance(cfg.canonical())
+    dtypes = {k: (bool if k in _BOOL_METRICS else cfg.dtype) for k in RESULT_METRICS}
+    store = ResultsStore(out / STORE_NAME, cfg, h, RESULT_METRICS, dtypes)
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
         meta_path = out / "sweep.json"
+        fresh = False
         if meta_path.exists():
-            old = json.loads(meta_path.read_text())
-            if old.get("hash") != h:
+            try:
+                old = json.loads(meta_path.read_text()).get("hash")
+            except (OSError, ValueError):
+                old = None
+            if old != h:
                 if not overwrite:
-                    raise ConfigError(f"{out}: holds a sweep of another config (hash {old.get('hash')}, "
+                    raise ConfigError(f"{out}: holds a sweep of another config (hash {old}, "
                                       f"this one {h}); use another --out or --overwrite")
-                for p in chunks_dir.glob("*"):
-                    p.unlink()
+                fresh = True
                 for name in ("results.npz", "summary.json"):
                     (out / name).unlink(missing_ok=True)
-        chunks_dir.mkdir(exist_ok=True)
-        for p in chunks_dir.glob(".*.tmp"):
-            p.unlink()
-        _atomic_write_text(meta_path, to_json({"hash": h, "config": cfg.canonical(),
-                                               "file": cfg.file}))
+        shutil.rmtree(out / "chunks", ignore_errors=True)  # the layout before results.zarr
+        for p in out.glob(".*.tmp"):  # torn temporaries of a killed run
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        store.clean_temporaries()
+        store.open({"config": to_json(cfg.canonical()), "file": cfg.file, **{
+            k: to_json(v) if not isinstance(v, str) else v for k, v in prov.items() if k != "config"}},
+            fresh=fresh)
+        _atomic_write_text(meta_path, to_json({"hash": h, "config": cfg.canonical(), "file": cfg.file}))
+    plan = store.plan
+    n_chunks = len(plan.ranges)
+    chunks = [(gi, ci) for gi in range(len(cfg.gaits)) for ci in range(n_chunks)]
+    # process 0 decides which chunks remain and every process follows its list: the collective
+    # calls then match whatever each process's file system shows
+    todo = np.zeros(len(chunks), np.int32)
+    if is_main:
+        todo[:] = [store.read_chunk(gi, ci) is None for gi, ci in chunks]
+    if nproc > 1:
+        from jax.experimental import multihost_utils
 
-    sets = expand(cfg)
-    M = cfg.per_gait
-    full = {}
-    for k, s in PARAMS.items():
-        full[k] = np.full(M, cfg.fixed.get(k, s.default), np.float64)
-    for a in cfg.axes:
-        full[a.canonical] = np.asarray(sets[a.name], np.float64) * a.factor
+        todo = np.asarray(multihost_utils.broadcast_one_to_all(todo))
+    else:
+        pass
 
     devices = jax.devices()
     ndev = len(devices)
@@ -382,124 +383,140 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
     C = CALL_SETS * ndev
     mesh = Mesh(np.array(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    nproc, pid = jax.process_count(), jax.process_index()
-    n_chunks = int(math.ceil(M / cfg.chunk_size))
-    total_chunks = n_chunks * len(cfg.gaits)
-    bar = _Progress(total_chunks, sys.stderr.isatty() if progress is None else progress)
+    defaults = {k: np.float64(cfg.fixed.get(k, spec.default)) for k, spec in PARAMS.items()}
+    bar = _Progress(cfg.total, sys.stderr.isatty() if progress is None else progress)
     compile_s, run_s, block_times = {}, 0.0, {}
     computed = 0
-    results = {k: [] for k in RESULT_METRICS}
     t_all = time.perf_counter()
     stopped = False
     pause = float(os.environ.get("CRABGAIT_CHUNK_PAUSE", "0") or 0)  # debugging / kill tests
-    for gi, (g, sched) in enumerate(zip(cfg.gaits, schedules)):
-        kernel = None
-        for ci in range(n_chunks):
-            path = chunks_dir / f"{g}_{ci:05d}.npz"
-            lo, hi = ci * cfg.chunk_size, min((ci + 1) * cfg.chunk_size, M)
-            got = _load_chunk(path, hi - lo) if path.exists() else None
-            if got is None:
-                if stop_after_chunks is not None and computed >= stop_after_chunks:
-                    stopped = True
-                    break
-                if kernel is None:
-                    kernel = make_kernel(robot, sched, cfg)
-                t0 = time.perf_counter()
-                pending = []  # every call of the chunk is dispatched before the first is awaited,
-                # so the host prepares call i + 1 while the devices compute call i
-                for blo in range(lo, hi, C):
-                    idx = np.minimum(np.arange(blo, blo + C), hi - 1)  # pad with the last set
-                    per = C // nproc
-                    local = {k: v[idx][pid * per:(pid + 1) * per].astype(cfg.dtype)
-                             for k, v in full.items()}
-                    arr = {k: jax.make_array_from_process_local_data(sharding, v)
-                           for k, v in local.items()}
-                    tc = time.perf_counter()
-                    outs = _dispatch_sharded(kernel, arr)
-                    if g not in block_times:  # a gait's first call compiles: timed on its own
-                        jax.block_until_ready(outs)
-                        block_times[g] = [time.perf_counter() - tc]
-                    pending.append((outs, min(C, hi - blo)))
-                parts = []
-                for outs, n in pending:
-                    res = _gather(outs)
-                    if nproc > 1:
-                        from jax.experimental import multihost_utils
-
-                        res = multihost_utils.process_allgather(res, tiled=True)
-                    parts.append({k: np.asarray(v)[:n] for k, v in res.items()})
-                got = {k: np.concatenate([p_[k] for p_ in parts]) for k in RESULT_METRICS}
-                dt_chunk = time.perf_counter() - t0
-                run_s += dt_chunk
-                block_times[g].append((dt_chunk, len(pending)))
-                computed += 1
-                if is_main:
-                    _atomic_savez(path, **got)
-                if pause:
-                    time.sleep(pause)
-            for k in RESULT_METRICS:
-                results[k].append(got[k])
-            bar.update(1, hi - lo, g)
-        if stopped:
+    kernels = {}
+    for (gi, ci), need in zip(chunks, todo):
+        g = cfg.gaits[gi]
+        lo, hi = plan.ranges[ci]
+        if not need:
+            bar.update(hi - lo, g)
+            continue
+        if stop_after_chunks is not None and computed >= stop_after_chunks:
+            stopped = True
             break
+        if gi not in kernels:
+            kernels[gi] = make_kernel(robot, schedules[gi], cfg)
+        kernel = kernels[gi]
+        sets = sets_for(cfg, lo, hi)
+        full = {k: np.full(hi - lo, v) for k, v in defaults.items()}
+        for a in cfg.axes:
+            full[a.canonical] = np.asarray(sets[a.name], np.float64) * a.factor
+        t0 = time.perf_counter()
+        pending = []  # every call of the chunk is dispatched before the first is awaited,
+        # so the host prepares call i + 1 while the devices compute call i
+        for blo in range(0, hi - lo, C):
+            idx = np.minimum(np.arange(blo, blo + C), hi - lo - 1)  # pad with the last set
+            per = C // nproc
+            local = {k: v[idx][pid * per:(pid + 1) * per].astype(cfg.dtype) for k, v in full.items()}
+            arr = {k: jax.make_array_from_process_local_data(sharding, v) for k, v in local.items()}
+            tc = time.perf_counter()
+            outs = _dispatch_sharded(kernel, arr)
+            if g not in block_times:  # a gait's first call compiles: timed on its own
+                jax.block_until_ready(outs)
+                block_times[g] = [time.perf_counter() - tc]
+            pending.append((outs, min(C, hi - lo - blo)))
+        parts = []
+        for outs, n in pending:
+            res = _gather(outs)
+            if nproc > 1:
+                from jax.experimental import multihost_utils
+
+                res = multihost_utils.process_allgather(res, tiled=True)
+            parts.append({k: np.asarray(v)[:n] for k, v in res.items()})
+        got = {k: np.concatenate([p_[k] for p_ in parts]) for k in RESULT_METRICS}
+        dt_chunk = time.perf_counter() - t0
+        run_s += dt_chunk
+        block_times[g].append((dt_chunk, len(pending)))
+        computed += 1
+        if is_main:
+            store.write_chunk(gi, ci, got, sets)
+        if pause:
+            time.sleep(pause)
+        bar.update(hi - lo, g)
     bar.close()
-    for g, (first, *chunks) in block_times.items():
+    for g, (first, *rest) in block_times.items():
         # the first call of a gait compiles its kernel (per device): its excess over a steady call
-        calls = sum(n for _, n in chunks) - 1
-        steady = (sum(t for t, _ in chunks) - first) / calls if calls > 0 else 0.0
+        calls = sum(n for _, n in rest) - 1
+        steady = (sum(t for t, _ in rest) - first) / calls if calls > 0 else 0.0
         compile_s[g] = max(first - max(steady, 0.0), 0.0)
     run_s = max(run_s - sum(compile_s.values()), 0.0)  # evaluation time, compilation excluded
     if stopped:
         return {"stopped": True, "computed_chunks": computed}
-    res = {k: np.concatenate(v) for k, v in results.items()}
-    gait_idx = np.repeat(np.arange(len(cfg.gaits)), M)
-    arrays = {a.name: np.tile(np.asarray(sets[a.name]), len(cfg.gaits)) for a in cfg.axes}
-    arrays.update(res)
-    arrays["gait"] = gait_idx
-    arrays["gait_names"] = np.array(cfg.gaits)
     wall = time.perf_counter() - t_all
     summary = {
-        "N": int(cfg.total), "per_gait": int(M), "chunks": total_chunks, "chunk_size": cfg.chunk_size,
-        "devices": ndev, "processes": nproc, "computed_chunks": computed,
-        "compile_s": compile_s, "run_s": run_s, "wall_s": wall,
-        "feasible_count": {g: int(np.sum(res["feasible"][gait_idx == i])) for i, g in enumerate(cfg.gaits)},
-        "best_feasible": best_feasible(cfg, arrays),
-        "hash": h, **provenance(cfg.canonical()),
+        "N": int(cfg.total), "per_gait": int(cfg.per_gait), "chunks": len(chunks),
+        "chunk_size": cfg.chunk_size, "devices": ndev, "processes": nproc, "computed_chunks": computed,
+        "compile_s": compile_s, "run_s": run_s, "wall_s": wall, "hash": h,
+        "store": str(out / STORE_NAME), **prov,
     }
-    if is_main:
-        from ._optional import MissingExtra
+    if not is_main:
+        return summary
+    per_gait = {}
+    feas_count, best = {}, {}
+    for gi, g in enumerate(cfg.gaits):
+        m = store.read_gait(gi)
+        feas_count[g] = int(np.sum(m["feasible"]))
+        best[g] = _best_of(cfg, gi, m)
+        if cfg.total <= NPZ_MAX_SETS:
+            per_gait[g] = m
+    summary["feasible_count"], summary["best_feasible"] = feas_count, best
+    arrays = None
+    if cfg.total <= NPZ_MAX_SETS:
+        sets = sets_for(cfg, 0, cfg.per_gait)
+        arrays = {a.name: np.tile(np.asarray(sets[a.name]), len(cfg.gaits)) for a in cfg.axes}
+        arrays.update({k: np.concatenate([per_gait[g][k] for g in cfg.gaits]) for k in RESULT_METRICS})
+        arrays["gait"] = np.repeat(np.arange(len(cfg.gaits)), cfg.per_gait)
+        arrays["gait_names"] = np.array(cfg.gaits)
+        summary["results_npz"] = "written"
+    else:
+        summary["results_npz"] = (f"skipped: {cfg.total} sets > {NPZ_MAX_SETS}; read "
+                                  f"{out / STORE_NAME} with xarray.open_zarr")
+        log(f"results.npz {summary['results_npz']}")
+    from ._optional import MissingExtra
 
-        try:
-            write_plots(cfg, arrays, out)
-            summary["plots"] = "written"
-        except MissingExtra as e:  # the results stand without their pictures
-            summary["plots"] = f"plots skipped: {e}"
+    try:
+        write_plots(cfg, store, out)
+        summary["plots"] = "written"
+    except MissingExtra as e:  # the results stand without their pictures
+        summary["plots"] = f"plots skipped: {e}"
+    if arrays is not None:
         arrays["meta"] = np.array(to_json(summary))
         _atomic_savez(out / "results.npz", **arrays)
-        _atomic_write_text(out / "summary.json", to_json(summary))
+    store.finish({"summary": to_json({k: v for k, v in summary.items() if k not in prov})})
+    _atomic_write_text(out / "summary.json", to_json(summary))
     return summary
 
 
-def best_feasible(cfg: SweepConfig, arrays: dict) -> dict:
-    """Per gait: the feasible set with the highest speed (ties: the larger ssm_fluid_min)."""
-    out = {}
-    for i, g in enumerate(cfg.gaits):
-        sel = np.flatnonzero((arrays["gait"] == i) & arrays["feasible"].astype(bool))
-        if sel.size == 0:
-            out[g] = None
-            continue
-        key = np.lexsort((arrays["ssm_fluid_min"][sel], arrays["speed"][sel]))
-        j = sel[key[-1]]
-        entry = {a.name: float(arrays[a.name][j]) for a in cfg.axes}
-        entry.update({k: float(arrays[k][j]) for k in ("speed", "ssm_min", "ssm_fluid_min",
-                                                        "nesm_min", "force_angle_min",
-                                                        "joint_speed_max", "nesm_fluid_min")})
-        entry["index"] = int(j)
-        out[g] = entry
-    return out
+_BOOL_METRICS = ("reachable", "within_limits", "feasible")
 
 
-def write_plots(cfg: SweepConfig, arrays: dict, out: Path):
+def _best_of(cfg: SweepConfig, gi: int, m: dict) -> dict | None:
+    """The fastest feasible set of gait ``gi``'s metrics ``m`` (flat ``(M,)``; ties: the larger
+    ssm_fluid_min, then the later set); ``index`` counts over all gaits, as in results.npz."""
+    from .store import sets_for
+
+    sel = np.flatnonzero(np.asarray(m["feasible"], bool))
+    if sel.size == 0:
+        return None
+    key = np.lexsort((np.asarray(m["ssm_fluid_min"])[sel], np.asarray(m["speed"])[sel]))
+    j = int(sel[key[-1]])
+    entry = {a.name: float(sets_for(cfg, j, j + 1)[a.name][0]) for a in cfg.axes}
+    entry.update({k: float(m[k][j]) for k in ("speed", "ssm_min", "ssm_fluid_min", "nesm_min",
+                                              "force_angle_min", "joint_speed_max", "nesm_fluid_min")})
+    entry["index"] = gi * cfg.per_gait + j
+    return entry
+
+
+def write_plots(cfg: SweepConfig, store, out: Path):
+    """Heatmaps of every margin over each pair of grid axes per gait (the best over the other
+    axes, infeasible cells grey) and the Pareto fronts, read from the results store one gait at
+    a time."""
     from .plots import heatmap, pareto
 
     hm = out / "heatmaps"
@@ -507,18 +524,22 @@ def write_plots(cfg: SweepConfig, arrays: dict, out: Path):
     grid_axes = [a for a in cfg.axes if a.values is not None and len(a.values) > 1] \
         if cfg.sampling == "grid" else []
     margins = ("ssm_fluid_min", "ssm_min", "nesm_min", "nesm_fluid_min", "force_angle_min")
-    M = cfg.per_gait
-    for gi, g in enumerate(cfg.gaits if grid_axes else ()):
-        sl = slice(gi * M, (gi + 1) * M)
+    groups = {}
+    for gi, g in enumerate(cfg.gaits):
+        m = store.read_gait(gi)
+        feas_flat = np.asarray(m["feasible"], bool)
+        groups[g] = (np.asarray(m["speed"])[feas_flat], np.asarray(m["ssm_fluid_min"])[feas_flat])
+        if not grid_axes:
+            continue
         shape = tuple(len(a.values) for a in cfg.axes)
-        feas = arrays["feasible"][sl].reshape(shape).astype(bool)
+        feas = feas_flat.reshape(shape)
         for i in range(len(grid_axes)):
             for j in range(i + 1, len(grid_axes)):
                 ax_i = cfg.axes.index(grid_axes[i])
                 ax_j = cfg.axes.index(grid_axes[j])
                 other = tuple(k for k in range(len(shape)) if k not in (ax_i, ax_j))
                 for mname in margins:
-                    v = arrays[mname][sl].reshape(shape)
+                    v = np.asarray(m[mname]).reshape(shape)
                     vm = np.where(feas, v, -np.inf)
                     best = np.max(vm, axis=other) if other else vm
                     ok = np.isfinite(best)
@@ -532,10 +553,6 @@ def write_plots(cfg: SweepConfig, arrays: dict, out: Path):
                             f"{g}: {mname}" + (" (best over other axes)" if other else "")
                             + ", infeasible grey", mask=okz, zlabel=f"{mname} [{unit}]",
                             cmap="RdYlGn")
-    groups = {}
-    for gi, g in enumerate(cfg.gaits):
-        sel = (arrays["gait"] == gi) & arrays["feasible"].astype(bool)
-        groups[g] = (arrays["speed"][sel], arrays["ssm_fluid_min"][sel])
     pareto(out / "pareto.png", groups, title="Feasible sets: speed vs fluid stability margin")
 
 

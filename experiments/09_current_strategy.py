@@ -8,6 +8,7 @@ margins of the optimum."""
 
 import copy
 import json
+import sys
 
 from _common import out_dir
 
@@ -28,7 +29,8 @@ FLOORS = {"ssm_fluid": 0.35, "nesm_fluid": 0.15}
 print("margin      current [m/s]  gait  speed [m/s]  body height [m]  pitch [deg]  surge [m]  "
       "ssm_fluid_min [m]  nesm_fluid_min [m]")
 rows = []
-for margin, v in [(mg, v) for mg in ("ssm_fluid", "nesm_fluid") for v in (0.0, 0.5, 1.0, 1.5)]:
+MARGINS = sys.argv[1:] or ["ssm_fluid", "nesm_fluid"]  # e.g. `python 09_current_strategy.py nesm_fluid`
+for margin, v in [(mg, v) for mg in MARGINS for v in (0.0, 0.5, 1.0, 1.5)]:
     raw = copy.deepcopy(base)
     raw["margin"] = margin
     raw["margin_floor"] = FLOORS[margin]
@@ -48,5 +50,6 @@ for margin, v in [(mg, v) for mg in ("ssm_fluid", "nesm_fluid") for v in (0.0, 0
     print(f"{margin:<10}  {v:>13.1f}  {best['gait']:>4}  {best['speed']:>11.4f}  {p['body_height']:>15.3f}  "
           f"{p['pitch_deg']:>11.2f}  {p['surge']:>9.3f}  {best['margins_hard_min']['ssm_fluid']:>17.3f}  "
           f"{best['margins_hard_min']['nesm_fluid']:>18.3f}")
-(out / "summary.json").write_text(json.dumps(rows, indent=2))
-print(f"wrote {out / 'summary.json'} (every gait at every current)")
+name = "summary.json" if sys.argv[1:] == [] else f"summary_{'_'.join(MARGINS)}.json"
+(out / name).write_text(json.dumps(rows, indent=2))
+print(f"wrote {out / name} (every gait at every current)")

@@ -76,7 +76,7 @@ def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):
     cfg = parse_sweep_config(_cfg())
     part = run_sweep(cfg, tmp_path / "s", progress=False, stop_after_chunks=2)
     assert part["stopped"]
-    assert len(list((tmp_path / "s" / "chunks").glob("*.npz"))) == 2
+    assert len(list((tmp_path / "s" / "checkpoint").glob("*.json"))) == 2
     full = run_sweep(cfg, tmp_path / "s", progress=False)
     assert full["computed_chunks"] == 4
     with pytest.raises(ConfigError, match="another config"):
@@ -108,15 +108,15 @@ def test_kill_9_and_resume_is_bit_identical(tmp_path):
     out = tmp_path / "killed"
     proc = subprocess.Popen(_sweep_cmd(cfg, out), env=_env(tmp_path, CRABGAIT_CHUNK_PAUSE="0.5"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    chunks = out / "chunks"
+    chunks = out / "checkpoint"
     t0 = time.time()
     while time.time() - t0 < 120:
-        if chunks.exists() and len(list(chunks.glob("*.npz"))) >= 1:
+        if chunks.exists() and len(list(chunks.glob("*.json"))) >= 1:
             break
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    n_done = len(list(chunks.glob("*.npz")))
+    n_done = len(list(chunks.glob("*.json")))
     assert 1 <= n_done < 6, n_done
     assert not (out / "results.npz").exists()
     p = subprocess.run(_sweep_cmd(cfg, out), env=_env(tmp_path), capture_output=True, text=True)
@@ -196,3 +196,117 @@ def test_random_sampling_is_seeded():
     assert a["pitch_deg"].min() >= -5 and a["pitch_deg"].max() <= 5
     c = expand(parse_sweep_config({**raw, "seed": 4}))
     assert not np.array_equal(a["stride"], c["stride"])
+    # chunk by chunk: the sets of any index range are those of the whole table
+    from crabgait_jax.store import sets_for
+
+    cfg = parse_sweep_config(raw)
+    for lo, hi in ((0, 7), (7, 50), (13, 14)):
+        part = sets_for(cfg, lo, hi)
+        for k in a:
+            np.testing.assert_array_equal(part[k], a[k][lo:hi])
+    assert abs(np.mean(expand(parse_sweep_config({**raw, "num_samples": 20000}))["stride"]) - 0.3) < 0.005
+
+
+# ------------------------------------------------------------------------------------------
+# the results store: labelled, the checkpoint, integrity
+# ------------------------------------------------------------------------------------------
+
+def test_store_is_a_labelled_dataset(tmp_path):
+    import xarray as xr
+
+    run_sweep(parse_sweep_config(_cfg(chunk_size=7)), tmp_path / "g", progress=False)
+    ds = xr.open_zarr(tmp_path / "g" / "results.zarr")
+    assert dict(ds.sizes) == {"gait": 2, "stride": 5, "body_height": 3}
+    assert list(ds.gait.values) == ["5d", "3c"]
+    np.testing.assert_allclose(ds.stride.values, np.linspace(0.1, 0.9, 5))
+    r = _results(tmp_path / "g")
+    for k in METRICS:
+        np.testing.assert_array_equal(ds[k].values.reshape(-1), r[k], err_msg=k)
+    assert ds.attrs["config_hash"] == json.loads((tmp_path / "g" / "sweep.json").read_text())["hash"]
+    for k in ("config", "versions", "git_revision"):
+        assert k in ds.attrs
+    # a slice by label, as a user would take it
+    sl = ds.ssm_fluid_min.sel(gait="3c", body_height=0.6)
+    assert sl.dims == ("stride",) and np.all(np.isfinite(sl.values))
+    raw = _cfg(sampling="random", num_samples=9, seed=1, chunk_size=4,
+               axes={"stride": {"start": 0.1, "stop": 0.5}, "pitch_deg": {"start": -5, "stop": 5}})
+    run_sweep(parse_sweep_config(raw), tmp_path / "r", progress=False)
+    dr = xr.open_zarr(tmp_path / "r" / "results.zarr")
+    assert dict(dr.sizes) == {"gait": 2, "sample": 9}
+    assert "stride" in dr.coords and dr.stride.dims == ("sample",)
+    np.testing.assert_array_equal(dr.stride.values, _results(tmp_path / "r")["stride"][:9])
+
+
+def _flip_one_byte(path):
+    b = bytearray(path.read_bytes())
+    b[len(b) // 2] ^= 0x40
+    path.write_bytes(bytes(b))
+
+
+def test_damaged_or_foreign_chunks_are_recomputed_never_used(tmp_path):
+    import zarr
+
+    cfg = parse_sweep_config(_cfg(chunk_size=7))  # 3 chunks per gait
+    ref = tmp_path / "ref"
+    run_sweep(cfg, ref, progress=False)
+    out = tmp_path / "s"
+    run_sweep(cfg, out, progress=False)
+    store = out / "results.zarr"
+    # a truncated zarr chunk, a bit-flipped one, a well-formed chunk with wrong values, a
+    # marker of another config, and torn temporaries
+    files = sorted(p for p in (store / "ssm_min" / "c").rglob("*") if p.is_file())
+    files[0].write_bytes(files[0].read_bytes()[:5])
+    _flip_one_byte(sorted(p for p in (store / "speed" / "c").rglob("*") if p.is_file())[1])
+    g = zarr.open_group(str(store), mode="r+")
+    g["nesm_min"][1, 0:2, :] = 7.0
+    m = sorted((out / "checkpoint").glob("3c_*.json"))[-1]
+    meta = json.loads(m.read_text())
+    m.write_text(json.dumps({**meta, "hash": "0" * 20}))
+    (out / "checkpoint" / ".x.json.1.tmp").write_text("torn")
+    (out / ".summary.json.1.tmp").write_text("torn")
+    (tmp_path / "s" / ".results.zarr.1.tmp").mkdir()
+    again = run_sweep(cfg, out, progress=False)
+    assert again["computed_chunks"] == 4, again["computed_chunks"]  # (5d, 0), (5d, 1), (3c, 0), (3c, 2)
+    _same(_results(ref), _results(out))
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_old_results_never_pass_for_a_new_config(tmp_path):
+    """With sweep.json deleted and the stride range changed, nothing old is reused."""
+    out = tmp_path / "s"
+    run_sweep(parse_sweep_config(_cfg(chunk_size=7)), out, progress=False)
+    (out / "sweep.json").unlink()
+    new = _cfg(chunk_size=7, axes={"stride": {"start": 0.2, "stop": 0.6, "num": 5},
+                                   "body_height": {"values": [0.5, 0.6, 0.7]}})
+    s = run_sweep(parse_sweep_config(new), out, progress=False)
+    assert s["computed_chunks"] == s["chunks"] == 6
+    fresh = tmp_path / "fresh"
+    run_sweep(parse_sweep_config(new), fresh, progress=False)
+    _same(_results(fresh), _results(out))
+    # the same with the store's own metadata edited to claim the new config's hash
+    import zarr
+
+    run_sweep(parse_sweep_config(_cfg(chunk_size=7)), tmp_path / "t", progress=False)
+    (tmp_path / "t" / "sweep.json").unlink()
+    h_new = json.loads((fresh / "sweep.json").read_text())["hash"]
+    g = zarr.open_group(str(tmp_path / "t" / "results.zarr"), mode="r+")
+    g.attrs["config_hash"] = h_new
+    s = run_sweep(parse_sweep_config(new), tmp_path / "t", progress=False)
+    assert s["computed_chunks"] == 6  # the markers still name the old config
+    _same(_results(fresh), _results(tmp_path / "t"))
+
+
+def test_results_npz_skipped_above_its_limit(tmp_path, monkeypatch):
+    import xarray as xr
+
+    from crabgait_jax import sweep as sw
+
+    monkeypatch.setattr(sw, "NPZ_MAX_SETS", 10)
+    lines = []
+    s = run_sweep(parse_sweep_config(_cfg(chunk_size=7)), tmp_path / "big", progress=False,
+                  log=lines.append)
+    assert not (tmp_path / "big" / "results.npz").exists()
+    assert s["results_npz"].startswith("skipped") and any("results.npz skipped" in ln for ln in lines)
+    ds = xr.open_zarr(tmp_path / "big" / "results.zarr")
+    assert ds.feasible.values.sum() == sum(s["feasible_count"].values())
+    assert (tmp_path / "big" / "pareto.png").exists()

@@ -570,6 +570,10 @@ def cmd_sweep(args) -> int:
           f"chunks of {cfg.chunk_size}, {cfg.dtype} -> {args.out}", flush=True)
     summary = run_sweep(cfg, args.out, overwrite=args.overwrite, progress=progress)
     comp = sum(summary["compile_s"].values())
+    if "best_feasible" not in summary:  # a multi-host run's other processes: process 0 reports
+        print(f"process {os.environ.get('CRABGAIT_PROCESS_ID')}: {summary['computed_chunks']} chunks "
+              f"computed with process 0, compile {comp:.1f} s, run {summary['run_s']:.1f} s")
+        return 0
     print(f"done: {summary['computed_chunks']} of {summary['chunks']} chunks computed "
           f"({summary['chunks'] - summary['computed_chunks']} resumed), compile {comp:.1f} s, "
           f"run {summary['run_s']:.1f} s, wall {summary['wall_s']:.1f} s on {summary['devices']} device(s)")
@@ -590,9 +594,27 @@ def _setup_distributed():
     if coord:
         import jax
 
-        jax.distributed.initialize(coordinator_address=coord,
-                                   num_processes=int(os.environ["CRABGAIT_NUM_PROCESSES"]),
-                                   process_id=int(os.environ["CRABGAIT_PROCESS_ID"]))
+        vals = {}
+        for name in ("CRABGAIT_NUM_PROCESSES", "CRABGAIT_PROCESS_ID"):
+            text = os.environ.get(name, "")
+            try:
+                vals[name] = int(text)
+            except ValueError:
+                raise ConfigError(f"{name} = {text!r}: expected an integer (CRABGAIT_COORDINATOR "
+                                  "is set, so this is a multi-host run)") from None
+        n, i = vals["CRABGAIT_NUM_PROCESSES"], vals["CRABGAIT_PROCESS_ID"]
+        if n < 1 or not 0 <= i < n:
+            raise ConfigError(f"CRABGAIT_PROCESS_ID = {i}, CRABGAIT_NUM_PROCESSES = {n}: expected "
+                              "0 <= id < number of processes")
+        # a peer that dies is noticed by its missing heartbeats: every process then stops
+        # (non-zero exit) within about this many seconds instead of waiting in a collective
+        beat = os.environ.get("CRABGAIT_HEARTBEAT_S", "20")
+        try:
+            beat_s = int(beat)
+        except ValueError:
+            raise ConfigError(f"CRABGAIT_HEARTBEAT_S = {beat!r}: expected whole seconds") from None
+        jax.distributed.initialize(coordinator_address=coord, num_processes=n, process_id=i,
+                                   heartbeat_timeout_seconds=max(beat_s, 2))
 
 
 def _register_sweep(sub):

@@ -1,0 +1,104 @@
+"""Multi-host for real: two processes with ``jax.distributed.initialize`` on localhost (CPU,
+gloo collectives), as `crabgait sweep` runs them on N hosts."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+
+TINY = textwrap.dedent("""
+    robot = "cr200"
+    gaits = ["3c"]
+    samples_per_phase = 4
+    chunk_size = 4
+    [fixed]
+    period = 2.0
+    lift = 0.2
+    [axes.stride]
+    start = 0.1
+    stop = 0.5
+    num = 5
+    [axes.body_height]
+    values = [0.5, 0.6]
+""")
+
+
+def _port():
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _env(tmp_path, **kw):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CRABGAIT_") and k != "XLA_FLAGS"}
+    env.update(CRABGAIT_CACHE_DIR=str(tmp_path / "cache"), JAX_PLATFORMS="cpu", **kw)
+    return env
+
+
+def _start(tmp_path, out, port, pid, **kw):
+    env = _env(tmp_path, CRABGAIT_COORDINATOR=f"localhost:{port}", CRABGAIT_NUM_PROCESSES="2",
+               CRABGAIT_PROCESS_ID=str(pid), **kw)
+    return subprocess.Popen([sys.executable, "-m", "crabgait_jax.cli", "sweep", str(tmp_path / "t.toml"),
+                             "--out", str(out), "--quiet"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _pair(tmp_path, out, **kw):
+    port = _port()
+    procs = [_start(tmp_path, out, port, i, **kw) for i in (0, 1)]
+    return procs
+
+
+def _results(d):
+    with np.load(d / "results.npz") as z:
+        return {k: z[k] for k in z.files if k != "meta"}
+
+
+def _same(a, b):
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert a[k].tobytes() == b[k].tobytes(), k
+
+
+def test_two_processes_match_one_and_a_killed_peer_never_hangs(tmp_path):
+    (tmp_path / "t.toml").write_text(TINY)
+    one = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", str(tmp_path / "t.toml"),
+                          "--out", str(tmp_path / "one"), "--quiet"], env=_env(tmp_path),
+                         capture_output=True, text=True)
+    assert one.returncode == 0, one.stderr[-2000:]
+    # 1. two processes give the single-process result bit for bit
+    procs = _pair(tmp_path, tmp_path / "two")
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    assert "on 2 device(s)" in outs[0][0] and "process 1:" in outs[1][0], outs
+    _same(_results(tmp_path / "one"), _results(tmp_path / "two"))
+    # 2. one process killed mid-sweep: the other exits non-zero within a minute, never hangs
+    out = tmp_path / "killed"
+    procs = _pair(tmp_path, out, CRABGAIT_CHUNK_PAUSE="1.0", CRABGAIT_HEARTBEAT_S="5")
+    t0 = time.time()
+    while time.time() - t0 < 240 and not list((out / "checkpoint").glob("*.json")):
+        assert procs[0].poll() is None and procs[1].poll() is None, procs[0].communicate()
+        time.sleep(0.05)
+    procs[1].send_signal(signal.SIGKILL)
+    t_kill = time.time()
+    try:
+        procs[0].communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        procs[0].kill()
+        raise AssertionError("the surviving process hung after its peer was killed")
+    assert procs[0].returncode != 0
+    assert time.time() - t_kill < 60
+    procs[1].communicate()
+    done = len(list((out / "checkpoint").glob("*.json")))
+    assert 1 <= done < 3, done
+    # 3. rerunning both finishes the sweep, identical, recomputing only what was missing
+    procs = _pair(tmp_path, out)
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    assert f"{3 - done} of 3 chunks computed ({done} resumed)" in outs[0][0], outs[0][0]
+    _same(_results(tmp_path / "one"), _results(out))

@@ -227,14 +227,17 @@ def heatmap(path, x, y, z, xlabel, ylabel, title, mask=None, cmap="viridis", zla
 
 def pareto_front(speed, margin):
     """Indices of the non-dominated points (max speed, max margin), sorted by speed."""
-    order = np.argsort(-np.asarray(speed), kind="stable")
-    best = -np.inf
-    keep = []
-    for i in order:
-        if margin[i] > best:
-            keep.append(i)
-            best = margin[i]
-    return np.array(sorted(keep, key=lambda i: speed[i]), int)
+    speed, margin = np.asarray(speed), np.asarray(margin)
+    if speed.size == 0:
+        return np.zeros(0, int)
+    order = np.lexsort((-margin, -speed))  # fastest first; of equal speeds, the best margin first
+    m = margin[order]
+    before = np.concatenate([[-np.inf], np.maximum.accumulate(m)[:-1]])
+    keep = order[m > before]  # better than every faster point
+    return keep[np.argsort(speed[keep], kind="stable")].astype(int)
+
+
+_SCATTER_MAX = 50_000  # points drawn per group (the front is computed on all of them)
 
 
 def pareto(path, groups, xlabel="mean speed [m/s]", ylabel="ssm_fluid_min [m]", title="Speed vs margin"):
@@ -244,7 +247,9 @@ def pareto(path, groups, xlabel="mean speed [m/s]", ylabel="ssm_fluid_min [m]", 
         s, m = np.asarray(s), np.asarray(m)
         if s.size == 0:
             continue
-        ax.scatter(s, m, s=4, alpha=0.15, color=_COLORS[c % 10])
+        shown = np.random.default_rng(c).choice(s.size, _SCATTER_MAX, replace=False) \
+            if s.size > _SCATTER_MAX else slice(None)
+        ax.scatter(s[shown], m[shown], s=4, alpha=0.15, color=_COLORS[c % 10])
         idx = pareto_front(s, m)
         ax.plot(s[idx], m[idx], "-o", ms=3, color=_COLORS[c % 10], label=label)
     ax.set_xlabel(xlabel)

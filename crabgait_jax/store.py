@@ -248,9 +248,10 @@ class ResultsStore:
         for p in self.path.parent.glob(f".{self.path.name}.*.tmp"):
             shutil.rmtree(p, ignore_errors=True)
 
-    def read_gait(self, gi: int) -> dict:
-        """Every metric of one gait, flat ``(M,)`` in the sweep's set order."""
-        return {k: np.asarray(self.group[k][gi]).reshape(-1) for k in self.metrics}
+    def read_gait(self, gi: int, names=None) -> dict:
+        """The metrics ``names`` (default: every one) of one gait, flat ``(M,)`` in the sweep's
+        set order."""
+        return {k: np.asarray(self.group[k][gi]).reshape(-1) for k in (names or self.metrics)}
 
     def finish(self, attrs: dict):
         """Record the summary attributes and consolidate the metadata (one read to open)."""

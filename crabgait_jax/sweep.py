@@ -459,8 +459,11 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
         return summary
     per_gait = {}
     feas_count, best = {}, {}
+    small = cfg.total <= NPZ_MAX_SETS
+    best_keys = ("feasible", "speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min",
+                 "joint_speed_max", "nesm_fluid_min")
     for gi, g in enumerate(cfg.gaits):
-        m = store.read_gait(gi)
+        m = store.read_gait(gi, None if small else best_keys)  # bounded memory for big sweeps
         feas_count[g] = int(np.sum(m["feasible"]))
         best[g] = _best_of(cfg, gi, m)
         if cfg.total <= NPZ_MAX_SETS:
@@ -526,7 +529,7 @@ def write_plots(cfg: SweepConfig, store, out: Path):
     margins = ("ssm_fluid_min", "ssm_min", "nesm_min", "nesm_fluid_min", "force_angle_min")
     groups = {}
     for gi, g in enumerate(cfg.gaits):
-        m = store.read_gait(gi)
+        m = store.read_gait(gi, ("feasible", "speed") + margins)
         feas_flat = np.asarray(m["feasible"], bool)
         groups[g] = (np.asarray(m["speed"])[feas_flat], np.asarray(m["ssm_fluid_min"])[feas_flat])
         if not grid_axes:

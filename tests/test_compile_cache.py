@@ -4,24 +4,9 @@
 import os
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
-
-TINY = textwrap.dedent("""
-    robot = "cr200"
-    gaits = ["3c"]
-    samples_per_phase = 4
-    chunk_size = 7
-    [fixed]
-    period = 2.0
-    lift = 0.2
-    [axes.stride]
-    {stride}
-    [axes.body_height]
-    values = [0.5, 0.6]
-""")
-
+from helpers import tiny_sweep
 
 def _env(**kw):
     env = {k: v for k, v in os.environ.items()
@@ -43,7 +28,7 @@ def test_cached_executable_gives_the_bits_of_a_fresh_compile(tmp_path):
     cache = tmp_path / "cache"
     env = _env(CRABGAIT_CACHE_DIR=str(cache))
     for name, stride in (("a", "start = 0.1\nstop = 0.5\nnum = 4"), ("b", "values = [0.15, 0.35, 0.45]")):
-        (tmp_path / f"{name}.toml").write_text(TINY.format(stride=stride))
+        (tmp_path / f"{name}.toml").write_text(tiny_sweep(stride, chunk_size=7))
     cold = _cli(["sweep", str(tmp_path / "a.toml"), "--out", str(tmp_path / "cold"), "--quiet"], env)
     assert cold.returncode == 0, cold.stderr[-2000:]
     kept = _entries(cache)

@@ -6,26 +6,11 @@ import signal
 import socket
 import subprocess
 import sys
-import textwrap
 import time
 
-import numpy as np
-
-TINY = textwrap.dedent("""
-    robot = "cr200"
-    gaits = ["3c"]
-    samples_per_phase = 4
-    chunk_size = 4
-    [fixed]
-    period = 2.0
-    lift = 0.2
-    [axes.stride]
-    start = 0.1
-    stop = 0.5
-    num = 5
-    [axes.body_height]
-    values = [0.5, 0.6]
-""")
+from helpers import assert_same_bits as _same
+from helpers import results as _results
+from helpers import tiny_sweep
 
 
 def _port():
@@ -54,19 +39,8 @@ def _pair(tmp_path, out, **kw):
     return procs
 
 
-def _results(d):
-    with np.load(d / "results.npz") as z:
-        return {k: z[k] for k in z.files if k != "meta"}
-
-
-def _same(a, b):
-    assert sorted(a) == sorted(b)
-    for k in a:
-        assert a[k].tobytes() == b[k].tobytes(), k
-
-
 def test_two_processes_match_one_and_a_killed_peer_never_hangs(tmp_path):
-    (tmp_path / "t.toml").write_text(TINY)
+    (tmp_path / "t.toml").write_text(tiny_sweep())
     one = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", str(tmp_path / "t.toml"),
                           "--out", str(tmp_path / "one"), "--quiet"], env=_env(tmp_path),
                          capture_output=True, text=True)

@@ -310,3 +310,30 @@ def test_results_npz_skipped_above_its_limit(tmp_path, monkeypatch):
     ds = xr.open_zarr(tmp_path / "big" / "results.zarr")
     assert ds.feasible.values.sum() == sum(s["feasible_count"].values())
     assert (tmp_path / "big" / "pareto.png").exists()
+
+
+def test_pareto_front_is_the_non_dominated_set():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from crabgait_jax.plots import pareto_front
+
+    @settings(max_examples=60, deadline=None, derandomize=True)
+    @given(st.lists(st.tuples(st.integers(0, 9), st.integers(0, 9)), min_size=1, max_size=40))
+    def check(pts):
+        s, m = np.array(pts, float).T
+        idx = pareto_front(s, m)
+        # brute force: a point is on the front when no other is at least as fast and strictly
+        # better in margin, or strictly faster with at least its margin, and it is the first of
+        # its equals in speed order
+        for i in range(len(s)):
+            dominated = np.any((s >= s[i]) & (m > m[i])) or np.any((s > s[i]) & (m >= m[i]))
+            if dominated:
+                assert i not in idx
+        assert np.all(np.diff(s[idx]) >= 0)
+        front = {(s[i], m[i]) for i in idx}
+        nd = {(s[i], m[i]) for i in range(len(s))
+              if not (np.any((s >= s[i]) & (m > m[i])) or np.any((s > s[i]) & (m >= m[i])))}
+        assert front == nd
+
+    check()

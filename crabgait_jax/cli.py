@@ -95,6 +95,16 @@ def _atomic_write_text(path: Path, text: str):
         tmp.unlink(missing_ok=True)
 
 
+def _atomic_savez(path: Path, arrays: dict):
+    """``np.savez`` through a temporary name and a rename."""
+    tmp = path.with_name(f".{path.name}.tmp.npz")
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def _positive(x: float, flag: str, strict=True) -> float:
     if not math.isfinite(x) or (x <= 0 if strict else x < 0):
         raise ConfigError(f"{flag} = {x!r}: expected a {'positive' if strict else 'non-negative'} finite number")
@@ -680,7 +690,7 @@ def cmd_optimize(args) -> int:
                       "optimize_config": cfg.canonical(), "samples_per_phase": cfg.samples_per_phase})
     best = {"results": results, **provenance(cfg.canonical())}
     _atomic_write_text(out / "best.json", to_json(best))
-    np.savez(out / "history.npz", **hist)
+    _atomic_savez(out / "history.npz", hist)
     convergence(out / "convergence.png", hist, list(cfg.gaits))
     print(f"wrote {out / 'best.json'}, history.npz, convergence.png, best_<gait>.npz")
     return 0 if all(r["feasible"] for r in results.values()) else 1

@@ -207,7 +207,7 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
               for i in range(0, n_sets, CALL_SETS)]
     _KERNELS.clear()  # trace and compile from scratch
     t0 = time.perf_counter()
-    lowered = make_kernel(robot, schedule, cfg).lower(blocks[0])
+    lowered = make_kernel(robot, schedule, cfg, use_store=False).lower(blocks[0])
     t1 = time.perf_counter()
     kern = lowered.compile()
     t2 = time.perf_counter()

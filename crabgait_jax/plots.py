@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from .robot import LEG_NAMES  # noqa: E402
 
 __all__ = ["gait_diagram", "joint_traces", "stick_figure", "animate_run", "margin_traces",
-           "plot_run", "heatmap", "pareto", "world_frames"]
+           "plot_run", "heatmap", "heatmaps", "pareto", "world_frames"]
 
 _COLORS = plt.get_cmap("tab10").colors
 
@@ -206,23 +206,37 @@ def plot_run(robot, arrays, gait_names, out_dir, animate=True) -> list[Path]:
 
 def heatmap(path, x, y, z, xlabel, ylabel, title, mask=None, cmap="viridis", zlabel=""):
     """A heatmap of ``z (ny, nx)`` over grid vectors ``x (nx,)`` and ``y (ny,)``; ``mask`` cells grey."""
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    zz = np.ma.array(z, mask=None if mask is None else ~np.asarray(mask, bool))
-    cm = plt.get_cmap(cmap).with_extremes(bad="0.8")
-    m = ax.pcolormesh(x, y, zz, shading="nearest", cmap=cm)
-    fig.colorbar(m, ax=ax, label=zlabel)
-    try:
-        if np.ma.count(zz) > 3 and len(x) > 1 and len(y) > 1:
-            ax.contour(x, y, np.asarray(z), levels=[0.0], colors="r", linewidths=1)
-    except (ValueError, TypeError):
-        pass
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    return heatmaps([dict(path=path, x=x, y=y, z=z, xlabel=xlabel, ylabel=ylabel, title=title,
+                          mask=mask, cmap=cmap, zlabel=zlabel)])[0]
+
+
+def heatmaps(jobs: list) -> list:
+    """Many heatmaps (each a dict of :func:`heatmap`'s arguments) drawn on one reused figure with
+    a fixed layout: a sweep's 30 maps in about half the time of a figure each."""
+    fig = plt.figure(figsize=(6, 4.5))
+    ax = fig.add_axes((0.12, 0.11, 0.66, 0.8))
+    cax = fig.add_axes((0.82, 0.11, 0.035, 0.8))
+    paths = []
+    for j in jobs:
+        ax.clear()
+        cax.clear()
+        x, y, z, mask = j["x"], j["y"], j["z"], j.get("mask")
+        zz = np.ma.array(z, mask=None if mask is None else ~np.asarray(mask, bool))
+        cm = plt.get_cmap(j.get("cmap", "viridis")).with_extremes(bad="0.8")
+        m = ax.pcolormesh(x, y, zz, shading="nearest", cmap=cm)
+        fig.colorbar(m, cax=cax, label=j.get("zlabel", ""))
+        try:
+            if np.ma.count(zz) > 3 and len(x) > 1 and len(y) > 1:
+                ax.contour(x, y, np.asarray(z), levels=[0.0], colors="r", linewidths=1)
+        except (ValueError, TypeError):
+            pass
+        ax.set_xlabel(j["xlabel"])
+        ax.set_ylabel(j["ylabel"])
+        ax.set_title(j["title"], fontsize=10)
+        fig.savefig(j["path"], dpi=110)
+        paths.append(j["path"])
     plt.close(fig)
-    return path
+    return paths
 
 
 def pareto_front(speed, margin):

@@ -216,14 +216,16 @@ def config_hash(cfg: SweepConfig, robot_fp: str, schedules: list) -> str:
 _KERNELS: dict = {}
 
 
-def make_kernel(robot, schedule, cfg: SweepConfig):
+def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True):
     """``jit(params → metrics)`` for one gait; inputs ``{canonical name: (CALL_SETS,)}``, evaluated
     as ``lax.map`` over ``CALL_BLOCKS`` sub-batches of ``BLOCK`` sets, each by
     :func:`crabgait_jax.pipeline.cycle_metrics_batch`.
 
     The driver runs this one program on every device, each on its shard of the batch (placed by
     a ``NamedSharding``): the same per-device code on one device or many, so results are
-    bit-identical whatever the device count.
+    bit-identical whatever the device count. It runs as a ``jax.export`` artifact, kept between
+    runs by :mod:`crabgait_jax.kernel_store` when the compile cache is on (``use_store=False``:
+    traced here, for timing the trace).
     """
     import jax
 
@@ -244,8 +246,16 @@ def make_kernel(robot, schedule, cfg: SweepConfig):
         split = {k: v.reshape(-1, BLOCK) for k, v in flat.items()}
         return {k: v.reshape(-1) for k, v in jax.lax.map(block, split).items()}
 
-    _KERNELS[key] = jax.jit(kernel)
-    return _KERNELS[key]
+    from .kernel_store import exported_kernel
+
+    example = ({k: jax.ShapeDtypeStruct((CALL_SETS,), dtype) for k in PARAMS},)
+    desc = {"kind": "sweep_kernel", "robot": robot.fingerprint(), "schedule": dataclasses.asdict(schedule),
+            "samples_per_phase": cfg.samples_per_phase, "temperature": cfg.temperature,
+            "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": RESULT_METRICS}
+    fn = exported_kernel(kernel, example, desc, use_store=use_store)
+    if use_store:
+        _KERNELS[key] = fn
+    return fn
 
 
 def _dispatch_sharded(kernel, arrays: dict) -> list:
@@ -520,9 +530,10 @@ def write_plots(cfg: SweepConfig, store, out: Path):
     """Heatmaps of every margin over each pair of grid axes per gait (the best over the other
     axes, infeasible cells grey) and the Pareto fronts, read from the results store one gait at
     a time."""
-    from .plots import heatmap, pareto
+    from .plots import heatmaps, pareto
 
     hm = out / "heatmaps"
+    jobs = []
     hm.mkdir(exist_ok=True)
     grid_axes = [a for a in cfg.axes if a.values is not None and len(a.values) > 1] \
         if cfg.sampling == "grid" else []
@@ -550,12 +561,13 @@ def write_plots(cfg: SweepConfig, store, out: Path):
                     z = np.moveaxis(z, 0, 1) if ax_i < ax_j else z  # rows: axis j, cols: axis i
                     okz = np.moveaxis(ok, 0, 1) if ax_i < ax_j else ok
                     unit = "rad" if mname == "force_angle_min" else "m"
-                    heatmap(hm / f"{g}_{mname}_{grid_axes[i].name}_vs_{grid_axes[j].name}.png",
-                            np.asarray(grid_axes[i].values), np.asarray(grid_axes[j].values), z,
-                            grid_axes[i].name, grid_axes[j].name,
-                            f"{g}: {mname}" + (" (best over other axes)" if other else "")
-                            + ", infeasible grey", mask=okz, zlabel=f"{mname} [{unit}]",
-                            cmap="RdYlGn")
+                    jobs.append(dict(
+                        path=hm / f"{g}_{mname}_{grid_axes[i].name}_vs_{grid_axes[j].name}.png",
+                        x=np.asarray(grid_axes[i].values), y=np.asarray(grid_axes[j].values), z=z,
+                        xlabel=grid_axes[i].name, ylabel=grid_axes[j].name,
+                        title=f"{g}: {mname}" + (" (best over other axes)" if other else "")
+                        + ", infeasible grey", mask=okz, zlabel=f"{mname} [{unit}]", cmap="RdYlGn"))
+    heatmaps(jobs)
     pareto(out / "pareto.png", groups, title="Feasible sets: speed vs fluid stability margin")
 
 

@@ -43,6 +43,8 @@ def test_cached_executable_gives_the_bits_of_a_fresh_compile(tmp_path):
     other = _cli(["sweep", str(tmp_path / "b.toml"), "--out", str(tmp_path / "other"), "--quiet"], env)
     assert other.returncode == 0, other.stderr[-2000:]
     assert _entries(cache) == kept
+    traced = sorted((cache / "kernels").glob("*.jaxexport"))  # the traced kernel, kept too
+    assert len(traced) == 1
     with np.load(tmp_path / "cold" / "results.npz") as a, np.load(tmp_path / "warm" / "results.npz") as b, \
             np.load(tmp_path / "fresh" / "results.npz") as c:
         for k in a.files:

@@ -61,5 +61,7 @@ def describe(path: Path | None) -> str:
     if path is None:
         return "compile cache: off"
     files = [p for p in path.glob("*") if p.is_file()] if path.is_dir() else []
-    size = sum(p.stat().st_size for p in files)
-    return f"compile cache: {path} ({len(files)} entries, {size / 1e6:.1f} MB)"
+    kernels = list((path / "kernels").glob("*.jaxexport")) if (path / "kernels").is_dir() else []
+    size = sum(p.stat().st_size for p in files + kernels)
+    return (f"compile cache: {path} ({len(files)} entries, {len(kernels)} traced kernels, "
+            f"{size / 1e6:.1f} MB)")

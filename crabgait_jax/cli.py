@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._atomic import savez, write_text
 from ._optional import require
 from .config import ConfigError
 
@@ -83,26 +84,6 @@ def _out_file(path, flag: str = "--out") -> Path:
     if not os.access(p.parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise ConfigError(f"{flag} = {str(path)!r}: not writable")
     return p
-
-
-def _atomic_write_text(path: Path, text: str):
-    """Write ``text`` to ``path`` through a temporary name and a rename: never half a file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def _atomic_savez(path: Path, arrays: dict):
-    """``np.savez`` through a temporary name and a rename."""
-    tmp = path.with_name(f".{path.name}.tmp.npz")
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _positive(x: float, flag: str, strict=True) -> float:
@@ -223,7 +204,7 @@ def cmd_demo(args) -> int:
     print(f"IK round trip q -> FK -> IK -> FK on {q.shape[0]} random stances: max foot error "
           f"{err:.2e} m, reachable {100 * rate:.1f} %")
     xml = to_mjcf(robot)
-    _atomic_write_text(out / f"{robot.name}.xml", xml)
+    write_text(out / f"{robot.name}.xml", xml)
     mujoco = require("mujoco", "checking the exported MJCF")
 
     m = mujoco.MjModel.from_xml_string(xml)
@@ -231,7 +212,7 @@ def cmd_demo(args) -> int:
           f"{float(np.sum(m.body_mass)):.1f} kg)")
     summary = {"feet_nominal": feet, "ik_round_trip_max_error_m": err, "ik_reachable": rate,
                "mjcf": str(out / f"{robot.name}.xml"), "seconds": time.perf_counter() - t0}
-    _atomic_write_text(out / "demo.json", to_json(summary))
+    write_text(out / "demo.json", to_json(summary))
     return 0
 
 
@@ -244,7 +225,7 @@ def cmd_export_mjcf(args) -> int:
     xml = to_mjcf(robot)
     mujoco = require("mujoco", "checking the exported MJCF")
     mujoco.MjModel.from_xml_string(xml)  # refuse to write a model MuJoCo cannot load
-    _atomic_write_text(out, xml)
+    write_text(out, xml)
     print(f"wrote {out}")
     return 0
 
@@ -689,8 +670,8 @@ def cmd_optimize(args) -> int:
                      {"robot": cfg.robot, "from": "optimize", "gait": g, "params_si": r["params_si"],
                       "optimize_config": cfg.canonical(), "samples_per_phase": cfg.samples_per_phase})
     best = {"results": results, **provenance(cfg.canonical())}
-    _atomic_write_text(out / "best.json", to_json(best))
-    _atomic_savez(out / "history.npz", hist)
+    write_text(out / "best.json", to_json(best))
+    savez(out / "history.npz", **hist)
     convergence(out / "convergence.png", hist, list(cfg.gaits))
     print(f"wrote {out / 'best.json'}, history.npz, convergence.png, best_<gait>.npz")
     return 0 if all(r["feasible"] for r in results.values()) else 1

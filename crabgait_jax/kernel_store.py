@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from functools import lru_cache
 from pathlib import Path
 
@@ -66,10 +65,10 @@ def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool 
         exp = export.export(jax.jit(fn))(*example_args)
         if path is not None:
             try:
+                from . import _atomic
+
                 folder.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-                tmp.write_bytes(bytes(exp.serialize()))
-                os.replace(tmp, path)
+                _atomic.write_bytes(path, bytes(exp.serialize()))
             except OSError:  # a read-only cache: the run goes on without storing
                 pass
     return jax.jit(exp.call)

@@ -197,9 +197,9 @@ def unreachable_report(robot: Robot, result: RunResult, limit: int = 3) -> list[
 def save_run_npz(path, robot: Robot, result: RunResult, config: dict):
     """Write a run as the ``crabgait simulate`` ``.npz`` (plain arrays, JSON ``meta``; no pickle),
     atomically."""
-    import os
     from pathlib import Path
 
+    from . import _atomic
     from .provenance import provenance, to_json
 
     path = Path(path)
@@ -208,9 +208,7 @@ def save_run_npz(path, robot: Robot, result: RunResult, config: dict):
     payload["gait_names"] = np.array(result.gait_names)
     payload["leg_names"] = np.array(robot.leg_names)
     payload["meta"] = np.array(to_json(provenance(config)))
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **payload)
-    os.replace(tmp, path)
+    _atomic.savez(path, **payload)
 
 
 def load_run_npz(path) -> dict:

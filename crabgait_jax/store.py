@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import shutil
 from pathlib import Path
@@ -235,12 +234,11 @@ class ResultsStore:
             self.group["sample"][lo:hi] = np.arange(lo, hi)
             for a in self.cfg.axes:
                 self.group[a.name][lo:hi] = sets[a.name]
-        m = self._marker(gi, ci)
-        tmp = m.with_name(f".{m.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"hash": self.h, "range": [lo, hi],
-                                   "digest": _digest(self.h, {k: np.asarray(got[k]).astype(self.dtypes[k])
-                                                              for k in self.metrics})}))
-        os.replace(tmp, m)
+        from . import _atomic
+
+        digest = _digest(self.h, {k: np.asarray(got[k]).astype(self.dtypes[k]) for k in self.metrics})
+        _atomic.write_text(self._marker(gi, ci),
+                           json.dumps({"hash": self.h, "range": [lo, hi], "digest": digest}))
 
     def clean_temporaries(self):
         for p in self.done_dir.glob(".*.tmp") if self.done_dir.is_dir() else ():

@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import shutil
 import sys
@@ -40,6 +39,7 @@ from typing import Callable
 
 import numpy as np
 
+from . import _atomic
 from .config import MISSING, ConfigError, Ctx, read_toml, resolve_config
 from .params import PARAMS, check_value, read_values, resolve_name
 
@@ -297,24 +297,6 @@ class _Progress:
             self.bar.close()
 
 
-def _atomic_savez(path: Path, **arrays):
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _atomic_write_text(path: Path, text: str):
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 NPZ_MAX_SETS = 10**6  # results.npz is written up to this many sets; the store holds any size
 
 
@@ -369,7 +351,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
         store.open({"config": to_json(cfg.canonical()), "file": cfg.file, **{
             k: to_json(v) if not isinstance(v, str) else v for k, v in prov.items() if k != "config"}},
             fresh=fresh)
-        _atomic_write_text(meta_path, to_json({"hash": h, "config": cfg.canonical(), "file": cfg.file}))
+        _atomic.write_text(meta_path, to_json({"hash": h, "config": cfg.canonical(), "file": cfg.file}))
     plan = store.plan
     n_chunks = len(plan.ranges)
     chunks = [(gi, ci) for gi in range(len(cfg.gaits)) for ci in range(n_chunks)]
@@ -382,8 +364,6 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
         from jax.experimental import multihost_utils
 
         todo = np.asarray(multihost_utils.broadcast_one_to_all(todo))
-    else:
-        pass
 
     devices = jax.devices()
     ndev = len(devices)
@@ -500,9 +480,9 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
         summary["plots"] = f"plots skipped: {e}"
     if arrays is not None:
         arrays["meta"] = np.array(to_json(summary))
-        _atomic_savez(out / "results.npz", **arrays)
+        _atomic.savez(out / "results.npz", **arrays)
     store.finish({"summary": to_json({k: v for k, v in summary.items() if k not in prov})})
-    _atomic_write_text(out / "summary.json", to_json(summary))
+    _atomic.write_text(out / "summary.json", to_json(summary))
     return summary
 
 

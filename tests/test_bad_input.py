@@ -7,7 +7,6 @@ import errno
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -103,15 +102,23 @@ def test_outputs_that_cannot_be_written(capsys, tmp_path, files, argv, needle):
 
 
 def test_disk_full_while_writing_is_one_line_and_leaves_nothing(capsys, tmp_path, monkeypatch):
-    real = Path.write_text
+    from crabgait_jax import _atomic
 
-    def full(self, *a, **k):
-        if self.name.endswith(".tmp"):
-            real(self, "partial")  # what a full disk leaves: part of a file
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
-        return real(self, *a, **k)
+    class Full:  # a file on a full disk: part of the data lands, then the write fails
+        def __init__(self, path, mode):
+            self.f, self.path = open(path, mode), path
 
-    monkeypatch.setattr(Path, "write_text", full)
+        def write(self, data):
+            self.f.write(data[:7])
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.path))
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+    monkeypatch.setattr(_atomic, "open", Full, raising=False)
     out = tmp_path / "cr200.xml"
     rc, _, err = _main(capsys, "export-mjcf", "--out", str(out))
     line = _one_line(err)

@@ -337,3 +337,53 @@ def test_pareto_front_is_the_non_dominated_set():
         assert front == nd
 
     check()
+
+
+def test_chunk_plan_covers_any_grid_in_aligned_blocks():
+    """Any grid shape and chunk size: the chunks cover every set exactly once, in order, each at
+    most chunk_size sets, each one rectangular region inside one zarr chunk (block)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from crabgait_jax.store import ChunkPlan
+
+    @settings(max_examples=200, deadline=None, derandomize=True)
+    @given(st.lists(st.integers(1, 9), min_size=1, max_size=4), st.integers(1, 300))
+    def check(shape, chunk):
+        p = ChunkPlan(tuple(shape), chunk)
+        assert p.M == int(np.prod(shape))
+        pos = 0
+        for lo, hi in p.ranges:
+            assert lo == pos and 0 < hi - lo <= chunk
+            reg = p.region(lo, hi)
+            size = [s.stop - s.start for s in reg]
+            assert int(np.prod(size)) == hi - lo
+            for s, b in zip(reg, p.block):  # within one block, starting on its boundary
+                assert s.stop - s.start <= b and s.start % b == 0
+            idx = np.ravel_multi_index(np.meshgrid(*[np.arange(s.start, s.stop) for s in reg],
+                                                   indexing="ij"), tuple(shape)).reshape(-1)
+            np.testing.assert_array_equal(idx, np.arange(lo, hi))
+            pos = hi
+        assert pos == p.M
+
+    check()
+
+
+def test_random_sets_stay_within_their_bounds_for_any_seed():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from crabgait_jax.store import sets_for
+
+    @settings(max_examples=40, deadline=None, derandomize=True)
+    @given(st.integers(0, 2**63 - 1), st.integers(0, 10**9), st.floats(-10, 10), st.floats(1e-6, 10))
+    def check(seed, lo, a, width):
+        raw = _cfg(sampling="random", num_samples=10**9 + 64, seed=seed,
+                   axes={"pitch_deg": {"start": a, "stop": a + width},
+                         "body_height": {"values": [0.5, 0.6, 0.7]}})
+        cfg = parse_sweep_config(raw)
+        s = sets_for(cfg, lo, lo + 64)
+        assert np.all((s["pitch_deg"] >= a) & (s["pitch_deg"] < a + width))
+        assert set(np.unique(s["body_height"])) <= {0.5, 0.6, 0.7}
+
+    check()

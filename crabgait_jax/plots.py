@@ -18,7 +18,8 @@ import numpy as np  # noqa: E402
 from .robot import LEG_NAMES  # noqa: E402
 
 __all__ = ["gait_diagram", "joint_traces", "stick_figure", "animate_run", "margin_traces",
-           "plot_run", "heatmap", "heatmaps", "pareto", "world_frames"]
+           "plot_run", "heatmap", "heatmaps", "pareto", "world_frames", "replay_plot",
+           "calibration_plot"]
 
 _COLORS = plt.get_cmap("tab10").colors
 
@@ -291,6 +292,100 @@ def convergence(path, hist: dict, gaits: list):
         axes[1, c].set_title(f"{g}: constraint violation")
         axes[1, c].set_xlabel("step")
     fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def replay_plot(path, rep: dict, title: str = "Replay: planned vs simulated") -> Path:
+    """Body path in the ground plane, attitude and height over time, and every foot's normal
+    force (shaded where the plan has it standing), planned (dashed) against simulated."""
+    t, tr = np.asarray(rep["t"]), np.asarray(rep["record_t"])
+    plan, sim = np.asarray(rep["body_pose_plan"]), np.asarray(rep["record_body_pose"])
+    live = tr >= 0
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+    ax = axes[0, 0]
+    ax.plot(plan[:, 0], plan[:, 1], "k--", label="planned")
+    ax.plot(sim[live, 0], sim[live, 1], color=_COLORS[0], label="simulated")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("Body path in G")
+    ax.axis("equal")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axes[0, 1]
+    for i, name in enumerate(("roll", "pitch", "yaw")):
+        ax.plot(t, np.degrees(plan[:, 3 + i]), "--", color=_COLORS[i])
+        ax.plot(tr[live], np.degrees(sim[live, 3 + i]), color=_COLORS[i], label=name)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("angle [deg]")
+    ax.set_title("Attitude (dashed: planned)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axes[1, 0]
+    ax.plot(t, plan[:, 2], "k--", label="planned")
+    ax.plot(tr[live], sim[live, 2], color=_COLORS[0], label="simulated")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("z [m]")
+    ax.set_title("Body height")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axes[1, 1]
+    f = np.asarray(rep["record_contact_force"])
+    for leg in range(6):
+        ax.plot(tr[live], f[live, leg], color=_COLORS[leg], lw=1, label=f"{leg + 1} ({LEG_NAMES[leg]})")
+    ax.plot(tr[live], f[live].sum(1), "k", lw=1.5, label="sum")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("normal force [N]")
+    ax.set_title("Foot forces")
+    ax.legend(fontsize=7, ncol=4)
+    ax.grid(alpha=0.3)
+    verdict = (f"tipped {bool(rep['tipped'])}, slip_max {float(rep['slip_max']) * 100:.1f} cm, "
+               f"body error {float(rep['body_error_max']) * 100:.1f} cm")
+    fig.suptitle(f"{title}\n{verdict}")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def calibration_plot(path, margins: dict, upset, static_feasible, title="Static verdict against physics"):
+    """Each validated set's dynamic outcome (upset 1 / stable 0, jittered) against each static
+    margin in ``margins`` ({name: (n,)}), marked by its static verdict, with the upset rate in
+    margin bins."""
+    upset = np.asarray(upset, bool)
+    feas = np.asarray(static_feasible, bool)
+    names = list(margins)
+    fig, axes = plt.subplots(1, len(names), figsize=(6 * len(names), 4.5), squeeze=False)
+    rng = np.random.default_rng(0)
+    jitter = rng.uniform(-0.06, 0.06, upset.shape)
+    for ax, name in zip(axes[0], names):
+        m = np.asarray(margins[name], np.float64)
+        ok = np.isfinite(m)
+        for sel, label, mk in ((feas, "static: feasible", "o"), (~feas, "static: infeasible", "x")):
+            s = sel & ok
+            ax.scatter(m[s], upset[s] + jitter[s], marker=mk, s=18, alpha=0.7, label=label)
+        if ok.sum() >= 4:
+            edges = np.quantile(m[ok], np.linspace(0, 1, min(8, ok.sum() // 2) + 1))
+            edges = np.unique(edges)
+            mids, rate = [], []
+            for a, b in zip(edges[:-1], edges[1:]):
+                s = ok & (m >= a) & (m <= b)
+                if s.any():
+                    mids.append(0.5 * (a + b))
+                    rate.append(upset[s].mean())
+            ax.plot(mids, rate, "k.-", label="upset rate per bin")
+        ax.axvline(0.0, color="grey", lw=0.8, ls="--")
+        ax.set_xlabel(f"{name} [m]")
+        ax.set_ylabel("dynamic outcome (1 = upset)")
+        ax.set_yticks([0, 0.5, 1])
+        ax.set_title(name)
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

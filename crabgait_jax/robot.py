@@ -169,7 +169,10 @@ def load_robot(name_or_path: str | Path = "cr200", dtype=None) -> Robot:
 def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot:
     """Validate an already-parsed robot table (see ``configs/robot/cr200.toml`` for the layout)."""
     top = Ctx(file)
-    top.table(raw, required=_TOP)
+    top.table(raw, required=_TOP, optional=("contact", "servo"))
+    from .dynamics import dynamics_from_dict
+
+    dynamics_from_dict(raw, file)  # the dynamic tables are validated with everything else
     name = top.sub("name").string(raw["name"])
 
     body_c = top.sub("body")

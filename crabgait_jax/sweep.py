@@ -43,7 +43,8 @@ from . import _atomic
 from .config import MISSING, ConfigError, Ctx, read_toml, resolve_config
 from .params import PARAMS, check_value, read_values, resolve_name
 
-__all__ = ["SweepConfig", "load_sweep_config", "parse_sweep_config", "run_sweep", "expand"]
+__all__ = ["SweepConfig", "load_sweep_config", "parse_sweep_config", "run_sweep", "expand",
+           "open_finished", "set_values", "evaluate_sets"]
 
 BLOCK = 256  # parameter sets per vmapped sub-batch: the unit every set runs through
 # sub-batches per device per kernel call, run by ``lax.map`` inside the call: the loop reuses its
@@ -101,6 +102,16 @@ class SweepConfig:
              "seed": self.seed, "dtype": self.dtype, "temperature": self.temperature,
              "axes": [dataclasses.asdict(a) for a in self.axes]}
         return json.loads(json.dumps(d))
+
+    @classmethod
+    def from_canonical(cls, d: dict, file: str = "") -> "SweepConfig":
+        """The config back from :meth:`canonical` (as stored in a sweep's ``sweep.json``)."""
+        axes = tuple(Axis(a["name"], a["canonical"], a["factor"],
+                          None if a["values"] is None else tuple(a["values"]), a.get("low"), a.get("high"))
+                     for a in d["axes"])
+        return cls(d["robot"], tuple(d["gaits"]), d["motion"], d["samples_per_phase"], d["chunk_size"],
+                   dict(d["fixed"]), axes, d["sampling"], d["num_samples"], d["seed"], d["dtype"],
+                   d["temperature"], {}, file)
 
 
 _TOP = ("robot", "gaits", "motion", "samples_per_phase", "chunk_size", "fixed", "axes",
@@ -256,6 +267,70 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True):
     if use_store:
         _KERNELS[key] = fn
     return fn
+
+
+def open_finished(out_dir: str | Path):
+    """``(config, results store, summary)`` of a finished sweep folder, read-only; anything else
+    (no sweep there, not finished, a store of another config) is one :class:`ConfigError` line."""
+    from .store import STORE_NAME, ResultsStore
+
+    out = Path(out_dir)
+    meta, summ = out / "sweep.json", out / "summary.json"
+    if not out.is_dir():
+        raise ConfigError(f"{out}: no such sweep folder")
+    if not meta.is_file():
+        raise ConfigError(f"{out}: not a sweep folder (no sweep.json; crabgait sweep writes one)")
+    try:
+        m = json.loads(meta.read_text())
+        cfg = SweepConfig.from_canonical(m["config"], m.get("file", ""))
+        h = m["hash"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ConfigError(f"{meta}: not a sweep.json written by crabgait sweep ({e})") from None
+    if not summ.is_file():
+        raise ConfigError(f"{out}: the sweep is not finished (no summary.json); run crabgait sweep "
+                          "again with the same --out to complete it")
+    summary = json.loads(summ.read_text())
+    dtypes = {k: (bool if k in _BOOL_METRICS else cfg.dtype) for k in RESULT_METRICS}
+    store = ResultsStore(out / STORE_NAME, cfg, h, RESULT_METRICS, dtypes)
+    if not store._matches():
+        raise ConfigError(f"{out / STORE_NAME}: missing, unreadable or of another config than "
+                          f"{meta.name}")
+    import zarr
+
+    store.group = zarr.open_group(str(store.path), mode="r")
+    return cfg, store, summary
+
+
+def set_values(cfg: SweepConfig, index: np.ndarray) -> dict:
+    """Every flat parameter in SI ``{canonical name: (n,)}`` of the sets ``index`` (within a
+    gait) — the values the sweep evaluated for them."""
+    from .store import sets_for
+
+    index = np.asarray(index, np.int64)
+    full = {k: np.full(index.size, np.float64(cfg.fixed.get(k, spec.default))) for k, spec in PARAMS.items()}
+    for j, i in enumerate(index):
+        one = sets_for(cfg, int(i), int(i) + 1)
+        for a in cfg.axes:
+            full[a.canonical][j] = float(np.asarray(one[a.name])[0]) * a.factor
+    return full
+
+
+def evaluate_sets(cfg: SweepConfig, gait_index: int, full: dict) -> dict:
+    """The sweep kernel's metrics ``{metric: (n,)}`` of parameter sets ``full`` (SI, as from
+    :func:`set_values`, any values): the same compiled program and padding rule as the sweep,
+    on the default device."""
+    from .gaits import get_schedule
+    from .robot import load_robot
+
+    robot = load_robot(cfg.robot).astype(cfg.dtype)
+    kernel = make_kernel(robot, get_schedule(cfg.gaits[gait_index], cfg.motion, cfg.raw.get("gaits_file")), cfg)
+    n = len(next(iter(full.values())))
+    out = []
+    for lo in range(0, n, CALL_SETS):
+        idx = np.minimum(np.arange(lo, lo + CALL_SETS), n - 1)  # pad with the last set
+        res = kernel({k: np.asarray(v)[idx].astype(cfg.dtype) for k, v in full.items()})
+        out.append({k: np.asarray(v)[:min(CALL_SETS, n - lo)] for k, v in res.items()})
+    return {k: np.concatenate([o[k] for o in out]) for k in RESULT_METRICS}
 
 
 def _dispatch_sharded(kernel, arrays: dict) -> list:

@@ -7,7 +7,10 @@ without them gets the defaults below (CR200's, all ``[assumed]``: the paper give
 
 ``[contact]``: ``friction`` (Coulomb, foot and hull on the sea floor), ``foot_radius`` (m, the
 contact sphere whose lowest point is the foot tip), ``solref`` (MuJoCo's contact time constant
-[s] and damping ratio).
+[s] and damping ratio), ``impratio`` (MuJoCo's ratio of frictional to normal constraint
+impedance on its elliptic friction cones: MuJoCo's contacts are soft, and a foot under a steady
+sideways load creeps; at 10 a CR200 standing in a 1 m/s current creeps 0.4 mm/s instead of 5 mm/s
+at the default 1 — measured, see the README).
 ``[servo]``: per-joint position-servo gains ``kp`` (N m/rad) and ``kv`` (N m s/rad), rotor
 ``armature`` (kg m²) and joint ``damping`` (N m s/rad), each 4 values for joints 1..4 of every
 leg; the physics ``timestep`` (s).
@@ -23,7 +26,7 @@ from .config import Ctx, read_toml, resolve_config
 __all__ = ["Dynamics", "dynamics_from_dict", "load_dynamics", "DEFAULTS"]
 
 DEFAULTS = {
-    "contact": {"friction": 0.6, "foot_radius": 0.04, "solref": [0.01, 1.0]},
+    "contact": {"friction": 0.6, "foot_radius": 0.04, "solref": [0.01, 1.0], "impratio": 10.0},
     "servo": {"kp": [40000.0, 60000.0, 40000.0, 8000.0], "kv": [1500.0, 2000.0, 1500.0, 200.0],
               "armature": [2.0, 2.0, 2.0, 0.5], "damping": [50.0, 50.0, 50.0, 10.0],
               "timestep": 0.002},
@@ -37,6 +40,7 @@ class Dynamics:
     friction: float = DEFAULTS["contact"]["friction"]
     foot_radius: float = DEFAULTS["contact"]["foot_radius"]
     solref: tuple = tuple(DEFAULTS["contact"]["solref"])
+    impratio: float = DEFAULTS["contact"]["impratio"]
     kp: tuple = tuple(DEFAULTS["servo"]["kp"])
     kv: tuple = tuple(DEFAULTS["servo"]["kv"])
     armature: tuple = tuple(DEFAULTS["servo"]["armature"])
@@ -59,6 +63,8 @@ def dynamics_from_dict(raw: dict, file: str = "<robot>") -> Dynamics:
         if "solref" in t:
             tc, ratio = c.sub("solref").vector(t["solref"], 2, positive=True, hi=10.0)
             out["solref"] = (tc, ratio)
+        if "impratio" in t:
+            out["impratio"] = c.sub("impratio").number(t["impratio"], lo=1.0, hi=1000.0)
     if "servo" in raw:
         c = top.sub("servo")
         t = c.table(raw["servo"], optional=tuple(DEFAULTS["servo"]))

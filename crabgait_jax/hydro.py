@@ -74,7 +74,6 @@ def body_wrenches(robot: Robot, R, p, q, v, w, qd, cur: Current) -> Wrenches:
     o_g, o_v = to_g(origins, d_origins)  # (..., 6, 5, 3)
     c_g, _ = to_g(coms, d_coms)  # (..., 6, 4, 3)
     rho, g = robot.water_density, robot.gravity
-    up = jnp.asarray([0.0, 0.0, 1.0], dt)
 
     # hull: buoyancy at the centre of buoyancy, drag at the centre of pressure
     com_h = mv(R, robot.body_com.astype(dt)) + p
@@ -87,9 +86,9 @@ def body_wrenches(robot: Robot, R, p, q, v, w, qd, cur: Current) -> Wrenches:
     area = jnp.abs(u_hat_b[..., 0]) * (W * H) + jnp.abs(u_hat_b[..., 1]) * (L * H) \
         + jnp.abs(u_hat_b[..., 2]) * (L * W)
     f_drag_h = _drag(rho, robot.body_cd, area, u_h)
-    f_buoy_h = rho * g * robot.body_volume * up
+    f_buoy_h = jnp.zeros_like(f_drag_h).at[..., 2].set(rho * g * robot.body_volume)
     f_h = f_buoy_h + f_drag_h
-    t_h = jnp.cross(cob_h - com_h, jnp.broadcast_to(f_buoy_h, f_drag_h.shape)) + jnp.cross(cop - com_h, f_drag_h)
+    t_h = jnp.cross(cob_h - com_h, f_buoy_h) + jnp.cross(cop - com_h, f_drag_h)
 
     # links: buoyancy at the COM, cross-flow drag at the mid-point
     seg = o_g[..., 1:, :] - o_g[..., :-1, :]  # (..., 6, 4, 3)
@@ -100,7 +99,8 @@ def body_wrenches(robot: Robot, R, p, q, v, w, qd, cur: Current) -> Wrenches:
     ss = jnp.sum(seg * seg, -1, keepdims=True) + 1e-24
     u_perp = u - jnp.sum(u * seg, -1, keepdims=True) * seg / ss
     f_drag_l = _drag(rho, robot.leg_cd * robot.leg_diameter, jnp.sqrt(ss[..., 0]), u_perp)
-    f_buoy_l = (rho * g * robot.link_volume.astype(dt))[..., None] * up
+    f_buoy_l = jnp.zeros_like(f_drag_l).at[..., 2].set(
+        jnp.broadcast_to(rho * g * robot.link_volume.astype(dt), f_drag_l.shape[:-1]))
     f_l = f_buoy_l + f_drag_l
     t_l = jnp.cross(mid - c_g, f_drag_l)
     batch = f_l.shape[:-3]

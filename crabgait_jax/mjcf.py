@@ -70,7 +70,7 @@ def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None) -> str:
     With a :class:`~crabgait_jax.dynamics.Dynamics`: the dynamic model for replay — the same
     chains and inertias under a free joint ``root``, a ground plane ``floor`` at z = 0, a contact
     sphere ``foot{i}`` at each foot tip and the hull box ``hull`` colliding with the floor only
-    (friction and solref from ``[contact]``), a position servo ``leg{i}_j{k}`` on every walking
+    (friction, solref and impratio from ``[contact]``, elliptic friction cones), a position servo ``leg{i}_j{k}`` on every walking
     joint (kp, kv from ``[servo]``, control range = the joint limits), joint armature and damping,
     a touch sensor ``touch_{i}`` per foot (its normal force), the ``implicitfast`` integrator at
     ``[servo].timestep``, and no MuJoCo fluid model (buoyancy and drag are applied by
@@ -88,7 +88,7 @@ def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None) -> str:
     else:
         fr = f'friction="{dyn.friction!r} 0.005 0.0001" solref="{_f(dyn.solref)}"'
         option = (f'  <option timestep="{dyn.timestep!r}" gravity="0 0 {-g!r}" integrator="implicitfast" '
-                  'density="0" viscosity="0"/>')
+                  f'cone="elliptic" impratio="{dyn.impratio!r}" density="0" viscosity="0"/>')
         # floor: contype 1 / conaffinity 2; feet and hull: contype 2 / conaffinity 1, so they touch
         # the floor and never each other
         floor = (f'    <geom name="floor" type="plane" pos="0 0 0" size="50 50 0.1" '

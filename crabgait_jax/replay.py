@@ -260,9 +260,10 @@ def _mjx_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks,
         return data.qpos, qp, qv, touch
 
     q0 = jnp.asarray(qpos0, dtype)
-    _, qp, qv, touch = run(q0, ctrl_c, sp, dr)
+    with jax.numpy_rank_promotion("allow"):  # MJX's own code broadcasts implicitly
+        _, qp, qv, touch = run(q0, ctrl_c, sp, dr)
+        d_init = jax.jit(jax.vmap(init))(q0, ctrl_c[0, 0])
     qp, qv, touch = (np.asarray(a, np.float64) for a in (qp, qv, touch))
-    d_init = jax.jit(jax.vmap(init))(q0, ctrl_c[0, 0])
     first_q = np.asarray(d_init.qpos, np.float64)[None]
     first_v = np.asarray(d_init.qvel, np.float64)[None]
     return (np.concatenate([first_q, qp]), np.concatenate([first_v, qv]),

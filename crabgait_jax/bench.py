@@ -381,6 +381,50 @@ def bench_time_to_answer(quick: bool, log=print) -> dict:
     return out
 
 
+def bench_replay(quick: bool, log=print) -> dict:
+    """Physics replay throughput, simulated seconds × worlds per wall second, MuJoCo C
+    (``mujoco.rollout`` threads) against MJX (``vmap`` over worlds) at 1, 16 and 256 worlds, on
+    one nominal 3c plan (1.2 s: 0.2 s settling and the first second of the walk), loads every
+    10 ms. Each size runs once to compile (MJX: its scan; C: the load function) and is timed on
+    the second run. ``quick``: MuJoCo C at 1 and 16 worlds only (MJX compiles for ≈ 30 s per size)."""
+    import jax.numpy as jnp
+
+    from .dynamics import load_dynamics
+    from .replay import Plan, ReplayModel, plan_from_run, replay
+    from .robot import load_robot
+    from .run import Segment, simulate_run
+    from .trajectory import gait_params
+
+    robot = load_robot("cr200")
+    gp = gait_params(stride=[0.3, 0.0], period=2.0, lift=0.2, body_height=0.6, dtype=jnp.float32)
+    run = simulate_run(robot.astype("float32"), [Segment("walk", gp, "3c", "straight", 1)], 8)
+    full = plan_from_run(run.arrays, (0.5, 3.0))
+    keep = full.t <= 1.0 + 1e-9
+    plan = Plan(full.t[keep], full.q[keep], full.body_pose[keep], full.contact[keep],
+                full.feet_ground[keep], full.current_speed, full.current_direction)
+    settle = 0.2
+    model = ReplayModel(robot, load_dynamics("cr200"))
+    worlds = [1, 16] if quick else [1, 16, 256]
+    backends = ["mujoco"] if quick else ["mujoco", "mjx"]
+    rows = []
+    for w in worlds:
+        row = {"worlds": w, "simulated_s_per_world": settle + plan.duration}
+        for b in backends:
+            replay(model, [plan] * w, b, settle_s=settle)  # compiles
+            t0 = time.perf_counter()
+            out = replay(model, [plan] * w, b, settle_s=settle)
+            wall = time.perf_counter() - t0
+            row[f"{b}_wall_s"] = wall
+            row[f"{b}_sim_s_per_s"] = w * (settle + plan.duration) / wall
+            row[f"{b}_slip_max"] = float(out[0]["slip_max"])
+        if "mjx_sim_s_per_s" in row:
+            row["mujoco_vs_mjx"] = row["mujoco_sim_s_per_s"] / row["mjx_sim_s_per_s"]
+        rows.append(row)
+        log(f"  {w} worlds: " + ", ".join(f"{b} {row[f'{b}_sim_s_per_s']:.3g} sim-s/s" for b in backends))
+    return {"rows": rows, "timestep_s": model.dt, "load_update_s": 5 * model.dt,
+            "mjx": "mjx" in backends}
+
+
 def _to_toml(d: dict, prefix: str = "") -> str:
     """A sweep config dict as TOML (scalars, lists of scalars and nested tables)."""
     def val(v):
@@ -463,6 +507,8 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
                       "per_core": per_core, "repeats": sizes["dev_rep"], "runs_s": runs}
     log("bench: time to the first answer ...")
     res["time_to_answer"] = bench_time_to_answer(quick, log)
+    log("bench: physics replay ...")
+    res["replay"] = bench_replay(quick, log)
     log("bench: transcendentals ...")
     res["transcendentals"] = bench_transcendentals(sizes["trans_n"], sizes["rep"])
     res["versions"] = versions()
@@ -551,6 +597,16 @@ def format_table(res: dict) -> str:
         lines.append(f"| the same shapes, other values, cache warm | {w_['wall_s']:.1f} s wall (compile "
                      f"{w_['compile_s']:.1f} s, run {w_['run_s']:.2f} s) | cold {c_['wall_s']:.1f} s | "
                      f"{c_['wall_s'] / max(w_['wall_s'], 1e-9):.1f} x |")
+    rp = res.get("replay")
+    if rp:
+        for row in rp["rows"]:
+            c_ = f"{row['mujoco_sim_s_per_s']:.3g} (MuJoCo C rollout)"
+            if "mjx_sim_s_per_s" in row:
+                lines.append(f"| replay, {row['worlds']} world(s) (simulated s x worlds / wall s) | {c_} | "
+                             f"MJX {row['mjx_sim_s_per_s']:.3g} | {row['mujoco_vs_mjx']:.1f} x |")
+            else:
+                lines.append(f"| replay, {row['worlds']} world(s) (simulated s x worlds / wall s) | {c_} | "
+                             "MJX not run (--quick) | |")
     t = res["transcendentals"]
     for name, a, b in (("sin + cos", "jnp_sin_cos_ns", "fast_sin_cos_ns"), ("atan2", "jnp_arctan2_ns", "fast_atan2_ns"),
                        ("arccos", "jnp_arccos_ns", "fast_arccos_ns")):

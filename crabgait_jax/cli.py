@@ -222,7 +222,12 @@ def cmd_export_mjcf(args) -> int:
     from . import load_robot, to_mjcf
 
     robot = load_robot(args.robot)
-    xml = to_mjcf(robot)
+    if args.dynamic:
+        from .dynamics import load_dynamics
+
+        xml = to_mjcf(robot, load_dynamics(args.robot))
+    else:
+        xml = to_mjcf(robot)
     mujoco = require("mujoco", "checking the exported MJCF")
     mujoco.MjModel.from_xml_string(xml)  # refuse to write a model MuJoCo cannot load
     write_text(out, xml)
@@ -494,6 +499,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("export-mjcf", parents=[_common()], help="write the robot as a MuJoCo MJCF model")
     e.add_argument("--robot", default="cr200", help="robot TOML, or a shipped name (default cr200)")
     e.add_argument("--out", default="cr200.xml", help="MJCF file to write (default cr200.xml)")
+    e.add_argument("--dynamic", action="store_true",
+                   help="the replay model: free joint, floor, foot contacts, servos, touch sensors "
+                        "(from the robot's [contact] and [servo] tables)")
     e.set_defaults(func=cmd_export_mjcf)
 
     s = sub.add_parser("schedule", parents=[_common()], help="print a gait's expanded cycle")

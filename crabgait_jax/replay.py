@@ -133,6 +133,8 @@ class ReplayModel:
         self.nbody = m.nbody
         self.dt = float(m.opt.timestep)
         self._mjx = None
+        self._mjx_run = None
+        self.xfrc_jit = jax.jit(self.xfrc)  # one compile per world count
 
     # the loads: xfrc_applied (W, nbody, 6) from qpos (W, 31), qvel (W, 30), current (W,)
     def xfrc(self, qpos, qvel, speed, direction):
@@ -200,7 +202,7 @@ def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chun
     # offsets of qpos, qvel in the state vector (fields in bit order)
     o_qpos = mujoco.mj_stateSize(m, int(mujoco.mjtState.mjSTATE_TIME))
     o_qvel = o_qpos + m.nq
-    xfrc_fn = jax.jit(model.xfrc)
+    xfrc_fn = model.xfrc_jit
     recs_qpos = np.empty((n_chunks + 1, W, m.nq))
     recs_qvel = np.empty((n_chunks + 1, W, m.nv))
     recs_touch = np.zeros((n_chunks + 1, W, NUM_LEGS))
@@ -225,49 +227,68 @@ def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chun
     return recs_qpos, recs_qvel, recs_touch
 
 
-def _mjx_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log):
+def _mjx_program(model: ReplayModel):
+    """The MJX replay as one jitted program (built once per model; compiled once per shape):
+    ``(qpos0 (W, 31), ctrl (n_chunks, hold, W, 24), speed (W,), direction (W,))`` → records
+    ``qpos (n_chunks, W, 31)``, ``qvel (n_chunks, W, 30)``, ``touch (n_chunks, W, 6)`` (mean over
+    each chunk) and the initial ``qpos``, ``qvel`` after ``mjx.forward``."""
+    if getattr(model, "_mjx_run", None) is not None:
+        return model._mjx_run
     mjx_mod = _mjx_module()
     mx = model.mjx_model()
-    W = qpos0.shape[0]
     d0 = mjx_mod.make_data(mx)
     dtype = d0.qpos.dtype
-    nu = model.mj.nu
 
     def init(qp, c0):
-        d = d0.replace(qpos=qp.astype(dtype), ctrl=c0.astype(dtype))
-        return mjx_mod.forward(mx, d)
+        return mjx_mod.forward(mx, d0.replace(qpos=qp.astype(dtype), ctrl=c0.astype(dtype)))
 
-    ctrl_c = jnp.asarray(ctrl[:, :n_chunks * hold].reshape(W, n_chunks, hold, nu), dtype)
-    ctrl_c = jnp.transpose(ctrl_c, (1, 2, 0, 3))  # (n_chunks, hold, W, nu)
-    sp, dr = jnp.asarray(speed, dtype), jnp.asarray(direction, dtype)
-
-    @jax.jit
     def run(qpos0, ctrl_c, sp, dr):
         data = jax.vmap(init)(qpos0.astype(dtype), ctrl_c[0, 0])
+        first = (data.qpos, data.qvel)
 
         def chunk(data, ctrl_h):
-            x = model.xfrc(data.qpos, data.qvel, sp, dr).astype(dtype)
+            x = model.xfrc(data.qpos, data.qvel, sp.astype(dtype), dr.astype(dtype)).astype(dtype)
             data = data.replace(xfrc_applied=x)
 
             def step(data, u):
-                data = jax.vmap(mjx_mod.step, in_axes=(None, 0))(mx, data.replace(ctrl=u))
+                data = jax.vmap(mjx_mod.step, in_axes=(None, 0))(mx, data.replace(ctrl=u.astype(dtype)))
                 return data, data.sensordata
 
             data, sens = jax.lax.scan(step, data, ctrl_h)
             return data, (data.qpos, data.qvel, jnp.mean(sens, 0))
 
-        data, (qp, qv, touch) = jax.lax.scan(chunk, data, ctrl_c)
-        return data.qpos, qp, qv, touch
+        _, recs = jax.lax.scan(chunk, data, ctrl_c)
+        return first, recs
 
-    q0 = jnp.asarray(qpos0, dtype)
-    with jax.numpy_rank_promotion("allow"):  # MJX's own code broadcasts implicitly
-        _, qp, qv, touch = run(q0, ctrl_c, sp, dr)
-        d_init = jax.jit(jax.vmap(init))(q0, ctrl_c[0, 0])
-    qp, qv, touch = (np.asarray(a, np.float64) for a in (qp, qv, touch))
-    first_q = np.asarray(d_init.qpos, np.float64)[None]
-    first_v = np.asarray(d_init.qvel, np.float64)[None]
-    return (np.concatenate([first_q, qp]), np.concatenate([first_v, qv]),
-            np.concatenate([np.zeros_like(touch[:1]), touch]))
+    model._mjx_run = jax.jit(run)
+    return model._mjx_run
+
+
+MJX_CPU_WORLDS = 16  # worlds per MJX call on CPU (see _mjx_loop)
+
+
+def _mjx_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log):
+    """All worlds through one compiled MJX program. On a GPU in one call; on CPU in groups of
+    :data:`MJX_CPU_WORLDS` (the last padded by repeating a world, so every call has one shape):
+    XLA CPU (jaxlib 0.10.2) stalled — every thread idle, the result never ready — running this
+    program on 64 and on 256 worlds at once (measured twice each; 1, 16 and 32 worlds run), and
+    per world-step a group of 16 costs what a group of 32 does (≈ 0.2 ms, measured)."""
+    W, nu = qpos0.shape[0], model.mj.nu
+    run = _mjx_program(model)
+    group = W if jax.default_backend() != "cpu" else min(W, MJX_CPU_WORLDS)
+    outs = []
+    for lo in range(0, W, group):
+        idx = np.minimum(np.arange(lo, lo + group), W - 1)
+        ctrl_c = np.transpose(ctrl[idx, :n_chunks * hold].reshape(group, n_chunks, hold, nu), (1, 2, 0, 3))
+        with jax.numpy_rank_promotion("allow"):  # MJX's own code broadcasts implicitly
+            (q0, v0), (qp, qv, touch) = run(jnp.asarray(qpos0[idx]), jnp.asarray(ctrl_c),
+                                            jnp.asarray(speed[idx]), jnp.asarray(direction[idx]))
+        n = min(group, W - lo)
+        outs.append([np.concatenate([np.asarray(a, np.float64)[None], np.asarray(b, np.float64)])[:, :n]
+                     for a, b in ((q0, qp), (v0, qv), (np.zeros_like(touch[0]), touch))])
+        if log:
+            log(lo + n, W)
+    return tuple(np.concatenate([o[i] for o in outs], 1) for i in range(3))
 
 
 def _mjx_module():

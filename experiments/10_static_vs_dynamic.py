@@ -1,0 +1,89 @@
+"""How often is the static verdict right? The default sweep (six gaits × 32 strides × 24 body
+heights), then N of its sets (stratified: every gait, half feasible, half reachable-infeasible)
+replayed under rigid-body physics in water (MuJoCo C; buoyancy and relative-velocity drag per
+body) in a head-on current of 0, 0.5 and 1.0 m/s — the static verdicts recomputed under each.
+A set is upset when it tips or a standing foot slips more than 5 cm.
+
+Prints the confusion table per current, the upset reasons, and the margins where the static
+verdict starts to be wrong; writes ``static_vs_dynamic.json``, one ``validation_<speed>.npz`` per
+current and ``calibration.png`` (upset rate against ssm_fluid_min and nesm_fluid_min).
+
+    python experiments/10_static_vs_dynamic.py [N]        # N sets per current (default 240)
+"""
+
+import json
+import math
+import sys
+import time
+
+import matplotlib.pyplot as plt
+import numpy as np
+from _common import out_dir
+
+from crabgait_jax.provenance import provenance, to_json
+from crabgait_jax.sweep import load_sweep_config, run_sweep
+from crabgait_jax.validate import validate_sweep
+
+out = out_dir(__file__, x64=False)
+n = int(sys.argv[1]) if len(sys.argv) > 1 else 240
+speeds = [0.0, 0.5, 1.0]
+t0 = time.perf_counter()
+run_sweep(load_sweep_config("default"), out / "sweep", overwrite=True, progress=False)
+print(f"default sweep: {time.perf_counter() - t0:.0f} s")
+report = {"n_per_current": n, "currents_m_s": speeds, "direction_deg": 180.0, "by_current": {}}
+fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+for speed in speeds:
+    t1 = time.perf_counter()
+    summary, arrays = validate_sweep(out / "sweep", n, "mujoco", (speed, math.pi), cycles=2, seed=0,
+                                     log=lambda s: None)
+    np.savez(out / f"validation_{speed:.1f}.npz", **arrays)
+    c = summary["confusion"]
+    feas, upset = arrays["static_feasible"], arrays["upset"]
+    print(f"\ncurrent {speed:.1f} m/s head-on: {summary['n']} sets, replay {summary['timing']['replay_s']:.0f} s "
+          f"({summary['timing']['sim_s_per_wall_s']:.0f} simulated s per wall s), {time.perf_counter() - t1:.0f} s in all")
+    print("                      dynamically stable   upset")
+    print(f"  static feasible     {c['feasible_stable']:>18}   {c['feasible_upset']:>5}")
+    print(f"  static infeasible   {c['infeasible_stable']:>18}   {c['infeasible_upset']:>5}")
+    print(f"  agreement {100 * summary['agreement']:.0f} %; upset: {summary['upset_reasons']['tipped']} tipped, "
+          f"{summary['upset_reasons']['slipped_only']} slipped only")
+    for gname, g in summary["per_gait"].items():
+        print(f"    {gname}: feasible {g['feasible_stable']} stable / {g['feasible_upset']} upset; "
+              f"infeasible {g['infeasible_stable']} stable / {g['infeasible_upset']} upset")
+    slip = arrays["slip_max"]
+    for label, sel in (("feasible", feas), ("infeasible", ~feas)):
+        if sel.any():
+            print(f"  slip_max of statically {label} sets: median {100 * np.median(slip[sel]):.2f} cm, "
+                  f"max {100 * slip[sel].max():.2f} cm; body error median "
+                  f"{100 * np.median(arrays['body_error_max'][sel]):.1f} cm")
+    lm = summary["largest_margin_upset"]
+    if lm["ssm_fluid_min"] is not None:
+        print(f"  largest static margins that still upset: ssm_fluid_min {lm['ssm_fluid_min']:.3f} m, "
+              f"nesm_fluid_min {lm['nesm_fluid_min']:.3f} m")
+    # why infeasible: which static criterion failed
+    why = {"ssm_fluid_min <= 0": int((~feas & (arrays["ssm_fluid_min"] <= 0)).sum()),
+           "joint speed over its limit": int((~feas & (arrays["joint_speed_ratio"] > 1)).sum())}
+    print(f"  statically infeasible because: {why}")
+    report["by_current"][f"{speed:.1f}"] = {**{k: summary[k] for k in (
+        "n", "confusion", "agreement", "static_feasible_upset_rate", "per_gait", "upset_reasons",
+        "largest_margin_upset", "timing")}, "infeasible_because": why,
+        "slip_median_m": {"feasible": float(np.median(slip[feas])) if feas.any() else None,
+                          "infeasible": float(np.median(slip[~feas])) if (~feas).any() else None}}
+    for ax, k in zip(axes, ("ssm_fluid_min", "nesm_fluid_min")):
+        ax.scatter(arrays[k], slip * 100, s=10, alpha=0.6, label=f"{speed:.1f} m/s")
+for ax, k in zip(axes, ("ssm_fluid_min", "nesm_fluid_min")):
+    ax.axhline(5.0, color="k", lw=0.8, ls="--")
+    ax.axvline(0.0, color="grey", lw=0.8)
+    ax.set_xlabel(f"{k} [m] (static)")
+    ax.set_ylabel("slip_max [cm] (physics)")
+    ax.set_yscale("log")
+    ax.legend(title="head-on current", fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title(f"physics replay against {k}")
+fig.suptitle(f"Static verdict against physics: {n} sets of the default sweep per current (dashed: the 5 cm slip limit)")
+fig.tight_layout()
+fig.savefig(out / "calibration.png", dpi=110)
+report.update(provenance({"experiment": "10_static_vs_dynamic", "n": n}))
+(out / "static_vs_dynamic.json").write_text(to_json(report))
+print(f"\nwrote {out / 'static_vs_dynamic.json'}, calibration.png, validation_<speed>.npz "
+      f"({time.perf_counter() - t0:.0f} s in all)")
+json.dumps(report["by_current"], default=str)

@@ -297,9 +297,17 @@ def convergence(path, hist: dict, gaits: list):
     return path
 
 
+def _label_axes(ax, xlabel, ylabel, title, legend_size=8, ncol=1):
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=legend_size, ncol=ncol)
+    ax.grid(alpha=0.3)
+
+
 def replay_plot(path, rep: dict, title: str = "Replay: planned vs simulated") -> Path:
-    """Body path in the ground plane, attitude and height over time, and every foot's normal
-    force (shaded where the plan has it standing), planned (dashed) against simulated."""
+    """Body path in the ground plane, attitude and height over time (planned dashed, simulated
+    solid), and every foot's normal force with their sum, from a replay's outputs."""
     t, tr = np.asarray(rep["t"]), np.asarray(rep["record_t"])
     plan, sim = np.asarray(rep["body_pose_plan"]), np.asarray(rep["record_body_pose"])
     live = tr >= 0
@@ -307,39 +315,23 @@ def replay_plot(path, rep: dict, title: str = "Replay: planned vs simulated") ->
     ax = axes[0, 0]
     ax.plot(plan[:, 0], plan[:, 1], "k--", label="planned")
     ax.plot(sim[live, 0], sim[live, 1], color=_COLORS[0], label="simulated")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title("Body path in G")
     ax.axis("equal")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    _label_axes(ax, "x [m]", "y [m]", "Body path in G")
     ax = axes[0, 1]
     for i, name in enumerate(("roll", "pitch", "yaw")):
         ax.plot(t, np.degrees(plan[:, 3 + i]), "--", color=_COLORS[i])
         ax.plot(tr[live], np.degrees(sim[live, 3 + i]), color=_COLORS[i], label=name)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("angle [deg]")
-    ax.set_title("Attitude (dashed: planned)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    _label_axes(ax, "t [s]", "angle [deg]", "Attitude (dashed: planned)")
     ax = axes[1, 0]
     ax.plot(t, plan[:, 2], "k--", label="planned")
     ax.plot(tr[live], sim[live, 2], color=_COLORS[0], label="simulated")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("z [m]")
-    ax.set_title("Body height")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    _label_axes(ax, "t [s]", "z [m]", "Body height")
     ax = axes[1, 1]
     f = np.asarray(rep["record_contact_force"])
     for leg in range(6):
         ax.plot(tr[live], f[live, leg], color=_COLORS[leg], lw=1, label=f"{leg + 1} ({LEG_NAMES[leg]})")
     ax.plot(tr[live], f[live].sum(1), "k", lw=1.5, label="sum")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("normal force [N]")
-    ax.set_title("Foot forces")
-    ax.legend(fontsize=7, ncol=4)
-    ax.grid(alpha=0.3)
+    _label_axes(ax, "t [s]", "normal force [N]", "Foot forces", legend_size=7, ncol=4)
     verdict = (f"tipped {bool(rep['tipped'])}, slip_max {float(rep['slip_max']) * 100:.1f} cm, "
                f"body error {float(rep['body_error_max']) * 100:.1f} cm")
     fig.suptitle(f"{title}\n{verdict}")
@@ -377,12 +369,8 @@ def calibration_plot(path, margins: dict, upset, static_feasible, title="Static 
                     rate.append(upset[s].mean())
             ax.plot(mids, rate, "k.-", label="upset rate per bin")
         ax.axvline(0.0, color="grey", lw=0.8, ls="--")
-        ax.set_xlabel(f"{name} [m]")
-        ax.set_ylabel("dynamic outcome (1 = upset)")
         ax.set_yticks([0, 0.5, 1])
-        ax.set_title(name)
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
+        _label_axes(ax, f"{name} [m]", "dynamic outcome (1 = upset)", name)
     fig.suptitle(title)
     fig.tight_layout()
     path = Path(path)

@@ -122,7 +122,16 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     allsel = np.ones(len(rows), bool)
     conf = confusion(allsel)
     margins = {k: np.array([float(r["static"][k]) for r in rows])
-               for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "speed", "joint_speed_ratio")}
+               for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "nesm_min", "speed",
+                         "joint_speed_ratio")}
+    within = np.array([bool(r["static"]["within_limits"]) for r in rows])
+    # why a set is statically infeasible (a set may fail several criteria); the replay's servos
+    # have no speed limit, so a set infeasible for joint speed alone says nothing about stability
+    margin_fail = (margins["ssm_min"] <= 0) | (margins["ssm_fluid_min"] <= 0)
+    speed_fail = margins["joint_speed_ratio"] > 1.0
+    because = {"margin": int((~feas & margin_fail).sum()), "joint_speed": int((~feas & speed_fail).sum()),
+               "joint_speed_only": int((~feas & speed_fail & ~margin_fail & within).sum()),
+               "joint_limits": int((~feas & ~within).sum())}
     wrong_feasible = feas & upset
     summary = {
         "n": len(rows), "requested": int(n), "confusion": conf,
@@ -131,6 +140,9 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         "per_gait": {g: {**confusion(gidx == gi), "n": int((gidx == gi).sum())}
                      for gi, g in enumerate(cfg.gaits)},
         "upset_reasons": {"tipped": int(tipped.sum()), "slipped_only": int((~tipped & (slip > slip_limit)).sum())},
+        "infeasible_because": because,
+        "margin_infeasible": {"stable": int((margin_fail & ~upset).sum()),
+                              "upset": int((margin_fail & upset).sum())},
         "largest_margin_upset": {k: (float(margins[k][wrong_feasible].max()) if wrong_feasible.any() else None)
                                  for k in ("ssm_fluid_min", "nesm_fluid_min")},
         "unreachable_not_replayed": unreachable,
@@ -144,6 +156,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     arrays = {
         "gait": gidx, "gait_names": np.array(cfg.gaits), "index": np.array([r["index"] for r in rows]),
         "static_feasible": feas, "stored_feasible": np.array([r["stored_feasible"] for r in rows]),
+        "within_limits": within, "margin_infeasible": margin_fail,
         **margins,
         "slip_max": slip, "tipped": tipped, "upset": upset,
         "body_error_max": np.array([float(d["body_error_max"]) for d in dyn]),

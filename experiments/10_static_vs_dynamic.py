@@ -1,7 +1,8 @@
 """How often is the static verdict right? The default sweep (six gaits × 32 strides × 24 body
 heights), then N of its sets (stratified: every gait, half feasible, half reachable-infeasible)
 replayed under rigid-body physics in water (MuJoCo C; buoyancy and relative-velocity drag per
-body) in a head-on current of 0, 0.5 and 1.0 m/s — the static verdicts recomputed under each.
+body) in a head-on current of 0, 0.5, 1.0, 1.5 and 2.0 m/s — the static verdicts recomputed under
+each (beyond 1 m/s some sets fail a margin, not only a joint-speed limit).
 A set is upset when it tips or a standing foot slips more than 5 cm.
 
 Prints the confusion table per current, the upset reasons, and the margins where the static
@@ -26,10 +27,11 @@ from crabgait_jax.validate import validate_sweep
 
 out = out_dir(__file__, x64=False)
 n = int(sys.argv[1]) if len(sys.argv) > 1 else 240
-speeds = [0.0, 0.5, 1.0]
+speeds = [0.0, 0.5, 1.0, 1.5, 2.0]
 t0 = time.perf_counter()
 run_sweep(load_sweep_config("default"), out / "sweep", overwrite=True, progress=False)
 print(f"default sweep: {time.perf_counter() - t0:.0f} s")
+pooled = {"upset": [], "ssm_fluid_min": [], "nesm_fluid_min": []}
 report = {"n_per_current": n, "currents_m_s": speeds, "direction_deg": 180.0, "by_current": {}}
 fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
 for speed in speeds:
@@ -59,15 +61,17 @@ for speed in speeds:
     if lm["ssm_fluid_min"] is not None:
         print(f"  largest static margins that still upset: ssm_fluid_min {lm['ssm_fluid_min']:.3f} m, "
               f"nesm_fluid_min {lm['nesm_fluid_min']:.3f} m")
-    # why infeasible: which static criterion failed
-    why = {"ssm_fluid_min <= 0": int((~feas & (arrays["ssm_fluid_min"] <= 0)).sum()),
-           "joint speed over its limit": int((~feas & (arrays["joint_speed_ratio"] > 1)).sum())}
-    print(f"  statically infeasible because: {why}")
+    why = summary["infeasible_because"]
+    mi = summary["margin_infeasible"]
+    print(f"  statically infeasible because (a set may fail several): {why}; the sets failing a "
+          f"margin: {mi['stable']} stable, {mi['upset']} upset")
     report["by_current"][f"{speed:.1f}"] = {**{k: summary[k] for k in (
         "n", "confusion", "agreement", "static_feasible_upset_rate", "per_gait", "upset_reasons",
-        "largest_margin_upset", "timing")}, "infeasible_because": why,
+        "largest_margin_upset", "timing", "infeasible_because", "margin_infeasible")},
         "slip_median_m": {"feasible": float(np.median(slip[feas])) if feas.any() else None,
                           "infeasible": float(np.median(slip[~feas])) if (~feas).any() else None}}
+    for k in pooled:
+        pooled[k].append(arrays[k])
     for ax, k in zip(axes, ("ssm_fluid_min", "nesm_fluid_min")):
         ax.scatter(arrays[k], slip * 100, s=10, alpha=0.6, label=f"{speed:.1f} m/s")
 for ax, k in zip(axes, ("ssm_fluid_min", "nesm_fluid_min")):
@@ -82,6 +86,18 @@ for ax, k in zip(axes, ("ssm_fluid_min", "nesm_fluid_min")):
 fig.suptitle(f"Static verdict against physics: {n} sets of the default sweep per current (dashed: the 5 cm slip limit)")
 fig.tight_layout()
 fig.savefig(out / "calibration.png", dpi=110)
+# calibration over every replay: how often "margin > threshold" predicts "stable"
+up = np.concatenate(pooled["upset"])
+report["calibration"] = {"replays": int(up.size), "upset": int(up.sum())}
+print(f"\ncalibration over all {up.size} replays ({up.sum()} upset):")
+for k in ("ssm_fluid_min", "nesm_fluid_min"):
+    m = np.concatenate(pooled[k])
+    acc0 = float(np.mean((m > 0) == ~up))
+    acc, th = max((float(np.mean((m > t) == ~up)), float(t)) for t in np.unique(m))
+    report["calibration"][k] = {"accuracy_at_0": acc0, "best_threshold_m": th, "accuracy_at_best": acc,
+                                "largest_upset_m": float(m[up].max()), "smallest_stable_m": float(m[~up].min())}
+    print(f"  {k} > 0 predicts the physics in {100 * acc0:.1f} % of replays; > {th:.3f} m in "
+          f"{100 * acc:.1f} % (upset up to {m[up].max():.3f} m, stable from {m[~up].min():.3f} m)")
 report.update(provenance({"experiment": "10_static_vs_dynamic", "n": n}))
 (out / "static_vs_dynamic.json").write_text(to_json(report))
 print(f"\nwrote {out / 'static_vs_dynamic.json'}, calibration.png, validation_<speed>.npz "

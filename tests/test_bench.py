@@ -61,4 +61,9 @@ def test_bench_quick_smoke(tmp_path):
         pc = res["devices"]["per_core"]
         assert all(math.isfinite(pc[k]) and pc[k] > 0 for k in
                    ("one_device_one_core_s", "two_devices_two_cores_s", "speedup")), pc
+    rp = res["replay"]["rows"]
+    assert [r["worlds"] for r in rp] == [1, 16]  # --quick: MuJoCo C only
+    assert all(math.isfinite(r["mujoco_sim_s_per_s"]) and r["mujoco_sim_s_per_s"] > 0 for r in rp)
+    assert all(r["mujoco_slip_max"] < 0.01 for r in rp)  # the nominal walk stands
+    assert "replay, 16 world(s)" in p.stdout
     assert (tmp_path / "scaling.png").stat().st_size > 1000

@@ -256,3 +256,30 @@ def test_validate_cli(tmp_path, capsys):
     assert main(["validate", str(tmp_path), "--sample", "4", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a sweep folder" in err[0]
+
+
+@pytest.mark.parametrize("table, key, value, needle", [
+    ("servo", "kp", [1.0, 2.0, 3.0], "servo.kp = [1.0, 2.0, 3.0]: expected 4 numbers"),
+    ("contact", "friction", -0.2, "contact.friction = -0.2: expected a positive number"),
+    ("servo", "timestep", 0.5, "servo.timestep = 0.5: expected at most 0.02"),
+    ("contact", "grip", 1.0, "contact.grip = 1.0: unknown key"),
+])
+def test_bad_dynamics_tables_are_one_line(table, key, value, needle):
+    """The [contact] / [servo] tables are validated with the rest of the robot, field and value
+    named; a robot without them gets the defaults, which are the shipped CR200 values."""
+    import copy
+
+    from crabgait_jax.config import ConfigError, read_toml, resolve_config
+    from crabgait_jax.dynamics import dynamics_from_dict
+    from crabgait_jax.robot import robot_from_dict
+
+    raw = read_toml(resolve_config("cr200", "robot"))
+    bad = copy.deepcopy(raw)
+    bad[table][key] = value
+    for load in (robot_from_dict, dynamics_from_dict):
+        with pytest.raises(ConfigError) as e:
+            load(bad, "bad.toml")
+        assert needle in str(e.value) and "\n" not in str(e.value)
+    bare = {k: v for k, v in raw.items() if k not in ("contact", "servo")}
+    robot_from_dict(bare, "bare.toml")
+    assert dynamics_from_dict(bare) == Dynamics() == load_dynamics("cr200")

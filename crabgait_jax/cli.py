@@ -799,6 +799,8 @@ def cmd_validate(args) -> int:
     if args.cycles < 1:
         raise ConfigError(f"--cycles = {args.cycles}: expected at least 1")
     _positive(args.slip_limit, "--slip-limit")
+    if args.batch < 1:
+        raise ConfigError(f"--batch = {args.batch}: expected at least 1 world per batch")
     cur = _current_flag(args.current)
     out = _out_dir(args.out)
     backend = _replay_setup(args.backend, False)
@@ -808,7 +810,7 @@ def cmd_validate(args) -> int:
 
     log = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     summary, arrays = validate_sweep(args.sweep_dir, args.sample, backend, cur, args.cycles,
-                                     args.seed, args.slip_limit, log=log)
+                                     args.seed, args.slip_limit, batch=args.batch, log=log)
     summary.update(provenance({"argv": sys.argv[1:]}))
     write_text(out / "validation.json", to_json(summary))
     savez(out / "validation.npz", **arrays, meta=np.array(to_json(summary)))
@@ -851,6 +853,8 @@ def _register_replay(sub):
     v.add_argument("--slip-limit", type=float, default=0.05, metavar="M",
                    help="a standing foot drifting further is an upset (default 0.05 m)")
     v.add_argument("--seed", type=int, default=0, help="seed of the stratified pick (default 0)")
+    v.add_argument("--batch", type=int, default=64, metavar="W",
+                   help="worlds replayed together (default 64; memory grows with W x run length)")
     v.add_argument("--quiet", action="store_true", help="no progress lines")
     v.set_defaults(func=cmd_validate)
 

@@ -238,7 +238,7 @@ def test_validate_cli(tmp_path, capsys):
     out = tmp_path / "val"
     for argv in (["sweep", str(cfg), "--out", str(tmp_path / "sw"), "--quiet"],
                  ["validate", str(tmp_path / "sw"), "--sample", "4", "--out", str(out),
-                  "--backend", "mujoco", "--quiet"]):
+                  "--backend", "mujoco", "--quiet", "--batch", "3"]):  # two batches
         p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", *argv], capture_output=True,
                            text=True)
         assert p.returncode == 0, p.stderr

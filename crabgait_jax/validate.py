@@ -59,7 +59,6 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     """Validate ``n`` sets of the finished sweep in ``sweep_dir``; ``current`` = (speed m/s,
     direction rad) replaces the sweep's own current (static verdicts recomputed under it).
     Returns (the ``validation.json`` dict, the ``validation.npz`` arrays)."""
-    import jax.numpy as jnp
 
     from .dynamics import load_dynamics
     from .params import to_model

@@ -12,7 +12,6 @@ current and ``calibration.png`` (upset rate against ssm_fluid_min and nesm_fluid
     python experiments/10_static_vs_dynamic.py [N]        # N sets per current (default 240)
 """
 
-import json
 import math
 import sys
 import time
@@ -102,4 +101,3 @@ report.update(provenance({"experiment": "10_static_vs_dynamic", "n": n}))
 (out / "static_vs_dynamic.json").write_text(to_json(report))
 print(f"\nwrote {out / 'static_vs_dynamic.json'}, calibration.png, validation_<speed>.npz "
       f"({time.perf_counter() - t0:.0f} s in all)")
-json.dumps(report["by_current"], default=str)

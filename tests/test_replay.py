@@ -20,7 +20,7 @@ from crabgait_jax.dynamics import Dynamics, load_dynamics
 from crabgait_jax.hydro import body_wrenches
 from crabgait_jax.kinematics import foot_positions, leg_points
 from crabgait_jax.loads import current, net_load
-from crabgait_jax.mjcf import joint_names, to_mjcf
+from crabgait_jax.mjcf import joint_names
 from crabgait_jax.replay import ReplayModel, plan_from_run, replay
 from crabgait_jax.run import Segment, save_run_npz, simulate_run
 from crabgait_jax.spatial import rpy_matrix

@@ -40,6 +40,7 @@ from .dynamics import Dynamics
 from .hydro import body_wrenches
 from .loads import Current
 from .robot import NUM_JOINTS, NUM_LEGS, Robot
+from .spatial import matrix_rpy
 
 __all__ = ["Plan", "plan_from_run", "ReplayModel", "replay", "BACKENDS", "auto_backend",
            "TIP_ANGLE", "SLIP_LIMIT"]
@@ -113,7 +114,7 @@ def _rpy_quat(rpy):
 
 class ReplayModel:
     """The dynamic model of a robot, built once: ``mj`` (``mujoco.MjModel``), the body ids the
-    25 load wrenches go to, the joint/actuator addresses, and the jitted load function."""
+    25 load wrenches go to, and the jitted load function (joints at qpos 7..30, checked)."""
 
     def __init__(self, robot: Robot, dyn: Dynamics):
         import mujoco
@@ -127,9 +128,8 @@ class ReplayModel:
         names = ["body"] + [f"leg{i}_link{k}" for i in range(1, NUM_LEGS + 1)
                             for k in range(1, NUM_JOINTS + 1)]
         self.body_ids = np.array([m.body(n).id for n in names])
-        self.qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in joint_names()])
-        self.dadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in joint_names()])
-        assert m.nu == NUM_LEGS * NUM_JOINTS and np.all(self.qadr == np.arange(7, 31))
+        qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in joint_names()])
+        assert m.nu == NUM_LEGS * NUM_JOINTS and np.all(qadr == np.arange(7, 31))
         self.nbody = m.nbody
         self.dt = float(m.opt.timestep)
         self._mjx = None
@@ -204,37 +204,35 @@ def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chun
     o_qvel = o_qpos + m.nq
     xfrc_fn = model.xfrc_jit
     recs_qpos = np.empty((n_chunks + 1, W, m.nq))
-    recs_qvel = np.empty((n_chunks + 1, W, m.nv))
     recs_touch = np.zeros((n_chunks + 1, W, NUM_LEGS))
     recs_qpos[0] = state[:, o_qpos:o_qpos + m.nq]
-    recs_qvel[0] = state[:, o_qvel:o_qvel + m.nv]
     ctl = np.empty((W, hold, m.nu + 6 * m.nbody))
-    warm = None
+    models = [m] * W
     with rollout.Rollout(nthread=nthread) as ro:
         for c in range(n_chunks):
-            qpos, qvel = recs_qpos[c], recs_qvel[c]
-            x = np.asarray(xfrc_fn(jnp.asarray(qpos), jnp.asarray(qvel), speed, direction))
+            x = np.asarray(xfrc_fn(jnp.asarray(state[:, o_qpos:o_qpos + m.nq]),
+                                   jnp.asarray(state[:, o_qvel:o_qvel + m.nv]), speed, direction))
             ctl[:, :, :m.nu] = ctrl[:, c * hold:(c + 1) * hold]
             ctl[:, :, m.nu:] = x.reshape(W, 1, -1)
-            st, sens = ro.rollout([m] * W, datas, state, ctl, control_spec=cspec, nstep=hold,
-                                  initial_warmstart=warm)
+            st, sens = ro.rollout(models, datas, state, ctl, control_spec=cspec, nstep=hold)
             state = st[:, -1]
             recs_qpos[c + 1] = state[:, o_qpos:o_qpos + m.nq]
-            recs_qvel[c + 1] = state[:, o_qvel:o_qvel + m.nv]
             recs_touch[c + 1] = sens.mean(1)
             if log and (c + 1) % max(1, n_chunks // 10) == 0:
                 log(c + 1, n_chunks)
-    return recs_qpos, recs_qvel, recs_touch
+    return recs_qpos, recs_touch
 
 
 def _mjx_program(model: ReplayModel):
     """The MJX replay as one jitted program (built once per model; compiled once per shape):
     ``(qpos0 (W, 31), ctrl (n_chunks, hold, W, 24), speed (W,), direction (W,))`` → records
-    ``qpos (n_chunks, W, 31)``, ``qvel (n_chunks, W, 30)``, ``touch (n_chunks, W, 6)`` (mean over
-    each chunk) and the initial ``qpos``, ``qvel`` after ``mjx.forward``."""
-    if getattr(model, "_mjx_run", None) is not None:
+    ``qpos (n_chunks, W, 31)`` and ``touch (n_chunks, W, 6)`` (mean over each chunk), and the
+    initial ``qpos`` after ``mjx.forward``."""
+    if model._mjx_run is not None:
         return model._mjx_run
-    mjx_mod = _mjx_module()
+    from .mjcf import _import_mjx
+
+    mjx_mod = _import_mjx()
     mx = model.mjx_model()
     d0 = mjx_mod.make_data(mx)
     dtype = d0.qpos.dtype
@@ -244,7 +242,7 @@ def _mjx_program(model: ReplayModel):
 
     def run(qpos0, ctrl_c, sp, dr):
         data = jax.vmap(init)(qpos0.astype(dtype), ctrl_c[0, 0])
-        first = (data.qpos, data.qvel)
+        first = data.qpos
 
         def chunk(data, ctrl_h):
             x = model.xfrc(data.qpos, data.qvel, sp.astype(dtype), dr.astype(dtype)).astype(dtype)
@@ -255,7 +253,7 @@ def _mjx_program(model: ReplayModel):
                 return data, data.sensordata
 
             data, sens = jax.lax.scan(step, data, ctrl_h)
-            return data, (data.qpos, data.qvel, jnp.mean(sens, 0))
+            return data, (data.qpos, jnp.mean(sens, 0))
 
         _, recs = jax.lax.scan(chunk, data, ctrl_c)
         return first, recs
@@ -281,32 +279,19 @@ def _mjx_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks,
         idx = np.minimum(np.arange(lo, lo + group), W - 1)
         ctrl_c = np.transpose(ctrl[idx, :n_chunks * hold].reshape(group, n_chunks, hold, nu), (1, 2, 0, 3))
         with jax.numpy_rank_promotion("allow"):  # MJX's own code broadcasts implicitly
-            (q0, v0), (qp, qv, touch) = run(jnp.asarray(qpos0[idx]), jnp.asarray(ctrl_c),
-                                            jnp.asarray(speed[idx]), jnp.asarray(direction[idx]))
+            q0, (qp, touch) = run(jnp.asarray(qpos0[idx]), jnp.asarray(ctrl_c),
+                                  jnp.asarray(speed[idx]), jnp.asarray(direction[idx]))
         n = min(group, W - lo)
         outs.append([np.concatenate([np.asarray(a, np.float64)[None], np.asarray(b, np.float64)])[:, :n]
-                     for a, b in ((q0, qp), (v0, qv), (np.zeros_like(touch[0]), touch))])
+                     for a, b in ((q0, qp), (np.zeros_like(touch[0]), touch))])
         if log:
             log(lo + n, W)
-    return tuple(np.concatenate([o[i] for o in outs], 1) for i in range(3))
-
-
-def _mjx_module():
-    from .mjcf import _import_mjx
-
-    return _import_mjx()
+    return tuple(np.concatenate([o[i] for o in outs], 1) for i in range(2))
 
 
 # ------------------------------------------------------------------------------------------
 # verdicts
 # ------------------------------------------------------------------------------------------
-
-def _matrix_rpy_np(R):
-    pitch = np.arcsin(np.clip(-R[..., 2, 0], -1.0, 1.0))
-    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    return np.stack([roll, pitch, yaw], -1)
-
 
 def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_angle):
     """Per-world outputs from its records ``qpos (N+1, 31)``, ``touch (N+1, 6)``."""
@@ -318,7 +303,7 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     live = tau <= plan.duration + 1e-9
     qpos, touch, tau = qpos[live], touch[live], tau[live]
     R = _quat_matrix(qpos[:, 3:7], np)
-    rpy = _matrix_rpy_np(R)
+    rpy = matrix_rpy(R, np)
     p = qpos[:, :3]
     q = qpos[:, 7:31].reshape(-1, NUM_LEGS, NUM_JOINTS)
     feet_b = np.asarray(foot_positions(robot, jnp.asarray(q, robot.dh_a.dtype)), np.float64)
@@ -387,7 +372,7 @@ def replay(model: ReplayModel, plans: list[Plan], backend: str = "auto", settle_
     speed = np.array([p.current_speed for p in plans])
     direction = np.array([p.current_direction for p in plans])
     loop = _mujoco_loop if backend == "mujoco" else _mjx_loop
-    qpos, _, touch = loop(model, qpos0, ctrl, speed, direction, hold, n_chunks, log)
+    qpos, touch = loop(model, qpos0, ctrl, speed, direction, hold, n_chunks, log)
     out = []
     for w, pl in enumerate(plans):
         v = _verdicts(model, pl, qpos[:, w], touch[:, w], settle_s, hold, tip_angle)

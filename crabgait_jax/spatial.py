@@ -79,12 +79,13 @@ def rpy_matrix(roll, pitch, yaw):
     return mm(mm(rot_z(yaw), rot_y(pitch)), rot_x(roll))
 
 
-def matrix_rpy(R):
-    """Inverse of :func:`rpy_matrix`: ``(..., 3, 3)`` → roll, pitch, yaw ``(..., 3)``."""
-    pitch = jnp.arcsin(jnp.clip(-R[..., 2, 0], -1.0, 1.0))
-    roll = jnp.arctan2(R[..., 2, 1], R[..., 2, 2])
-    yaw = jnp.arctan2(R[..., 1, 0], R[..., 0, 0])
-    return jnp.stack([roll, pitch, yaw], -1)
+def matrix_rpy(R, xp=jnp):
+    """Inverse of :func:`rpy_matrix`: ``(..., 3, 3)`` → roll, pitch, yaw ``(..., 3)`` (``xp``:
+    ``jax.numpy``, or ``numpy`` for float64 NumPy records whatever JAX's precision)."""
+    pitch = xp.arcsin(xp.clip(-R[..., 2, 0], -1.0, 1.0))
+    roll = xp.arctan2(R[..., 2, 1], R[..., 2, 2])
+    yaw = xp.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return xp.stack([roll, pitch, yaw], -1)
 
 
 def apply(R, p, x):

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from .kinematics import leg_points
-from .loads import Current, current_at_height
+from .loads import Current, _drag, _hull_area, current_at_height
 from .robot import Robot
 from .spatial import mv
 
@@ -49,20 +49,12 @@ class Wrenches(NamedTuple):
     point: jax.Array
 
 
-def _drag(rho, cd, area, u):
-    speed = jnp.sqrt(jnp.sum(u * u, -1, keepdims=True) + 1e-24)
-    return 0.5 * rho * cd * area[..., None] * speed * u
-
-
 def body_wrenches(robot: Robot, R, p, q, v, w, qd, cur: Current) -> Wrenches:
     """Buoyancy + drag wrench on every body (see the module docstring), gravity excluded."""
     dt = q.dtype
 
-    def points_b(qq):
-        origins, coms = leg_points(robot, qq)  # (..., 6, 5, 3), (..., 6, 4, 3)
-        return origins, coms
-
-    (origins, coms), (d_origins, d_coms) = jax.jvp(points_b, (q,), (qd,))
+    # leg points in B (..., 6, 5, 3), (..., 6, 4, 3) and their velocities from the joint rates
+    (origins, coms), (d_origins, d_coms) = jax.jvp(lambda qq: leg_points(robot, qq), (q,), (qd,))
     Rx = R[..., None, None, :, :]
     wx = w[..., None, None, :]
     px = p[..., None, None, :]
@@ -82,9 +74,7 @@ def body_wrenches(robot: Robot, R, p, q, v, w, qd, cur: Current) -> Wrenches:
     cop = r_cop + p
     u_h = current_at_height(robot, cur, cop[..., 2]) - (v + jnp.cross(w, r_cop))
     u_hat_b = jnp.einsum("...ji,...j->...i", R, u_h) / jnp.sqrt(jnp.sum(u_h * u_h, -1, keepdims=True) + 1e-24)
-    L, W, H = robot.body_size.astype(dt)
-    area = jnp.abs(u_hat_b[..., 0]) * (W * H) + jnp.abs(u_hat_b[..., 1]) * (L * H) \
-        + jnp.abs(u_hat_b[..., 2]) * (L * W)
+    area = _hull_area(robot, u_hat_b[..., 0], u_hat_b[..., 1], u_hat_b[..., 2])
     f_drag_h = _drag(rho, robot.body_cd, area, u_h)
     f_buoy_h = jnp.zeros_like(f_drag_h).at[..., 2].set(rho * g * robot.body_volume)
     f_h = f_buoy_h + f_drag_h

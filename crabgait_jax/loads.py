@@ -93,6 +93,13 @@ def current_at_height(robot: Robot, cur: Current, z):
     return jnp.stack([s * jnp.cos(cur.direction), s * jnp.sin(cur.direction), jnp.zeros_like(s)], -1)
 
 
+def _hull_area(robot: Robot, dx, dy, dz):
+    """Projected area of the hull box seen by a flow along the unit direction (dx, dy, dz) in B:
+    ``Σ_k |n_k · d| A_k`` over the faces normal to body x, y and z."""
+    L, W, H = robot.body_size.astype(dx.dtype)
+    return jnp.abs(dx) * (W * H) + jnp.abs(dy) * (L * H) + jnp.abs(dz) * (L * W)
+
+
 def _drag(rho, cd, area, v):
     speed = jnp.sqrt(jnp.sum(v * v, -1, keepdims=True) + 1e-24)
     return 0.5 * rho * cd * area[..., None] * speed * v
@@ -134,9 +141,7 @@ def _net_load(robot: Robot, q, body_pose, speed, direction):
     dx, dy, dz = (R[0, i] * cd + R[1, i] * sd for i in range(3))
     # hull drag: projected box area along the flow, at the centre of pressure
     v_body = _profile_speed(robot, speed, cop[2]) * jnp.stack([cd, sd, zero])
-    L, W, H = robot.body_size.astype(dt)
-    area = jnp.abs(dx) * (W * H) + jnp.abs(dy) * (L * H) + jnp.abs(dz) * (L * W)  # faces ⊥ body x, y, z
-    f_body = _drag(rho, robot.body_cd, area, v_body)
+    f_body = _drag(rho, robot.body_cd, _hull_area(robot, dx, dy, dz), v_body)
     # leg drag, cylinders in cross-flow at link mid-points, in B: segment s, mid-point m (one
     # (6, 4) array per coordinate), flow speed v(z_G(m)):
     # v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
@@ -219,8 +224,7 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, one=None) -> 
     dx, dy, dz = keep([R[0][i] * cd + R[1][i] * sd for i in range(3)], one)
     # hull drag ½ ρ C_d A |v| v: projected box area along the flow, at the centre of pressure
     v_hull = _profile_speed(robot, speed, cop[2])
-    L, W, H = robot.body_size.astype(dt)
-    area = jnp.abs(dx) * (W * H) + jnp.abs(dy) * (L * H) + jnp.abs(dz) * (L * W)  # faces ⊥ body x, y, z
+    area = _hull_area(robot, dx, dy, dz)
     c_hull = 0.5 * rho * robot.body_cd * area * jnp.sqrt(v_hull * v_hull + 1e-24) * v_hull
     f_body = [c_hull * cd, c_hull * sd, zero]
     # leg drag, cylinders in cross-flow at link mid-points, in B: segment s, mid-point m, flow

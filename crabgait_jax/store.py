@@ -177,6 +177,16 @@ class ResultsStore:
         self.group = zarr.open_group(str(self.path), mode="r+")
         return self
 
+    def open_readonly(self) -> bool:
+        """Open an existing store of this config for reading; False when it is missing,
+        unreadable or of another config or shape."""
+        import zarr
+
+        if not self._matches():
+            return False
+        self.group = zarr.open_group(str(self.path), mode="r")
+        return True
+
     @staticmethod
     def _codecs():
         import zarr

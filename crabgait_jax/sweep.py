@@ -290,15 +290,25 @@ def open_finished(out_dir: str | Path):
         raise ConfigError(f"{out}: the sweep is not finished (no summary.json); run crabgait sweep "
                           "again with the same --out to complete it")
     summary = json.loads(summ.read_text())
-    dtypes = {k: (bool if k in _BOOL_METRICS else cfg.dtype) for k in RESULT_METRICS}
-    store = ResultsStore(out / STORE_NAME, cfg, h, RESULT_METRICS, dtypes)
-    if not store._matches():
+    store = ResultsStore(out / STORE_NAME, cfg, h, RESULT_METRICS, _metric_dtypes(cfg))
+    if not store.open_readonly():
         raise ConfigError(f"{out / STORE_NAME}: missing, unreadable or of another config than "
                           f"{meta.name}")
-    import zarr
-
-    store.group = zarr.open_group(str(store.path), mode="r")
     return cfg, store, summary
+
+
+def _metric_dtypes(cfg: SweepConfig) -> dict:
+    """The stored dtype of every result metric: the verdicts bool, the rest the sweep's dtype."""
+    return {k: (bool if k in _BOOL_METRICS else cfg.dtype) for k in RESULT_METRICS}
+
+
+def _flat_values(cfg: SweepConfig, sets: dict, n: int) -> dict:
+    """Every flat parameter in SI ``{canonical name: (n,)}``: the defaults, the config's fixed
+    values, and the axis values ``sets`` (config units, ``{axis name: (n,)}``) times their factors."""
+    full = {k: np.full(n, np.float64(cfg.fixed.get(k, spec.default))) for k, spec in PARAMS.items()}
+    for a in cfg.axes:
+        full[a.canonical] = np.asarray(sets[a.name], np.float64) * a.factor
+    return full
 
 
 def set_values(cfg: SweepConfig, index: np.ndarray) -> dict:
@@ -307,12 +317,9 @@ def set_values(cfg: SweepConfig, index: np.ndarray) -> dict:
     from .store import sets_for
 
     index = np.asarray(index, np.int64)
-    full = {k: np.full(index.size, np.float64(cfg.fixed.get(k, spec.default))) for k, spec in PARAMS.items()}
-    for j, i in enumerate(index):
-        one = sets_for(cfg, int(i), int(i) + 1)
-        for a in cfg.axes:
-            full[a.canonical][j] = float(np.asarray(one[a.name])[0]) * a.factor
-    return full
+    ones = [sets_for(cfg, int(i), int(i) + 1) for i in index]
+    sets = {a.name: np.array([float(np.asarray(o[a.name])[0]) for o in ones]) for a in cfg.axes}
+    return _flat_values(cfg, sets, index.size)
 
 
 def evaluate_sets(cfg: SweepConfig, gait_index: int, full: dict) -> dict:
@@ -401,8 +408,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
     nproc, pid = jax.process_count(), jax.process_index()
     is_main = pid == 0
     prov = provenance(cfg.canonical())
-    dtypes = {k: (bool if k in _BOOL_METRICS else cfg.dtype) for k in RESULT_METRICS}
-    store = ResultsStore(out / STORE_NAME, cfg, h, RESULT_METRICS, dtypes)
+    store = ResultsStore(out / STORE_NAME, cfg, h, RESULT_METRICS, _metric_dtypes(cfg))
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
         meta_path = out / "sweep.json"
@@ -448,7 +454,6 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
     C = CALL_SETS * ndev
     mesh = Mesh(np.array(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    defaults = {k: np.float64(cfg.fixed.get(k, spec.default)) for k, spec in PARAMS.items()}
     bar = _Progress(cfg.total, sys.stderr.isatty() if progress is None else progress)
     compile_s, run_s, block_times = {}, 0.0, {}
     computed = 0
@@ -469,9 +474,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
             kernels[gi] = make_kernel(robot, schedules[gi], cfg)
         kernel = kernels[gi]
         sets = sets_for(cfg, lo, hi)
-        full = {k: np.full(hi - lo, v) for k, v in defaults.items()}
-        for a in cfg.axes:
-            full[a.canonical] = np.asarray(sets[a.name], np.float64) * a.factor
+        full = _flat_values(cfg, sets, hi - lo)
         t0 = time.perf_counter()
         pending = []  # every call of the chunk is dispatched before the first is awaited,
         # so the host prepares call i + 1 while the devices compute call i

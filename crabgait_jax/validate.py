@@ -73,6 +73,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     if not picks:
         raise ValueError("no set to validate: the sweep has no reachable set")
     robot = load_robot(cfg.robot)
+    robot_plan = robot.astype(cfg.dtype)  # planned in the sweep's precision
     rows = []  # per pick: gait, index, values, static metrics, plan
     for gi in range(len(cfg.gaits)):
         mine = [p for p in picks if p[0] == gi]
@@ -87,14 +88,14 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         for j, (g, i, stored) in enumerate(mine):
             one = {k: np.asarray(v[j], cfg.dtype) for k, v in full.items()}
             gp, cur = to_model(one, np.dtype(cfg.dtype))
-            res = simulate_run(robot.astype(cfg.dtype), [Segment("walk", gp, cfg.gaits[gi], cfg.motion, cycles)],
+            res = simulate_run(robot_plan, [Segment("walk", gp, cfg.gaits[gi], cfg.motion, cycles)],
                                cfg.samples_per_phase, cur)
             plan = plan_from_run(res.arrays, (float(full["current_speed"][j]),
                                               float(full["current_direction"][j])))
             rows.append(dict(gait=gi, index=i, stored_feasible=stored,
                              values={k: float(v[j]) for k, v in full.items()},
                              static={k: np.asarray(v[j]) for k, v in static.items()},
-                             plan=plan, run_reachable=bool(np.all(res.arrays["reachable"]))))
+                             plan=plan))
         log(f"planned {len(mine)} sets of gait {cfg.gaits[gi]}")
     t_plan = time.perf_counter() - t0
     model = ReplayModel(robot, load_dynamics(cfg.robot))
@@ -118,8 +119,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
                 "infeasible_stable": int((sel & ~feas & ~upset).sum()),
                 "infeasible_upset": int((sel & ~feas & upset).sum())}
 
-    allsel = np.ones(len(rows), bool)
-    conf = confusion(allsel)
+    conf = confusion(np.ones(len(rows), bool))
     margins = {k: np.array([float(r["static"][k]) for r in rows])
                for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "nesm_min", "speed",
                          "joint_speed_ratio")}

@@ -92,6 +92,15 @@ def _positive(x: float, flag: str, strict=True) -> float:
     return x
 
 
+def _current_flag(text):
+    """``--current SPEED,DIR_DEG`` → (speed m/s, direction rad), or None when not given."""
+    if text is None:
+        return None
+    sp, dr = _floats(text, 2, "--current")
+    _positive(sp, "--current speed", strict=False)
+    return sp, math.radians(dr)
+
+
 _PLATFORMS = ("cpu", "cuda", "gpu", "rocm", "tpu", "metal")
 _STATE = {"cache": True, "cache_dir": None}
 
@@ -385,9 +394,8 @@ def cmd_simulate(args) -> int:
     else:
         segs, period = _run_from_flags(args)
     if args.current is not None:
-        sp, dr = _floats(args.current, 2, "--current")
-        _positive(sp, "--current speed", strict=False)
-        cur = Current(jnp.asarray(sp), jnp.asarray(math.radians(dr)))
+        sp, dr = _current_flag(args.current)
+        cur = Current(jnp.asarray(sp), jnp.asarray(dr))
     if spp is None:
         if dt is None:
             spp = 16
@@ -729,36 +737,28 @@ def _replay_setup(backend: str, x64_cpu: bool):
     return resolved
 
 
-def _current_flag(text):
-    if text is None:
-        return None
-    sp, dr = _floats(text, 2, "--current")
-    _positive(sp, "--current speed", strict=False)
-    return sp, math.radians(dr)
-
-
 def cmd_replay(args) -> int:
     from .run import load_run_npz
 
     arrays = load_run_npz(args.run)
-    if not np.all(arrays["reachable"]):
-        bad = np.argwhere(~np.asarray(arrays["reachable"], bool))
-        k, leg = bad[0]
-        raise ConfigError(f"{args.run}: an unreachable run (leg {leg + 1} at t = {arrays['t'][k]:.3f} s "
-                          f"and {len(bad) - 1} more samples): there is no planned motion to replay")
     cur = _current_flag(args.current)
     _positive(args.settle, "--settle", strict=False)
-    out = _out_dir(args.out)
     backend = _replay_setup(args.backend, True)
     from .dynamics import load_dynamics
     from .plots import replay_plot
     from .provenance import provenance, to_json
     from .replay import ReplayModel, plan_from_run, replay
     from .robot import load_robot
+    from .run import unreachable_report
 
     meta = arrays.get("meta") or {}
     robot_name = args.robot or (meta.get("config") or {}).get("robot") or "cr200"
     robot = load_robot(robot_name)
+    bad = unreachable_report(robot, arrays, limit=1)
+    if bad:
+        raise ConfigError(f"{args.run}: an unreachable run ({bad[0]}): there is no planned motion "
+                          "to replay")
+    out = _out_dir(args.out)
     plan = plan_from_run(arrays, cur)
     model = ReplayModel(robot, load_dynamics(robot_name))
     t0 = time.perf_counter()

@@ -179,7 +179,8 @@ def _margins(robot, q, pose, feet, contact, cur, direction):
 
 
 def unreachable_report(robot: Robot, result: RunResult, limit: int = 3) -> list[str]:
-    """Human lines naming leg and time for every unreachable sample group (first ``limit``)."""
+    """Human lines naming leg and time for every unreachable sample group (first ``limit``);
+    ``result`` a :class:`RunResult` or a run's arrays (:func:`load_run_npz`)."""
     reach = result["reachable"]
     bad = np.argwhere(~reach)
     lines = []

@@ -129,6 +129,28 @@ def test_drag_is_on_the_velocity_relative_to_the_water(robot):
     assert float(jnp.abs(swing.force[5:, :2]).max()) < 1e-9
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(-0.6, 0.6), min_size=3, max_size=3), st.floats(0.0, 2.5),
+       st.floats(-math.pi, math.pi), st.floats(0.25, 1.2), st.integers(0, 2**31 - 1))
+def test_galilean_drag_anywhere_in_the_domain(robot, rpy, u, heading, height, seed):
+    """The relative-velocity drag over the whole input domain (joints anywhere within their
+    limits, any attitude up to ±0.6 rad, any heading and speed up to 2.5 m/s, body 0.25-1.2 m up):
+    moving at u through still water = at rest in a current of −u (uniform profile), and the
+    buoyancy is the same."""
+    flat = dataclasses.replace(robot, current_exponent=jnp.zeros(()))
+    rng = np.random.default_rng(seed)
+    q = jnp.asarray(rng.uniform(np.asarray(robot.q_min), np.asarray(robot.q_max)))
+    R, p = rpy_matrix(*[jnp.asarray(a) for a in rpy]), jnp.asarray([0.1, -0.2, height])
+    vel = jnp.asarray([u * math.cos(heading), u * math.sin(heading), 0.0])
+    moving = body_wrenches(flat, R, p, q, vel, jnp.zeros(3), jnp.zeros((6, 4)), current(0.0, 0.0))
+    still = body_wrenches(flat, R, p, q, jnp.zeros(3), jnp.zeros(3), jnp.zeros((6, 4)),
+                          current(u, heading + math.pi))
+    scale = 1.0 + float(jnp.abs(still.force).max())
+    np.testing.assert_allclose(moving.force, still.force, atol=1e-9 * scale)
+    np.testing.assert_allclose(moving.torque, still.torque, atol=1e-9 * scale)
+    np.testing.assert_allclose(moving.point, still.point, atol=0)
+
+
 # -- physics ------------------------------------------------------------------------------------
 
 def test_feet_carry_the_submerged_weight_and_a_nominal_walk_stands(robot, model, walk_3c):

@@ -390,7 +390,7 @@ def bench_replay(quick: bool, log=print) -> dict:
     import jax.numpy as jnp
 
     from .dynamics import load_dynamics
-    from .replay import Plan, ReplayModel, plan_from_run, replay
+    from .replay import HOLD_STEPS, Plan, ReplayModel, plan_from_run, replay
     from .robot import load_robot
     from .run import Segment, simulate_run
     from .trajectory import gait_params
@@ -421,7 +421,7 @@ def bench_replay(quick: bool, log=print) -> dict:
             row["mujoco_vs_mjx"] = row["mujoco_sim_s_per_s"] / row["mjx_sim_s_per_s"]
         rows.append(row)
         log(f"  {w} worlds: " + ", ".join(f"{b} {row[f'{b}_sim_s_per_s']:.3g} sim-s/s" for b in backends))
-    return {"rows": rows, "timestep_s": model.dt, "load_update_s": 5 * model.dt,
+    return {"rows": rows, "timestep_s": model.dt, "load_update_s": HOLD_STEPS * model.dt,
             "mjx": "mjx" in backends}
 
 

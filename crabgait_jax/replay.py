@@ -49,6 +49,7 @@ BACKENDS = ("auto", "mujoco", "mjx")
 TIP_ANGLE = math.radians(30.0)  # rad: roll or pitch beyond this is an upset
 SLIP_LIMIT = 0.05  # m: a standing foot drifting further does not hold (validate's verdict)
 HULL_CONTACT = 2e-3  # m: the hull's lowest corner this close to the floor counts as touching
+HOLD_STEPS = 5  # physics steps between load updates (10 ms at the 2 ms step)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -352,7 +353,7 @@ def _wrap(x):
 
 
 def replay(model: ReplayModel, plans: list[Plan], backend: str = "auto", settle_s: float = 1.0,
-           hold_steps: int = 5, tip_angle: float = TIP_ANGLE, log=None) -> list[dict]:
+           hold_steps: int = HOLD_STEPS, tip_angle: float = TIP_ANGLE, log=None) -> list[dict]:
     """Replay ``plans`` (one world each, all in one batch) on ``backend``; a dict of outputs per
     world (see the module docstring; ``t``, ``body_pose``, ``body_pose_plan``, ``feet_ground``,
     ``contact_force``, ``tipped``, ``slip_max``, ``body_error_max``, ``attitude_error_max`` …).

@@ -38,7 +38,7 @@ from .loads import Loads
 
 __all__ = [
     "ssm", "longitudinal_margin", "ssm_fluid", "nesm", "energy_margin", "force_angle", "ground_point",
-    "all_margins", "all_margins_soa", "hard_min", "soft_min", "NO_SUPPORT", "SOFT_MIN_TEMPERATURE",
+    "all_margins", "all_margins_soa", "all_margins_masked_soa", "hard_min", "soft_min", "NO_SUPPORT", "SOFT_MIN_TEMPERATURE",
 ]
 
 NO_SUPPORT = -1.0e3
@@ -423,12 +423,8 @@ def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, te
     — arrays or lists of ``(..., K)`` arrays. Returns the dict of :func:`all_margins`, ``(..., K)``:
     the values of :func:`all_margins_static`, by the same per-sample cores on wide arrays.
     """
-    F, M, C = force, moment, com
-    down = F[2] < -1e-9
-    fz = jnp.where(down, F[2], -1.0)
-    gpt = [-M[1] / fz, M[0] / fz]  # where the line of action meets the ground (see ground_point)
-    moment_com = [M[0] - (C[1] * F[2] - C[2] * F[1]), M[1] - (C[2] * F[0] - C[0] * F[2]),
-                  M[2] - (C[0] * F[1] - C[1] * F[0])]
+    F, C = force, com
+    down, gpt, moment_com = _soa_load_terms(force, moment, com)
     groups = _support_groups(contact)
     results = []
     for legs, runs in groups:
@@ -444,6 +440,31 @@ def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, te
         results.append(_all_core(f_g, None, vec(C, 3), vec(gpt, 2), take(down), vec(direction, 2),
                                  vec(F, 3), vec(moment_com, 3), [vec(row, 3) for row in tensor], one))
     return _reassemble(groups, results)
+
+
+def _soa_load_terms(F, M, C):
+    """Structure-of-arrays :func:`ground_point` and the moment about the centre of mass: ``down``
+    (the net force points down), the ground point ``[x, y]`` and ``moment_com [x, y, z]``."""
+    down = F[2] < -1e-9
+    fz = jnp.where(down, F[2], -1.0)
+    gpt = [-M[1] / fz, M[0] / fz]  # where the line of action meets the ground (see ground_point)
+    moment_com = [M[0] - (C[1] * F[2] - C[2] * F[1]), M[1] - (C[2] * F[0] - C[0] * F[2]),
+                  M[2] - (C[0] * F[1] - C[1] * F[0])]
+    return down, gpt, moment_com
+
+
+def all_margins_masked_soa(feet, contact, com, force, moment, direction, tensor, one=None) -> dict:
+    """:func:`all_margins_soa` with the support schedule as *data*: ``contact (K, 6)`` bool (an
+    array, traced or not), every sample evaluated on all six feet with the contact masks (15
+    candidate edges). One program then serves any schedule of ``K`` samples (the sweep's shared
+    kernel); the values are those of the per-pattern evaluation (tested)."""
+    F, C = force, com
+    down, gpt, moment_com = _soa_load_terms(force, moment, com)
+    mask = jnp.swapaxes(jnp.asarray(contact), 0, 1).reshape((6,) + (1,) * (down.ndim - 1) + (-1,))
+    f_g = jnp.stack([jnp.stack([feet[i][c] for c in range(3)]) for i in range(6)])
+    res = _all_core(f_g, mask, list(C), gpt, down, list(direction), list(F), moment_com,
+                    [list(row) for row in tensor], one)
+    return dict(zip(_ORDER, res))
 
 
 def hard_min(x, axis: int = -1):

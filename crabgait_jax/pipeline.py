@@ -17,10 +17,11 @@ from .gaits import Schedule
 from .ik import _limit_tol, closed_form_soa, ik_verdict
 from .kinematics import joint_thetas, leg_chain_soa
 from .loads import Current, loads_soa, net_load
-from .margins import SOFT_MIN_TEMPERATURE, all_margins, all_margins_soa, hard_min, soft_min
+from .margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_masked_soa, all_margins_soa, hard_min,
+                      soft_min)
 from .robot import Robot
-from .trajectory import (GaitParams, cycle_kinematics_soa, cycle_tables, gait_trajectory, mean_speed,
-                         periodic_rate)
+from .trajectory import (GaitParams, ScheduleTables, cycle_kinematics_soa, cycle_tables, gait_trajectory,
+                         mean_speed, padded_periodic_rate, periodic_rate)
 
 __all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "METRIC_NAMES", "MARGIN_NAMES"]
 
@@ -114,15 +115,24 @@ def soft_max_excess(x, temperature, axes=None):
     return temperature * (_logsumexp([v / temperature for v in xs], axes) - jnp.log(n))
 
 
-def _cycle_verdicts_soa(robot: Robot, schedule: Schedule, params: GaitParams, m: dict, q, reachable,
+def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, reachable,
                         residual, samples_per_phase: int, temperature: float) -> dict:
     """Cycle reductions of a batch of ``B`` parameter sets, legs first and the samples minor:
     margins ``m`` of ``(B, K)``, ``q`` 4 joint arrays ``(6, B, K)``, ``reachable`` and ``residual
-    (6, B, K)`` → the metrics of :func:`cycle_metrics`, ``(B,)`` each."""
+    (6, B, K)`` → the metrics of :func:`cycle_metrics`, ``(B,)`` each.
+
+    ``schedule`` a :class:`ScheduleTables` (a cycle padded with copies of its samples): the hard
+    reductions are those of the cycle as they are (copies change no minimum, maximum or "all"),
+    the joint speeds wrap at the cycle's own end, and the soft companions — sums over samples,
+    which copies would change — are not returned."""
     col = lambda c: per_leg(c, q[0])  # noqa: E731  per-leg constants (6,) -> (6, 1, 1)
     red = (0, 2)  # legs and samples
     dt = (params.period / samples_per_phase)[None, :, None]
-    qd = [periodic_rate(qk, dt, -1) for qk in q]  # joint speeds, as joint_speeds_periodic
+    padded = isinstance(schedule, ScheduleTables)
+    if padded:
+        qd = [padded_periodic_rate(qk, dt, schedule) for qk in q]
+    else:
+        qd = [periodic_rate(qk, dt, -1) for qk in q]  # joint speeds, as joint_speeds_periodic
     rate = [jnp.abs(v) / col(robot.qd_max[:, k]) for k, v in enumerate(qd)]
     ratio = jnp.max(jnp.stack([jnp.max(r, red) for r in rate]), 0)
     tol = _limit_tol(q[0].dtype)  # the IK's own: a solution on a limit is within it
@@ -135,22 +145,25 @@ def _cycle_verdicts_soa(robot: Robot, schedule: Schedule, params: GaitParams, m:
         ssm_min=hard_min(m["ssm"]), ssm_fluid_min=hard_min(m["ssm_fluid"]),
         nesm_min=hard_min(m["nesm"]), force_angle_min=hard_min(m["force_angle"]),
         longitudinal_min=hard_min(m["longitudinal"]),
-        ssm_soft=soft_min(m["ssm"], temperature), ssm_fluid_soft=soft_min(m["ssm_fluid"], temperature),
-        nesm_soft=soft_min(m["nesm"], temperature),
-        nesm_fluid_min=hard_min(m["nesm_fluid"]), nesm_fluid_soft=soft_min(m["nesm_fluid"], temperature),
-        force_angle_soft=soft_min(m["force_angle"], temperature),
+        nesm_fluid_min=hard_min(m["nesm_fluid"]),
         reachable=reachable, within_limits=within,
         joint_speed_max=jnp.max(jnp.stack([jnp.max(jnp.abs(v), red) for v in qd]), 0),
         joint_speed_ratio=ratio, ik_residual_max=jnp.max(residual, red),
     )
+    out["feasible"] = (reachable & within & (ratio <= 1.0) & (out["ssm_min"] > 0)
+                       & (out["ssm_fluid_min"] > 0))
+    if padded:
+        return out
+    out.update(ssm_soft=soft_min(m["ssm"], temperature), ssm_fluid_soft=soft_min(m["ssm_fluid"], temperature),
+               nesm_soft=soft_min(m["nesm"], temperature),
+               nesm_fluid_soft=soft_min(m["nesm_fluid"], temperature),
+               force_angle_soft=soft_min(m["force_angle"], temperature))
     # smooth companions for gradient-based tuning (soft maxima over the cycle)
     over = [jnp.maximum(qk - col(robot.q_max[:, k]), 0.0) + jnp.maximum(col(robot.q_min[:, k]) - qk, 0.0)
             for k, qk in enumerate(q)]
     out["limit_violation_soft"] = soft_max_excess(over, 0.01, red)
     out["joint_speed_ratio_soft"] = 0.005 * _logsumexp([r / 0.005 for r in rate], red)
     out["ik_residual_soft"] = soft_max_excess([jnp.maximum(residual - 1e-4, 0.0)], 0.01, red)
-    out["feasible"] = (reachable & within & (ratio <= 1.0) & (out["ssm_min"] > 0)
-                       & (out["ssm_fluid_min"] > 0))
     return out
 
 
@@ -173,11 +186,16 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     forms. Robots without the closed-form IK take ``vmap(cycle_metrics)``.
     Agrees with ``vmap(cycle_metrics)`` to float rounding (tested, float64).
     """
+    padded = isinstance(schedule, ScheduleTables)
     if not robot.closed_form:
+        if padded:
+            raise ValueError("ScheduleTables (one program for all gaits) need a robot with the "
+                             "closed-form IK")
         return jax.vmap(lambda p, c: cycle_metrics(robot, schedule, p, c, samples_per_phase,
                                                    temperature))(params, cur)
     n = samples_per_phase
-    B, K = params.period.shape[0], schedule.num_phases * n
+    B = params.period.shape[0]
+    K = schedule.beta.shape[-1] if padded else schedule.num_phases * n
     N = B * K
     one = runtime_one(params.period)  # see crabgait_jax._fusion: what XLA keeps in memory
     kin = cycle_kinematics_soa(robot, schedule, params, n, one)
@@ -198,10 +216,10 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     sets = lambda v: [c.reshape(B, K) for c in v]  # noqa: E731
     d = motion_direction(params, kin["yaw"][:, 0])  # (B, 2)
     direction = [jnp.broadcast_to(d[:, i, None], (B, K)) for i in range(2)]
-    contact = cycle_tables(schedule, n).contact
     feet_g = jnp.stack(kin["feet_ground"], 1)  # (6, 3, B, K); z = 0 in contact by construction
-    m = all_margins_soa(feet_g, contact, sets(ld.com), sets(ld.force),
-                        sets(ld.moment), direction, [sets(row) for row in ld.tensor], one)
+    margins = all_margins_masked_soa if padded else all_margins_soa
+    m = margins(feet_g, schedule.contact if padded else cycle_tables(schedule, n).contact, sets(ld.com),
+                sets(ld.force), sets(ld.moment), direction, [sets(row) for row in ld.tensor], one)
     legs = lambda v: v.reshape(6, B, K)  # noqa: E731  (6, N) -> (6, B, K): no data movement
     return _cycle_verdicts_soa(robot, schedule, params, m, [legs(qk) for qk in q], legs(reachable),
                                legs(residual), n, temperature)

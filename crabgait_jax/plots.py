@@ -213,28 +213,43 @@ def heatmap(path, x, y, z, xlabel, ylabel, title, mask=None, cmap="viridis", zla
 
 def heatmaps(jobs: list) -> list:
     """Many heatmaps (each a dict of :func:`heatmap`'s arguments) drawn on one reused figure with
-    a fixed layout: a sweep's 30 maps in about half the time of a figure each."""
+    a fixed layout. Maps on the grid of the previous one (a sweep's maps per axis pair) keep its
+    mesh, colour bar and ticks and change only the data, colours, contour and labels: a sweep's 30
+    maps in a fraction of the time of a figure each (every map is drawn as a fresh figure would
+    be: the same mesh, limits, contour and labels)."""
     fig = plt.figure(figsize=(6, 4.5))
     ax = fig.add_axes((0.12, 0.11, 0.66, 0.8))
     cax = fig.add_axes((0.82, 0.11, 0.035, 0.8))
     paths = []
+    mesh, grid, contour, cbar = None, None, None, None
     for j in jobs:
-        ax.clear()
-        cax.clear()
-        x, y, z, mask = j["x"], j["y"], j["z"], j.get("mask")
+        x, y, z, mask = np.asarray(j["x"]), np.asarray(j["y"]), np.asarray(j["z"]), j.get("mask")
         zz = np.ma.array(z, mask=None if mask is None else ~np.asarray(mask, bool))
         cm = plt.get_cmap(j.get("cmap", "viridis")).with_extremes(bad="0.8")
-        m = ax.pcolormesh(x, y, zz, shading="nearest", cmap=cm)
-        fig.colorbar(m, cax=cax, label=j.get("zlabel", ""))
+        key = (x.tobytes(), y.tobytes(), z.shape)
+        if key != grid:  # a new grid: a fresh mesh and colour bar
+            ax.clear()
+            cax.clear()
+            mesh = ax.pcolormesh(x, y, zz, shading="nearest", cmap=cm)
+            cbar = fig.colorbar(mesh, cax=cax)
+            grid, contour = key, None
+        else:
+            mesh.set_array(zz)
+            mesh.set_cmap(cm)
+            mesh.set_clim(np.ma.min(zz), np.ma.max(zz)) if np.ma.count(zz) else mesh.set_clim(0, 1)
+        cbar.set_label(j.get("zlabel", ""))
+        if contour is not None:
+            contour.remove()
+            contour = None
         try:
             if np.ma.count(zz) > 3 and len(x) > 1 and len(y) > 1:
-                ax.contour(x, y, np.asarray(z), levels=[0.0], colors="r", linewidths=1)
+                contour = ax.contour(x, y, z, levels=[0.0], colors="r", linewidths=1)
         except (ValueError, TypeError):
             pass
         ax.set_xlabel(j["xlabel"])
         ax.set_ylabel(j["ylabel"])
         ax.set_title(j["title"], fontsize=10)
-        fig.savefig(j["path"], dpi=110)
+        fig.savefig(j["path"], dpi=110, pil_kwargs={"compress_level": 1})
         paths.append(j["path"])
     plt.close(fig)
     return paths

@@ -52,6 +52,9 @@ BLOCK = 256  # parameter sets per vmapped sub-batch: the unit every set runs thr
 # 87.6k for one vmap) and is 1.2 x faster than one call per sub-batch (4c, 16 samples per phase,
 # 2-core CPU; 4 sub-batches: 1.28 x, at twice the padding of the last call)
 CALL_BLOCKS = 2
+# kernel = "auto": the shared program (one compilation for every gait) up to this many sets per
+# gait; the per-gait programs above it, where their faster run outweighs compiling each gait
+SHARED_MAX_SETS = 65536
 CALL_SETS = BLOCK * CALL_BLOCKS  # parameter sets per device per kernel call
 RESULT_METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min",
                   "longitudinal_min", "reachable", "within_limits", "joint_speed_max",
@@ -84,6 +87,7 @@ class SweepConfig:
     temperature: float = 0.01
     raw: dict = dataclasses.field(default_factory=dict)
     file: str = ""
+    kernel: str = "auto"
 
     @property
     def per_gait(self) -> int:
@@ -100,7 +104,7 @@ class SweepConfig:
              "samples_per_phase": self.samples_per_phase, "chunk_size": self.chunk_size,
              "fixed": self.fixed, "sampling": self.sampling, "num_samples": self.num_samples,
              "seed": self.seed, "dtype": self.dtype, "temperature": self.temperature,
-             "axes": [dataclasses.asdict(a) for a in self.axes]}
+             "axes": [dataclasses.asdict(a) for a in self.axes], "kernel": self.kernel}
         return json.loads(json.dumps(d))
 
     @classmethod
@@ -111,11 +115,22 @@ class SweepConfig:
                      for a in d["axes"])
         return cls(d["robot"], tuple(d["gaits"]), d["motion"], d["samples_per_phase"], d["chunk_size"],
                    dict(d["fixed"]), axes, d["sampling"], d["num_samples"], d["seed"], d["dtype"],
-                   d["temperature"], {}, file)
+                   d["temperature"], {}, file, d.get("kernel", "auto"))
+
+    @property
+    def program(self) -> str:
+        """The compiled program the sweep runs: ``"shared"`` (one for all its gaits, the schedule
+        as data) or ``"per_gait"`` (one per gait, the schedule baked in); ``kernel = "auto"``
+        takes the shared one up to :data:`SHARED_MAX_SETS` sets per gait, where compiling
+        dominates the wait."""
+        if self.kernel != "auto":
+            return self.kernel
+        return "shared" if self.per_gait <= SHARED_MAX_SETS else "per_gait"
 
 
 _TOP = ("robot", "gaits", "motion", "samples_per_phase", "chunk_size", "fixed", "axes",
-        "sampling", "num_samples", "seed", "dtype", "temperature", "gaits_file")
+        "sampling", "num_samples", "seed", "dtype", "temperature", "gaits_file", "kernel")
+KERNELS = ("auto", "shared", "per_gait")
 
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
@@ -148,6 +163,7 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
     dtype = c.sub("dtype").string(raw.get("dtype", "float32"), ("float32", "float64"))
     temperature = c.sub("temperature").number(raw.get("temperature", 0.01), positive=True)
     seed = c.sub("seed").integer(raw.get("seed", 0), lo=0)
+    kernel = c.sub("kernel").string(raw.get("kernel", "auto"), KERNELS)
     num_samples = 0
     if sampling == "random":
         if "num_samples" not in raw:
@@ -203,7 +219,7 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
     if sampling == "random" and not axes:
         ac.fail(MISSING, "random sampling needs at least one axis")
     return SweepConfig(robot, tuple(gl), motion, spp, chunk, fixed, tuple(axes), sampling,
-                       num_samples, seed, dtype, temperature, raw, file)
+                       num_samples, seed, dtype, temperature, raw, file, kernel)
 
 
 def expand(cfg: SweepConfig) -> dict[str, np.ndarray]:
@@ -215,8 +231,14 @@ def expand(cfg: SweepConfig) -> dict[str, np.ndarray]:
 
 
 def config_hash(cfg: SweepConfig, robot_fp: str, schedules: list) -> str:
-    blob = json.dumps({"config": cfg.canonical(), "robot": robot_fp,
-                       "schedules": [dataclasses.asdict(s) for s in schedules]}, sort_keys=True)
+    """What the results depend on: the config, the robot, the schedules and the program that
+    computes them (a per-gait sweep hashes as before the shared program existed, so its results
+    stay resumable)."""
+    conf = {k: v for k, v in cfg.canonical().items() if k != "kernel"}
+    d = {"config": conf, "robot": robot_fp, "schedules": [dataclasses.asdict(s) for s in schedules]}
+    if cfg.program == "shared":
+        d["program"] = "shared"
+    blob = json.dumps(d, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
@@ -227,10 +249,28 @@ def config_hash(cfg: SweepConfig, robot_fp: str, schedules: list) -> str:
 _KERNELS: dict = {}
 
 
+def _schedules(cfg: SweepConfig) -> list:
+    from .gaits import get_schedule
+
+    return [get_schedule(g, cfg.motion, cfg.raw.get("gaits_file")) for g in cfg.gaits]
+
+
+def shared_samples(cfg: SweepConfig) -> int:
+    """Samples per cycle of the shared program: the longest of the sweep's gaits."""
+    return max(s.num_phases for s in _schedules(cfg)) * cfg.samples_per_phase
+
+
 def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True):
-    """``jit(params → metrics)`` for one gait; inputs ``{canonical name: (CALL_SETS,)}``, evaluated
+    """``params → metrics`` for one gait; inputs ``{canonical name: (CALL_SETS,)}``, evaluated
     as ``lax.map`` over ``CALL_BLOCKS`` sub-batches of ``BLOCK`` sets, each by
     :func:`crabgait_jax.pipeline.cycle_metrics_batch`.
+
+    ``cfg.program`` picks the compiled program: ``"per_gait"``, the gait's schedule baked in
+    (margins per support pattern: the fastest to run, one compilation per gait), or
+    ``"shared"``, one program for every gait of the sweep with the schedule as data
+    (:class:`crabgait_jax.trajectory.ScheduleTables`, every gait's cycle padded to the longest,
+    margins on all six feet with contact masks: one compilation, more arithmetic per set). Both
+    give the same metrics (tested: float64 to 1e-15; float32 within rounding).
 
     The driver runs this one program on every device, each on its shard of the batch (placed by
     a ``NamedSharding``): the same per-device code on one device or many, so results are
@@ -243,30 +283,62 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True):
     from .params import to_model
     from .pipeline import cycle_metrics_batch
 
-    key = (robot.fingerprint(), schedule, cfg.samples_per_phase, cfg.temperature, cfg.dtype)
-    if key in _KERNELS:  # one compiled kernel per process for the same gait and settings
-        return _KERNELS[key]
+    shared = cfg.program == "shared"
+    K = shared_samples(cfg) if shared else None
+    key = (robot.fingerprint(), None if shared else schedule, K, cfg.samples_per_phase,
+           cfg.temperature, cfg.dtype, use_store)
     dtype = np.dtype(cfg.dtype)
+    fn = _KERNELS.get(key)
+    if fn is None:  # one compiled program per process for the same gait (or K) and settings
+        from .trajectory import ScheduleTables
 
-    def block(flat):  # {name: (BLOCK,)} -> {metric: (BLOCK,)}
-        gp, cur = to_model(flat, dtype)
-        m = cycle_metrics_batch(robot, schedule, gp, cur, cfg.samples_per_phase, cfg.temperature)
-        return {k: m[k] for k in RESULT_METRICS}
+        def block(flat, tabs):  # {name: (BLOCK,)} -> {metric: (BLOCK,)}
+            gp, cur = to_model(flat, dtype)
+            m = cycle_metrics_batch(robot, schedule if tabs is None else ScheduleTables(**tabs), gp,
+                                    cur, cfg.samples_per_phase, cfg.temperature)
+            return {k: m[k] for k in RESULT_METRICS}
 
-    def kernel(flat):  # {name: (CALL_SETS,)}
-        split = {k: v.reshape(-1, BLOCK) for k, v in flat.items()}
-        return {k: v.reshape(-1) for k, v in jax.lax.map(block, split).items()}
+        def kernel(flat, tabs=None):  # {name: (CALL_SETS,)}, the tables as a dict (serializable)
+            split = {k: v.reshape(-1, BLOCK) for k, v in flat.items()}
+            out = jax.lax.map(lambda f: block(f, tabs), split)
+            return {k: v.reshape(-1) for k, v in out.items()}
 
-    from .kernel_store import exported_kernel
+        from .kernel_store import exported_kernel
 
-    example = ({k: jax.ShapeDtypeStruct((CALL_SETS,), dtype) for k in PARAMS},)
-    desc = {"kind": "sweep_kernel", "robot": robot.fingerprint(), "schedule": dataclasses.asdict(schedule),
-            "samples_per_phase": cfg.samples_per_phase, "temperature": cfg.temperature,
-            "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": RESULT_METRICS}
-    fn = exported_kernel(kernel, example, desc, use_store=use_store)
-    if use_store:
-        _KERNELS[key] = fn
-    return fn
+        example = ({k: jax.ShapeDtypeStruct((CALL_SETS,), dtype) for k in PARAMS},)
+        desc = {"kind": "sweep_kernel", "robot": robot.fingerprint(),
+                "samples_per_phase": cfg.samples_per_phase, "temperature": cfg.temperature,
+                "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": RESULT_METRICS}
+        if shared:
+            example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype),
+                                     _tables(schedule, cfg, K)),)
+            desc.update(kind="sweep_kernel_shared", samples=K)
+        else:
+            desc["schedule"] = dataclasses.asdict(schedule)
+        fn = exported_kernel(kernel, example, desc, use_store=use_store)
+        if use_store:
+            _KERNELS[key] = fn
+    return _WithTables(fn, _tables(schedule, cfg, K)) if shared else fn
+
+
+class _WithTables:
+    """The shared program with one gait's tables bound: called (and lowered) like a per-gait
+    kernel, ``flat → metrics``."""
+
+    def __init__(self, fn, tables):
+        self.fn, self.tables = fn, tables
+
+    def __call__(self, flat):
+        return self.fn(flat, self.tables)
+
+    def lower(self, flat):
+        return self.fn.lower(flat, self.tables)
+
+
+def _tables(schedule, cfg: SweepConfig, K: int):
+    from .trajectory import schedule_tables
+
+    return dataclasses.asdict(schedule_tables(schedule, cfg.samples_per_phase, K, np.dtype(cfg.dtype)))
 
 
 def open_finished(out_dir: str | Path):

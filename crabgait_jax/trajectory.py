@@ -35,9 +35,10 @@ from .robot import Robot
 from .spatial import wrap_angle
 
 __all__ = [
-    "GaitParams", "gait_params", "Trajectory", "CycleTables", "cycle_tables",
+    "GaitParams", "gait_params", "Trajectory", "CycleTables", "cycle_tables", "ScheduleTables",
+    "schedule_tables",
     "nominal_footprint", "gait_trajectory", "cycle_kinematics", "cycle_kinematics_soa",
-    "joint_speeds_periodic", "periodic_rate",
+    "joint_speeds_periodic", "periodic_rate", "padded_periodic_rate",
     "mean_speed", "solve_trajectory_ik",
 ]
 
@@ -138,6 +139,61 @@ def cycle_tables(schedule: Schedule, n: int) -> CycleTables:
     return CycleTables(u, phase, beta, sigma, lift, ~in_swing, beta_mid)
 
 
+@dataclasses.dataclass(frozen=True)
+class ScheduleTables:
+    """A gait's cycle tables as *data* (a pytree of arrays), padded to a common sample count
+    ``K`` so that gaits of different lengths run through one compiled program
+    (:func:`crabgait_jax.pipeline.cycle_metrics_batch` takes it in place of a :class:`Schedule`).
+
+    The cycle's ``k_gait = len(S) · n`` samples are repeated cyclically up to ``K``
+    (sample ``k`` holds sample ``k mod k_gait``): every per-sample value of a padded sample is a
+    copy of a real one, so hard minima, maxima and "all" verdicts over the ``K`` samples equal
+    those over the cycle; only what couples neighbouring samples (the periodic joint speeds) needs
+    ``valid`` and ``last``.
+
+    ``beta (K,)``, ``sigma (K, 6)``, ``lift (K, 6)``, ``contact (K, 6)`` as in
+    :class:`CycleTables`; ``beta_mid (6,)``; ``valid (K,)`` bool, the cycle's own samples;
+    ``last ()`` int32, the index of the cycle's last sample (``k_gait − 1``); ``num_phases ()``
+    float, ``len(S)``.
+    """
+
+    beta: jax.Array
+    sigma: jax.Array
+    lift: jax.Array
+    contact: jax.Array
+    beta_mid: jax.Array
+    valid: jax.Array
+    last: jax.Array
+    num_phases: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    ScheduleTables, data_fields=[f.name for f in dataclasses.fields(ScheduleTables)], meta_fields=[])
+
+
+def schedule_tables(schedule: Schedule, n: int, num_samples: int | None = None,
+                    dtype=np.float64) -> ScheduleTables:
+    """The :class:`ScheduleTables` (NumPy leaves) of ``schedule`` at ``n`` samples per phase,
+    padded cyclically to ``num_samples`` (default: the cycle's own ``len(S) · n``)."""
+    tabs = cycle_tables(schedule, n)
+    k_gait = schedule.num_phases * n
+    K = k_gait if num_samples is None else int(num_samples)
+    if K < k_gait:
+        raise ValueError(f"num_samples = {K}: fewer than the {k_gait} samples of gait {schedule.gait!r}")
+    idx = np.arange(K) % k_gait
+    f = lambda a: np.asarray(a, dtype)  # noqa: E731
+    return ScheduleTables(beta=f(tabs.beta[idx]), sigma=f(tabs.sigma[idx]), lift=f(tabs.lift[idx]),
+                          contact=tabs.contact[idx], beta_mid=f(tabs.beta_mid),
+                          valid=np.arange(K) < k_gait, last=np.int32(k_gait - 1),
+                          num_phases=f(schedule.num_phases))
+
+
+def _tables(schedule, n: int):
+    """The per-sample tables of a static :class:`Schedule` (NumPy constants) or of a
+    :class:`ScheduleTables` (as given: data)."""
+    return schedule if isinstance(schedule, ScheduleTables) else cycle_tables(schedule, n)
+
+
 def nominal_footprint(robot: Robot):
     """Nominal feet in the walking frame ``(6, 3)``: x, y of the nominal stance, z = 0 (ground)."""
     f = foot_positions(robot, robot.q_nominal)
@@ -211,9 +267,9 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
                 walk_yaw=walk_yaw + params.turn, feet=post)
 
 
-def cycle_kinematics_soa(robot: Robot, schedule: Schedule, params: GaitParams, n: int, one=None):
+def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int, one=None):
     """:func:`cycle_kinematics` (steady state, walking frame at the origin) of a batch of
-    parameter sets (every leaf with one leading axis ``B``), laid out legs- and coordinates-first
+    parameter sets (``schedule``: a static :class:`Schedule`, or :class:`ScheduleTables` as data) (every leaf with one leading axis ``B``), laid out legs- and coordinates-first
     with the samples as the minor axis: what the batch-minor kernel consumes without transposes.
 
     Returns ``dict`` with ``feet_body`` and ``feet_ground``: lists ``[x, y, z]`` of ``(6, B, K)``;
@@ -223,7 +279,7 @@ def cycle_kinematics_soa(robot: Robot, schedule: Schedule, params: GaitParams, n
     The same values as ``vmap(cycle_kinematics)`` to rounding (tested, float64).
     """
     dt = params.period.dtype
-    tabs = cycle_tables(schedule, n)
+    tabs = _tables(schedule, n)
     nom = nominal_footprint(robot).astype(dt)
     beta_mid = jnp.asarray(tabs.beta_mid, dt)
     stride, turn = params.stride[:, None, :], params.turn[:, None]  # (B, 1, 2), (B, 1)
@@ -305,6 +361,23 @@ def periodic_rate(angles, dt, axis: int):
     return wrap_angle(jnp.roll(angles, -1, axis) - jnp.roll(angles, 1, axis)) / (2.0 * dt)
 
 
-def mean_speed(schedule: Schedule, params: GaitParams):
-    """``|stride| / (len(S) · T)`` in m/s ``(...)``."""
-    return jnp.linalg.norm(params.stride, axis=-1) / (schedule.num_phases * params.period)
+def padded_periodic_rate(angles, dt, tables: ScheduleTables):
+    """:func:`periodic_rate` along the last axis of a cycle padded as :class:`ScheduleTables`
+    describes: the first sample's predecessor is the cycle's last (``tables.last``), not the
+    padded end; padded samples get rate 0 (their copies of real samples would see wrong
+    neighbours). The cycle's own samples get the values :func:`periodic_rate` gives the unpadded
+    cycle."""
+    k = jnp.arange(angles.shape[-1])
+    prev = jnp.where(k == 0, jnp.take(angles, tables.last, axis=-1)[..., None],
+                     jnp.roll(angles, 1, -1))
+    rate = wrap_angle(jnp.roll(angles, -1, -1) - prev) / (2.0 * dt)
+    return jnp.where(tables.valid, rate, 0.0)
+
+
+def mean_speed(schedule, params: GaitParams):
+    """``|stride| / (len(S) · T)`` in m/s ``(...)`` (``schedule``: a :class:`Schedule` or
+    :class:`ScheduleTables`)."""
+    P = schedule.num_phases
+    if isinstance(schedule, ScheduleTables):
+        P = jnp.asarray(P, params.period.dtype)
+    return jnp.linalg.norm(params.stride, axis=-1) / (P * params.period)

@@ -119,3 +119,63 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
     for k in ("reachable", "within_limits", "feasible"):
         diff = np.asarray(a[k]) != np.asarray(b[k])
         assert not np.any(diff & ~near), (k, np.nonzero(diff & ~near))
+
+
+def test_shared_program_equals_per_gait_program(robot):
+    """One program for every gait (the schedule as data, every cycle padded cyclically to the
+    longest, margins on six feet with contact masks) gives the per-gait programs' metrics: float64
+    to 1e-15, verdicts identical; gaits padded by a whole number of cycles (3c), by a part of one
+    (4c: 12 samples into 32) and not at all (5d)."""
+    from crabgait_jax.params import to_model
+    from crabgait_jax.pipeline import cycle_metrics_batch
+    from crabgait_jax.trajectory import schedule_tables
+
+    n, K = 4, 32
+    gp, cur = to_model(_random_flat(48, 7), jnp.float64)
+    shared = jax.jit(lambda t, p, c: cycle_metrics_batch(robot, t, p, c, n))
+    for gait in ("3c", "4c", "5d"):
+        s = get_schedule(gait)
+        a = jax.jit(lambda p, c, s=s: cycle_metrics_batch(robot, s, p, c, n))(gp, cur)
+        b = shared(schedule_tables(s, n, K), gp, cur)
+        assert set(b) < set(a) and not any(k.endswith("_soft") for k in b), sorted(b)
+        for k in b:
+            if b[k].dtype == bool:
+                np.testing.assert_array_equal(b[k], a[k], err_msg=f"{gait} {k}")
+            else:
+                np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=1e-15, atol=1e-15,
+                                           err_msg=f"{gait} {k}")
+        feas = np.asarray(b["feasible"])
+        assert 0 < feas.sum() < feas.size, gait
+
+
+def test_schedule_tables_padding():
+    """Padded tables repeat the cycle (sample k holds sample k mod k_gait) and refuse fewer samples
+    than the cycle has."""
+    from crabgait_jax.trajectory import cycle_tables, schedule_tables
+
+    s = get_schedule("4c")
+    t = schedule_tables(s, 4, 32)
+    ref = cycle_tables(s, 4)
+    assert t.beta.shape == (32,) and int(t.last) == 11 and float(t.num_phases) == 3.0
+    np.testing.assert_array_equal(t.contact[12:24], ref.contact)
+    np.testing.assert_array_equal(t.valid, np.arange(32) < 12)
+    with pytest.raises(ValueError, match="num_samples = 8"):
+        schedule_tables(s, 4, 8)
+
+
+@pytest.mark.parametrize("k_gait,pad,seed", [(1, 0, 0), (1, 5, 1), (5, 0, 2), (7, 3, 3), (12, 20, 4),
+                                             (16, 16, 5)])
+def test_padded_periodic_rate_is_the_cycles_own(k_gait, pad, seed):
+    """On a cycle padded with copies of its samples the periodic rate wraps at the cycle's end
+    (not the padded one) and is 0 on the padding: the cycle's own values, bit for bit."""
+    from crabgait_jax.trajectory import ScheduleTables, padded_periodic_rate, periodic_rate
+
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-3, 3, (6, 2, k_gait))
+    K = k_gait + pad
+    qp = q[..., np.arange(K) % k_gait]
+    tabs = ScheduleTables(*([None] * 5), valid=np.arange(K) < k_gait, last=np.int32(k_gait - 1),
+                          num_phases=None)
+    got = np.asarray(padded_periodic_rate(jnp.asarray(qp), 0.1, tabs))
+    np.testing.assert_array_equal(got[..., :k_gait], np.asarray(periodic_rate(jnp.asarray(q), 0.1, -1)))
+    assert np.all(got[..., k_gait:] == 0)

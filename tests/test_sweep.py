@@ -72,6 +72,35 @@ def test_chunk_sizes_give_identical_results(tmp_path):
     assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 10
 
 
+def test_shared_and_per_gait_programs_give_the_same_sweep(tmp_path):
+    """kernel = "shared" (one compiled program for every gait, the default for small sweeps) and
+    kernel = "per_gait" (a program per gait) write the same results — float32, measured bit for
+    bit; asserted: identical verdicts, values to float32 rounding — under their own config hashes
+    (the per-gait hash is the one sweeps had before the shared program)."""
+    from crabgait_jax.sweep import SHARED_MAX_SETS, config_hash, _schedules
+
+    shared = parse_sweep_config(_cfg(chunk_size=64))
+    per = parse_sweep_config(_cfg(chunk_size=64, kernel="per_gait"))
+    assert shared.program == "shared" and per.program == "per_gait"
+    a = run_sweep(shared, tmp_path / "a", progress=False)
+    b = run_sweep(per, tmp_path / "b", progress=False)
+    assert a["hash"] != b["hash"] and len(a["compile_s"]) == len(b["compile_s"]) == 2
+    ra, rb = _results(tmp_path / "a"), _results(tmp_path / "b")
+    assert sorted(ra) == sorted(rb)
+    for k in ra:
+        if ra[k].dtype.kind in "fc":
+            np.testing.assert_allclose(ra[k], rb[k], rtol=2e-6, atol=1e-6, err_msg=k)
+        else:
+            np.testing.assert_array_equal(ra[k], rb[k], err_msg=k)
+    assert 0 < ra["feasible"].sum() < ra["feasible"].size
+    big = parse_sweep_config({**_cfg(), "sampling": "random", "num_samples": SHARED_MAX_SETS + 1,
+                              "axes": {"stride": {"start": 0.1, "stop": 0.9}}})
+    assert big.program == "per_gait"
+    # the per-gait hash is the one this config had before the shared program existed (the value
+    # computed by that version): older sweeps stay resumable with kernel = "per_gait"
+    assert config_hash(per, "robot", _schedules(per)) == "9999ecd360107386aa41"
+
+
 def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):
     cfg = parse_sweep_config(_cfg())
     part = run_sweep(cfg, tmp_path / "s", progress=False, stop_after_chunks=2)
@@ -167,6 +196,7 @@ BAD = [
     (dict(motion="sideways"), "motion = 'sideways'", "expected one of"),
     (dict(sampling="random"), "num_samples", "needs num_samples"),
     (dict(axes={"stride": {"start": 0.1, "stop": 0.5, "num": 3}}, fixed={"stride": 0.2}), "axes.stride", "given twice"),
+    (dict(kernel="fast"), "kernel = 'fast'", "expected one of"),
 ]
 
 

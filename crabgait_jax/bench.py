@@ -202,7 +202,9 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
     x = _pipeline_inputs(n_sets)
     # every parameter an input, the rest at their defaults, as the sweep feeds its kernel
     flat = {k: x.get(k, np.full(n_sets, s.default, np.float32)) for k, s in PARAMS.items()}
-    cfg = SweepConfig("cr200", (schedule.gait,), "straight", spp, CALL_SETS, {}, (), dtype="float32")
+    # the per-gait program: what sweeps above SHARED_MAX_SETS sets per gait run
+    cfg = SweepConfig("cr200", (schedule.gait,), "straight", spp, CALL_SETS, {}, (), dtype="float32",
+                      kernel="per_gait")
     blocks = [{k: jax.device_put(v[i:i + CALL_SETS]) for k, v in flat.items()}
               for i in range(0, n_sets, CALL_SETS)]
     _KERNELS.clear()  # trace and compile from scratch
@@ -257,7 +259,9 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
                 ref.margins(feet[:, k:k + 1], c, com, F, M, forces, points)
 
     t_loop = _median_time(loop, 3)
-    return {"crabgait_per_s": n_sets * K / t_cg, "numpy_per_s": n_sets * K / t_np,
+    shared = _bench_shared(robot, schedule, spp, blocks, repeats, out)
+    return {"crabgait_per_s": n_sets * K / t_cg, "numpy_per_s": n_sets * K / t_np, "shared": shared,
+            "shared_per_s": n_sets * K / shared.pop("seconds"),
             "loop_per_s": k_loop * K / t_loop, "parameter_sets": n_sets, "samples_per_set": K,
             "gait": schedule.gait, "loop_parameter_sets_timed": k_loop,
             "loop_extrapolation": f"timed {k_loop} sets x {K} samples; rate per robot-sample",
@@ -266,13 +270,43 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
             "xla_cost_per_sample": per_sample, "cpu_per_wall": cpu_per_wall}
 
 
+def _bench_shared(robot, schedule, spp, blocks, repeats, per_gait_out) -> dict:
+    """The same sets through the shared program of the default sweep's six gaits (what sweeps up
+    to ``SHARED_MAX_SETS`` sets per gait run): ``schedule``'s cycle padded to the longest gait's,
+    margins on six feet with contact masks. Its compile time, the time of the sets (``seconds``)
+    and the largest difference from the per-gait program's results ``per_gait_out``."""
+    import jax
+
+    from .sweep import _KERNELS, CALL_SETS, SweepConfig, load_sweep_config, make_kernel, shared_samples
+
+    gaits = load_sweep_config("default").gaits
+    cfg = SweepConfig("cr200", tuple(gaits), "straight", spp, CALL_SETS, {}, (), dtype="float32",
+                      kernel="shared")
+    _KERNELS.clear()
+    t0 = time.perf_counter()
+    fn = make_kernel(robot, schedule, cfg, use_store=False)
+    kern = fn.lower(blocks[0]).compile()
+    t_compile = time.perf_counter() - t0
+
+    def run():
+        return jax.block_until_ready([kern(blk, fn.tables) for blk in blocks])
+
+    t = _median_time(run, repeats)
+    res = run()
+    out = {k: np.concatenate([np.asarray(r[k]) for r in res]) for k in res[0]}
+    diff = max(float(np.max(np.abs(np.asarray(out[k], np.float64) - np.asarray(per_gait_out[k], np.float64))))
+               for k in out)
+    return {"seconds": t, "compile_s": t_compile, "gaits": list(gaits), "samples_padded_to": shared_samples(cfg),
+            "max_abs_difference_from_per_gait": diff}
+
+
 _SCALING_SCRIPT = r"""
 import json, os, resource, sys, time
 if os.environ.get("CRABGAIT_BENCH_CPUS"):  # pinned before JAX starts its thread pools
     os.sched_setaffinity(0, {int(c) for c in os.environ["CRABGAIT_BENCH_CPUS"].split(",")})
 from crabgait_jax.sweep import parse_sweep_config, run_sweep
 n, out, spp = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
-cfg = parse_sweep_config({"gaits": ["4c"], "samples_per_phase": spp, "chunk_size": 65536,
+cfg = parse_sweep_config({"gaits": ["4c"], "samples_per_phase": spp, "chunk_size": 65536, "kernel": "per_gait",
     "sampling": "random", "num_samples": n, "seed": 0,
     "fixed": {"current_speed": 0.5, "current_direction_deg": 180.0},
     "axes": {"stride": {"start": 0.05, "stop": 0.6}, "body_height": {"start": 0.5, "stop": 0.75}}}, "bench")
@@ -577,6 +611,9 @@ def format_table(res: dict) -> str:
         f"| pipeline (robot-samples/s) | {pl['crabgait_per_s']:.3g} | NumPy {pl['numpy_per_s']:.3g} | "
         f"{r['pipeline_vs_numpy']:.1f} x |",
         f"| pipeline | | per-sample loop {pl['loop_per_s']:.3g} | {r['pipeline_vs_loop']:.0f} x |",
+        f"| pipeline, the shared program ({pl['gait']} padded to {pl['shared']['samples_padded_to']} samples; "
+        f"compile {pl['shared']['compile_s']:.1f} s) | {pl['shared_per_s']:.3g} | per-gait program "
+        f"{pl['crabgait_per_s']:.3g} | {pl['shared_per_s'] / pl['crabgait_per_s']:.2f} x |",
         f"| pipeline, CPU time / wall time (one device) | {pl['cpu_per_wall']:.2f} | | |",
         f"| pipeline, XLA cost per robot-sample | {c['flops']:.0f} flops, {c['transcendentals']:.0f} "
         f"transcendentals, {c['bytes_accessed'] / 1e3:.1f} kB accessed | | |",

@@ -680,7 +680,9 @@ def cmd_optimize(args) -> int:
               f"{r['margins_hard_min'][cfg.margin]:.3f} m, params "
               + ", ".join(f"{k}={v:.4g}" for k, v in r["params"].items())
               + f" ({r['feasible_starts']}/{cfg.starts} starts feasible, {r['wall_s']:.1f} s)", flush=True)
-        gp, cur = to_model({k: v for k, v in r["params_si"].items()}, jnp.float64)
+        # the run in the precision JAX has (float64 only when the config asked for it: no warning)
+        gp, cur = to_model({k: v for k, v in r["params_si"].items()},
+                           jnp.float64 if cfg.dtype == "float64" else jnp.float32)
         res = simulate_run(robot, [Segment("walk", gp, g, cfg.motion, 1)], cfg.samples_per_phase, cur)
         save_run_npz(out / f"best_{g}.npz", robot, res,
                      {"robot": cfg.robot, "from": "optimize", "gait": g, "params_si": r["params_si"],

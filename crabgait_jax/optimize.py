@@ -20,6 +20,7 @@ import dataclasses
 import json
 import math
 import time
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -30,13 +31,15 @@ from .config import MISSING, Ctx, read_toml, resolve_config
 from .params import canonical_name, check_value, read_values, resolve_name, to_model
 
 __all__ = ["OptimizeConfig", "load_optimize_config", "parse_optimize_config", "optimize_gait",
-           "OBJECTIVES", "MARGINS"]
+           "OBJECTIVES", "MARGINS", "GRADIENTS", "fd_stencil", "central_difference"]
 
 OBJECTIVES = ("max_speed", "max_margin", "weighted")
 MARGINS = ("ssm", "ssm_fluid", "nesm", "force_angle", "nesm_fluid")
 OPTIMIZERS = ("adam", "adamw", "sgd")
 SCHEDULES = ("constant", "cosine", "exponential")
 POLISH_STARTS = 8  # feasible starts refined on the hard metrics after the gradient phase
+# the smooth companions of the pipeline's metrics that the penalties use
+_SMOOTH_METRICS = ("limit_violation_soft", "joint_speed_ratio_soft", "ik_residual_soft")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +69,8 @@ class OptimizeConfig:
     temperature: float
     raw: dict
     file: str
+    gradient: str = "central_difference"
+    fd_step: float = 1e-3
 
     def canonical(self) -> dict:
         return json_safe(dataclasses.asdict(self) | {"raw": None})
@@ -84,7 +89,8 @@ def load_optimize_config(path) -> OptimizeConfig:
 
 _TOP = ("robot", "gait", "gaits", "motion", "objective", "margin", "margin_floor", "required_speed",
         "weights", "speed_scale", "bounds", "fixed", "starts", "steps", "optimizer", "seed",
-        "samples_per_phase", "dtype", "temperature", "penalty", "penalty_growth")
+        "samples_per_phase", "dtype", "temperature", "penalty", "penalty_growth", "gradient", "fd_step")
+GRADIENTS = ("central_difference", "forward")
 
 
 def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig:
@@ -141,6 +147,13 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
     opt = oc.sub("name").string(oraw.get("name", "adam"), OPTIMIZERS)
     lr = oc.sub("learning_rate").number(oraw.get("learning_rate", 0.05), positive=True)
     sched = oc.sub("schedule").string(oraw.get("schedule", "cosine"), SCHEDULES)
+    dtype = c.sub("dtype").string(raw.get("dtype", "float64"), ("float32", "float64"))
+    gradient = c.sub("gradient").string(raw.get("gradient", "central_difference"), GRADIENTS)
+    fd_step = c.sub("fd_step").number(raw.get("fd_step", 1e-3 if dtype == "float32" else 1e-5),
+                                      positive=True)
+    if fd_step > 0.1:
+        c.sub("fd_step").fail(fd_step, "too large: the step is in the unbounded coordinate "
+                                       "(sigmoid units); expected <= 0.1")
     return OptimizeConfig(
         robot=c.sub("robot").string(raw.get("robot", "cr200")), gaits=tuple(gaits), motion=motion,
         objective=objective, margin=margin, margin_floor=floor, required_speed=req, weights=weights,
@@ -150,9 +163,9 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
         penalty_growth=c.sub("penalty_growth").number(raw.get("penalty_growth", 100.0), lo=1.0),
         seed=c.sub("seed").integer(raw.get("seed", 0), lo=0),
         samples_per_phase=c.sub("samples_per_phase").integer(raw.get("samples_per_phase", 8), lo=1, hi=1024),
-        dtype=c.sub("dtype").string(raw.get("dtype", "float64"), ("float32", "float64")),
+        dtype=dtype,
         temperature=c.sub("temperature").number(raw.get("temperature", 0.002), positive=True),
-        raw=raw, file=file)
+        raw=raw, file=file, gradient=gradient, fd_step=fd_step)
 
 
 def _optimizer(cfg: OptimizeConfig):
@@ -190,9 +203,71 @@ class Problem:
         self.lo = {k: v[0] for k, v in cfg.bounds.items()}
         self.hi = {k: v[1] for k, v in cfg.bounds.items()}
         self.dtype = np.dtype(cfg.dtype)
+        self._kernel = self._prepare = None
 
     def params(self, z: dict) -> dict:
         return {k: bounded(z[k], self.lo[k], self.hi[k]) for k in self.names}
+
+    def flat_batch(self, z: dict) -> dict:
+        """Every flat parameter in SI, ``{name: (n,)}``, at the points ``z`` (leaves ``(n,)``): the
+        fixed values and defaults broadcast, the tuned ones from their bounds — what the sweep
+        kernel takes."""
+        from .params import PARAMS
+
+        n = next(iter(z.values())).shape[0]
+        flat = {**self.cfg.fixed, **self.params(z)}
+        return {k: jnp.broadcast_to(jnp.asarray(flat.get(k, spec.default), self.dtype), (n,))
+                for k, spec in PARAMS.items()}
+
+    def kernel(self):
+        """The compiled primal: the sweep's kernel (:func:`crabgait_jax.sweep.make_kernel`) of
+        this gait, ``{name: (CALL_SETS,)}`` → every metric of :meth:`metrics` — the schedule as data
+        (margins on six feet with contact masks: one margin program for every support pattern,
+        which compiles in a fraction of the per-pattern one's time), every parameter an input (so
+        other fixed values, bounds or tuned names reuse the compiled program), kept traced and
+        compiled between runs by the kernel store and the compilation cache. Robots without the
+        closed-form IK take the per-gait program (``vmap(cycle_metrics)``)."""
+        from .pipeline import METRIC_NAMES
+        from .sweep import CALL_SETS, SweepConfig, make_kernel
+
+        if self._kernel is None:
+            c = self.cfg
+            scfg = SweepConfig(c.robot, (self.schedule.gait,), c.motion, c.samples_per_phase, CALL_SETS,
+                               {}, (), dtype=c.dtype, temperature=c.temperature,
+                               kernel="shared" if self.robot.closed_form else "per_gait")
+            self._kernel = make_kernel(self.robot, self.schedule, scfg,
+                                       metrics=METRIC_NAMES + _SMOOTH_METRICS)
+        return self._kernel
+
+    def metrics_batch(self, z: dict) -> dict:
+        """The metrics of :meth:`metrics` at a batch of points (every leaf of ``z`` ``(n,)``) →
+        ``{metric: (n,)}``, by :meth:`kernel` in calls of ``CALL_SETS`` points (the last padded
+        with its last point). The same values as :meth:`metrics` (tested)."""
+        n = next(iter(z.values())).shape[0]
+        return {k: v[:n] for k, v in self.metrics_padded(z).items()}
+
+    def metrics_padded(self, z: dict) -> dict:
+        """:meth:`metrics_batch` before dropping the padding: ``{metric: (m,)}``, ``m`` the next
+        multiple of ``CALL_SETS``."""
+        from .sweep import CALL_SETS
+
+        if self._prepare is None:  # z -> every parameter, padded to whole kernel calls: one program
+            def prepare(z):
+                flat = self.flat_batch(z)
+                n = next(iter(flat.values())).shape[0]
+                idx = np.minimum(np.arange(-(-n // CALL_SETS) * CALL_SETS), n - 1)
+                return {k: v[idx] for k, v in flat.items()}
+
+            self._prepare = jax.jit(prepare)
+        # committed to one device whatever the caller passes (NumPy, or a step's outputs): jit
+        # compiles a program per input placement
+        flat = self._prepare(jax.device_put(z, jax.devices()[0]))
+        m = next(iter(flat.values())).shape[0]
+        kern = self.kernel()
+        if m == CALL_SETS:
+            return kern(flat)
+        parts = [kern({k: v[lo:lo + CALL_SETS] for k, v in flat.items()}) for lo in range(0, m, CALL_SETS)]
+        return {k: jnp.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     def metrics(self, z: dict) -> dict:
         from .pipeline import cycle_metrics
@@ -255,6 +330,67 @@ class Problem:
         return {"feasible": ok, "slack": slack, "violation": violation}
 
 
+class _Steps(NamedTuple):
+    """The compiled functions of one problem: ``step(z, state, mu) → (z, state, loss, (objective,
+    violations, speed, soft margin, non-finite gradient entries))`` over all starts, ``metrics(z)``
+    (the hard re-check of the starts), ``evaluate`` / ``batch`` (metrics of any ``batch`` points:
+    the polish) and ``params(z)``."""
+
+    step: Callable
+    metrics: Callable
+    evaluate: Callable
+    batch: int
+    params: Callable
+
+
+def fd_stencil(z: dict, names: tuple, h: float, dtype) -> dict:
+    """The points of a central-difference gradient: ``z`` (every leaf ``(n,)``) followed by
+    ``z ± h e_k`` for each coordinate ``k`` of ``names`` in order → leaves ``((1 + 2 d) n,)``."""
+    return {n: jnp.concatenate([z[n]] + [z[n] + jnp.asarray(sg * h * (n == k), dtype)
+                                         for k in names for sg in (1.0, -1.0)]) for n in names}
+
+
+def central_difference(values, names: tuple, h: float) -> dict:
+    """``{k: (f(z + h e_k) − f(z − h e_k)) / 2h}`` from ``values ((1 + 2 d), n)``, the function at
+    the points of :func:`fd_stencil` (row 0 the centre)."""
+    return {k: (values[1 + 2 * i] - values[2 + 2 * i]) / (2.0 * h) for i, k in enumerate(names)}
+
+
+def _make_fd_step(prob, opt, starts: int) -> _Steps:
+    """The gradient by central differences of the primal (``gradient = "central_difference"``):
+    every step evaluates the starts and their ``± fd_step`` neighbours along each tuned coordinate
+    as one batch of ``(1 + 2 d) · starts`` points through :meth:`Problem.kernel` — the sweep's
+    compiled kernel, which also serves the hard re-check and the polish — so a problem compiles
+    one pipeline program, kept between runs, instead of a forward-mode step and a re-check.
+    Measured (3c, 64 starts, 8 samples per phase, float32, this 2-core CPU): 6.5 s to compile
+    against 22.7 s for the forward-mode step, 5-8 ms a step against 44 ms, gradients within a
+    median 7e-5 (95th percentile 1.7 %) of reverse-mode AD with every sign the same."""
+    from .sweep import CALL_SETS
+
+    names, h = prob.names, prob.cfg.fd_step
+    rows = 1 + 2 * len(names)
+    dt = prob.dtype
+
+    def update(z, state, mu, m):
+        m = {k: v[:rows * starts] for k, v in m.items()}  # the stencil's points, padding dropped
+        obj, viol = prob.terms(m)  # (rows · starts,), (n_viol, rows · starts)
+        loss = (obj + mu * jnp.sum(viol**2, 0)).reshape(rows, starts)
+        g = central_difference(loss, names, h)
+        bad = sum((~jnp.isfinite(g[k])).astype(jnp.int32) for k in names)
+        g = {k: jnp.where(jnp.isfinite(v), v, 0.0) for k, v in g.items()}
+        upd, state = jax.vmap(opt.update)(g, state, z)
+        aux = (obj[:starts], viol[:, :starts].T, m["speed"][:starts],
+               m[f"{prob.cfg.margin}_soft"][:starts], bad)
+        return optax.apply_updates(z, upd), state, loss[0], aux
+
+    stencil, update = jax.jit(lambda z: fd_stencil(z, names, h, dt)), jax.jit(update)
+
+    def step(z, state, mu):
+        return update(z, state, mu, prob.metrics_padded(stencil(z)))
+
+    return _Steps(step, prob.metrics_batch, prob.metrics_batch, CALL_SETS, jax.jit(prob.params))
+
+
 def _make_step(prob, opt, loss1):
     @jax.jit
     def step(z, state, mu):
@@ -287,9 +423,13 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     robot = load_robot(cfg.robot).astype(cfg.dtype)
     prob = Problem(cfg, robot, get_schedule(gait, cfg.motion))
     rng = np.random.default_rng(cfg.seed)
-    z0 = {k: jnp.asarray(rng.uniform(-2.0, 2.0, cfg.starts), cfg.dtype) for k in prob.names}
+    # committed to the device from the start, as every step's outputs are: jit compiles a program
+    # per input placement, and uncommitted first inputs would compile the pipeline twice
+    dev = jax.devices()[0]
+    z0 = jax.device_put({k: jnp.asarray(rng.uniform(-2.0, 2.0, cfg.starts), cfg.dtype)
+                         for k in prob.names}, dev)
     opt = _optimizer(cfg)
-    state = jax.vmap(opt.init)(z0)
+    state = jax.device_put(jax.vmap(opt.init)(z0), dev)
     n = cfg.steps
 
     def mu_at(step):
@@ -298,10 +438,14 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     loss1 = lambda z, mu: prob.loss(z, mu)  # noqa: E731
     key = (json.dumps(cfg.canonical(), sort_keys=True), gait)
     t_start = time.perf_counter()
-    mu0 = jnp.asarray(mu_at(0), cfg.dtype)
+    mu0 = jax.device_put(jnp.asarray(mu_at(0), cfg.dtype), dev)
     if key in _STEPS:  # the same problem in this process: reuse the compiled functions
         _STEPS.move_to_end(key)
-        step, metrics_fn, params_fn = _STEPS[key]
+        fns = _STEPS[key]
+    elif cfg.gradient == "central_difference":
+        fns = _make_fd_step(prob, opt, cfg.starts)
+        jax.block_until_ready(fns.step(z0, state, mu0))  # compiles the one pipeline program
+        _STEPS[key] = fns
     else:
         step, metrics_fn, params_fn = _make_step(prob, opt, loss1)
         # compile the gradient step and the hard re-check side by side: XLA compiles on one core
@@ -311,9 +455,11 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
             fs = ex.submit(lambda: step.lower(z0, state, mu0).compile())
             fm = ex.submit(lambda: metrics_fn.lower(z0).compile())
             step, metrics_fn = fs.result(), fm.result()
-        _STEPS[key] = (step, metrics_fn, params_fn)
-        while len(_STEPS) > _STEPS_KEPT:
-            _STEPS.popitem(last=False)
+        fns = _Steps(step, metrics_fn, metrics_fn, cfg.starts, params_fn)
+        _STEPS[key] = fns
+    while len(_STEPS) > _STEPS_KEPT:
+        _STEPS.popitem(last=False)
+    step, metrics_fn, params_fn = fns.step, fns.metrics, fns.params
     t_compile = time.perf_counter() - t_start
     log(f"  {gait}: compiled in {t_compile:.1f} s")
 
@@ -322,7 +468,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
                                                      "nonfinite_grad")}
     z = z0
     for s in range(n):
-        z, state, val, (obj, viol, speed, margin, bad) = step(z, state, jnp.asarray(mu_at(s), cfg.dtype))
+        z, state, val, (obj, viol, speed, margin, bad) = step(z, state, jax.device_put(jnp.asarray(mu_at(s), cfg.dtype), dev))
         hist["loss"][s] = np.asarray(val)
         hist["objective"][s] = np.asarray(obj)
         hist["violation"][s] = np.asarray(jnp.sum(viol**2, -1))
@@ -347,8 +493,8 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         # polish: a pattern search on the hard metrics from the best few feasible starts pushes
         # each onto the active constraints that the smooth penalties approach from inside
         order = np.flatnonzero(feas)[np.argsort(hard_obj[feas])][:POLISH_STARTS]
-        polished, n_polish = _polish(prob, metrics_fn, [{k: np.asarray(v[i]) for k, v in z.items()}
-                                                        for i in order], hard_obj[order], cfg.starts)
+        polished, n_polish = _polish(prob, fns.evaluate, [{k: np.asarray(v[i]) for k, v in z.items()}
+                                                          for i in order], hard_obj[order], fns.batch)
         for i, (zb, mb, ob, vb) in zip(order, polished):
             if mb is not None and ob < hard_obj[i]:
                 z = {k: jnp.asarray(z[k]).at[i].set(zb[k]) for k in z}

@@ -104,15 +104,19 @@ def _logsumexp(xs, axes):
     return hi + jnp.log(sum(e[1:], e[0]))
 
 
-def soft_max_excess(x, temperature, axes=None):
+def soft_max_excess(x, temperature, axes=None, mask=None):
     """Smooth maximum of non-negative excesses: ``τ (log Σ exp(x/τ) − log n)`` over the ``n``
     values of ``x`` — an array (over all its axes), or a list of arrays reduced together over
     ``axes`` — which is 0 when nothing is exceeded and within ``τ log n`` below the hard maximum
-    otherwise."""
+    otherwise. ``mask`` (broadcasting against every array): only its True entries count."""
     xs = list(x) if isinstance(x, (list, tuple)) else [x]
     axes = tuple(range(xs[0].ndim)) if axes is None else tuple(axes)
-    n = sum(math.prod(v.shape[a] for a in axes) for v in xs)
-    return temperature * (_logsumexp([v / temperature for v in xs], axes) - jnp.log(n))
+    if mask is None:
+        n = sum(math.prod(v.shape[a] for a in axes) for v in xs)
+        return temperature * (_logsumexp([v / temperature for v in xs], axes) - jnp.log(n))
+    n = sum(jnp.sum(jnp.broadcast_to(mask, v.shape), axes) for v in xs)
+    xs = [jnp.where(mask, v / temperature, -jnp.inf) for v in xs]
+    return temperature * (_logsumexp(xs, axes) - jnp.log(n.astype(xs[0].dtype)))
 
 
 def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, reachable,
@@ -124,7 +128,7 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
     ``schedule`` a :class:`ScheduleTables` (a cycle padded with copies of its samples): the hard
     reductions are those of the cycle as they are (copies change no minimum, maximum or "all"),
     the joint speeds wrap at the cycle's own end, and the soft companions — sums over samples,
-    which copies would change — are not returned."""
+    which copies would change — count the cycle's own samples only (``valid``)."""
     col = lambda c: per_leg(c, q[0])  # noqa: E731  per-leg constants (6,) -> (6, 1, 1)
     red = (0, 2)  # legs and samples
     dt = (params.period / samples_per_phase)[None, :, None]
@@ -152,18 +156,19 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
     )
     out["feasible"] = (reachable & within & (ratio <= 1.0) & (out["ssm_min"] > 0)
                        & (out["ssm_fluid_min"] > 0))
-    if padded:
-        return out
-    out.update(ssm_soft=soft_min(m["ssm"], temperature), ssm_fluid_soft=soft_min(m["ssm_fluid"], temperature),
-               nesm_soft=soft_min(m["nesm"], temperature),
-               nesm_fluid_soft=soft_min(m["nesm_fluid"], temperature),
-               force_angle_soft=soft_min(m["force_angle"], temperature))
+    valid = schedule.valid if padded else None  # the cycle's own samples (None: all)
+    smin = (lambda x: soft_min(x, temperature)) if valid is None else \
+        (lambda x: soft_min(jnp.where(valid, x, jnp.inf), temperature))  # noqa: E731
+    out.update(ssm_soft=smin(m["ssm"]), ssm_fluid_soft=smin(m["ssm_fluid"]), nesm_soft=smin(m["nesm"]),
+               nesm_fluid_soft=smin(m["nesm_fluid"]), force_angle_soft=smin(m["force_angle"]))
     # smooth companions for gradient-based tuning (soft maxima over the cycle)
     over = [jnp.maximum(qk - col(robot.q_max[:, k]), 0.0) + jnp.maximum(col(robot.q_min[:, k]) - qk, 0.0)
             for k, qk in enumerate(q)]
-    out["limit_violation_soft"] = soft_max_excess(over, 0.01, red)
-    out["joint_speed_ratio_soft"] = 0.005 * _logsumexp([r / 0.005 for r in rate], red)
-    out["ik_residual_soft"] = soft_max_excess([jnp.maximum(residual - 1e-4, 0.0)], 0.01, red)
+    out["limit_violation_soft"] = soft_max_excess(over, 0.01, red, valid)
+    scaled = [r / 0.005 for r in rate] if valid is None else \
+        [jnp.where(valid, r / 0.005, -jnp.inf) for r in rate]
+    out["joint_speed_ratio_soft"] = 0.005 * _logsumexp(scaled, red)
+    out["ik_residual_soft"] = soft_max_excess([jnp.maximum(residual - 1e-4, 0.0)], 0.01, red, valid)
     return out
 
 

@@ -147,7 +147,7 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
         gi = names.index(seg.gait)
         for _ in range(seg.cycles):
             kin = _walk_cycle(robot, sched, prm, n, state["xy"], state["yaw"], state["feet"])
-            direction = np.asarray(motion_direction(prm, kin["body_pose"][:, 5] - prm.posture[2]))
+            direction = np.asarray(_direction(prm, kin["body_pose"][:, 5] - prm.posture[2]))
             emit(kin, gi, si, tabs.phase.copy(), tabs.contact.copy(), direction)
             t0 += float(prm.period) * sched.num_phases
             state.update(xy=kin["walk_xy"], yaw=kin["walk_yaw"], feet=kin["feet"])
@@ -160,7 +160,7 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
          np.ones((1, 6), bool), dirs[-1][-1])
 
     arr = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
-    res = solve_trajectory_ik(robot, jnp.asarray(arr["feet_body"]), ik)
+    res = _trajectory_ik(robot, jnp.asarray(arr["feet_body"]), ik)
     arr["q"] = np.asarray(res.q)
     arr["reachable"] = np.asarray(res.reachable)
     arr["ik_residual"] = np.asarray(res.residual)
@@ -169,6 +169,12 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
                  jnp.asarray(np.concatenate(dirs)))
     arr.update({k: np.asarray(v) for k, v in m.items()})
     return RunResult(arr, names, segments)
+
+
+# one compiled program each instead of dozens of op-by-op dispatches (each compiled on its first
+# use in every process: ≈ 2 s of a run's wall time)
+_direction = jax.jit(motion_direction)
+_trajectory_ik = jax.jit(solve_trajectory_ik, static_argnames=("method",))
 
 
 @jax.jit

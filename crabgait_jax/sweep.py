@@ -260,7 +260,7 @@ def shared_samples(cfg: SweepConfig) -> int:
     return max(s.num_phases for s in _schedules(cfg)) * cfg.samples_per_phase
 
 
-def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True):
+def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metrics: tuple = RESULT_METRICS):
     """``params → metrics`` for one gait; inputs ``{canonical name: (CALL_SETS,)}``, evaluated
     as ``lax.map`` over ``CALL_BLOCKS`` sub-batches of ``BLOCK`` sets, each by
     :func:`crabgait_jax.pipeline.cycle_metrics_batch`.
@@ -276,7 +276,8 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True):
     a ``NamedSharding``): the same per-device code on one device or many, so results are
     bit-identical whatever the device count. It runs as a ``jax.export`` artifact, kept between
     runs by :mod:`crabgait_jax.kernel_store` when the compile cache is on (``use_store=False``:
-    traced here, for timing the trace).
+    traced here, for timing the trace). ``metrics``: the metrics it returns (the optimiser asks for
+    the soft companions too).
     """
     import jax
 
@@ -285,8 +286,9 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True):
 
     shared = cfg.program == "shared"
     K = shared_samples(cfg) if shared else None
+    metrics = tuple(metrics)
     key = (robot.fingerprint(), None if shared else schedule, K, cfg.samples_per_phase,
-           cfg.temperature, cfg.dtype, use_store)
+           cfg.temperature, cfg.dtype, use_store, metrics)
     dtype = np.dtype(cfg.dtype)
     fn = _KERNELS.get(key)
     if fn is None:  # one compiled program per process for the same gait (or K) and settings
@@ -296,7 +298,7 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True):
             gp, cur = to_model(flat, dtype)
             m = cycle_metrics_batch(robot, schedule if tabs is None else ScheduleTables(**tabs), gp,
                                     cur, cfg.samples_per_phase, cfg.temperature)
-            return {k: m[k] for k in RESULT_METRICS}
+            return {k: m[k] for k in metrics}
 
         def kernel(flat, tabs=None):  # {name: (CALL_SETS,)}, the tables as a dict (serializable)
             split = {k: v.reshape(-1, BLOCK) for k, v in flat.items()}
@@ -308,7 +310,7 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True):
         example = ({k: jax.ShapeDtypeStruct((CALL_SETS,), dtype) for k in PARAMS},)
         desc = {"kind": "sweep_kernel", "robot": robot.fingerprint(),
                 "samples_per_phase": cfg.samples_per_phase, "temperature": cfg.temperature,
-                "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": RESULT_METRICS}
+                "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": metrics}
         if shared:
             example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype),
                                      _tables(schedule, cfg, K)),)

@@ -124,7 +124,7 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
 def test_shared_program_equals_per_gait_program(robot):
     """One program for every gait (the schedule as data, every cycle padded cyclically to the
     longest, margins on six feet with contact masks) gives the per-gait programs' metrics: float64
-    to 1e-15, verdicts identical; gaits padded by a whole number of cycles (3c), by a part of one
+    to 1e-15 (the soft companions, sums over the cycle's own samples, to 1e-13), verdicts identical; gaits padded by a whole number of cycles (3c), by a part of one
     (4c: 12 samples into 32) and not at all (5d)."""
     from crabgait_jax.params import to_model
     from crabgait_jax.pipeline import cycle_metrics_batch
@@ -137,12 +137,13 @@ def test_shared_program_equals_per_gait_program(robot):
         s = get_schedule(gait)
         a = jax.jit(lambda p, c, s=s: cycle_metrics_batch(robot, s, p, c, n))(gp, cur)
         b = shared(schedule_tables(s, n, K), gp, cur)
-        assert set(b) < set(a) and not any(k.endswith("_soft") for k in b), sorted(b)
+        assert set(b) == set(a)
         for k in b:
             if b[k].dtype == bool:
                 np.testing.assert_array_equal(b[k], a[k], err_msg=f"{gait} {k}")
-            else:
-                np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=1e-15, atol=1e-15,
+            else:  # the soft companions sum over samples: the padding is masked out of them
+                tol = 1e-13 if k.endswith("_soft") else 1e-15
+                np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=tol, atol=tol,
                                            err_msg=f"{gait} {k}")
         feas = np.asarray(b["feasible"])
         assert 0 < feas.sum() < feas.size, gait

@@ -76,6 +76,50 @@ def test_check_grads_on_objective():
     check_grads(f, (jnp.array([0.3, -0.4]),), order=1, modes=("fwd",), atol=1e-5, rtol=1e-5)
 
 
+def test_batch_metrics_and_central_differences_match_the_per_set_model():
+    """The optimiser's step evaluates the batch kernel (the schedule as data) at the starts and
+    their ± h neighbours: its metrics are the per-set pipeline's (float64 to 1e-12), and its
+    central-difference gradient of the penalised loss is forward-mode AD's (float64, h = 1e-5:
+    to 1e-6 relative), at points across the bounds, infeasible ones included."""
+    import jax
+
+    from crabgait_jax.optimize import central_difference, fd_stencil
+
+    raw = {**copy.deepcopy(RAW), "bounds": {"stride": [0.1, 0.8], "period": [0.6, 3.0],
+                                            "body_height": [0.4, 0.8]},
+           "fixed": {"lift": 0.2, "current_speed": 0.8}, "margin": "ssm_fluid", "margin_floor": 0.1}
+    cfg = parse_optimize_config(raw, "fd.toml")
+    assert cfg.gradient == "central_difference" and cfg.fd_step == 1e-5  # float64 default
+    prob = Problem(cfg, load_robot("cr200"), get_schedule("4d"))
+    rng = np.random.default_rng(3)
+    z = {k: jnp.asarray(rng.uniform(-3, 3, 12)) for k in prob.names}
+    a = jax.jit(jax.vmap(prob.metrics))(z)
+    b = prob.metrics_batch(z)
+    for k in a:
+        np.testing.assert_allclose(np.asarray(b[k], float), np.asarray(a[k], float), rtol=1e-12,
+                                   atol=1e-12, err_msg=k)
+    feas = np.asarray(a["feasible"])
+    assert 0 < feas.sum() < feas.size
+    mu = 30.0
+    m = prob.metrics_batch(fd_stencil(z, prob.names, cfg.fd_step, jnp.float64))
+    obj, viol = prob.terms(m)
+    g = central_difference((obj + mu * jnp.sum(viol**2, 0)).reshape(1 + 2 * len(prob.names), -1),
+                           prob.names, cfg.fd_step)
+    ref = jax.jit(jax.vmap(jax.grad(lambda zz: prob.loss(zz, mu)[0])))(z)
+    for k in prob.names:
+        np.testing.assert_allclose(np.asarray(g[k]), np.asarray(ref[k]), rtol=1e-6, atol=1e-6, err_msg=k)
+
+
+def test_forward_mode_option_reaches_the_same_optimum(smoke):
+    """gradient = "forward" (the forward-mode AD step, the earlier default) finds the smoke
+    problem's optimum too, to the tolerance of the known optimum."""
+    cfg = parse_optimize_config({**copy.deepcopy(RAW), "gradient": "forward", "steps": 40}, "fw.toml")
+    r = optimize_gait(cfg, "3c")
+    assert r["feasible"] and r["nonfinite_gradients"] == 0
+    for k in ("stride", "period"):
+        assert r["params"][k] == pytest.approx(smoke[1]["params"][k], abs=2e-2)
+
+
 BAD = [
     ({"bounds": {"stride": [0.5, 0.1]}}, "bounds.stride = [0.5, 0.1]", "bounds crossed"),
     ({"bounds": {"wingspan": [0.1, 0.2]}}, "bounds.wingspan", "unknown parameter"),
@@ -83,6 +127,9 @@ BAD = [
     ({"starts": 0}, "starts = 0", ">= 1"),
     ({"margin": "vibes"}, "margin = 'vibes'", "expected one of"),
     ({"bounds": {}}, "bounds", "no parameter to tune"),
+    ({"gradient": "magic"}, "gradient = 'magic'", "expected one of"),
+    ({"fd_step": 0.5}, "fd_step = 0.5", "too large"),
+    ({"fd_step": 0.0}, "fd_step = 0.0", "positive number"),
 ]
 
 

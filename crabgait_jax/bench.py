@@ -412,6 +412,40 @@ def bench_time_to_answer(quick: bool, log=print) -> dict:
                           "compile_s_per_gait": summ["compile_s"]}
             log(f"  {label}: {wall:.1f} s wall (compile {out[label]['compile_s']:.1f} s, run "
                 f"{summ['run_s']:.2f} s)")
+        out["optimize"] = _optimize_time_to_answer(quick, Path(d), env, log)
+    return out
+
+
+def _optimize_time_to_answer(quick: bool, d: Path, env: dict, log=print) -> dict:
+    """``crabgait optimize`` as a fresh process: the speed config restricted to one gait (3c; quick:
+    the smoke config) with an empty compile cache of its own (cold), then with other fixed values
+    (warm). Process wall time, and the optimiser's own wall / compile / steps / polish seconds
+    (the rest is starting Python and JAX, the best start's run file and the plot)."""
+    from .config import config_dir, read_toml
+
+    name = "smoke" if quick else "speed"
+    raw = read_toml(config_dir() / "optimize" / f"{name}.toml")
+    if not quick:
+        raw.pop("gait", None)
+        raw["gaits"] = ["3c"]
+    other = {**raw, "fixed": {**raw.get("fixed", {}), "current_speed": 0.8}}
+    env = {**env, "CRABGAIT_CACHE_DIR": str(d / "optimize-cache")}
+    out = {"config": name, "gaits": list(raw.get("gaits", [raw.get("gait")])),
+           "starts": raw.get("starts"), "steps": raw.get("steps")}
+    for label, cfg in (("cold", raw), ("warm", other)):
+        path = d / f"optimize-{label}.toml"
+        path.write_text(_to_toml(cfg))
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "optimize", str(path), "--out",
+                            str(d / f"optimize-{label}"), "--quiet"], capture_output=True, text=True, env=env)
+        wall = time.perf_counter() - t0
+        if p.returncode not in (0, 1):
+            raise RuntimeError(f"time-to-answer optimize ({label}) failed: {p.stderr[-2000:]}")
+        r = next(iter(json.loads((d / f"optimize-{label}" / "best.json").read_text())["results"].values()))
+        out[label] = {"wall_s": wall, "optimizer_wall_s": r["wall_s"],
+                      **{k: r[k] for k in ("compile_s", "steps_s", "polish_s")}}
+        log(f"  optimize {label}: {wall:.1f} s wall (optimiser {r['wall_s']:.1f} s: compile "
+            f"{r['compile_s']:.1f} s, steps {r['steps_s']:.1f} s, polish {r['polish_s']:.1f} s)")
     return out
 
 
@@ -634,6 +668,14 @@ def format_table(res: dict) -> str:
         lines.append(f"| the same shapes, other values, cache warm | {w_['wall_s']:.1f} s wall (compile "
                      f"{w_['compile_s']:.1f} s, run {w_['run_s']:.2f} s) | cold {c_['wall_s']:.1f} s | "
                      f"{c_['wall_s'] / max(w_['wall_s'], 1e-9):.1f} x |")
+        o = tta.get("optimize")
+        if o:
+            for label in ("cold", "warm"):
+                r_ = o[label]
+                lines.append(f"| `crabgait optimize {o['config']}` ({', '.join(o['gaits'])}), {label} | "
+                             f"{r_['wall_s']:.1f} s wall (optimiser {r_['optimizer_wall_s']:.1f} s: compile "
+                             f"{r_['compile_s']:.1f} s, steps {r_['steps_s']:.1f} s, polish "
+                             f"{r_['polish_s']:.1f} s) | | |")
     rp = res.get("replay")
     if rp:
         for row in rp["rows"]:

@@ -432,7 +432,7 @@ def _optimize_time_to_answer(quick: bool, d: Path, env: dict, log=print) -> dict
     env = {**env, "CRABGAIT_CACHE_DIR": str(d / "optimize-cache")}
     out = {"config": name, "gaits": list(raw.get("gaits", [raw.get("gait")])),
            "starts": raw.get("starts"), "steps": raw.get("steps")}
-    for label, cfg in (("cold", raw), ("warm", other)):
+    for label, cfg in (("cold", raw),) + ((("warm", other),) if not quick else ()):  # quick: cold only
         path = d / f"optimize-{label}.toml"
         path.write_text(_to_toml(cfg))
         t0 = time.perf_counter()
@@ -670,7 +670,7 @@ def format_table(res: dict) -> str:
                      f"{c_['wall_s'] / max(w_['wall_s'], 1e-9):.1f} x |")
         o = tta.get("optimize")
         if o:
-            for label in ("cold", "warm"):
+            for label in [k for k in ("cold", "warm") if k in o]:
                 r_ = o[label]
                 lines.append(f"| `crabgait optimize {o['config']}` ({', '.join(o['gaits'])}), {label} | "
                              f"{r_['wall_s']:.1f} s wall (optimiser {r_['optimizer_wall_s']:.1f} s: compile "

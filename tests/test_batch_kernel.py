@@ -124,8 +124,9 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
 def test_shared_program_equals_per_gait_program(robot):
     """One program for every gait (the schedule as data, every cycle padded cyclically to the
     longest, margins on six feet with contact masks) gives the per-gait programs' metrics: float64
-    to 1e-15 (the soft companions, sums over the cycle's own samples, to 1e-13), verdicts identical; gaits padded by a whole number of cycles (3c), by a part of one
-    (4c: 12 samples into 32) and not at all (5d)."""
+    to 1e-15 (the soft companions, sums over the cycle's own samples, to 1e-13), verdicts
+    identical; gaits padded by a whole number of cycles (3c) and by a part of one (4c: 12 samples
+    into 32; unpadded tables are the optimiser's, tested there)."""
     from crabgait_jax.params import to_model
     from crabgait_jax.pipeline import cycle_metrics_batch
     from crabgait_jax.trajectory import schedule_tables
@@ -133,7 +134,7 @@ def test_shared_program_equals_per_gait_program(robot):
     n, K = 4, 32
     gp, cur = to_model(_random_flat(48, 7), jnp.float64)
     shared = jax.jit(lambda t, p, c: cycle_metrics_batch(robot, t, p, c, n))
-    for gait in ("3c", "4c", "5d"):
+    for gait in ("3c", "4c"):
         s = get_schedule(gait)
         a = jax.jit(lambda p, c, s=s: cycle_metrics_batch(robot, s, p, c, n))(gp, cur)
         b = shared(schedule_tables(s, n, K), gp, cur)

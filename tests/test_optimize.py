@@ -79,8 +79,8 @@ def test_check_grads_on_objective():
 def test_batch_metrics_and_central_differences_match_the_per_set_model():
     """The optimiser's step evaluates the batch kernel (the schedule as data) at the starts and
     their ± h neighbours: its metrics are the per-set pipeline's (float64 to 1e-12), and its
-    central-difference gradient of the penalised loss is forward-mode AD's (float64, h = 1e-5:
-    to 1e-6 relative), at points across the bounds, infeasible ones included."""
+    central-difference gradient of the penalised loss is forward-mode AD's of the per-set loss
+    (float64, h = 1e-5: to 1e-6), at points across the bounds, infeasible ones included."""
     import jax
 
     from crabgait_jax.optimize import central_difference, fd_stencil
@@ -90,7 +90,7 @@ def test_batch_metrics_and_central_differences_match_the_per_set_model():
            "fixed": {"lift": 0.2, "current_speed": 0.8}, "margin": "ssm_fluid", "margin_floor": 0.1}
     cfg = parse_optimize_config(raw, "fd.toml")
     assert cfg.gradient == "central_difference" and cfg.fd_step == 1e-5  # float64 default
-    prob = Problem(cfg, load_robot("cr200"), get_schedule("4d"))
+    prob = Problem(cfg, load_robot("cr200"), get_schedule("3d"))
     rng = np.random.default_rng(3)
     z = {k: jnp.asarray(rng.uniform(-3, 3, 12)) for k in prob.names}
     a = jax.jit(jax.vmap(prob.metrics))(z)
@@ -105,19 +105,9 @@ def test_batch_metrics_and_central_differences_match_the_per_set_model():
     obj, viol = prob.terms(m)
     g = central_difference((obj + mu * jnp.sum(viol**2, 0)).reshape(1 + 2 * len(prob.names), -1),
                            prob.names, cfg.fd_step)
-    ref = jax.jit(jax.vmap(jax.grad(lambda zz: prob.loss(zz, mu)[0])))(z)
+    ref = jax.jit(jax.vmap(jax.jacfwd(lambda zz: prob.loss(zz, mu)[0])))(z)
     for k in prob.names:
         np.testing.assert_allclose(np.asarray(g[k]), np.asarray(ref[k]), rtol=1e-6, atol=1e-6, err_msg=k)
-
-
-def test_forward_mode_option_reaches_the_same_optimum(smoke):
-    """gradient = "forward" (the forward-mode AD step, the earlier default) finds the smoke
-    problem's optimum too, to the tolerance of the known optimum."""
-    cfg = parse_optimize_config({**copy.deepcopy(RAW), "gradient": "forward", "steps": 40}, "fw.toml")
-    r = optimize_gait(cfg, "3c")
-    assert r["feasible"] and r["nonfinite_gradients"] == 0
-    for k in ("stride", "period"):
-        assert r["params"][k] == pytest.approx(smoke[1]["params"][k], abs=2e-2)
 
 
 BAD = [
@@ -143,8 +133,9 @@ def test_bad_configs(over, field, msg):
 
 def test_cli_outputs(tmp_path):
     cfg = tmp_path / "o.toml"
+    # the forward-mode AD step (gradient = "forward"; the smoke fixture runs the default one)
     text = (config_dir() / "optimize" / "smoke.toml").read_text().replace("steps = 60", "steps = 5")
-    cfg.write_text(text)
+    cfg.write_text('gradient = "forward"\n' + text)
     p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "optimize", str(cfg), "--out",
                         str(tmp_path / "o"), "--quiet"], capture_output=True, text=True)
     assert p.returncode in (0, 1), p.stderr

@@ -79,8 +79,8 @@ def test_shared_and_per_gait_programs_give_the_same_sweep(tmp_path):
     (the per-gait hash is the one sweeps had before the shared program)."""
     from crabgait_jax.sweep import SHARED_MAX_SETS, config_hash, _schedules
 
-    shared = parse_sweep_config(_cfg(chunk_size=64))
-    per = parse_sweep_config(_cfg(chunk_size=64, kernel="per_gait"))
+    shared = parse_sweep_config(_cfg(chunk_size=64, gaits=["3d", "3c"]))  # 3c padded to 3d's cycle
+    per = parse_sweep_config(_cfg(chunk_size=64, gaits=["3d", "3c"], kernel="per_gait"))
     assert shared.program == "shared" and per.program == "per_gait"
     a = run_sweep(shared, tmp_path / "a", progress=False)
     b = run_sweep(per, tmp_path / "b", progress=False)

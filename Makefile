@@ -19,7 +19,7 @@ run: $(STAMP)
 	$(BIN)/crabgait sweep default --out results/default
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile
+	$(BIN)/python -m pytest -n 2 --dist worksteal
 
 demo: $(STAMP)
 	$(BIN)/crabgait demo --out results/demo

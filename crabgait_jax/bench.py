@@ -412,27 +412,27 @@ def bench_time_to_answer(quick: bool, log=print) -> dict:
                           "compile_s_per_gait": summ["compile_s"]}
             log(f"  {label}: {wall:.1f} s wall (compile {out[label]['compile_s']:.1f} s, run "
                 f"{summ['run_s']:.2f} s)")
-        out["optimize"] = _optimize_time_to_answer(quick, Path(d), env, log)
+        if not quick:  # (quick: the sweep only; the optimiser's CLI has its own test)
+            out["optimize"] = _optimize_time_to_answer(Path(d), env, log)
     return out
 
 
-def _optimize_time_to_answer(quick: bool, d: Path, env: dict, log=print) -> dict:
-    """``crabgait optimize`` as a fresh process: the speed config restricted to one gait (3c; quick:
-    the smoke config) with an empty compile cache of its own (cold), then with other fixed values
-    (warm). Process wall time, and the optimiser's own wall / compile / steps / polish seconds
-    (the rest is starting Python and JAX, the best start's run file and the plot)."""
+def _optimize_time_to_answer(d: Path, env: dict, log=print) -> dict:
+    """``crabgait optimize`` as a fresh process: the speed config restricted to one gait (3c) with
+    an empty compile cache of its own (cold), then with other fixed values (warm). Process wall
+    time, and the optimiser's own wall / compile / steps / polish seconds (the rest is starting
+    Python and JAX, the best start's run file and the plot)."""
     from .config import config_dir, read_toml
 
-    name = "smoke" if quick else "speed"
+    name = "speed"
     raw = read_toml(config_dir() / "optimize" / f"{name}.toml")
-    if not quick:
-        raw.pop("gait", None)
-        raw["gaits"] = ["3c"]
+    raw.pop("gait", None)
+    raw["gaits"] = ["3c"]
     other = {**raw, "fixed": {**raw.get("fixed", {}), "current_speed": 0.8}}
     env = {**env, "CRABGAIT_CACHE_DIR": str(d / "optimize-cache")}
     out = {"config": name, "gaits": list(raw.get("gaits", [raw.get("gait")])),
            "starts": raw.get("starts"), "steps": raw.get("steps")}
-    for label, cfg in (("cold", raw),) + ((("warm", other),) if not quick else ()):  # quick: cold only
+    for label, cfg in (("cold", raw), ("warm", other)):
         path = d / f"optimize-{label}.toml"
         path.write_text(_to_toml(cfg))
         t0 = time.perf_counter()

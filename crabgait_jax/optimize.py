@@ -362,9 +362,10 @@ def _make_fd_step(prob, opt, starts: int) -> _Steps:
     as one batch of ``(1 + 2 d) · starts`` points through :meth:`Problem.kernel` — the sweep's
     compiled kernel, which also serves the hard re-check and the polish — so a problem compiles
     one pipeline program, kept between runs, instead of a forward-mode step and a re-check.
-    Measured (3c, 64 starts, 8 samples per phase, float32, this 2-core CPU): 6.5 s to compile
-    against 22.7 s for the forward-mode step, 5-8 ms a step against 44 ms, gradients within a
-    median 7e-5 (95th percentile 1.7 %) of reverse-mode AD with every sign the same."""
+    Measured (3c, 64 starts × 100 steps, 8 samples per phase, float32, this 2-core CPU, empty
+    cache): trace + compile 10.7-13.6 s against 26.9 s for the forward-mode step and its re-check,
+    14-18 ms a step against 41 ms; gradients within a median 7e-5 (95th percentile 1.7 %) of
+    reverse-mode AD with every sign the same."""
     from .sweep import CALL_SETS
 
     names, h = prob.names, prob.cfg.fd_step

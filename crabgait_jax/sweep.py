@@ -115,7 +115,8 @@ class SweepConfig:
                      for a in d["axes"])
         return cls(d["robot"], tuple(d["gaits"]), d["motion"], d["samples_per_phase"], d["chunk_size"],
                    dict(d["fixed"]), axes, d["sampling"], d["num_samples"], d["seed"], d["dtype"],
-                   d["temperature"], {}, file, d.get("kernel", "auto"))
+                   d["temperature"], {}, file,
+                   d.get("kernel", "per_gait"))  # written before the key existed: per-gait programs
 
     @property
     def program(self) -> str:
@@ -400,11 +401,10 @@ def evaluate_sets(cfg: SweepConfig, gait_index: int, full: dict) -> dict:
     """The sweep kernel's metrics ``{metric: (n,)}`` of parameter sets ``full`` (SI, as from
     :func:`set_values`, any values): the same compiled program and padding rule as the sweep,
     on the default device."""
-    from .gaits import get_schedule
     from .robot import load_robot
 
     robot = load_robot(cfg.robot).astype(cfg.dtype)
-    kernel = make_kernel(robot, get_schedule(cfg.gaits[gait_index], cfg.motion, cfg.raw.get("gaits_file")), cfg)
+    kernel = make_kernel(robot, _schedules(cfg)[gait_index], cfg)
     n = len(next(iter(full.values())))
     out = []
     for lo in range(0, n, CALL_SETS):
@@ -468,7 +468,6 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
     import jax
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    from .gaits import get_schedule
     from .provenance import provenance, to_json
     from .robot import load_robot
     from .store import STORE_NAME, ResultsStore, sets_for
@@ -476,8 +475,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
     log = log or (lambda s: None)
     out = Path(out_dir)
     robot = load_robot(cfg.robot).astype(cfg.dtype)
-    gaits_file = cfg.raw.get("gaits_file")
-    schedules = [get_schedule(g, cfg.motion, gaits_file) for g in cfg.gaits]
+    schedules = _schedules(cfg)
     h = config_hash(cfg, robot.fingerprint(), schedules)
     nproc, pid = jax.process_count(), jax.process_index()
     is_main = pid == 0
@@ -494,6 +492,12 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
                 old = None
             if old != h:
                 if not overwrite:
+                    per = dataclasses.replace(cfg, kernel="per_gait")
+                    if cfg.program == "shared" and old == config_hash(per, robot.fingerprint(), schedules):
+                        raise ConfigError(
+                            f"{out}: holds this sweep computed with one program per gait (before "
+                            f"kernel = \"auto\" chose the shared one); add kernel = \"per_gait\" to "
+                            f"the config to resume it, or use another --out or --overwrite")
                     raise ConfigError(f"{out}: holds a sweep of another config (hash {old}, "
                                       f"this one {h}); use another --out or --overwrite")
                 fresh = True

@@ -70,8 +70,5 @@ def test_bench_quick_smoke(tmp_path):
     sh = res["pipeline"]["shared"]  # the shared program: the per-gait program's values
     assert res["pipeline"]["shared_per_s"] > 0 and sh["compile_s"] > 0 and sh["samples_padded_to"] == 8 * 4
     assert sh["max_abs_difference_from_per_gait"] < 1e-5, sh
-    opt = res["time_to_answer"]["optimize"]
-    assert "warm" not in opt  # --quick: the cold run only
-    assert all(math.isfinite(opt["cold"][k]) and opt["cold"][k] > 0
-               for k in ("wall_s", "optimizer_wall_s", "compile_s", "steps_s")), opt
-    assert "`crabgait optimize smoke` (3c), cold" in p.stdout and "the shared program" in p.stdout
+    assert "optimize" not in res["time_to_answer"]  # --quick: the sweep's only
+    assert "the shared program" in p.stdout

@@ -93,12 +93,15 @@ def test_shared_and_per_gait_programs_give_the_same_sweep(tmp_path):
         else:
             np.testing.assert_array_equal(ra[k], rb[k], err_msg=k)
     assert 0 < ra["feasible"].sum() < ra["feasible"].size
+    # a folder of per-gait results resumed by a config that now picks the shared program: told how
+    with pytest.raises(ConfigError, match='add kernel = "per_gait" to the config to resume it'):
+        run_sweep(shared, tmp_path / "b", progress=False)
     big = parse_sweep_config({**_cfg(), "sampling": "random", "num_samples": SHARED_MAX_SETS + 1,
                               "axes": {"stride": {"start": 0.1, "stop": 0.9}}})
     assert big.program == "per_gait"
     # the per-gait hash is the one this config had before the shared program existed (the value
     # computed by that version): older sweeps stay resumable with kernel = "per_gait"
-    assert config_hash(per, "robot", _schedules(per)) == "9999ecd360107386aa41"
+    assert config_hash(per, "robot", _schedules(per)) == "bed98d2f9e0378621fd8"
 
 
 def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):

@@ -296,8 +296,8 @@ def _bench_shared(robot, schedule, spp, blocks, repeats, per_gait_out) -> dict:
     out = {k: np.concatenate([np.asarray(r[k]) for r in res]) for k in res[0]}
     diff = max(float(np.max(np.abs(np.asarray(out[k], np.float64) - np.asarray(per_gait_out[k], np.float64))))
                for k in out)
-    return {"seconds": t, "compile_s": t_compile, "gaits": list(gaits), "samples_padded_to": shared_samples(cfg),
-            "max_abs_difference_from_per_gait": diff}
+    return {"seconds": t, "compile_s": t_compile, "gaits": list(gaits),
+            "samples_padded_to": shared_samples(cfg), "max_abs_difference_from_per_gait": diff}
 
 
 _SCALING_SCRIPT = r"""
@@ -306,8 +306,8 @@ if os.environ.get("CRABGAIT_BENCH_CPUS"):  # pinned before JAX starts its thread
     os.sched_setaffinity(0, {int(c) for c in os.environ["CRABGAIT_BENCH_CPUS"].split(",")})
 from crabgait_jax.sweep import parse_sweep_config, run_sweep
 n, out, spp = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
-cfg = parse_sweep_config({"gaits": ["4c"], "samples_per_phase": spp, "chunk_size": 65536, "kernel": "per_gait",
-    "sampling": "random", "num_samples": n, "seed": 0,
+cfg = parse_sweep_config({"gaits": ["4c"], "samples_per_phase": spp, "chunk_size": 65536,
+    "kernel": "per_gait", "sampling": "random", "num_samples": n, "seed": 0,
     "fixed": {"current_speed": 0.5, "current_direction_deg": 180.0},
     "axes": {"stride": {"start": 0.05, "stop": 0.6}, "body_height": {"start": 0.5, "stop": 0.75}}}, "bench")
 t0 = time.perf_counter()

@@ -681,8 +681,7 @@ def cmd_optimize(args) -> int:
               + ", ".join(f"{k}={v:.4g}" for k, v in r["params"].items())
               + f" ({r['feasible_starts']}/{cfg.starts} starts feasible, {r['wall_s']:.1f} s)", flush=True)
         # the run in the precision JAX has (float64 only when the config asked for it: no warning)
-        gp, cur = to_model({k: v for k, v in r["params_si"].items()},
-                           jnp.float64 if cfg.dtype == "float64" else jnp.float32)
+        gp, cur = to_model(dict(r["params_si"]), jnp.dtype(cfg.dtype))
         res = simulate_run(robot, [Segment("walk", gp, g, cfg.motion, 1)], cfg.samples_per_phase, cur)
         save_run_npz(out / f"best_{g}.npz", robot, res,
                      {"robot": cfg.robot, "from": "optimize", "gait": g, "params_si": r["params_si"],

@@ -38,7 +38,8 @@ from .loads import Loads
 
 __all__ = [
     "ssm", "longitudinal_margin", "ssm_fluid", "nesm", "energy_margin", "force_angle", "ground_point",
-    "all_margins", "all_margins_soa", "all_margins_masked_soa", "hard_min", "soft_min", "NO_SUPPORT", "SOFT_MIN_TEMPERATURE",
+    "all_margins", "all_margins_soa", "all_margins_masked_soa", "hard_min", "soft_min", "NO_SUPPORT",
+    "SOFT_MIN_TEMPERATURE",
 ]
 
 NO_SUPPORT = -1.0e3

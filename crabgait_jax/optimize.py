@@ -469,7 +469,8 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
                                                      "nonfinite_grad")}
     z = z0
     for s in range(n):
-        z, state, val, (obj, viol, speed, margin, bad) = step(z, state, jax.device_put(jnp.asarray(mu_at(s), cfg.dtype), dev))
+        mu = jax.device_put(jnp.asarray(mu_at(s), cfg.dtype), dev)
+        z, state, val, (obj, viol, speed, margin, bad) = step(z, state, mu)
         hist["loss"][s] = np.asarray(val)
         hist["objective"][s] = np.asarray(obj)
         hist["violation"][s] = np.asarray(jnp.sum(viol**2, -1))

@@ -156,18 +156,18 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
     )
     out["feasible"] = (reachable & within & (ratio <= 1.0) & (out["ssm_min"] > 0)
                        & (out["ssm_fluid_min"] > 0))
-    valid = schedule.valid if padded else None  # the cycle's own samples (None: all)
-    smin = (lambda x: soft_min(x, temperature)) if valid is None else \
-        (lambda x: soft_min(jnp.where(valid, x, jnp.inf), temperature))  # noqa: E731
-    out.update(ssm_soft=smin(m["ssm"]), ssm_fluid_soft=smin(m["ssm_fluid"]), nesm_soft=smin(m["nesm"]),
-               nesm_fluid_soft=smin(m["nesm_fluid"]), force_angle_soft=smin(m["force_angle"]))
+    valid = schedule.valid if padded else None  # the cycle's own samples (None: all of them)
+
+    def own(x, fill):  # x on the cycle's own samples, ``fill`` (dropped by the sums) on the padding
+        return x if valid is None else jnp.where(valid, x, fill)
+
+    for name in ("ssm", "ssm_fluid", "nesm", "nesm_fluid", "force_angle"):
+        out[f"{name}_soft"] = soft_min(own(m[name], jnp.inf), temperature)
     # smooth companions for gradient-based tuning (soft maxima over the cycle)
     over = [jnp.maximum(qk - col(robot.q_max[:, k]), 0.0) + jnp.maximum(col(robot.q_min[:, k]) - qk, 0.0)
             for k, qk in enumerate(q)]
     out["limit_violation_soft"] = soft_max_excess(over, 0.01, red, valid)
-    scaled = [r / 0.005 for r in rate] if valid is None else \
-        [jnp.where(valid, r / 0.005, -jnp.inf) for r in rate]
-    out["joint_speed_ratio_soft"] = 0.005 * _logsumexp(scaled, red)
+    out["joint_speed_ratio_soft"] = 0.005 * _logsumexp([own(r / 0.005, -jnp.inf) for r in rate], red)
     out["ik_residual_soft"] = soft_max_excess([jnp.maximum(residual - 1e-4, 0.0)], 0.01, red, valid)
     return out
 

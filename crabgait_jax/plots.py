@@ -236,7 +236,10 @@ def heatmaps(jobs: list) -> list:
         else:
             mesh.set_array(zz)
             mesh.set_cmap(cm)
-            mesh.set_clim(np.ma.min(zz), np.ma.max(zz)) if np.ma.count(zz) else mesh.set_clim(0, 1)
+            if np.ma.count(zz):
+                mesh.set_clim(np.ma.min(zz), np.ma.max(zz))
+            else:  # every cell masked
+                mesh.set_clim(0, 1)
         cbar.set_label(j.get("zlabel", ""))
         if contour is not None:
             contour.remove()

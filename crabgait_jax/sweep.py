@@ -287,6 +287,7 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
 
     shared = cfg.program == "shared"
     K = shared_samples(cfg) if shared else None
+    tabs = _tables(schedule, cfg, K) if shared else None  # this gait's tables: the shared program's data
     metrics = tuple(metrics)
     key = (robot.fingerprint(), None if shared else schedule, K, cfg.samples_per_phase,
            cfg.temperature, cfg.dtype, use_store, metrics)
@@ -295,15 +296,15 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
     if fn is None:  # one compiled program per process for the same gait (or K) and settings
         from .trajectory import ScheduleTables
 
-        def block(flat, tabs):  # {name: (BLOCK,)} -> {metric: (BLOCK,)}
+        def block(flat, tables):  # {name: (BLOCK,)} -> {metric: (BLOCK,)}
             gp, cur = to_model(flat, dtype)
-            m = cycle_metrics_batch(robot, schedule if tabs is None else ScheduleTables(**tabs), gp,
+            m = cycle_metrics_batch(robot, schedule if tables is None else ScheduleTables(**tables), gp,
                                     cur, cfg.samples_per_phase, cfg.temperature)
             return {k: m[k] for k in metrics}
 
-        def kernel(flat, tabs=None):  # {name: (CALL_SETS,)}, the tables as a dict (serializable)
+        def kernel(flat, tables=None):  # {name: (CALL_SETS,)}, the tables as a dict (serializable)
             split = {k: v.reshape(-1, BLOCK) for k, v in flat.items()}
-            out = jax.lax.map(lambda f: block(f, tabs), split)
+            out = jax.lax.map(lambda f: block(f, tables), split)
             return {k: v.reshape(-1) for k, v in out.items()}
 
         from .kernel_store import exported_kernel
@@ -313,15 +314,14 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
                 "samples_per_phase": cfg.samples_per_phase, "temperature": cfg.temperature,
                 "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": metrics}
         if shared:
-            example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype),
-                                     _tables(schedule, cfg, K)),)
+            example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype), tabs),)
             desc.update(kind="sweep_kernel_shared", samples=K)
         else:
             desc["schedule"] = dataclasses.asdict(schedule)
         fn = exported_kernel(kernel, example, desc, use_store=use_store)
         if use_store:
             _KERNELS[key] = fn
-    return _WithTables(fn, _tables(schedule, cfg, K)) if shared else fn
+    return _WithTables(fn, tabs) if shared else fn
 
 
 class _WithTables:

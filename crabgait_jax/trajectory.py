@@ -269,7 +269,8 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
 
 def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int, one=None):
     """:func:`cycle_kinematics` (steady state, walking frame at the origin) of a batch of
-    parameter sets (``schedule``: a static :class:`Schedule`, or :class:`ScheduleTables` as data) (every leaf with one leading axis ``B``), laid out legs- and coordinates-first
+    parameter sets (every leaf with one leading axis ``B``; ``schedule`` a static
+    :class:`Schedule`, or :class:`ScheduleTables` as data), laid out legs- and coordinates-first
     with the samples as the minor axis: what the batch-minor kernel consumes without transposes.
 
     Returns ``dict`` with ``feet_body`` and ``feet_ground``: lists ``[x, y, z]`` of ``(6, B, K)``;

@@ -205,7 +205,9 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
     # the per-gait program: what sweeps above SHARED_MAX_SETS sets per gait run
     cfg = SweepConfig("cr200", (schedule.gait,), "straight", spp, CALL_SETS, {}, (), dtype="float32",
                       kernel="per_gait")
-    blocks = [{k: jax.device_put(v[i:i + CALL_SETS]) for k, v in flat.items()}
+    # committed to the device, as the sweep's inputs are: the same program, so a sweep of these
+    # shapes finds it in the compile cache
+    blocks = [{k: jax.device_put(v[i:i + CALL_SETS], jax.devices()[0]) for k, v in flat.items()}
               for i in range(0, n_sets, CALL_SETS)]
     _KERNELS.clear()  # trace and compile from scratch
     t0 = time.perf_counter()

@@ -662,6 +662,19 @@ def cmd_optimize(args) -> int:
           f"{cfg.learning_rate}) -> {out}", flush=True)
     results, hist = {}, {}
     robot = load_robot(cfg.robot)
+
+    def best_run(g, params_si):  # the best start's run file: simulate_run in the config's precision
+        gp, cur = to_model(dict(params_si), jnp.dtype(cfg.dtype))
+        return simulate_run(robot, [Segment("walk", gp, g, cfg.motion, 1)], cfg.samples_per_phase, cur)
+
+    # The best runs' programs do not depend on the optimum's values, only on the gait and shapes:
+    # one thread traces and compiles them (at the bounds' mid-points) while the optimiser works,
+    # so the run file at the end costs its evaluation only.
+    from concurrent.futures import ThreadPoolExecutor
+
+    mid = {k: 0.5 * (lo + hi) for k, (lo, hi) in cfg.bounds.items()}
+    pool = ThreadPoolExecutor(1)
+    warm = {g: pool.submit(best_run, g, {**cfg.fixed, **mid}) for g in cfg.gaits}
     for g in cfg.gaits:
         r = optimize_gait(cfg, g, log)
         h = r.pop("history")
@@ -680,12 +693,15 @@ def cmd_optimize(args) -> int:
               f"{r['margins_hard_min'][cfg.margin]:.3f} m, params "
               + ", ".join(f"{k}={v:.4g}" for k, v in r["params"].items())
               + f" ({r['feasible_starts']}/{cfg.starts} starts feasible, {r['wall_s']:.1f} s)", flush=True)
-        # the run in the precision JAX has (float64 only when the config asked for it: no warning)
-        gp, cur = to_model(dict(r["params_si"]), jnp.dtype(cfg.dtype))
-        res = simulate_run(robot, [Segment("walk", gp, g, cfg.motion, 1)], cfg.samples_per_phase, cur)
+        try:  # a warm-up that failed (it cannot differ from the call below) raises there
+            warm[g].result()
+        except Exception:
+            pass
+        res = best_run(g, r["params_si"])
         save_run_npz(out / f"best_{g}.npz", robot, res,
                      {"robot": cfg.robot, "from": "optimize", "gait": g, "params_si": r["params_si"],
                       "optimize_config": cfg.canonical(), "samples_per_phase": cfg.samples_per_phase})
+    pool.shutdown()
     best = {"results": results, **provenance(cfg.canonical())}
     write_text(out / "best.json", to_json(best))
     savez(out / "history.npz", **hist)

@@ -465,21 +465,17 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     log(f"  {gait}: compiled in {t_compile:.1f} s")
 
     t0 = time.perf_counter()
-    hist = {k: np.zeros((n, cfg.starts)) for k in ("loss", "objective", "violation", "speed", "margin",
-                                                     "nonfinite_grad")}
+    names = ("loss", "objective", "violation", "speed", "margin", "nonfinite_grad")
+    rows = []  # each step's history on the device: the steps queue up without waiting for the host
     z = z0
+    mus = jax.device_put(jnp.asarray([mu_at(s) for s in range(n)], cfg.dtype), dev)
     for s in range(n):
-        mu = jax.device_put(jnp.asarray(mu_at(s), cfg.dtype), dev)
-        z, state, val, (obj, viol, speed, margin, bad) = step(z, state, mu)
-        hist["loss"][s] = np.asarray(val)
-        hist["objective"][s] = np.asarray(obj)
-        hist["violation"][s] = np.asarray(jnp.sum(viol**2, -1))
-        hist["speed"][s] = np.asarray(speed)
-        hist["margin"][s] = np.asarray(margin)
-        hist["nonfinite_grad"][s] = np.asarray(bad)
+        z, state, val, (obj, viol, speed, margin, bad) = step(z, state, mus[s])
+        rows.append((val, obj, jnp.sum(viol**2, -1), speed, margin, bad))
         if s % max(n // 10, 1) == 0 or s == n - 1:
-            log(f"  {gait} step {s + 1}/{n}: best objective {np.min(hist['objective'][s]):.4f}, "
-                f"min violation {np.min(hist['violation'][s]):.2e}")
+            log(f"  {gait} step {s + 1}/{n}: best objective {float(jnp.min(obj)):.4f}, "
+                f"min violation {float(jnp.min(rows[-1][2])):.2e}")
+    hist = {k: np.asarray(jnp.stack([r[i] for r in rows]), np.float64) for i, k in enumerate(names)}
     t_steps = time.perf_counter() - t0
     n_bad = int(hist["nonfinite_grad"].sum())
     if n_bad:

@@ -6,6 +6,7 @@ Only this module and the CLI write files; every function takes arrays and return
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ._optional import require
@@ -211,31 +212,56 @@ def heatmap(path, x, y, z, xlabel, ylabel, title, mask=None, cmap="viridis", zla
                           mask=mask, cmap=cmap, zlabel=zlabel)])[0]
 
 
-def heatmaps(jobs: list) -> list:
+_HEATMAP_DPI = 110
+
+
+def _tick_marks(ax) -> list:
+    """The tick-mark lines of ``ax`` (not their labels)."""
+    return [t.tick1line for axis in (ax.xaxis, ax.yaxis)
+            for t in axis.get_major_ticks() + axis.get_minor_ticks()]
+
+
+def heatmaps(jobs: list, blit: bool = True) -> list:
     """Many heatmaps (each a dict of :func:`heatmap`'s arguments) drawn on one reused figure with
-    a fixed layout. Maps on the grid of the previous one (a sweep's maps per axis pair) keep its
-    mesh, colour bar and ticks and change only the data, colours, contour and labels: a sweep's 30
-    maps in a fraction of the time of a figure each (every map is drawn as a fresh figure would
-    be: the same mesh, limits, contour and labels)."""
-    fig = plt.figure(figsize=(6, 4.5))
+    a fixed layout. Maps on the grid of the previous one (a sweep's maps per axis pair: the same
+    grid and axis names) keep its mesh, colour bar and ticks and change only the data, colours,
+    contour, title and colour-bar label.
+
+    ``blit`` (default): what every map of a grid shares — the axes' frame, ticks, tick labels and
+    axis labels, about two thirds of the drawing — is rendered once and restored for each map;
+    then the mesh, the zero contour, the spines, the title and the colour bar are drawn over it
+    and the pixels written as PNG. ``blit=False`` draws each map in full (``savefig``): the same
+    pixels (tested), about 2.5 x slower (a sweep's 30 maps: 2.7 s against 1.1 s, this 2-core CPU)."""
+    from PIL import Image
+
+    fig = plt.figure(figsize=(6, 4.5), dpi=_HEATMAP_DPI)
     ax = fig.add_axes((0.12, 0.11, 0.66, 0.8))
     cax = fig.add_axes((0.82, 0.11, 0.035, 0.8))
-    paths = []
-    mesh, grid, contour, cbar = None, None, None, None
+    canvas = fig.canvas
+    paths, cmaps, writes = [], {}, []
+    mesh, grid, contour, cbar, background = None, None, None, None, None
+    # PNG encoding releases the GIL: each map's pixels are encoded while the next is drawn
+    pool = ThreadPoolExecutor(1) if blit else None
     for j in jobs:
         x, y, z, mask = np.asarray(j["x"]), np.asarray(j["y"]), np.asarray(j["z"]), j.get("mask")
         zz = np.ma.array(z, mask=None if mask is None else ~np.asarray(mask, bool))
-        cm = plt.get_cmap(j.get("cmap", "viridis")).with_extremes(bad="0.8")
-        key = (x.tobytes(), y.tobytes(), z.shape)
-        if key != grid:  # a new grid: a fresh mesh and colour bar
+        name = j.get("cmap", "viridis")
+        if name not in cmaps:  # one colour map object per name: setting the same one is no change
+            cmaps[name] = plt.get_cmap(name).with_extremes(bad="0.8")
+        cm = cmaps[name]
+        key = (x.tobytes(), y.tobytes(), z.shape, j["xlabel"], j["ylabel"])
+        if key != grid:  # a new grid: a fresh mesh, colour bar and background
             ax.clear()
             cax.clear()
             mesh = ax.pcolormesh(x, y, zz, shading="nearest", cmap=cm)
             cbar = fig.colorbar(mesh, cax=cax)
-            grid, contour = key, None
+            ax.set_xlabel(j["xlabel"])
+            ax.set_ylabel(j["ylabel"])
+            grid, contour, background = key, None, None
         else:
             mesh.set_array(zz)
-            mesh.set_cmap(cm)
+            if mesh.get_cmap() is not cm:
+                mesh.set_cmap(cm)
             if np.ma.count(zz):
                 mesh.set_clim(np.ma.min(zz), np.ma.max(zz))
             else:  # every cell masked
@@ -249,12 +275,40 @@ def heatmaps(jobs: list) -> list:
                 contour = ax.contour(x, y, z, levels=[0.0], colors="r", linewidths=1)
         except (ValueError, TypeError):
             pass
-        ax.set_xlabel(j["xlabel"])
-        ax.set_ylabel(j["ylabel"])
         ax.set_title(j["title"], fontsize=10)
-        fig.savefig(j["path"], dpi=110, pil_kwargs={"compress_level": 1})
+        if not blit:
+            fig.savefig(j["path"], dpi=_HEATMAP_DPI, pil_kwargs={"compress_level": 1})
+            paths.append(j["path"])
+            continue
+        over = [mesh] + ([contour] if contour is not None else []) + list(ax.spines.values())
+        if background is None:  # everything but what each map draws, once per grid
+            hidden = over + [ax.title, cax] + _tick_marks(ax)
+            for a in hidden:
+                a.set_visible(False)
+            canvas.draw()
+            background = canvas.copy_from_bbox(fig.bbox)
+            for a in hidden + _tick_marks(ax):  # (and marks the draw made from a hidden one)
+                a.set_visible(True)
+            marks = [(axis.get_zorder(), t.tick1line) for axis in (ax.xaxis, ax.yaxis)
+                     for t in axis._update_ticks()]  # the ticks the full draw draws, placed
+        canvas.restore_region(background)
+        renderer = canvas.get_renderer()
+        # in the order a full draw takes: the mesh, the tick marks (whose inner ends it covers),
+        # the contour, the frame
+        for _, a in sorted([(a.get_zorder(), a) for a in over] + marks, key=lambda p: p[0]):
+            a.draw(renderer)
+        ax.title.draw(renderer)
+        cax.draw(renderer)
+        w, h = canvas.get_width_height()
+        img = Image.frombuffer("RGBA", (w, h), canvas.buffer_rgba(), "raw", "RGBA", 0, 1).copy()
+        writes.append(pool.submit(img.save, j["path"], format="png", compress_level=1,
+                                  dpi=(_HEATMAP_DPI, _HEATMAP_DPI)))
         paths.append(j["path"])
     plt.close(fig)
+    if pool is not None:
+        pool.shutdown()
+        for f in writes:  # a failed write raises here
+            f.result()
     return paths
 
 

@@ -20,8 +20,9 @@ def _port():
 
 
 def _env(tmp_path, **kw):
+    # the session's compile cache (conftest): the tiny sweep's kernel is compiled once for the suite
     env = {k: v for k, v in os.environ.items() if not k.startswith("CRABGAIT_") and k != "XLA_FLAGS"}
-    env.update(CRABGAIT_CACHE_DIR=str(tmp_path / "cache"), JAX_PLATFORMS="cpu", **kw)
+    env.update(JAX_PLATFORMS="cpu", **kw)
     return env
 
 

@@ -72,6 +72,33 @@ def test_chunk_sizes_give_identical_results(tmp_path):
     assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 10
 
 
+def test_blitted_heatmaps_are_the_pixels_of_full_draws(tmp_path):
+    """The sweep's heatmaps restore each grid's frame, ticks and labels and draw only what
+    changes: the same pixels as a full draw of every map (two grids and axis-name pairs, masked
+    cells, an all-masked map, zero contours, negative and positive colour limits)."""
+    from PIL import Image
+
+    from crabgait_jax.plots import heatmaps
+
+    rng = np.random.default_rng(0)
+    x, y = np.linspace(0.1, 0.8, 7), np.linspace(0.4, 0.75, 5)
+    jobs = []
+    for i, (xl, yl, xs, ys) in enumerate([("stride", "body_height", x, y), ("stride", "period", x, y),
+                                          ("period", "lift", y[:4], x[:3])]):
+        for k in range(3):
+            z = rng.normal(0.05 * k, 0.1, (len(ys), len(xs)))
+            mask = z > -0.1 if k != 2 or i != 1 else np.zeros(z.shape, bool)
+            jobs.append(dict(x=xs, y=ys, z=z, mask=mask, xlabel=xl, ylabel=yl, title=f"map {i}.{k}",
+                             zlabel=f"m{k} [m]", cmap="RdYlGn" if k else "viridis"))
+    for blit in (True, False):
+        (tmp_path / str(blit)).mkdir()
+        heatmaps([dict(j, path=tmp_path / str(blit) / f"{n}.png") for n, j in enumerate(jobs)], blit=blit)
+    for n in range(len(jobs)):
+        a, b = (np.asarray(Image.open(tmp_path / str(blit) / f"{n}.png").convert("RGBA"))
+                for blit in (True, False))
+        assert a.shape == b.shape == (495, 660, 4) and np.array_equal(a, b), n
+
+
 def test_shared_and_per_gait_programs_give_the_same_sweep(tmp_path):
     """kernel = "shared" (one compiled program for every gait, the default for small sweeps) and
     kernel = "per_gait" (a program per gait) write the same results — float32, measured bit for
@@ -158,7 +185,7 @@ def test_kill_9_and_resume_is_bit_identical(tmp_path):
 
 
 def test_two_forced_host_devices_identical(tmp_path):
-    raw = _cfg(gaits=["4c"], chunk_size=8)
+    raw = _cfg(gaits=["3c"], chunk_size=8)  # (the one-device kernel is the kill test's: cached)
     cfg = tmp_path / "d.toml"
     cfg.write_text(_toml(raw))
     one = subprocess.run(_sweep_cmd(cfg, tmp_path / "one"), env=_env(tmp_path), capture_output=True, text=True)

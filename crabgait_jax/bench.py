@@ -359,6 +359,14 @@ def bench_transcendentals(n, repeats):
     return out
 
 
+def _xla_flags(*extra: str) -> str:
+    """The caller's ``XLA_FLAGS`` without a forced host device count (each run chooses its own),
+    followed by ``extra``: the bench's fresh interpreters compile with the caller's other flags."""
+    kept = [f for f in os.environ.get("XLA_FLAGS", "").split()
+            if not f.startswith("--xla_force_host_platform_device_count")]
+    return " ".join(kept + list(extra))
+
+
 def _scaling_run(n, spp, extra_env=None, cache_dir=None, cores=None):
     """One sweep of ``n`` random sets in a fresh interpreter; ``cores``: the CPU ids it is pinned
     to (``sched_setaffinity`` before JAX starts)."""
@@ -366,12 +374,14 @@ def _scaling_run(n, spp, extra_env=None, cache_dir=None, cores=None):
     env.setdefault("JAX_PLATFORMS", "cpu")
     if cache_dir:  # the runs share compiled kernels (their compile time is excluded anyway)
         env.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = _xla_flags()
     env.pop("CRABGAIT_BENCH_CPUS", None)
     if cores:
         env["CRABGAIT_BENCH_CPUS"] = ",".join(str(c) for c in cores)
     if extra_env:
         env.update(extra_env)
+    if not env["XLA_FLAGS"]:
+        env.pop("XLA_FLAGS")
     with tempfile.TemporaryDirectory() as d:
         p = subprocess.run([sys.executable, "-c", _SCALING_SCRIPT, str(n), d, str(spp)],
                            capture_output=True, text=True, env=env)
@@ -399,6 +409,8 @@ def bench_time_to_answer(quick: bool, log=print) -> dict:
     with tempfile.TemporaryDirectory(prefix="crabgait-bench-tta-") as d:
         env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "XLA_FLAGS")}
         env.update(CRABGAIT_CACHE_DIR=str(Path(d) / "cache"), JAX_PLATFORMS="cpu")
+        if _xla_flags():
+            env["XLA_FLAGS"] = _xla_flags()
         for label, cfg in (("cold", raw), ("warm", other)):
             path = Path(d) / f"{label}.toml"
             path.write_text(_to_toml(cfg))
@@ -555,7 +567,7 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
         log("bench: devices ...")
         # at the pipeline's samples per phase, so that its CPU time / wall time is the headroom;
         # each a fresh interpreter, the four kinds interleaved, medians of dev_rep rounds
-        two_flags = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+        two_flags = {"XLA_FLAGS": _xla_flags("--xla_force_host_platform_device_count=2")}
         cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
         kinds = {"one": ({}, None), "two": (two_flags, None)}
         if len(cpus) >= 2:  # the same pair with one core per device: 1 device on 1 core, 2 on 2

@@ -1,10 +1,23 @@
-"""Strict JAX for every test: float64, no implicit rank promotion, CPU only."""
+"""Strict JAX for every test: float64, no implicit rank promotion, CPU only.
+
+The suite compiles XLA's CPU code with LLVM at -O0 (``--xla_backend_optimization_level=0``,
+inherited by the CLI subprocesses the tests start): the tests are compile-bound, and this cuts
+the suite's wall time by a fifth (998 s → 801 s on this project's 2-core machine, one run each).
+The same XLA operations run in the same order; only LLVM's code generation differs, which moved
+float32 results in the last bit (≤ 2e-7 on the smoke sweep's metrics, measured), far below
+every tolerance here, and the bit-for-bit comparisons compare runs compiled alike.
+``CRABGAIT_TEST_FULL_OPT=1 make test`` runs the suite at the shipped level (passes too).
+"""
 
 import os
 
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+if not os.environ.get("CRABGAIT_TEST_FULL_OPT"):
+    _flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in _flags:
+        os.environ["XLA_FLAGS"] = (_flags + " --xla_backend_optimization_level=0").strip()
 # One persistent compilation cache for the session, shared with the CLI subprocesses the tests
 # start: the same kernels are compiled once.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="crabgait-jax-cache-"))

@@ -11,6 +11,7 @@ import time
 from helpers import assert_same_bits as _same
 from helpers import results as _results
 from helpers import tiny_sweep
+from helpers import xla_flags
 
 
 def _port():
@@ -22,7 +23,7 @@ def _port():
 def _env(tmp_path, **kw):
     # the session's compile cache (conftest): the tiny sweep's kernel is compiled once for the suite
     env = {k: v for k, v in os.environ.items() if not k.startswith("CRABGAIT_") and k != "XLA_FLAGS"}
-    env.update(JAX_PLATFORMS="cpu", **kw)
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(), **kw)
     return env
 
 

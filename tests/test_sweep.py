@@ -10,6 +10,8 @@ import time
 import numpy as np
 import pytest
 
+from helpers import xla_flags
+
 from crabgait_jax.config import ConfigError
 from crabgait_jax.sweep import parse_sweep_config, run_sweep
 
@@ -147,7 +149,7 @@ def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):
 
 def _env(tmp_path, **extra):
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = xla_flags()  # the suite's, without a device count
     env.update(extra)
     return env
 
@@ -191,7 +193,7 @@ def test_two_forced_host_devices_identical(tmp_path):
     one = subprocess.run(_sweep_cmd(cfg, tmp_path / "one"), env=_env(tmp_path), capture_output=True, text=True)
     assert one.returncode == 0, one.stderr
     two = subprocess.run(_sweep_cmd(cfg, tmp_path / "two"),
-                         env=_env(tmp_path, XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+                         env=_env(tmp_path, XLA_FLAGS=xla_flags("--xla_force_host_platform_device_count=2")),
                          capture_output=True, text=True)
     assert two.returncode == 0, two.stderr
     assert "on 2 device(s)" in two.stdout and "on 1 device(s)" in one.stdout

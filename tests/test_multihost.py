@@ -11,7 +11,6 @@ import time
 from helpers import assert_same_bits as _same
 from helpers import results as _results
 from helpers import tiny_sweep
-from helpers import xla_flags
 
 
 def _port():
@@ -21,9 +20,11 @@ def _port():
 
 
 def _env(tmp_path, **kw):
-    # the session's compile cache (conftest): the tiny sweep's kernel is compiled once for the suite
+    # a compile cache of its own and XLA's default flags: JAX writes a cache entry in place (no
+    # lock unless the cache has a size limit), and a pair that shared the suite's cache aborted
+    # once in CI while other tests wrote the same kernel (the likely cause; not reproduced alone)
     env = {k: v for k, v in os.environ.items() if not k.startswith("CRABGAIT_") and k != "XLA_FLAGS"}
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(), **kw)
+    env.update(CRABGAIT_CACHE_DIR=str(tmp_path / "cache"), JAX_PLATFORMS="cpu", **kw)
     return env
 
 

@@ -187,7 +187,7 @@ def test_kill_9_and_resume_is_bit_identical(tmp_path):
 
 
 def test_two_forced_host_devices_identical(tmp_path):
-    raw = _cfg(gaits=["3c"], chunk_size=8)  # (the one-device kernel is the kill test's: cached)
+    raw = _cfg(gaits=["4c"], chunk_size=8)
     cfg = tmp_path / "d.toml"
     cfg.write_text(_toml(raw))
     one = subprocess.run(_sweep_cmd(cfg, tmp_path / "one"), env=_env(tmp_path), capture_output=True, text=True)

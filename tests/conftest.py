@@ -2,7 +2,8 @@
 
 The suite compiles XLA's CPU code with LLVM at -O0 (``--xla_backend_optimization_level=0``,
 inherited by the CLI subprocesses the tests start): the tests are compile-bound, and this cuts
-the suite's wall time by a fifth (998 s → 801 s on this project's 2-core machine, one run each).
+the suite's wall time by 15-20 % (pytest 998 s at -O3, 801 s and 847 s at -O0, this project's
+2-core machine, the same day).
 The same XLA operations run in the same order; only LLVM's code generation differs, which moved
 float32 results in the last bit (≤ 2e-7 on the smoke sweep's metrics, measured), far below
 every tolerance here, and the bit-for-bit comparisons compare runs compiled alike.

@@ -537,7 +537,7 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     sched = get_schedule("4c")
     if quick:
         sizes = dict(fk=2048, ik=2048, ik_verdicts=1024, sets=512, spp=4, rep=3, loop=2, loop_c=1000,
-                     scaling=[1000, 4000], scaling_spp=4, dev_n=8000, dev_rep=1, trans_n=1 << 18)
+                     scaling=[500, 2000], scaling_spp=4, dev_n=2048, dev_rep=1, trans_n=1 << 18)
     else:
         sizes = dict(fk=65536, ik=4096, ik_verdicts=4096, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
                      scaling=[1000, 10000, 100000, 1000000, 10000000], scaling_spp=4, dev_n=100000,

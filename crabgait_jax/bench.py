@@ -367,6 +367,14 @@ def _xla_flags(*extra: str) -> str:
     return " ".join(kept + list(extra))
 
 
+def _set_xla_flags(env: dict) -> dict:
+    """``env`` with :func:`_xla_flags` as its ``XLA_FLAGS`` (none when that is empty)."""
+    env.pop("XLA_FLAGS", None)
+    if _xla_flags():
+        env["XLA_FLAGS"] = _xla_flags()
+    return env
+
+
 def _scaling_run(n, spp, extra_env=None, cache_dir=None, cores=None):
     """One sweep of ``n`` random sets in a fresh interpreter; ``cores``: the CPU ids it is pinned
     to (``sched_setaffinity`` before JAX starts)."""
@@ -374,14 +382,12 @@ def _scaling_run(n, spp, extra_env=None, cache_dir=None, cores=None):
     env.setdefault("JAX_PLATFORMS", "cpu")
     if cache_dir:  # the runs share compiled kernels (their compile time is excluded anyway)
         env.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir)
-    env["XLA_FLAGS"] = _xla_flags()
+    _set_xla_flags(env)
     env.pop("CRABGAIT_BENCH_CPUS", None)
     if cores:
         env["CRABGAIT_BENCH_CPUS"] = ",".join(str(c) for c in cores)
     if extra_env:
         env.update(extra_env)
-    if not env["XLA_FLAGS"]:
-        env.pop("XLA_FLAGS")
     with tempfile.TemporaryDirectory() as d:
         p = subprocess.run([sys.executable, "-c", _SCALING_SCRIPT, str(n), d, str(spp)],
                            capture_output=True, text=True, env=env)
@@ -407,10 +413,8 @@ def bench_time_to_answer(quick: bool, log=print) -> dict:
     other = {**raw, "fixed": {**raw.get("fixed", {}), **_OTHER_VALUES}}
     out = {"config": name, "gaits": list(raw["gaits"])}
     with tempfile.TemporaryDirectory(prefix="crabgait-bench-tta-") as d:
-        env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "XLA_FLAGS")}
+        env = _set_xla_flags({k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"})
         env.update(CRABGAIT_CACHE_DIR=str(Path(d) / "cache"), JAX_PLATFORMS="cpu")
-        if _xla_flags():
-            env["XLA_FLAGS"] = _xla_flags()
         for label, cfg in (("cold", raw), ("warm", other)):
             path = Path(d) / f"{label}.toml"
             path.write_text(_to_toml(cfg))

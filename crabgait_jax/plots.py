@@ -229,9 +229,10 @@ def heatmaps(jobs: list, blit: bool = True) -> list:
 
     ``blit`` (default): what every map of a grid shares — the axes' frame, ticks, tick labels and
     axis labels, about two thirds of the drawing — is rendered once and restored for each map;
-    then the mesh, the zero contour, the spines, the title and the colour bar are drawn over it
-    and the pixels written as PNG. ``blit=False`` draws each map in full (``savefig``): the same
-    pixels (tested), about 2.5 x slower (a sweep's 30 maps: 2.7 s against 1.1 s, this 2-core CPU)."""
+    then the mesh, the tick marks, the zero contour, the spines, the title and the colour bar are
+    drawn over it in a full draw's order and the pixels written as PNG. ``blit=False`` draws each
+    map in full (``savefig``): the same pixels (tested), about 1.8 x slower (the default sweep's 30
+    maps: 2.09 s against 1.15 s, this 2-core CPU)."""
     from PIL import Image
 
     fig = plt.figure(figsize=(6, 4.5), dpi=_HEATMAP_DPI)

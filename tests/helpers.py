@@ -1,15 +1,10 @@
 """Shared by the tests that run sweeps in subprocesses: a tiny one-gait sweep and result checks."""
 
-import os
-
 import numpy as np
 
-
-def xla_flags(*extra: str) -> str:
-    """The suite's ``XLA_FLAGS`` (conftest: LLVM -O0) followed by ``extra``: for subprocesses that
-    set their own flags, so that every run of one comparison compiles the same way."""
-    return " ".join([f for f in os.environ.get("XLA_FLAGS", "").split()
-                     if not f.startswith("--xla_force_host_platform_device_count")] + list(extra))
+# the suite's XLA_FLAGS (conftest: LLVM -O0) without a forced device count, followed by extra
+# flags: for subprocesses that set their own, so that every run of one comparison compiles alike
+from crabgait_jax.bench import _xla_flags as xla_flags  # noqa: F401
 
 
 def tiny_sweep(stride="start = 0.1\nstop = 0.5\nnum = 5", heights="[0.5, 0.6]", chunk_size=4) -> str:

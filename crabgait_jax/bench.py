@@ -128,9 +128,11 @@ print(json.dumps(out))
     return out
 
 
-def bench_ik(robot, n, repeats, lm_iterations=30):
+def bench_ik(robot, n, repeats, lm_iterations=30, lm_n=None):
     """The default ``solve_ik(robot, feet)`` (float32) against a generic jacfwd
-    Levenberg-Marquardt on the same ``n`` robots of reachable targets (:func:`ik_targets`)."""
+    Levenberg-Marquardt on the same ``n`` robots of reachable targets (:func:`ik_targets`); the
+    generic solver on the first ``lm_n`` of them (default all: it runs ~250 robots/s, so the
+    quick bench gives it a smaller batch of the same targets)."""
     import jax
     import jax.numpy as jnp
 
@@ -167,13 +169,16 @@ def bench_ik(robot, n, repeats, lm_iterations=30):
         return jnp.stack([jax.vmap(lambda x, i=i: lm_leg(x, i))(t[:, i]) for i in range(6)], 1)
 
     lmj = jax.jit(lm)
-    # the same batch, fewer repeats: the generic solver is ~500 x slower (tens of s per call)
-    t_lm = _median_time(lambda: lmj(targets).block_until_ready(), max(2, repeats // 3))
-    ql = lmj(targets)
-    err_lm = jnp.linalg.norm(foot_positions(robot, ql) - targets, axis=-1)
+    lm_n = n if lm_n is None else min(int(lm_n), n)
+    lm_t = targets[:lm_n]
+    # fewer repeats: the generic solver is ~250 x slower (tens of s per call of the full batch)
+    t_lm = _median_time(lambda: lmj(lm_t).block_until_ready(), max(2, repeats // 3))
+    ql = lmj(lm_t)
+    err_lm = jnp.linalg.norm(foot_positions(robot, ql) - lm_t, axis=-1)
     conv_lm = float(jnp.mean(err_lm < 1e-6))
-    return {"crabgait_per_s": n / t_cg, "generic_lm_per_s": n / t_lm, "crabgait_converged": conv_cg,
-            "generic_lm_converged": conv_lm, "batch": n, "generic_lm_iterations": lm_iterations,
+    return {"crabgait_per_s": n / t_cg, "generic_lm_per_s": lm_n / t_lm, "crabgait_converged": conv_cg,
+            "generic_lm_converged": conv_lm, "batch": n, "generic_lm_batch": lm_n,
+            "generic_lm_iterations": lm_iterations,
             "tolerance_m": 1e-6, "method": "solve_ik default (complete closed form)",
             "targets": "FK of random joints in the middle 60 % of every range"}
 
@@ -540,17 +545,17 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     robot = load_robot("cr200").astype("float32")
     sched = get_schedule("4c")
     if quick:
-        sizes = dict(fk=2048, ik=2048, ik_verdicts=1024, sets=512, spp=4, rep=3, loop=2, loop_c=1000,
+        sizes = dict(fk=2048, ik=2048, ik_lm=256, ik_verdicts=1024, sets=512, spp=4, rep=3, loop=2, loop_c=1000,
                      scaling=[500, 2000], scaling_spp=4, dev_n=2048, dev_rep=1, trans_n=1 << 18)
     else:
-        sizes = dict(fk=65536, ik=4096, ik_verdicts=4096, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
+        sizes = dict(fk=65536, ik=4096, ik_lm=4096, ik_verdicts=4096, sets=4096, spp=16, rep=7, loop=5, loop_c=20000,
                      scaling=[1000, 10000, 100000, 1000000, 10000000], scaling_spp=4, dev_n=100000,
                      dev_rep=5, trans_n=1 << 20)
     res = {"quick": quick, "sizes": sizes}
     log("bench: FK ...")
     res["fk"] = bench_fk(robot, sizes["fk"], sizes["rep"], sizes["loop_c"])
     log("bench: IK ...")
-    res["ik"] = bench_ik(robot, sizes["ik"], sizes["rep"])
+    res["ik"] = bench_ik(robot, sizes["ik"], sizes["rep"], lm_n=sizes["ik_lm"])
     res["ik"]["verdicts"] = ik_verdicts(sizes["ik_verdicts"])
     v = res["ik"]["verdicts"]
     log(f"  IK verdicts (float64, {v['leg_targets']} leg targets): "

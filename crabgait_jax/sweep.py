@@ -400,16 +400,21 @@ def set_values(cfg: SweepConfig, index: np.ndarray) -> dict:
 def evaluate_sets(cfg: SweepConfig, gait_index: int, full: dict) -> dict:
     """The sweep kernel's metrics ``{metric: (n,)}`` of parameter sets ``full`` (SI, as from
     :func:`set_values`, any values): the same compiled program and padding rule as the sweep,
-    on the default device."""
+    on the default device. The inputs are committed to that device, as the sweep's shards are:
+    jit compiles a program per input placement, so this finds the sweep's executable in the
+    compile cache (``crabgait validate`` after a sweep: no kernel compile)."""
+    import jax
+
     from .robot import load_robot
 
     robot = load_robot(cfg.robot).astype(cfg.dtype)
     kernel = make_kernel(robot, _schedules(cfg)[gait_index], cfg)
     n = len(next(iter(full.values())))
+    dev = jax.devices()[0]
     out = []
     for lo in range(0, n, CALL_SETS):
         idx = np.minimum(np.arange(lo, lo + CALL_SETS), n - 1)  # pad with the last set
-        res = kernel({k: np.asarray(v)[idx].astype(cfg.dtype) for k, v in full.items()})
+        res = kernel(jax.device_put({k: np.asarray(v)[idx].astype(cfg.dtype) for k, v in full.items()}, dev))
         out.append({k: np.asarray(v)[:min(CALL_SETS, n - lo)] for k, v in res.items()})
     return {k: np.concatenate([o[k] for o in out]) for k in RESULT_METRICS}
 

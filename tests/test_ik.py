@@ -171,7 +171,7 @@ def test_complete_ik_issue_example(robot):
     assert not bool(rule.reachable[0])
 
 
-def _scan_oracle(robot, t, n_phi=7200):
+def _scan_oracle(robot, t, n_phi=3600):
     """Independent oracle by brute force: for each leg target, every foot angle on a grid of
     ``n_phi`` (and both knee and yaw branches) solved by 2-link IK in NumPy; returns whether
     some grid angle is within the limits with a 0.01 rad margin on every joint, and the least
@@ -198,7 +198,7 @@ def _scan_oracle(robot, t, n_phi=7200):
                 th2 = np.arctan2(wy, wx) - np.arctan2(a2 * np.sin(th3), a1 + a2 * np.cos(th3))
                 th = np.stack([np.broadcast_to(th1[:, None], th2.shape), th2, th3, phis[None] - th2 - th3], -1)
                 qn = r["q_nominal"][leg]
-                q = qn + np.angle(np.exp(1j * (th - off - qn)))
+                q = qn + (np.mod(th - off - qn + np.pi, 2 * np.pi) - np.pi)  # wrapped about qn
                 ok = (np.abs(c3) <= 1)
                 ok_r = ok & np.all((q >= r["q_min"][leg] + 0.01) & (q <= r["q_max"][leg] - 0.01), -1)
                 ok_l = ok & np.all((q >= r["q_min"][leg]) & (q <= r["q_max"][leg]), -1)

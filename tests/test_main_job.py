@@ -1,6 +1,7 @@
 """The README's first command: the main job on the embedded default config, and the demo."""
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -11,8 +12,14 @@ import numpy as np
 def test_main_job_default_sweep(tmp_path):
     """`make run` runs `crabgait sweep default --out results/default`; the same command here."""
     out = tmp_path / "default"
+    # at the shipped optimisation level, not the suite's -O0 (tests/conftest.py): as `make run`
+    # compiles it, and 4608 sets run ~6 x slower at -O0 than its compile saves (measured: 30.7 s
+    # against 25.3 s for this test alone)
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                     if not f.startswith("--xla_backend_optimization_level"))
+    env = {**os.environ, "XLA_FLAGS": flags}
     p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", "default", "--out", str(out)],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "4608 parameter sets (6 gaits x 768)" in p.stdout
     table = [ln for ln in p.stdout.splitlines() if re.match(r"^(5d|5c|4d|4c|3d|3c)\s+\d+", ln)]
@@ -27,7 +34,7 @@ def test_main_job_default_sweep(tmp_path):
     assert len(list((out / "heatmaps").glob("*.png"))) == 30 and (out / "pareto.png").exists()
     # running it again resumes: nothing is recomputed
     p2 = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", "default", "--out", str(out)],
-                        capture_output=True, text=True)
+                        capture_output=True, text=True, env=env)
     assert p2.returncode == 0 and "0 of 6 chunks computed (6 resumed)" in p2.stdout, p2.stdout
 
 

@@ -23,7 +23,7 @@ def _env(tmp_path, **kw):
     # a compile cache of its own and XLA's default flags: JAX writes a cache entry in place (no
     # lock unless the cache has a size limit), and a pair that shared the suite's cache aborted
     # once in CI while other tests wrote the same kernel (the likely cause; not reproduced alone)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("CRABGAIT_") and k != "XLA_FLAGS"}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CRABGAIT_")}
     env.update(CRABGAIT_CACHE_DIR=str(tmp_path / "cache"), JAX_PLATFORMS="cpu", **kw)
     return env
 

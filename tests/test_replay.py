@@ -6,6 +6,7 @@ and the replay / validate CLIs."""
 import dataclasses
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -258,12 +259,18 @@ def test_validate_cli(tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(tiny_sweep(stride="start = 0.1\nstop = 0.9\nnum = 4", heights="[0.45]", chunk_size=8))
     out = tmp_path / "val"
+    cache = tmp_path / "cache"  # a compile cache of their own: the validation adds no sweep kernel
+    env = {**os.environ, "CRABGAIT_CACHE_DIR": str(cache)}
+    kernels = []
     for argv in (["sweep", str(cfg), "--out", str(tmp_path / "sw"), "--quiet"],
                  ["validate", str(tmp_path / "sw"), "--sample", "4", "--out", str(out),
                   "--backend", "mujoco", "--quiet", "--batch", "3"]):  # two batches
         p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", *argv], capture_output=True,
-                           text=True)
+                           text=True, env=env)
         assert p.returncode == 0, p.stderr
+        kernels.append(sorted(f.name for f in cache.glob("jit_call-*")))
+    # the static verdicts re-evaluated by the sweep's own executable, found in the cache
+    assert len(kernels[0]) == 1 and kernels[1] == kernels[0], kernels
     v = json.loads((out / "validation.json").read_text())
     assert v["n"] == 4 and sum(v["confusion"].values()) == 4
     assert set(v["confusion"]) == {"feasible_stable", "feasible_upset", "infeasible_stable",

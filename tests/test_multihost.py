@@ -20,9 +20,10 @@ def _port():
 
 
 def _env(tmp_path, **kw):
-    # a compile cache of its own and XLA's default flags: JAX writes a cache entry in place (no
-    # lock unless the cache has a size limit), and a pair that shared the suite's cache aborted
-    # once in CI while other tests wrote the same kernel (the likely cause; not reproduced alone)
+    # a compile cache of its own (the suite's -O0 flags kept: 64 s alone against 86 s at the
+    # shipped level): JAX writes a cache entry in place (no lock unless the cache has a size
+    # limit), and a pair that shared the suite's cache aborted once in CI while other tests wrote
+    # the same kernel (the likely cause; not reproduced alone)
     env = {k: v for k, v in os.environ.items() if not k.startswith("CRABGAIT_")}
     env.update(CRABGAIT_CACHE_DIR=str(tmp_path / "cache"), JAX_PLATFORMS="cpu", **kw)
     return env

@@ -386,7 +386,8 @@ def _scaling_run(n, spp, extra_env=None, cache_dir=None, cores=None):
     env = dict(os.environ)
     env.setdefault("JAX_PLATFORMS", "cpu")
     if cache_dir:  # the runs share compiled kernels (their compile time is excluded anyway)
-        env.setdefault("JAX_COMPILATION_CACHE_DIR", cache_dir)
+        env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
+        env.pop("CRABGAIT_CACHE_DIR", None)
     _set_xla_flags(env)
     env.pop("CRABGAIT_BENCH_CPUS", None)
     if cores:
@@ -566,7 +567,12 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     res["pipeline"] = bench_pipeline(robot, sched, sizes["sets"], sizes["spp"], sizes["rep"], sizes["loop"])
     res["compile"] = res["pipeline"].pop("compile")  # the sweep kernel's, measured there
     res["compile_s"] = res["compile"]["compile_s"]
-    with tempfile.TemporaryDirectory(prefix="crabgait-bench-cache-") as cache:
+    import jax
+
+    with tempfile.TemporaryDirectory(prefix="crabgait-bench-cache-") as tmp_cache:
+        # the fresh interpreters use this process's compile cache when it has one (the CLI's, or
+        # the caller's): the pipeline row's kernel compiled above is the scaling runs' program
+        cache = jax.config.jax_compilation_cache_dir or tmp_cache
         log("bench: scaling ...")
         res["scaling"] = []
         for n in sizes["scaling"]:

@@ -733,7 +733,7 @@ def cmd_bench(args) -> int:
 
 def _register_bench(sub):
     b = sub.add_parser("bench", parents=[_common()], help="side-by-side benchmark: FK, IK, pipeline, compile, scaling, devices")
-    b.add_argument("--quick", action="store_true", help="small sizes, under 2 minutes")
+    b.add_argument("--quick", action="store_true", help="small sizes (about 2.5 minutes on a 2-core CPU)")
     b.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
     b.set_defaults(func=cmd_bench)
 

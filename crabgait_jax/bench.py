@@ -131,8 +131,8 @@ print(json.dumps(out))
 def bench_ik(robot, n, repeats, lm_iterations=30, lm_n=None):
     """The default ``solve_ik(robot, feet)`` (float32) against a generic jacfwd
     Levenberg-Marquardt on the same ``n`` robots of reachable targets (:func:`ik_targets`); the
-    generic solver on the first ``lm_n`` of them (default all: it runs ~250 robots/s, so the
-    quick bench gives it a smaller batch of the same targets)."""
+    generic solver on the first ``lm_n`` of them (default all; it is 250-350 x slower, so the
+    quick bench gives it a smaller batch of the same targets: its rate is per robot)."""
     import jax
     import jax.numpy as jnp
 
@@ -171,7 +171,7 @@ def bench_ik(robot, n, repeats, lm_iterations=30, lm_n=None):
     lmj = jax.jit(lm)
     lm_n = n if lm_n is None else min(int(lm_n), n)
     lm_t = targets[:lm_n]
-    # fewer repeats: the generic solver is ~250 x slower (tens of s per call of the full batch)
+    # fewer repeats: the generic solver is 250-350 x slower (seconds per call of the full batch)
     t_lm = _median_time(lambda: lmj(lm_t).block_until_ready(), max(2, repeats // 3))
     ql = lmj(lm_t)
     err_lm = jnp.linalg.norm(foot_positions(robot, ql) - lm_t, axis=-1)
@@ -387,7 +387,6 @@ def _scaling_run(n, spp, extra_env=None, cache_dir=None, cores=None):
     env.setdefault("JAX_PLATFORMS", "cpu")
     if cache_dir:  # the runs share compiled kernels (their compile time is excluded anyway)
         env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
-        env.pop("CRABGAIT_CACHE_DIR", None)
     _set_xla_flags(env)
     env.pop("CRABGAIT_BENCH_CPUS", None)
     if cores:

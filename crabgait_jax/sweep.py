@@ -271,7 +271,7 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
     ``"shared"``, one program for every gait of the sweep with the schedule as data
     (:class:`crabgait_jax.trajectory.ScheduleTables`, every gait's cycle padded to the longest,
     margins on all six feet with contact masks: one compilation, more arithmetic per set). Both
-    give the same metrics (tested: float64 to 1e-15; float32 within rounding).
+    give the same metrics (tested: float64 to 1e-13; float32 within rounding).
 
     The driver runs this one program on every device, each on its shard of the batch (placed by
     a ``NamedSharding``): the same per-device code on one device or many, so results are

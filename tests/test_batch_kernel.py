@@ -124,8 +124,11 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
 def test_shared_program_equals_per_gait_program(robot):
     """One program for every gait (the schedule as data, every cycle padded cyclically to the
     longest, margins on six feet with contact masks) gives the per-gait programs' metrics: float64
-    to 1e-15 (the soft companions, sums over the cycle's own samples, to 1e-13), verdicts
-    identical; gaits padded by a whole number of cycles (3c) and by a part of one (4c: 12 samples
+    to 1e-13 (within 1e-15 under XLA's default CPU fusion emitters; up to 1.4e-14 on
+    force_angle_min under the legacy emitters the suite compiles with, which order a few float
+    operations differently in the two programs; the soft companions, sums over the cycle's own
+    samples, to 1e-11: 1.3e-13 measured there),
+    verdicts identical; gaits padded by a whole number of cycles (3c) and by a part of one (4c: 12 samples
     into 32; unpadded tables are the optimiser's, tested there)."""
     from crabgait_jax.params import to_model
     from crabgait_jax.pipeline import cycle_metrics_batch
@@ -143,7 +146,7 @@ def test_shared_program_equals_per_gait_program(robot):
             if b[k].dtype == bool:
                 np.testing.assert_array_equal(b[k], a[k], err_msg=f"{gait} {k}")
             else:  # the soft companions sum over samples: the padding is masked out of them
-                tol = 1e-13 if k.endswith("_soft") else 1e-15
+                tol = 1e-11 if k.endswith("_soft") else 1e-13
                 np.testing.assert_allclose(np.asarray(b[k]), np.asarray(a[k]), rtol=tol, atol=tol,
                                            err_msg=f"{gait} {k}")
         feas = np.asarray(b["feasible"])

@@ -12,12 +12,12 @@ import numpy as np
 def test_main_job_default_sweep(tmp_path):
     """`make run` runs `crabgait sweep default --out results/default`; the same command here."""
     out = tmp_path / "default"
-    # at the shipped optimisation level, not the suite's -O0 (tests/conftest.py), as `make run`
+    # at the shipped optimisation level and emitters, not the suite's (tests/conftest.py), as `make run`
     # compiles it: -O0 saves 4 s of compile here but runs the 4608 sets 6 x slower (measured, the
     # sweep alone: compile 10.8 s / run 18.0 s at -O0, 15.0 s / 2.8 s shipped; this test 30.7 s
     # against 25.3 s)
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
-                     if not f.startswith("--xla_backend_optimization_level"))
+                     if not f.startswith(("--xla_backend_optimization_level", "--xla_cpu_use_fusion_emitters")))
     env = {**os.environ, "XLA_FLAGS": flags}
     p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", "default", "--out", str(out)],
                        capture_output=True, text=True, env=env)

@@ -6,14 +6,31 @@ cycle reductions → sweep / optimise → files & plots.
 
 __version__ = "0.1.0"
 
-from .config import ConfigError
-from .ik import IKResult, solve_ik, solve_ik_closed_form, solve_ik_numerical
-from .kinematics import forward_kinematics, leg_frames, leg_jacobian, link_coms, robot_com
-from .mjcf import to_mjcf
-from .robot import Robot, load_robot
+# The public names load their modules on first use (PEP 562), so that importing a submodule that
+# needs no JAX (the plot workers: :mod:`crabgait_jax._plot_worker`) does not start JAX's import.
+_EXPORTS = {
+    "ConfigError": "config", "solve_ik": "ik", "solve_ik_closed_form": "ik",
+    "solve_ik_numerical": "ik", "IKResult": "ik", "forward_kinematics": "kinematics",
+    "leg_frames": "kinematics", "leg_jacobian": "kinematics", "link_coms": "kinematics",
+    "robot_com": "kinematics", "to_mjcf": "mjcf", "Robot": "robot", "load_robot": "robot",
+}
 
 __all__ = [
     "__version__", "ConfigError", "Robot", "load_robot", "forward_kinematics", "leg_frames",
     "leg_jacobian", "link_coms", "robot_com", "solve_ik", "solve_ik_closed_form",
     "solve_ik_numerical", "IKResult", "to_mjcf",
 ]
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        import importlib
+
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

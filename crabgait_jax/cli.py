@@ -568,14 +568,19 @@ def cmd_sweep(args) -> int:
     cfg = load_sweep_config(args.config)
     _out_dir(args.out)
     cpu_devices = _host_devices(args.host_devices, cfg.chunk_size)
-    _setup_distributed()
-    _setup_jax(cfg.dtype == "float64", cpu_devices)
-    progress = None if not args.quiet else False
-    if os.environ.get("CI"):
-        progress = False
-    print(f"sweep {cfg.file}: {cfg.total} parameter sets ({len(cfg.gaits)} gaits x {cfg.per_gait}), "
-          f"chunks of {cfg.chunk_size}, {cfg.dtype} -> {args.out}", flush=True)
-    summary = run_sweep(cfg, args.out, overwrite=args.overwrite, progress=progress)
+    from ._plot_worker import PlotWorkers
+    from .sweep import default_plot_workers
+
+    # started first: their matplotlib import runs beside JAX's start-up and the sweep
+    with PlotWorkers(default_plot_workers()) as workers:
+        _setup_distributed()
+        _setup_jax(cfg.dtype == "float64", cpu_devices)
+        progress = None if not args.quiet else False
+        if os.environ.get("CI"):
+            progress = False
+        print(f"sweep {cfg.file}: {cfg.total} parameter sets ({len(cfg.gaits)} gaits x {cfg.per_gait}), "
+              f"chunks of {cfg.chunk_size}, {cfg.dtype} -> {args.out}", flush=True)
+        summary = run_sweep(cfg, args.out, overwrite=args.overwrite, progress=progress, plot_workers=workers)
     comp = sum(summary["compile_s"].values())
     if "best_feasible" not in summary:  # a multi-host run's other processes: process 0 reports
         print(f"process {os.environ.get('CRABGAIT_PROCESS_ID')}: {summary['computed_chunks']} chunks "

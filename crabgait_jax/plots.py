@@ -16,7 +16,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .robot import LEG_NAMES  # noqa: E402
+# (no JAX here: the leg names are imported where they are drawn, so that the plot workers of a
+# sweep, which import this module, start without JAX)
 
 __all__ = ["gait_diagram", "joint_traces", "stick_figure", "animate_run", "margin_traces",
            "plot_run", "heatmap", "heatmaps", "pareto", "world_frames", "replay_plot",
@@ -40,6 +41,8 @@ def gait_diagram(ax, t, contact, gait=None, gait_names=None, title="Gait diagram
         for a, b in _segments_of(~np.asarray(contact)[:, leg]):
             t1 = t[b] if b < t.size else t[-1] + dt
             ax.barh(leg, t1 - t[a], left=t[a], height=0.6, color=_COLORS[leg % 10])
+    from .robot import LEG_NAMES
+
     ax.set_yticks(range(6), [f"{i + 1} ({n})" for i, n in enumerate(LEG_NAMES)])
     ax.invert_yaxis()
     ax.set_xlabel("t [s]")
@@ -58,6 +61,8 @@ def gait_diagram(ax, t, contact, gait=None, gait_names=None, title="Gait diagram
 
 def joint_traces(ax, t, q, joint=1, title=None):
     """Angle of ``joint`` (0-based; 1 = joint 2) of each leg in degrees over time (Fig 11)."""
+    from .robot import LEG_NAMES
+
     for leg in range(6):
         ax.plot(t, np.degrees(np.asarray(q)[:, leg, joint]), label=f"{leg + 1} ({LEG_NAMES[leg]})",
                 color=_COLORS[leg % 10])
@@ -400,6 +405,8 @@ def replay_plot(path, rep: dict, title: str = "Replay: planned vs simulated") ->
     ax.plot(tr[live], sim[live, 2], color=_COLORS[0], label="simulated")
     _label_axes(ax, "t [s]", "z [m]", "Body height")
     ax = axes[1, 1]
+    from .robot import LEG_NAMES
+
     f = np.asarray(rep["record_contact_force"])
     for leg in range(6):
         ax.plot(tr[live], f[live, leg], color=_COLORS[leg], lw=1, label=f"{leg + 1} ({LEG_NAMES[leg]})")

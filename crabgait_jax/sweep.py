@@ -463,13 +463,42 @@ NPZ_MAX_SETS = 10**6  # results.npz is written up to this many sets; the store h
 
 def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
               progress: bool | None = None, log: Callable[[str], None] | None = None,
-              stop_after_chunks: int | None = None) -> dict:
+              stop_after_chunks: int | None = None, plot_workers=None) -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the summary dict.
 
     ``DIR/results.zarr`` (:mod:`crabgait_jax.store`) is written chunk by chunk and is the
     checkpoint: a resumed run recomputes exactly the chunks that are not provably this config's.
     ``stop_after_chunks`` stops after computing that many new chunks (for tests of resuming).
+    ``plot_workers``: the processes that draw the maps (:mod:`crabgait_jax._plot_worker`) — a
+    ``PlotWorkers`` the caller started (and closes), a count to start here (0: draw in this
+    process), or ``None``: :func:`default_plot_workers` of them.
     """
+    from ._plot_worker import PlotWorkers
+
+    own = not isinstance(plot_workers, PlotWorkers)
+    workers = PlotWorkers(default_plot_workers() if plot_workers is None else plot_workers) \
+        if own else plot_workers
+    try:
+        return _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, workers)
+    finally:
+        if own:
+            workers.close()
+
+
+def default_plot_workers() -> int:
+    """Plot workers a sweep starts by default: two (one on a single core), none on the processes
+    of a multi-host run other than the first or without matplotlib."""
+    import importlib.util
+
+    if os.environ.get("CRABGAIT_PROCESS_ID", "0") not in ("", "0"):
+        return 0
+    if importlib.util.find_spec("matplotlib") is None:
+        return 0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 2 if cores >= 2 else 1
+
+
+def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, workers) -> dict:
     import jax
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -635,7 +664,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | Path, overwrite: bool = False,
     from ._optional import MissingExtra
 
     try:
-        write_plots(cfg, store, out)
+        write_plots(cfg, store, out, workers)
         summary["plots"] = "written"
     except MissingExtra as e:  # the results stand without their pictures
         summary["plots"] = f"plots skipped: {e}"
@@ -667,12 +696,11 @@ def _best_of(cfg: SweepConfig, gi: int, m: dict) -> dict | None:
     return entry
 
 
-def write_plots(cfg: SweepConfig, store, out: Path):
+def write_plots(cfg: SweepConfig, store, out: Path, workers=None):
     """Heatmaps of every margin over each pair of grid axes per gait (the best over the other
     axes, infeasible cells grey) and the Pareto fronts, read from the results store one gait at
-    a time."""
-    from .plots import heatmaps, pareto
-
+    a time. ``workers``: a :class:`crabgait_jax._plot_worker.PlotWorkers` to draw them on (the
+    maps split between its processes, the front on the last), else drawn here."""
     hm = out / "heatmaps"
     jobs = []
     hm.mkdir(exist_ok=True)
@@ -708,8 +736,18 @@ def write_plots(cfg: SweepConfig, store, out: Path):
                         xlabel=grid_axes[i].name, ylabel=grid_axes[j].name,
                         title=f"{g}: {mname}" + (" (best over other axes)" if other else "")
                         + ", infeasible grey", mask=okz, zlabel=f"{mname} [{unit}]", cmap="RdYlGn"))
+    front = ("pareto", (out / "pareto.png", groups), {"title": "Feasible sets: speed vs fluid stability margin"})
+    if workers is not None and workers.procs:
+        # contiguous shares, one per worker (each renders a grid's shared frame once); the front
+        # goes to the first
+        cuts = np.linspace(0, len(jobs), len(workers.procs) + 1).round().astype(int)
+        shares = [jobs[a:b] for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+        workers.run([("heatmaps", (sh,), {}) for sh in shares] + [front])
+        return
+    from .plots import heatmaps, pareto
+
     heatmaps(jobs)
-    pareto(out / "pareto.png", groups, title="Feasible sets: speed vs fluid stability margin")
+    pareto(front[1][0], front[1][1], **front[2])
 
 
 def format_best_table(summary: dict) -> str:

@@ -74,6 +74,40 @@ def test_chunk_sizes_give_identical_results(tmp_path):
     assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 10
 
 
+def test_plot_workers_draw_the_files_this_process_would(tmp_path):
+    """A sweep's maps drawn by its plot worker processes (the default) are byte for byte the files
+    drawn here, also when the workers died before they were used (everything is then drawn here),
+    and the workers never import JAX."""
+    from helpers import tiny_sweep
+
+    from crabgait_jax._plot_worker import PlotWorkers
+    from crabgait_jax.sweep import open_finished, write_plots
+
+    from crabgait_jax.sweep import load_sweep_config
+
+    cfg_path = tmp_path / "s.toml"
+    cfg_path.write_text(tiny_sweep())
+    run_sweep(load_sweep_config(cfg_path), tmp_path / "w", progress=False, plot_workers=2)
+    cfg, store, _ = open_finished(tmp_path / "w")
+    (tmp_path / "here" / "heatmaps").mkdir(parents=True)
+    write_plots(cfg, store, tmp_path / "here")
+    with PlotWorkers(2) as dead:
+        for p in dead.procs:
+            p.kill()
+            p.wait()
+        (tmp_path / "dead" / "heatmaps").mkdir(parents=True)
+        write_plots(cfg, store, tmp_path / "dead", dead)
+    files = sorted(p.relative_to(tmp_path / "here") for p in (tmp_path / "here").rglob("*.png"))
+    assert len(files) == 5 + 1
+    for f in files:
+        want = (tmp_path / "here" / f).read_bytes()
+        assert (tmp_path / "w" / f).read_bytes() == want and (tmp_path / "dead" / f).read_bytes() == want, f
+    code = ("import sys\nfrom crabgait_jax._plot_worker import serve\nimport crabgait_jax.plots\n"
+            "print('jax' in sys.modules)\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0 and p.stdout.strip() == "False", p.stderr[-2000:]
+
+
 def test_blitted_heatmaps_are_the_pixels_of_full_draws(tmp_path):
     """The sweep's heatmaps restore each grid's frame, ticks and labels and draw only what
     changes: the same pixels as a full draw of every map (two grids and axis-name pairs, masked

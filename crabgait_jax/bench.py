@@ -296,7 +296,7 @@ def _bench_shared(robot, schedule, spp, blocks, repeats, per_gait_out) -> dict:
     t_compile = time.perf_counter() - t0
 
     def run():
-        return jax.block_until_ready([kern(blk, fn.tables) for blk in blocks])
+        return jax.block_until_ready([kern(blk, fn.stacked) for blk in blocks])
 
     t = _median_time(run, repeats)
     res = run()

@@ -302,9 +302,13 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
                                     cur, cfg.samples_per_phase, cfg.temperature)
             return {k: m[k] for k in metrics}
 
-        def kernel(flat, tables=None):  # {name: (CALL_SETS,)}, the tables as a dict (serializable)
+        def kernel(flat, tables=None):  # {name: (CALL_SETS,)}; the shared program's tables as a
+            # dict (serializable) with a leading axis of CALL_BLOCKS: each sub-batch's own gait
             split = {k: v.reshape(-1, BLOCK) for k, v in flat.items()}
-            out = jax.lax.map(lambda f: block(f, tables), split)
+            if tables is None:
+                out = jax.lax.map(lambda f: block(f, None), split)
+            else:
+                out = jax.lax.map(lambda a: block(*a), (split, tables))
             return {k: v.reshape(-1) for k, v in out.items()}
 
         from .kernel_store import exported_kernel
@@ -314,8 +318,8 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
                 "samples_per_phase": cfg.samples_per_phase, "temperature": cfg.temperature,
                 "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": metrics}
         if shared:
-            example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype), tabs),)
-            desc.update(kind="sweep_kernel_shared", samples=K)
+            example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct((CALL_BLOCKS,) + v.shape, v.dtype), tabs),)
+            desc.update(kind="sweep_kernel_shared", samples=K, tables="per_sub_batch")
         else:
             desc["schedule"] = dataclasses.asdict(schedule)
         fn = exported_kernel(kernel, example, desc, use_store=use_store)
@@ -325,17 +329,37 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
 
 
 class _WithTables:
-    """The shared program with one gait's tables bound: called (and lowered) like a per-gait
-    kernel, ``flat → metrics``."""
+    """The shared program with one gait's tables bound (to every sub-batch of a call): called
+    (and lowered) like a per-gait kernel, ``flat → metrics``; ``fn(flat, tables)`` is the program
+    itself, ``tables`` leaves ``(CALL_BLOCKS, ...)``: a gait per sub-batch (the sweep mixes gaits
+    in a call, :func:`_run_mixed`)."""
 
     def __init__(self, fn, tables):
         self.fn, self.tables = fn, tables
+        self.stacked = {k: np.ascontiguousarray(np.broadcast_to(v, (CALL_BLOCKS,) + v.shape))
+                        for k, v in tables.items()}
+        self._on = {}
+
+    def _tables_for(self, flat):
+        """The stacked tables on the device of ``flat`` when it is committed to one, as the
+        sweep's are (jit compiles a program per input placement; the sweep's cached one is then
+        the one used), else as NumPy."""
+        import jax
+
+        x = next(iter(flat.values()))
+        devs = x.devices() if isinstance(x, jax.Array) and getattr(x, "committed", False) else ()
+        if len(devs) != 1:
+            return self.stacked
+        d = next(iter(devs))
+        if d not in self._on:
+            self._on[d] = jax.device_put(self.stacked, d)
+        return self._on[d]
 
     def __call__(self, flat):
-        return self.fn(flat, self.tables)
+        return self.fn(flat, self._tables_for(flat))
 
     def lower(self, flat):
-        return self.fn.lower(flat, self.tables)
+        return self.fn.lower(flat, self._tables_for(flat))
 
 
 def _tables(schedule, cfg: SweepConfig, K: int):
@@ -573,7 +597,19 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     stopped = False
     pause = float(os.environ.get("CRABGAIT_CHUNK_PAUSE", "0") or 0)  # debugging / kill tests
     kernels = {}
-    for (gi, ci), need in zip(chunks, todo):
+    if cfg.program == "shared":  # every gait's sub-batches fill the same calls
+        jobs = [(gi, ci) for (gi, ci), need in zip(chunks, todo) if need]
+        for (gi, ci), need in zip(chunks, todo):
+            if not need:
+                bar.update(plan.ranges[ci][1] - plan.ranges[ci][0], cfg.gaits[gi])
+        if stop_after_chunks is not None and len(jobs) > stop_after_chunks:
+            jobs, stopped = jobs[:stop_after_chunks], True
+        compile_s, run_s, computed = _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding,
+                                                nproc, pid, is_main, bar, pause)
+        chunks_loop = []
+    else:
+        chunks_loop = list(zip(chunks, todo))
+    for (gi, ci), need in chunks_loop:
         g = cfg.gaits[gi]
         lo, hi = plan.ranges[ci]
         if not need:
@@ -620,12 +656,15 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
             time.sleep(pause)
         bar.update(hi - lo, g)
     bar.close()
+    if cfg.program == "shared":
+        block_times = {}
     for g, (first, *rest) in block_times.items():
         # the first call of a gait compiles its kernel (per device): its excess over a steady call
         calls = sum(n for _, n in rest) - 1
         steady = (sum(t for t, _ in rest) - first) / calls if calls > 0 else 0.0
         compile_s[g] = max(first - max(steady, 0.0), 0.0)
-    run_s = max(run_s - sum(compile_s.values()), 0.0)  # evaluation time, compilation excluded
+    if cfg.program != "shared":
+        run_s = max(run_s - sum(compile_s.values()), 0.0)  # evaluation time, compilation excluded
     if stopped:
         return {"stopped": True, "computed_chunks": computed}
     wall = time.perf_counter() - t_all
@@ -674,6 +713,115 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     store.finish({"summary": to_json({k: v for k, v in summary.items() if k not in prov})})
     _atomic.write_text(out / "summary.json", to_json(summary))
     return summary
+
+
+def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid, is_main, bar, pause):
+    """The shared program's sweep of the chunks ``jobs`` (``[(gait index, chunk index)]``, in
+    order): each chunk's sets are cut into sub-batches of ``BLOCK`` (its last one padded with its
+    last set), and the sub-batches of every chunk, whatever their gait, fill the calls in turn —
+    each sub-batch carries its own gait's schedule tables — so only the sweep's very last call is
+    padded past its last sub-batch (the default sweep: 4608 sets, 18 sub-batches, none padded;
+    per gait they would be 768 sets in calls of 512, a quarter of them padding). Each set runs
+    through the same sub-batch code as in a call of its gait alone, so the results are the same
+    bits whatever the chunking, the device count or the mix (tested). A chunk is written as soon
+    as its last sub-batch is back; one call computes while the next is prepared. Returns
+    ``(compile_s {gait: s} of the gaits computed, run_s, chunks computed)``."""
+    import jax
+
+    from .store import sets_for
+
+    if not jobs:
+        return {}, 0.0, 0
+    K = shared_samples(cfg)
+    fn = make_kernel(robot, schedules[jobs[0][0]], cfg).fn
+    tables = {}
+    n_blocks = C // BLOCK  # sub-batches per call, all devices
+    per, per_blocks = C // nproc, n_blocks // nproc
+
+    def blocks():  # (chunk state, sub-batch index, {name: (BLOCK,)}, gait index)
+        for gi, ci in jobs:
+            lo, hi = plan.ranges[ci]
+            n = hi - lo
+            sets = sets_for(cfg, lo, hi)
+            full = _flat_values(cfg, sets, n)
+            nb = -(-n // BLOCK)
+            idx = np.minimum(np.arange(nb * BLOCK), n - 1)  # pad with the last set
+            full = {k: np.asarray(v)[idx].astype(cfg.dtype) for k, v in full.items()}
+            job = {"gi": gi, "ci": ci, "n": n, "sets": sets, "nb": nb, "left": nb,
+                   "out": {k: [None] * nb for k in RESULT_METRICS}}
+            if gi not in tables:
+                tables[gi] = _tables(schedules[gi], cfg, K)
+            for b in range(nb):
+                yield job, b, {k: v[b * BLOCK:(b + 1) * BLOCK] for k, v in full.items()}, gi
+
+    def dispatch(call):
+        filled = call + [call[-1]] * (n_blocks - len(call))  # the last call: its last sub-batch again
+        flat = {k: np.concatenate([c[2][k] for c in filled]) for k in filled[0][2]}
+        tabs = {k: np.stack([tables[c[3]][k] for c in filled]) for k in tables[filled[0][3]]}
+        arr = {k: jax.make_array_from_process_local_data(sharding, v[pid * per:(pid + 1) * per])
+               for k, v in flat.items()}
+        tarr = {k: jax.make_array_from_process_local_data(sharding, v[pid * per_blocks:(pid + 1) * per_blocks])
+                for k, v in tabs.items()}
+        first = next(iter(arr.values()))
+        outs = []
+        for sh in sorted(first.addressable_shards, key=lambda sh: sh.index[0].start or 0):
+            on = lambda a: next(x for x in a.addressable_shards if x.device == sh.device).data  # noqa: E731
+            outs.append(fn({k: on(v) for k, v in arr.items()}, {k: on(v) for k, v in tarr.items()}))
+        return outs, call
+
+    computed = 0
+
+    def collect(outs, call):
+        nonlocal computed
+        res = _gather(outs)
+        if nproc > 1:
+            from jax.experimental import multihost_utils
+
+            res = multihost_utils.process_allgather(res, tiled=True)
+        res = {k: np.asarray(v) for k, v in res.items()}
+        for i, (job, b, _, _) in enumerate(call):
+            for k in RESULT_METRICS:
+                job["out"][k][b] = res[k][i * BLOCK:(i + 1) * BLOCK]
+            job["left"] -= 1
+            if job["left"] == 0:
+                got = {k: np.concatenate(v)[:job["n"]] for k, v in job["out"].items()}
+                if is_main:
+                    store.write_chunk(job["gi"], job["ci"], got, job["sets"])
+                computed += 1
+                if pause:
+                    time.sleep(pause)
+                bar.update(job["n"], cfg.gaits[job["gi"]])
+
+    t0 = time.perf_counter()
+    first_s, calls, pending, call = None, 0, [], []
+    for item in blocks():
+        call.append(item)
+        # (CRABGAIT_CHUNK_PAUSE, the kill tests' hook: every chunk its own calls, so that chunks
+        # are written one at a time with the pause between them)
+        if len(call) < n_blocks and not (pause and item[1] == item[0]["nb"] - 1):
+            continue
+        pending.append(dispatch(call))
+        call, calls = [], calls + 1
+        if first_s is None:  # the first call compiles (or loads) the program: timed on its own
+            jax.block_until_ready(pending[0][0])
+            first_s = time.perf_counter() - t0
+        while len(pending) > 1:
+            collect(*pending.pop(0))
+    if call:
+        pending.append(dispatch(call))
+        calls += 1
+        if first_s is None:
+            jax.block_until_ready(pending[0][0])
+            first_s = time.perf_counter() - t0
+    for p_ in pending:
+        collect(*p_)
+    total = time.perf_counter() - t0
+    steady = (total - first_s) / (calls - 1) if calls > 1 else 0.0
+    compile_s = max(first_s - steady, 0.0)
+    # one program for every gait: its compilation is the first gait's, the others' 0
+    per_gait = {cfg.gaits[gi]: 0.0 for gi, _ in jobs}
+    per_gait[cfg.gaits[jobs[0][0]]] = compile_s
+    return per_gait, max(total - compile_s, 0.0), computed
 
 
 _BOOL_METRICS = ("reachable", "within_limits", "feasible")

@@ -72,6 +72,18 @@ def test_chunk_sizes_give_identical_results(tmp_path):
     assert (tmp_path / "a" / "pareto.png").stat().st_size > 1000
     heat = sorted(p.name for p in (tmp_path / "a" / "heatmaps").glob("*.png"))
     assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 10
+    # the shared program fills its calls with the sub-batches of both gaits (chunk_size 7: 5d's
+    # and 3c's in the same calls); each gait's sets through the program alone give the same bits
+    from crabgait_jax.store import sets_for
+    from crabgait_jax.sweep import _flat_values, evaluate_sets
+
+    c = parse_sweep_config(_cfg(chunk_size=7))
+    assert c.program == "shared"
+    full = _flat_values(c, sets_for(c, 0, 15), 15)
+    for gi in range(2):
+        alone = evaluate_sets(c, gi, full)
+        for k in METRICS:
+            assert np.asarray(alone[k]).tobytes() == r[k][15 * gi:15 * (gi + 1)].tobytes(), (gi, k)
 
 
 def test_plot_workers_draw_the_files_this_process_would(tmp_path):

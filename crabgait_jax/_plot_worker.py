@@ -60,6 +60,7 @@ class PlotWorkers:
 
     def __init__(self, n: int):
         self.procs = []
+        self._ready_state = {}  # pid -> whether the worker imported the plots
         pkg_root = str(Path(__file__).resolve().parents[1])
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([pkg_root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
@@ -112,16 +113,15 @@ class PlotWorkers:
             results[i] = getattr(plots, name)(*args, **kwargs)
         return results
 
-    @staticmethod
-    def _ready(p) -> bool:
+    def _ready(self, p) -> bool:
         """Wait for worker ``p``'s import; ``False`` when it ended or failed to import the plots."""
-        if getattr(p, "_crabgait_ready", None) is None:
+        if p.pid not in self._ready_state:
             try:
                 status, _ = pickle.load(p.stdout)
-                p._crabgait_ready = status == "ready"
+                self._ready_state[p.pid] = status == "ready"
             except Exception:  # noqa: BLE001
-                p._crabgait_ready = False
-        return p._crabgait_ready
+                self._ready_state[p.pid] = False
+        return self._ready_state[p.pid]
 
     def close(self):
         """End the workers. Every file they drew was written before its reply came back, so they

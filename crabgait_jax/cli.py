@@ -162,7 +162,9 @@ def _host_devices(value: str, chunk_size: int) -> int | None:
         return n
     if _platform() != "cpu" or os.environ.get("CRABGAIT_COORDINATOR"):
         return None
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    from .provenance import usable_cores
+
+    cores = usable_cores()
     # one device per core, but no more devices than a chunk has blocks of CALL_SETS sets
     return max(1, min(cores, chunk_size // CALL_SETS))
 

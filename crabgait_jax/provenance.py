@@ -10,7 +10,7 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
-__all__ = ["versions", "git_revision", "provenance", "to_json"]
+__all__ = ["versions", "git_revision", "provenance", "to_json", "usable_cores"]
 
 PACKAGES = ("crabgait_jax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "numpy", "matplotlib")
 
@@ -39,6 +39,13 @@ def git_revision() -> str:
         return rev.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS reports one)."""
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def machine() -> dict:

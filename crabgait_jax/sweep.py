@@ -335,7 +335,7 @@ class _WithTables:
     in a call, :func:`_run_mixed`)."""
 
     def __init__(self, fn, tables):
-        self.fn, self.tables = fn, tables
+        self.fn = fn
         self.stacked = {k: np.ascontiguousarray(np.broadcast_to(v, (CALL_BLOCKS,) + v.shape))
                         for k, v in tables.items()}
         self._on = {}
@@ -443,22 +443,35 @@ def evaluate_sets(cfg: SweepConfig, gait_index: int, full: dict) -> dict:
     return {k: np.concatenate([o[k] for o in out]) for k in RESULT_METRICS}
 
 
-def _dispatch_sharded(kernel, arrays: dict) -> list:
-    """Apply ``kernel`` to every addressable shard of the sharded inputs: one asynchronous
-    dispatch per device; returns the per-device outputs in batch order (not yet waited for)."""
-    first = next(iter(arrays.values()))
+def _dispatch_sharded(kernel, *args: dict) -> list:
+    """Apply ``kernel`` to every addressable shard of the sharded inputs (each argument a dict of
+    arrays sharded alike along their first axis; the kernel gets each one's shard on the device):
+    one asynchronous dispatch per device; returns the per-device outputs in batch order (not yet
+    waited for)."""
+    first = next(iter(args[0].values()))
     shards = sorted(first.addressable_shards, key=lambda sh: sh.index[0].start or 0)
     outs = []
     for sh in shards:
-        part = {k: next(s for s in v.addressable_shards if s.device == sh.device).data
-                for k, v in arrays.items()}
-        outs.append(kernel(part))
+        parts = [{k: next(s for s in v.addressable_shards if s.device == sh.device).data
+                  for k, v in a.items()} for a in args]
+        outs.append(kernel(*parts))
     return outs
 
 
 def _gather(outs: list) -> dict:
     """Wait for :func:`_dispatch_sharded`'s outputs and reassemble them (this process's part)."""
     return {k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
+
+
+def _results_of(outs: list, nproc: int) -> dict:
+    """:func:`_gather`, then every process's part (a collective call in a multi-host run):
+    ``{metric: (sets of the call,)}`` as NumPy."""
+    res = _gather(outs)
+    if nproc > 1:
+        from jax.experimental import multihost_utils
+
+        res = multihost_utils.process_allgather(res, tiled=True)
+    return {k: np.asarray(v) for k, v in res.items()}
 
 
 class _Progress:
@@ -518,8 +531,9 @@ def default_plot_workers() -> int:
         return 0
     if importlib.util.find_spec("matplotlib") is None:
         return 0
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return 2 if cores >= 2 else 1
+    from .provenance import usable_cores
+
+    return 2 if usable_cores() >= 2 else 1
 
 
 def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, workers) -> dict:
@@ -591,80 +605,20 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     mesh = Mesh(np.array(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
     bar = _Progress(cfg.total, sys.stderr.isatty() if progress is None else progress)
-    compile_s, run_s, block_times = {}, 0.0, {}
-    computed = 0
     t_all = time.perf_counter()
-    stopped = False
     pause = float(os.environ.get("CRABGAIT_CHUNK_PAUSE", "0") or 0)  # debugging / kill tests
-    kernels = {}
-    if cfg.program == "shared":  # every gait's sub-batches fill the same calls
-        jobs = [(gi, ci) for (gi, ci), need in zip(chunks, todo) if need]
-        for (gi, ci), need in zip(chunks, todo):
-            if not need:
-                bar.update(plan.ranges[ci][1] - plan.ranges[ci][0], cfg.gaits[gi])
-        if stop_after_chunks is not None and len(jobs) > stop_after_chunks:
-            jobs, stopped = jobs[:stop_after_chunks], True
-        compile_s, run_s, computed = _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding,
-                                                nproc, pid, is_main, bar, pause)
-        chunks_loop = []
-    else:
-        chunks_loop = list(zip(chunks, todo))
-    for (gi, ci), need in chunks_loop:
-        g = cfg.gaits[gi]
-        lo, hi = plan.ranges[ci]
-        if not need:
-            bar.update(hi - lo, g)
-            continue
-        if stop_after_chunks is not None and computed >= stop_after_chunks:
-            stopped = True
-            break
-        if gi not in kernels:
-            kernels[gi] = make_kernel(robot, schedules[gi], cfg)
-        kernel = kernels[gi]
-        sets = sets_for(cfg, lo, hi)
-        full = _flat_values(cfg, sets, hi - lo)
-        t0 = time.perf_counter()
-        pending = []  # every call of the chunk is dispatched before the first is awaited,
-        # so the host prepares call i + 1 while the devices compute call i
-        for blo in range(0, hi - lo, C):
-            idx = np.minimum(np.arange(blo, blo + C), hi - lo - 1)  # pad with the last set
-            per = C // nproc
-            local = {k: v[idx][pid * per:(pid + 1) * per].astype(cfg.dtype) for k, v in full.items()}
-            arr = {k: jax.make_array_from_process_local_data(sharding, v) for k, v in local.items()}
-            tc = time.perf_counter()
-            outs = _dispatch_sharded(kernel, arr)
-            if g not in block_times:  # a gait's first call compiles: timed on its own
-                jax.block_until_ready(outs)
-                block_times[g] = [time.perf_counter() - tc]
-            pending.append((outs, min(C, hi - lo - blo)))
-        parts = []
-        for outs, n in pending:
-            res = _gather(outs)
-            if nproc > 1:
-                from jax.experimental import multihost_utils
-
-                res = multihost_utils.process_allgather(res, tiled=True)
-            parts.append({k: np.asarray(v)[:n] for k, v in res.items()})
-        got = {k: np.concatenate([p_[k] for p_ in parts]) for k in RESULT_METRICS}
-        dt_chunk = time.perf_counter() - t0
-        run_s += dt_chunk
-        block_times[g].append((dt_chunk, len(pending)))
-        computed += 1
-        if is_main:
-            store.write_chunk(gi, ci, got, sets)
-        if pause:
-            time.sleep(pause)
-        bar.update(hi - lo, g)
+    jobs = [(gi, ci) for (gi, ci), need in zip(chunks, todo) if need]
+    for (gi, ci), need in zip(chunks, todo):
+        if not need:  # resumed
+            bar.update(plan.ranges[ci][1] - plan.ranges[ci][0], cfg.gaits[gi])
+    stopped = stop_after_chunks is not None and len(jobs) > stop_after_chunks
+    if stopped:
+        jobs = jobs[:stop_after_chunks]
+    # the shared program: every gait's sub-batches fill the same calls; else a program per gait
+    run = _run_mixed if cfg.program == "shared" else _run_per_gait
+    compile_s, run_s, computed = run(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid,
+                                     is_main, bar, pause)
     bar.close()
-    if cfg.program == "shared":
-        block_times = {}
-    for g, (first, *rest) in block_times.items():
-        # the first call of a gait compiles its kernel (per device): its excess over a steady call
-        calls = sum(n for _, n in rest) - 1
-        steady = (sum(t for t, _ in rest) - first) / calls if calls > 0 else 0.0
-        compile_s[g] = max(first - max(steady, 0.0), 0.0)
-    if cfg.program != "shared":
-        run_s = max(run_s - sum(compile_s.values()), 0.0)  # evaluation time, compilation excluded
     if stopped:
         return {"stopped": True, "computed_chunks": computed}
     wall = time.perf_counter() - t_all
@@ -715,6 +669,57 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     return summary
 
 
+def _run_per_gait(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid, is_main, bar, pause):
+    """The per-gait programs' sweep of the chunks ``jobs`` (``[(gait index, chunk index)]``, in
+    order): each chunk in calls of ``C`` sets (its last call padded with its last set) through
+    its gait's program, written when its calls are back. Returns what :func:`_run_mixed` does."""
+    import jax
+
+    from .store import sets_for
+
+    kernels, block_times, run_s, computed = {}, {}, 0.0, 0
+    for gi, ci in jobs:
+        g = cfg.gaits[gi]
+        lo, hi = plan.ranges[ci]
+        if gi not in kernels:
+            kernels[gi] = make_kernel(robot, schedules[gi], cfg)
+        kernel = kernels[gi]
+        sets = sets_for(cfg, lo, hi)
+        full = _flat_values(cfg, sets, hi - lo)
+        t0 = time.perf_counter()
+        pending = []  # every call of the chunk is dispatched before the first is awaited,
+        # so the host prepares call i + 1 while the devices compute call i
+        for blo in range(0, hi - lo, C):
+            idx = np.minimum(np.arange(blo, blo + C), hi - lo - 1)  # pad with the last set
+            per = C // nproc
+            local = {k: v[idx][pid * per:(pid + 1) * per].astype(cfg.dtype) for k, v in full.items()}
+            arr = {k: jax.make_array_from_process_local_data(sharding, v) for k, v in local.items()}
+            tc = time.perf_counter()
+            outs = _dispatch_sharded(kernel, arr)
+            if g not in block_times:  # a gait's first call compiles: timed on its own
+                jax.block_until_ready(outs)
+                block_times[g] = [time.perf_counter() - tc]
+            pending.append((outs, min(C, hi - lo - blo)))
+        parts = [{k: v[:n] for k, v in _results_of(outs, nproc).items()} for outs, n in pending]
+        got = {k: np.concatenate([p_[k] for p_ in parts]) for k in RESULT_METRICS}
+        dt_chunk = time.perf_counter() - t0
+        run_s += dt_chunk
+        block_times[g].append((dt_chunk, len(pending)))
+        computed += 1
+        if is_main:
+            store.write_chunk(gi, ci, got, sets)
+        if pause:
+            time.sleep(pause)
+        bar.update(hi - lo, g)
+    compile_s = {}
+    for g, (first, *rest) in block_times.items():
+        # the first call of a gait compiles its kernel (per device): its excess over a steady call
+        calls = sum(n for _, n in rest) - 1
+        steady = (sum(t for t, _ in rest) - first) / calls if calls > 0 else 0.0
+        compile_s[g] = max(first - max(steady, 0.0), 0.0)
+    return compile_s, max(run_s - sum(compile_s.values()), 0.0), computed  # run: compilation excluded
+
+
 def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid, is_main, bar, pause):
     """The shared program's sweep of the chunks ``jobs`` (``[(gait index, chunk index)]``, in
     order): each chunk's sets are cut into sub-batches of ``BLOCK`` (its last one padded with its
@@ -762,23 +767,13 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
                for k, v in flat.items()}
         tarr = {k: jax.make_array_from_process_local_data(sharding, v[pid * per_blocks:(pid + 1) * per_blocks])
                 for k, v in tabs.items()}
-        first = next(iter(arr.values()))
-        outs = []
-        for sh in sorted(first.addressable_shards, key=lambda sh: sh.index[0].start or 0):
-            on = lambda a: next(x for x in a.addressable_shards if x.device == sh.device).data  # noqa: E731
-            outs.append(fn({k: on(v) for k, v in arr.items()}, {k: on(v) for k, v in tarr.items()}))
-        return outs, call
+        return _dispatch_sharded(fn, arr, tarr), call
 
     computed = 0
 
     def collect(outs, call):
         nonlocal computed
-        res = _gather(outs)
-        if nproc > 1:
-            from jax.experimental import multihost_utils
-
-            res = multihost_utils.process_allgather(res, tiled=True)
-        res = {k: np.asarray(v) for k, v in res.items()}
+        res = _results_of(outs, nproc)
         for i, (job, b, _, _) in enumerate(call):
             for k in RESULT_METRICS:
                 job["out"][k][b] = res[k][i * BLOCK:(i + 1) * BLOCK]
@@ -848,7 +843,7 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None):
     """Heatmaps of every margin over each pair of grid axes per gait (the best over the other
     axes, infeasible cells grey) and the Pareto fronts, read from the results store one gait at
     a time. ``workers``: a :class:`crabgait_jax._plot_worker.PlotWorkers` to draw them on (the
-    maps split between its processes, the front on the last), else drawn here."""
+    maps split between its processes, the front with the first share), else drawn here."""
     hm = out / "heatmaps"
     jobs = []
     hm.mkdir(exist_ok=True)
@@ -895,7 +890,7 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None):
     from .plots import heatmaps, pareto
 
     heatmaps(jobs)
-    pareto(front[1][0], front[1][1], **front[2])
+    pareto(*front[1], **front[2])
 
 
 def format_best_table(summary: dict) -> str:

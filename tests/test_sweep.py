@@ -86,6 +86,37 @@ def test_chunk_sizes_give_identical_results(tmp_path):
             assert np.asarray(alone[k]).tobytes() == r[k][15 * gi:15 * (gi + 1)].tobytes(), (gi, k)
 
 
+def test_mixed_calls_across_the_whole_domain_give_each_gait_its_own_bits(tmp_path):
+    """Random sets over every swept range, strides past the workspace included: the shared
+    program's calls hold sub-batches of two gaits of different cycle lengths and chunks that span
+    calls (700 sets a gait in chunks of 300: sub-batches 2 + 2 + 1 a gait, three calls of up to
+    four), and each gait's metrics are the bits of its sets through the program alone and of
+    another chunking."""
+    from crabgait_jax.store import sets_for
+    from crabgait_jax.sweep import _flat_values, evaluate_sets
+
+    axes = {"stride": {"start": 0.02, "stop": 1.2}, "body_height": {"start": 0.3, "stop": 0.9},
+            "period": {"start": 0.5, "stop": 4.0}, "current_speed": {"start": 0.0, "stop": 1.5},
+            "current_direction_deg": {"start": -180.0, "stop": 180.0}, "pitch_deg": {"start": -10, "stop": 10}}
+    raw = _cfg(gaits=["4d", "3c"], sampling="random", num_samples=700, seed=11, axes=axes,
+               fixed={"lift": 0.2})
+    a = run_sweep(parse_sweep_config({**raw, "chunk_size": 300}), tmp_path / "a", progress=False,
+                  plot_workers=0)
+    run_sweep(parse_sweep_config({**raw, "chunk_size": 1000}), tmp_path / "b", progress=False, plot_workers=0)
+    assert a["chunks"] == 6
+    ra = _results(tmp_path / "a")
+    _same(ra, _results(tmp_path / "b"))
+    c = parse_sweep_config({**raw, "chunk_size": 300})
+    assert c.program == "shared"
+    full = _flat_values(c, sets_for(c, 0, 700), 700)
+    for gi in range(2):
+        alone = evaluate_sets(c, gi, full)
+        for k in METRICS:
+            assert np.asarray(alone[k]).tobytes() == ra[k][700 * gi:700 * (gi + 1)].tobytes(), (gi, k)
+    for k in ("reachable", "feasible"):  # the domain reaches both verdicts
+        assert 0 < ra[k].sum() < ra[k].size, k
+
+
 def test_plot_workers_draw_the_files_this_process_would(tmp_path):
     """A sweep's maps drawn by its plot worker processes (the default) are byte for byte the files
     drawn here, also when the workers died before they were used (everything is then drawn here),

@@ -74,16 +74,22 @@ def test_chunk_sizes_give_identical_results(tmp_path):
     assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 10
     # the shared program fills its calls with the sub-batches of both gaits (chunk_size 7: 5d's
     # and 3c's in the same calls); each gait's sets through the program alone give the same bits
+    _assert_each_gait_alone(parse_sweep_config(_cfg(chunk_size=7)), r)
+
+
+def _assert_each_gait_alone(cfg, r):
+    """Each gait's metrics in results ``r`` of the shared-program sweep ``cfg`` are the bits of
+    its sets through the program alone (:func:`evaluate_sets`)."""
     from crabgait_jax.store import sets_for
     from crabgait_jax.sweep import _flat_values, evaluate_sets
 
-    c = parse_sweep_config(_cfg(chunk_size=7))
-    assert c.program == "shared"
-    full = _flat_values(c, sets_for(c, 0, 15), 15)
-    for gi in range(2):
-        alone = evaluate_sets(c, gi, full)
+    assert cfg.program == "shared"
+    n = cfg.per_gait
+    full = _flat_values(cfg, sets_for(cfg, 0, n), n)
+    for gi in range(len(cfg.gaits)):
+        alone = evaluate_sets(cfg, gi, full)
         for k in METRICS:
-            assert np.asarray(alone[k]).tobytes() == r[k][15 * gi:15 * (gi + 1)].tobytes(), (gi, k)
+            assert np.asarray(alone[k]).tobytes() == r[k][n * gi:n * (gi + 1)].tobytes(), (gi, k)
 
 
 def test_mixed_calls_across_the_whole_domain_give_each_gait_its_own_bits(tmp_path):
@@ -92,9 +98,6 @@ def test_mixed_calls_across_the_whole_domain_give_each_gait_its_own_bits(tmp_pat
     calls (700 sets a gait in chunks of 300: sub-batches 2 + 2 + 1 a gait, three calls of up to
     four), and each gait's metrics are the bits of its sets through the program alone and of
     another chunking."""
-    from crabgait_jax.store import sets_for
-    from crabgait_jax.sweep import _flat_values, evaluate_sets
-
     axes = {"stride": {"start": 0.02, "stop": 1.2}, "body_height": {"start": 0.3, "stop": 0.9},
             "period": {"start": 0.5, "stop": 4.0}, "current_speed": {"start": 0.0, "stop": 1.5},
             "current_direction_deg": {"start": -180.0, "stop": 180.0}, "pitch_deg": {"start": -10, "stop": 10}}
@@ -106,13 +109,7 @@ def test_mixed_calls_across_the_whole_domain_give_each_gait_its_own_bits(tmp_pat
     assert a["chunks"] == 6
     ra = _results(tmp_path / "a")
     _same(ra, _results(tmp_path / "b"))
-    c = parse_sweep_config({**raw, "chunk_size": 300})
-    assert c.program == "shared"
-    full = _flat_values(c, sets_for(c, 0, 700), 700)
-    for gi in range(2):
-        alone = evaluate_sets(c, gi, full)
-        for k in METRICS:
-            assert np.asarray(alone[k]).tobytes() == ra[k][700 * gi:700 * (gi + 1)].tobytes(), (gi, k)
+    _assert_each_gait_alone(parse_sweep_config({**raw, "chunk_size": 300}), ra)
     for k in ("reachable", "feasible"):  # the domain reaches both verdicts
         assert 0 < ra[k].sum() < ra[k].size, k
 

@@ -13,6 +13,9 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install -q --disable-pip-version-check --upgrade pip
 	$(BIN)/python -m pip install -q --disable-pip-version-check -r requirements.lock
 	$(BIN)/python -m pip install -q --disable-pip-version-check --no-deps -e .
+	@# the package's bytecode, as a wheel install writes it (an editable install does not, and
+	@# with PYTHONDONTWRITEBYTECODE set, as in many containers, every start compiles it: 0.1 s)
+	$(BIN)/python -m compileall -q crabgait_jax
 	@touch $(STAMP)
 
 run: $(STAMP)

@@ -908,5 +908,28 @@ def main(argv=None) -> int:
         return 130
 
 
+def entry():
+    """The ``crabgait`` program (and ``python -m crabgait_jax.cli``): :func:`main`, then the
+    process ends without Python's teardown — tearing JAX's backend, LLVM's compiled code and the
+    loaded modules down costs ≈ 0.35 s after the last file is written (measured on the default
+    sweep), which a command-line user waits through for nothing. Every file a command writes is
+    complete before ``main`` returns (atomic writes, joined threads, ended plot workers); the
+    output streams are flushed here. The normal exit (atexit handlers, module teardown) is kept
+    where something relies on it: under a tracer, profiler or coverage, in a multi-host run (JAX
+    shuts the coordination service down at exit), or with ``CRABGAIT_CLEAN_EXIT=1``."""
+    code = main()
+    clean = (os.environ.get("CRABGAIT_CLEAN_EXIT", "") not in ("", "0")
+             or os.environ.get("CRABGAIT_COORDINATOR")
+             or sys.gettrace() is not None or sys.getprofile() is not None or "coverage" in sys.modules)
+    if clean:
+        sys.exit(code)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (``| head``): nothing more can be said
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

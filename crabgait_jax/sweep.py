@@ -368,6 +368,34 @@ def _tables(schedule, cfg: SweepConfig, K: int):
     return dataclasses.asdict(schedule_tables(schedule, cfg.samples_per_phase, K, np.dtype(cfg.dtype)))
 
 
+def _prepare_shared(robot, schedules, cfg: SweepConfig):
+    """Ready the shared program for the sweep's per-device call on its first device: made
+    (:func:`make_kernel`) and lowered here, then compiled in a thread — warm, loaded from the
+    compile cache: ≈ 0.8 s deserialising, which releases the GIL, so what this thread does next
+    (the results store's opening) runs beside it. Returns a ``Future`` of the program
+    (``make_kernel(...).fn``); the sweep's first call then finds it compiled in this process."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import jax
+    from jax.sharding import SingleDeviceSharding
+
+    kern = make_kernel(robot, schedules[0], cfg)
+    on = SingleDeviceSharding(jax.local_devices()[0])  # the first shard's (_dispatch_sharded)
+    flat = {k: jax.ShapeDtypeStruct((CALL_SETS,), np.dtype(cfg.dtype), sharding=on) for k in PARAMS}
+    tabs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=on) for k, v in kern.stacked.items()}
+    lowered = kern.fn.lower(flat, tabs)  # (Python: here, not contending with the opening)
+
+    def compiled():
+        lowered.compile()
+        return kern.fn
+
+    pool = ThreadPoolExecutor(1, thread_name_prefix="crabgait-prepare")
+    try:
+        return pool.submit(compiled)
+    finally:
+        pool.shutdown(wait=False)  # the thread ends with its one task
+
+
 def open_finished(out_dir: str | Path):
     """``(config, results store, summary)`` of a finished sweep folder, read-only; anything else
     (no sweep there, not finished, a store of another config) is one :class:`ConfigError` line."""
@@ -553,6 +581,7 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     is_main = pid == 0
     prov = provenance(cfg.canonical())
     store = ResultsStore(out / STORE_NAME, cfg, h, RESULT_METRICS, _metric_dtypes(cfg))
+    prepared = None  # the shared program being readied (_prepare_shared)
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
         meta_path = out / "sweep.json"
@@ -575,6 +604,10 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
                 fresh = True
                 for name in ("results.npz", "summary.json"):
                     (out / name).unlink(missing_ok=True)
+        # a sweep of another config or none here: every chunk is to compute, so the program is
+        # readied now, beside the store's opening (a resumed sweep readies it once it knows)
+        if (fresh or not meta_path.exists()) and cfg.program == "shared" and nproc == 1:
+            prepared = _prepare_shared(robot, schedules, cfg)
         shutil.rmtree(out / "chunks", ignore_errors=True)  # the layout before results.zarr
         for p in out.glob(".*.tmp"):  # torn temporaries of a killed run
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
@@ -616,8 +649,13 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
         jobs = jobs[:stop_after_chunks]
     # the shared program: every gait's sub-batches fill the same calls; else a program per gait
     run = _run_mixed if cfg.program == "shared" else _run_per_gait
-    compile_s, run_s, computed = run(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid,
-                                     is_main, bar, pause)
+    extra = {"prepared": prepared} if cfg.program == "shared" else {}
+    try:
+        compile_s, run_s, computed = run(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc,
+                                         pid, is_main, bar, pause, **extra)
+    finally:
+        if prepared is not None:  # (not left compiling when nothing was to compute)
+            prepared.exception()
     bar.close()
     if stopped:
         return {"stopped": True, "computed_chunks": computed}
@@ -657,7 +695,7 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     from ._optional import MissingExtra
 
     try:
-        write_plots(cfg, store, out, workers)
+        write_plots(cfg, store, out, workers, per_gait or None)
         summary["plots"] = "written"
     except MissingExtra as e:  # the results stand without their pictures
         summary["plots"] = f"plots skipped: {e}"
@@ -720,7 +758,8 @@ def _run_per_gait(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, 
     return compile_s, max(run_s - sum(compile_s.values()), 0.0), computed  # run: compilation excluded
 
 
-def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid, is_main, bar, pause):
+def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid, is_main, bar, pause,
+               prepared=None):
     """The shared program's sweep of the chunks ``jobs`` (``[(gait index, chunk index)]``, in
     order): each chunk's sets are cut into sub-batches of ``BLOCK`` (its last one padded with its
     last set), and the sub-batches of every chunk, whatever their gait, fill the calls in turn —
@@ -729,8 +768,10 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
     per gait they would be 768 sets in calls of 512, a quarter of them padding). Each set runs
     through the same sub-batch code as in a call of its gait alone, so the results are the same
     bits whatever the chunking, the device count or the mix (tested). A chunk is written as soon
-    as its last sub-batch is back; one call computes while the next is prepared. Returns
-    ``(compile_s {gait: s} of the gaits computed, run_s, chunks computed)``."""
+    as its last sub-batch is back; one call computes while the next is prepared. ``prepared``:
+    the program being readied (:func:`_prepare_shared`), else readied here. Returns
+    ``(compile_s {gait: s} of the gaits computed, run_s, chunks computed)``; the compilation
+    counts the wait for the program and its first call's excess over a steady call."""
     import jax
 
     from .store import sets_for
@@ -738,7 +779,8 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
     if not jobs:
         return {}, 0.0, 0
     K = shared_samples(cfg)
-    fn = make_kernel(robot, schedules[jobs[0][0]], cfg).fn
+    t0 = time.perf_counter()
+    fn = prepared.result() if prepared is not None else make_kernel(robot, schedules[jobs[0][0]], cfg).fn
     tables = {}
     n_blocks = C // BLOCK  # sub-batches per call, all devices
     per, per_blocks = C // nproc, n_blocks // nproc
@@ -787,7 +829,6 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
                     time.sleep(pause)
                 bar.update(job["n"], cfg.gaits[job["gi"]])
 
-    t0 = time.perf_counter()
     first_s, calls, pending, call = None, 0, [], []
     for item in blocks():
         call.append(item)
@@ -839,11 +880,15 @@ def _best_of(cfg: SweepConfig, gi: int, m: dict) -> dict | None:
     return entry
 
 
-def write_plots(cfg: SweepConfig, store, out: Path, workers=None):
+_FRONT_IN_MAPS = 4.5  # the Pareto front's drawing in heatmaps (measured on the default sweep)
+
+
+def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict | None = None):
     """Heatmaps of every margin over each pair of grid axes per gait (the best over the other
     axes, infeasible cells grey) and the Pareto fronts, read from the results store one gait at
-    a time. ``workers``: a :class:`crabgait_jax._plot_worker.PlotWorkers` to draw them on (the
-    maps split between its processes, the front with the first share), else drawn here."""
+    a time (``metrics``: ``{gait: {metric: (M,)}}`` already read from it, as the sweep has them
+    for results.npz). ``workers``: a :class:`crabgait_jax._plot_worker.PlotWorkers` to draw them
+    on (the maps split between its processes, the front with the first share), else drawn here."""
     hm = out / "heatmaps"
     jobs = []
     hm.mkdir(exist_ok=True)
@@ -852,7 +897,7 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None):
     margins = ("ssm_fluid_min", "ssm_min", "nesm_min", "nesm_fluid_min", "force_angle_min")
     groups = {}
     for gi, g in enumerate(cfg.gaits):
-        m = store.read_gait(gi, ("feasible", "speed") + margins)
+        m = metrics[g] if metrics is not None else store.read_gait(gi, ("feasible", "speed") + margins)
         feas_flat = np.asarray(m["feasible"], bool)
         groups[g] = (np.asarray(m["speed"])[feas_flat], np.asarray(m["ssm_fluid_min"])[feas_flat])
         if not grid_axes:
@@ -882,8 +927,11 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None):
     front = ("pareto", (out / "pareto.png", groups), {"title": "Feasible sets: speed vs fluid stability margin"})
     if workers is not None and workers.procs:
         # contiguous shares, one per worker (each renders a grid's shared frame once); the front
-        # goes to the first
-        cuts = np.linspace(0, len(jobs), len(workers.procs) + 1).round().astype(int)
+        # goes to the first, which draws that many maps fewer (the default sweep's front: 0.17 s,
+        # its maps ≈ 0.038 s each)
+        n_w, n = len(workers.procs), len(jobs)
+        cuts = np.clip(np.arange(n_w + 1) * (n + _FRONT_IN_MAPS) / n_w - _FRONT_IN_MAPS, 0, n)
+        cuts = cuts.round().astype(int)
         shares = [jobs[a:b] for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
         workers.run([("heatmaps", (sh,), {}) for sh in shares] + [front])
         return

@@ -34,7 +34,12 @@ def test_cached_executable_gives_the_bits_of_a_fresh_compile(tmp_path):
     kept = _entries(cache)
     assert kept, "the sweep kernel was not written to the cache"
     assert f"compile cache: {cache} ({len(kept)} entries" in cold.stdout
-    warm = _cli(["sweep", str(tmp_path / "a.toml"), "--out", str(tmp_path / "warm"), "--quiet"], env)
+    warm = _cli(["sweep", str(tmp_path / "a.toml"), "--out", str(tmp_path / "warm"), "--quiet"],
+                {**env, "JAX_LOG_COMPILES": "1"})
+    # the program readied beside the store's opening (sweep._prepare_shared) is the one the
+    # sweep's calls use: lowered once, loaded from the cache once
+    assert warm.stderr.count("Compiling jit(call)") == 1, warm.stderr[-3000:]
+    assert warm.stderr.count("Persistent compilation cache hit for 'jit_call'") == 1, warm.stderr[-3000:]
     fresh = _cli(["sweep", str(tmp_path / "a.toml"), "--out", str(tmp_path / "fresh"), "--quiet",
                   "--no-cache"], env)
     assert warm.returncode == 0 and fresh.returncode == 0, warm.stderr[-2000:] + fresh.stderr[-2000:]

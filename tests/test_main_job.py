@@ -57,3 +57,30 @@ def test_version():
     p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "--help"], capture_output=True, text=True)
     for cmd in ("demo", "export-mjcf", "schedule", "simulate", "plot", "sweep", "optimize", "bench"):
         assert cmd in p.stdout
+
+
+def test_the_program_ends_with_its_code_and_all_it_wrote(tmp_path):
+    """``crabgait`` (``cli.entry``) ends without Python's teardown (``os._exit`` after flushing):
+    every line it printed through a pipe, every file it wrote and its exit code are there, the
+    same as with the normal exit (``CRABGAIT_CLEAN_EXIT=1``)."""
+    import xml.etree.ElementTree as ET
+
+    got = {}
+    for clean in ("", "1"):
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # a buffered pipe
+        env["CRABGAIT_CLEAN_EXIT"] = clean
+
+        def cli(*args):
+            return subprocess.run([sys.executable, "-m", "crabgait_jax.cli", *args], capture_output=True,
+                                  text=True, env=env)
+
+        sched = cli("schedule", "4c", "--json")
+        assert sched.returncode == 0, sched.stderr[-2000:]
+        mjcf = tmp_path / f"m{clean}.xml"
+        exp = cli("export-mjcf", "--out", str(mjcf))
+        assert exp.returncode == 0 and f"wrote {mjcf}" in exp.stdout, exp.stderr[-2000:]
+        assert ET.parse(mjcf).getroot().tag == "mujoco"
+        bad = cli("sweep", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o"))
+        assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+        got[clean] = (json.loads(sched.stdout), mjcf.read_bytes(), bad.stderr)
+    assert got[""] == got["1"]

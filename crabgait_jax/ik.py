@@ -43,6 +43,10 @@ class IKResult(NamedTuple):
     reachable: jax.Array
 
 
+# a stored program (crabgait_jax.kernel_store.stored_jit) may return one
+jax.export.register_namedtuple_serialization(IKResult, serialized_name="crabgait_jax.ik.IKResult")
+
+
 def _angle_diff(y1, x1, y2, x2):
     """``atan2(y1, x1) − atan2(y2, x2)`` modulo 2π, with one ``atan2``."""
     return atan2(y1 * x2 - x1 * y2, x1 * x2 + y1 * y2)

@@ -20,7 +20,7 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["exported_kernel", "source_digest"]
+__all__ = ["exported_kernel", "source_digest", "stored_jit"]
 
 
 @lru_cache(maxsize=1)
@@ -41,10 +41,12 @@ def _folder() -> Path | None:
     return Path(d) / "kernels" if d else None
 
 
-def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool = True):
+def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool = True,
+                    name: str | None = None):
     """``jax.jit`` of ``Exported.call`` for ``jax.jit(fn)`` at the shapes of ``example_args``
     (``jax.ShapeDtypeStruct`` pytrees): loaded from the store when a matching artifact exists,
-    else exported (and stored when the store is on and ``use_store``)."""
+    else exported (and stored when the store is on and ``use_store``). ``name``: the compiled
+    program's (``jit_<name>`` in the compile cache; default ``call``)."""
     import jax
     from jax import export
 
@@ -69,6 +71,66 @@ def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool 
 
                 folder.mkdir(parents=True, exist_ok=True)
                 _atomic.write_bytes(path, bytes(exp.serialize()))
-            except OSError:  # a read-only cache: the run goes on without storing
-                pass
-    return jax.jit(exp.call)
+            except (OSError, ValueError):  # a read-only cache, or a result type export cannot
+                pass  # serialize: the run goes on without storing
+    if name is None:
+        return jax.jit(exp.call)
+
+    def call(*args):
+        return exp.call(*args)
+
+    call.__name__ = call.__qualname__ = name
+    return jax.jit(call)
+
+
+class stored_jit:
+    """``jax.jit(fn, static_argnames=...)`` whose traced program is kept between runs too, for
+    the programs a command traces on every start (the run simulation's: ≈ 1.5 s of Python tracing
+    and lowering for one best run, warm). Called with concrete arrays, it runs
+    :func:`exported_kernel` of ``fn`` at those arrays' shapes and the static arguments' values (one
+    per combination, kept for the process; stored when the compile cache is on), the inputs
+    flattened to their leaves (the pytrees' static parts, such as a robot's IK rule, are in the
+    key): with the store or without it, fresh or loaded, the same program and the same bits
+    (tested). Tracers (a call under another transformation) and weak-typed Python scalars take
+    the plain ``jax.jit`` — the same function, compiled as part of the caller's program (float
+    rounding may differ in the last place, as between any two programs)."""
+
+    def __init__(self, fn, static_argnames: tuple = ()):
+        import inspect
+
+        import jax
+
+        self.fn, self.static = fn, tuple(static_argnames)
+        self.jitted = jax.jit(fn, static_argnames=self.static)
+        self.signature = inspect.signature(fn)
+        self.name = f"{fn.__module__}.{fn.__qualname__}"
+        self._programs = {}
+
+    def __call__(self, *args, **kwargs):
+        import jax
+        import numpy as np
+
+        bound = self.signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        statics = {k: bound.arguments[k] for k in self.static}
+        dynamic = {k: v for k, v in bound.arguments.items() if k not in self.static}
+        leaves, tree = jax.tree.flatten(dynamic)
+        avals = []
+        for x in leaves:
+            if isinstance(x, jax.core.Tracer) or not hasattr(x, "dtype") or getattr(x, "weak_type", False):
+                return self.jitted(*args, **kwargs)
+            avals.append((tuple(np.shape(x)), np.dtype(x.dtype).name))
+        key = (repr(sorted(statics.items())), str(tree), tuple(avals))
+        prog = self._programs.get(key)
+        if prog is None:
+            fn = self.fn
+
+            def flat(*xs):
+                return fn(**jax.tree.unflatten(tree, list(xs)), **statics)
+
+            example = tuple(jax.ShapeDtypeStruct(s, np.dtype(d)) for s, d in avals)
+            prog = exported_kernel(flat, example, {"kind": "stored_jit", "fn": self.name,
+                                                  "static": key[0], "tree": key[1], "avals": key[2]},
+                                   name=self.fn.__name__)
+            self._programs[key] = prog
+        return prog(*leaves)

@@ -277,10 +277,10 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
     alpha = dh[..., 3]
     closed = bool(rule == "foot_angle" and np.allclose(np.abs(alpha[:, 0]), math.pi / 2, atol=1e-12)
                   and np.allclose(alpha[:, 1:], 0.0, atol=1e-12))
-    # (cast on the host to JAX's float: jnp.asarray casts float64 to float32 with a small compiled
-    # program per shape, ≈ 15 ms each at start-up; the same rounding either way)
+    # (cast on the host to JAX's float and placed with device_put: jnp.asarray of a NumPy array
+    # runs a small compiled program per shape, ≈ 15 ms each at start-up; the same values)
     fdt = jax.dtypes.canonicalize_dtype(np.float64)
-    return Robot(**{k: jnp.asarray(np.asarray(v, fdt)) for k, v in fields.items()}, name=name,
+    return Robot(**{k: jax.device_put(np.asarray(v, fdt)) for k, v in fields.items()}, name=name,
                  leg_names=tuple(names), ik_rule=rule, ik_iterations=iters, closed_form=closed,
                  source=source)
 

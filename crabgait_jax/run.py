@@ -14,13 +14,13 @@ per phase) and the run ends with one sample at its final time.
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .gaits import Schedule, get_schedule, gait_names
+from .kernel_store import stored_jit
 from .loads import Current
 from .pipeline import motion_direction, sample_margins
 from .posture import body_pose_vector, cosine_blend, feet_in_body
@@ -61,12 +61,10 @@ class RunResult:
         return self.arrays[k]
 
 
-@partial(jax.jit, static_argnames=("schedule", "n"))
 def _walk_cycle(robot, schedule: Schedule, params, n, walk_xy, walk_yaw, feet):
     return cycle_kinematics(robot, schedule, params, n, walk_xy, walk_yaw, feet)
 
 
-@partial(jax.jit, static_argnames=("n",))
 def _posture_phase(n, period, walk_xy, walk_yaw, h0, h1, p0, p1, c0, c1, feet):
     """One posture phase: every component blends with eq 6 (n = 1) from state 0 to 1 over T."""
     u = jnp.arange(n, dtype=period.dtype) / n
@@ -79,6 +77,10 @@ def _posture_phase(n, period, walk_xy, walk_yaw, h0, h1, p0, p1, c0, c1, feet):
     fg = jnp.broadcast_to(feet, (n, 6, 3))
     return dict(feet_ground=fg, feet_body=feet_in_body(fg, xy, yaw, h, post, cen),
                 body_pose=body_pose_vector(xy, yaw, h, post, cen), t=u * period)
+
+
+_walk_cycle = stored_jit(_walk_cycle, static_argnames=("schedule", "n"))
+_posture_phase = stored_jit(_posture_phase, static_argnames=("n",))
 
 
 def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int = 16,
@@ -173,15 +175,15 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
 
 # one compiled program each instead of dozens of op-by-op dispatches (each compiled on its first
 # use in every process: ≈ 2 s of a run's wall time)
-_direction = jax.jit(motion_direction)
-_trajectory_ik = jax.jit(solve_trajectory_ik, static_argnames=("method",))
-
-
-@jax.jit
 def _margins(robot, q, pose, feet, contact, cur, direction):
     K = q.shape[0]
     c = Current(jnp.broadcast_to(cur.speed, (K,)), jnp.broadcast_to(cur.direction, (K,)))
     return sample_margins(robot, q, pose, feet, contact, c, direction)
+
+
+_direction = stored_jit(motion_direction)
+_trajectory_ik = stored_jit(solve_trajectory_ik, static_argnames=("method",))
+_margins = stored_jit(_margins)
 
 
 def unreachable_report(robot: Robot, result: RunResult, limit: int = 3) -> list[str]:

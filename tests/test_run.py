@@ -180,3 +180,42 @@ def test_plot_cli(tmp_path):
     for name in ("gait_diagram.png", "joint2.png", "stick_figures.png", "margins.png", "run.gif"):
         f = tmp_path / "plots" / name
         assert f.exists() and f.stat().st_size > 1000, name
+
+
+def test_stored_run_programs_give_the_plain_jit_bits(robot, monkeypatch):
+    """The run's programs are ``kernel_store.stored_jit``s (traced once, kept in the compile
+    cache's store): a run through them — exported, then loaded from the store by a process that
+    has not traced them (their in-process programs dropped, ``jax.export.export`` made to fail) —
+    has the bits of a run with the store off (exported, not kept), posture and walking
+    segments, two gaits. A tracer takes the plain ``jax.jit``."""
+    import jax
+    import jax.numpy as jnp
+
+    from crabgait_jax import kernel_store, run
+
+    segs = [Segment("posture", gait_params(posture=(0.02, -0.03, 0.05, 0.01, 0.0, -0.02))),
+            Segment("walk", gait_params(stride=(0.25, 0.05)), "4c"),
+            Segment("walk", gait_params(stride=(0.3, 0.0)), "3c", cycles=2)]
+    assert kernel_store._folder() is not None  # (the suite's compile cache is on)
+    stored = [run._walk_cycle, run._posture_phase, run._direction, run._trajectory_ik, run._margins]
+    first = simulate_run(robot, segs, 4).arrays
+    assert all(f._programs for f in stored), "a run program took the plain path with the store on"
+    for f in stored:
+        monkeypatch.setattr(f, "_programs", {})
+
+    def no_export(*a, **k):
+        raise AssertionError("traced anew: not loaded from the store")
+
+    monkeypatch.setattr(jax.export, "export", no_export)
+    loaded = simulate_run(robot, segs, 4).arrays
+    monkeypatch.undo()
+    monkeypatch.setattr(kernel_store, "_folder", lambda: None)
+    off = simulate_run(robot, segs, 4).arrays
+    assert sorted(first) == sorted(off) == sorted(loaded)
+    for k in first:
+        assert first[k].tobytes() == off[k].tobytes() == loaded[k].tobytes(), k
+    # under a transformation the inputs are tracers: the plain jit, differentiable as before
+    p = gait_params(stride=(0.3, 0.1))
+    monkeypatch.undo()
+    g = jax.grad(lambda yaw: jnp.sum(run._direction(p, yaw)))(jnp.zeros(3))
+    assert g.shape == (3,) and bool(jnp.all(jnp.isfinite(g)))

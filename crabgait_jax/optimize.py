@@ -71,9 +71,22 @@ class OptimizeConfig:
     file: str
     gradient: str = "central_difference"
     fd_step: float = 1e-3
+    kernel: str = "auto"
 
     def canonical(self) -> dict:
         return json_safe(dataclasses.asdict(self) | {"raw": None})
+
+    @property
+    def program(self) -> str:
+        """The sweep kernel the central-difference step runs (:func:`crabgait_jax.sweep.make_kernel`):
+        ``"per_gait"``, the gait's schedule baked in, or ``"shared"``, the schedule as data (one
+        program for every gait). ``kernel = "auto"`` takes the per-gait one for a single gait —
+        its steps run 1.9-2.6 x faster (12-16 ms against 22-31 ms a call of 512 points, 3c at 8
+        samples per phase) for ≈ 3 s more compiling, once — and the shared one for several, which
+        then compile once instead of once each."""
+        if self.kernel != "auto":
+            return self.kernel
+        return "per_gait" if len(self.gaits) == 1 else "shared"
 
 
 def json_safe(x):
@@ -89,7 +102,8 @@ def load_optimize_config(path) -> OptimizeConfig:
 
 _TOP = ("robot", "gait", "gaits", "motion", "objective", "margin", "margin_floor", "required_speed",
         "weights", "speed_scale", "bounds", "fixed", "starts", "steps", "optimizer", "seed",
-        "samples_per_phase", "dtype", "temperature", "penalty", "penalty_growth", "gradient", "fd_step")
+        "samples_per_phase", "dtype", "temperature", "penalty", "penalty_growth", "gradient", "fd_step",
+        "kernel")
 GRADIENTS = ("central_difference", "forward")
 
 
@@ -151,6 +165,9 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
     gradient = c.sub("gradient").string(raw.get("gradient", "central_difference"), GRADIENTS)
     fd_step = c.sub("fd_step").number(raw.get("fd_step", 1e-3 if dtype == "float32" else 1e-5),
                                       positive=True)
+    from .sweep import KERNELS
+
+    kernel = c.sub("kernel").string(raw.get("kernel", "auto"), KERNELS)
     if fd_step > 0.1:
         c.sub("fd_step").fail(fd_step, "too large: the step is in the unbounded coordinate "
                                        "(sigmoid units); expected <= 0.1")
@@ -165,7 +182,7 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
         samples_per_phase=c.sub("samples_per_phase").integer(raw.get("samples_per_phase", 8), lo=1, hi=1024),
         dtype=dtype,
         temperature=c.sub("temperature").number(raw.get("temperature", 0.002), positive=True),
-        raw=raw, file=file, gradient=gradient, fd_step=fd_step)
+        raw=raw, file=file, gradient=gradient, fd_step=fd_step, kernel=kernel)
 
 
 def _optimizer(cfg: OptimizeConfig):
@@ -221,12 +238,13 @@ class Problem:
 
     def kernel(self):
         """The compiled primal: the sweep's kernel (:func:`crabgait_jax.sweep.make_kernel`) of
-        this gait, ``{name: (CALL_SETS,)}`` → every metric of :meth:`metrics` — the schedule as data
-        (margins on six feet with contact masks: one margin program for every support pattern,
-        which compiles in a fraction of the per-pattern one's time), every parameter an input (so
-        other fixed values, bounds or tuned names reuse the compiled program), kept traced and
-        compiled between runs by the kernel store and the compilation cache. Robots without the
-        closed-form IK take the per-gait program (``vmap(cycle_metrics)``)."""
+        this gait, ``{name: (CALL_SETS,)}`` → every metric of :meth:`metrics` — the config's
+        :attr:`OptimizeConfig.program`: the per-gait program (margins per support pattern) or
+        the shared one (the schedule as data: margins on six feet with contact masks, one program
+        for every gait) — every parameter an input (so other fixed values, bounds or tuned names
+        reuse the compiled program), kept traced and compiled between runs by the kernel store
+        and the compilation cache. Robots without the closed-form IK take the per-gait program
+        (``vmap(cycle_metrics)``)."""
         from .pipeline import METRIC_NAMES
         from .sweep import CALL_SETS, SweepConfig, make_kernel
 
@@ -234,7 +252,7 @@ class Problem:
             c = self.cfg
             scfg = SweepConfig(c.robot, (self.schedule.gait,), c.motion, c.samples_per_phase, CALL_SETS,
                                {}, (), dtype=c.dtype, temperature=c.temperature,
-                               kernel="shared" if self.robot.closed_form else "per_gait")
+                               kernel=c.program if self.robot.closed_form else "per_gait")
             self._kernel = make_kernel(self.robot, self.schedule, scfg,
                                        metrics=METRIC_NAMES + _SMOOTH_METRICS)
         return self._kernel

@@ -96,16 +96,21 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     names = gait_names(gaits_path)
     n = samples_per_phase
     dtype = segments[0].params.period.dtype
-    cur = cur or Current(jnp.zeros((), dtype), jnp.zeros((), dtype))
+    # (host arrays and NumPy arithmetic between the stored programs: an eager jnp operation
+    # compiles a small program of its own in every process, ≈ 15 ms each)
+    zeros = lambda *shape: np.zeros(shape, dtype)  # noqa: E731
+    cur = cur or Current(zeros(), zeros())
     first = segments[0]
     p0 = first.params
-    state = dict(xy=jnp.zeros(2, dtype), yaw=jnp.zeros((), dtype), h=p0.body_height,
-                 posture=p0.posture if first.kind == "walk" else jnp.zeros(6, dtype),
+    state = dict(xy=zeros(2), yaw=zeros(), h=p0.body_height,
+                 posture=p0.posture if first.kind == "walk" else zeros(6),
                  centre=p0.centre)
     if first.kind == "walk":
         kin0 = _walk_cycle(robot, get_schedule(first.gait, first.motion, gaits_path), p0, n,
                            state["xy"], state["yaw"], None)
-        state["feet"] = kin0["feet_ground"][0].at[:, 2].set(0.0)
+        feet0 = np.array(kin0["feet_ground"])[0]
+        feet0[:, 2] = 0.0
+        state["feet"] = feet0
     else:
         state["feet"] = nominal_footprint(robot).astype(dtype)
 
@@ -149,26 +154,26 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
         gi = names.index(seg.gait)
         for _ in range(seg.cycles):
             kin = _walk_cycle(robot, sched, prm, n, state["xy"], state["yaw"], state["feet"])
-            direction = np.asarray(_direction(prm, kin["body_pose"][:, 5] - prm.posture[2]))
+            direction = np.asarray(_direction(prm, np.asarray(kin["body_pose"])[:, 5]
+                                              - np.asarray(prm.posture)[2]))
             emit(kin, gi, si, tabs.phase.copy(), tabs.contact.copy(), direction)
             t0 += float(prm.period) * sched.num_phases
             state.update(xy=kin["walk_xy"], yaw=kin["walk_yaw"], feet=kin["feet"])
 
     # the final sample: every foot down, the state reached
-    end = _posture_phase(1, jnp.asarray(1.0, dtype), state["xy"], state["yaw"], state["h"], state["h"],
+    end = _posture_phase(1, np.ones((), dtype), state["xy"], state["yaw"], state["h"], state["h"],
                          state["posture"], state["posture"], state["centre"], state["centre"],
                          state["feet"])
     emit(end, chunks[-1]["gait"][-1], len(segments) - 1, np.full(1, chunks[-1]["phase"][-1]),
          np.ones((1, 6), bool), dirs[-1][-1])
 
     arr = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
-    res = _trajectory_ik(robot, jnp.asarray(arr["feet_body"]), ik)
+    res = _trajectory_ik(robot, arr["feet_body"], ik)
     arr["q"] = np.asarray(res.q)
     arr["reachable"] = np.asarray(res.reachable)
     arr["ik_residual"] = np.asarray(res.residual)
-    m = _margins(robot, jnp.asarray(arr["q"]), jnp.asarray(arr["body_pose"]),
-                 jnp.asarray(arr["feet_ground"]), jnp.asarray(arr["contact"]), cur,
-                 jnp.asarray(np.concatenate(dirs)))
+    m = _margins(robot, arr["q"], arr["body_pose"], arr["feet_ground"], arr["contact"], cur,
+                 np.concatenate(dirs))
     arr.update({k: np.asarray(v) for k, v in m.items()})
     return RunResult(arr, names, segments)
 

@@ -76,9 +76,11 @@ def test_check_grads_on_objective():
     check_grads(f, (jnp.array([0.3, -0.4]),), order=1, modes=("fwd",), atol=1e-5, rtol=1e-5)
 
 
-def test_batch_metrics_and_central_differences_match_the_per_set_model():
-    """The optimiser's step evaluates the batch kernel (the schedule as data) at the starts and
-    their ± h neighbours: its loss is the per-set pipeline's (float64 to 1e-12), and its
+@pytest.mark.parametrize("kernel", ["per_gait", "shared"])
+def test_batch_metrics_and_central_differences_match_the_per_set_model(kernel):
+    """The optimiser's step evaluates the batch kernel — the per-gait program (``kernel =
+    "auto"`` for one gait) or the shared one (the schedule as data) — at the starts and their
+    ± h neighbours: its loss is the per-set pipeline's (float64 to 1e-12), and its
     central-difference gradient of the penalised loss is forward-mode AD's of the per-set loss
     (float64, h = 1e-5: to 1e-6), at points across the bounds, infeasible ones included."""
     import jax
@@ -87,8 +89,12 @@ def test_batch_metrics_and_central_differences_match_the_per_set_model():
 
     raw = {**copy.deepcopy(RAW), "bounds": {"stride": [0.1, 0.8], "period": [0.6, 3.0],
                                             "body_height": [0.4, 0.8]},
-           "fixed": {"lift": 0.2, "current_speed": 0.8}, "margin": "ssm_fluid", "margin_floor": 0.1}
+           "fixed": {"lift": 0.2, "current_speed": 0.8}, "margin": "ssm_fluid", "margin_floor": 0.1,
+           "kernel": kernel}
     cfg = parse_optimize_config(raw, "fd.toml")
+    assert cfg.program == kernel and parse_optimize_config({**raw, "kernel": "auto"}).program == "per_gait"
+    assert parse_optimize_config({**{k: v for k, v in raw.items() if k != "gait"}, "gaits": ["3c", "4c"],
+                                  "kernel": "auto"}).program == "shared"
     assert cfg.gradient == "central_difference" and cfg.fd_step == 1e-5  # float64 default
     prob = Problem(cfg, load_robot("cr200"), get_schedule("3d"))
     rng = np.random.default_rng(3)
@@ -119,6 +125,7 @@ BAD = [
     ({"gradient": "magic"}, "gradient = 'magic'", "expected one of"),
     ({"fd_step": 0.5}, "fd_step = 0.5", "too large"),
     ({"fd_step": 0.0}, "fd_step = 0.0", "positive number"),
+    ({"kernel": "fast"}, "kernel = 'fast'", "expected one of"),
 ]
 
 

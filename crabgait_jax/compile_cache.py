@@ -15,10 +15,12 @@ from pathlib import Path
 
 __all__ = ["cache_dir", "enable", "describe", "MIN_COMPILE_SECONDS"]
 
-# Kernels that took at least this long to compile are kept: the sweep, optimiser and simulate
-# programs (seconds each) but not the many sub-second helper ops, whose entries would only add
-# file-system traffic.
-MIN_COMPILE_SECONDS = 0.3
+# Programs that took at least this long to compile are kept: every one. The sweep, optimiser and
+# run kernels take seconds; the optimiser's few dozen helper programs (its step's small programs,
+# eager operations on arrays) 10-150 ms each to compile and a few ms to load, ≈ 1 s of a warm
+# `crabgait optimize` (measured: medians 9.2 s against 10.2 s, four interleaved pairs, with 41
+# more entries, 0.2 MB); under the earlier 0.3 s they were compiled anew in every process.
+MIN_COMPILE_SECONDS = 0.0
 _OFF = ("off", "none", "0", "false", "no")
 
 

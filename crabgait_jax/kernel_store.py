@@ -1,13 +1,14 @@
-"""Traced kernels kept between runs: the sweep kernel of a gait as a serialized ``jax.export``
-artifact, so a later run skips Python tracing and lowering (≈ 1-1.5 s per gait) as well as XLA
-compilation (which the persistent compilation cache skips).
+"""Traced kernels kept between runs: the sweep kernel (:func:`exported_kernel`) and the run
+simulation's programs (:class:`stored_jit`) as serialized ``jax.export`` artifacts, so a later
+run skips Python tracing and lowering (≈ 1-1.5 s per sweep kernel, ≈ 2 s for a best run's
+programs) as well as XLA compilation (which the persistent compilation cache skips).
 
 The artifact is content-addressed: its key hashes every source file of the package, the JAX and
 jaxlib versions, the platform, the precision and the caller's description of the program (robot
 fingerprint, schedule, settings, shapes). Any change makes a new key; a file that does not load
 is traced anew. The kernel always runs through ``Exported.call`` — a fresh export or a loaded
 one — so a run with the store and a run without it execute the same program: the same bits
-(tested in ``tests/test_compile_cache.py``).
+(tested in ``tests/test_compile_cache.py`` and ``tests/test_run.py``).
 
 It lives in ``<compile cache>/kernels/`` and is used only when the compilation cache is on
 (``jax_compilation_cache_dir`` set, as the CLI does by default).

@@ -915,10 +915,16 @@ def entry():
     sweep), which a command-line user waits through for nothing. Every file a command writes is
     complete before ``main`` returns (atomic writes, joined threads, ended plot workers); the
     output streams are flushed here. The normal exit (atexit handlers, module teardown) is kept
-    where something relies on it: under a tracer, profiler or coverage, in a multi-host run (JAX
-    shuts the coordination service down at exit), or with ``CRABGAIT_CLEAN_EXIT=1``."""
+    where something relies on it: while a thread other than a daemon is still running (a compile
+    that an error cut short, whose compile-cache entry is written non-atomically: the normal exit
+    waits for it), under a tracer, profiler or coverage, in a multi-host run (JAX shuts the
+    coordination service down at exit), or with ``CRABGAIT_CLEAN_EXIT=1``."""
+    import threading
+
     code = main()
-    clean = (os.environ.get("CRABGAIT_CLEAN_EXIT", "") not in ("", "0")
+    busy = [t for t in threading.enumerate()
+            if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    clean = (busy or os.environ.get("CRABGAIT_CLEAN_EXIT", "") not in ("", "0")
              or os.environ.get("CRABGAIT_COORDINATOR")
              or sys.gettrace() is not None or sys.getprofile() is not None or "coverage" in sys.modules)
     if clean:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 
 def test_main_job_default_sweep(tmp_path):
@@ -84,3 +85,33 @@ def test_the_program_ends_with_its_code_and_all_it_wrote(tmp_path):
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
         got[clean] = (json.loads(sched.stdout), mjcf.read_bytes(), bad.stderr)
     assert got[""] == got["1"]
+
+
+def test_the_normal_exit_is_kept_while_a_thread_still_works(monkeypatch):
+    """``cli.entry`` ends at once (``os._exit``) only when no thread but daemons is left: a
+    compile an error cut short (its compile-cache entry is written non-atomically) gets the
+    normal exit, which waits for it."""
+    import threading
+
+    from crabgait_jax import cli
+
+    def fake_exit(code):
+        raise RuntimeError(f"os._exit({code})")
+
+    monkeypatch.setattr(cli, "main", lambda: 3)
+    monkeypatch.setattr(cli.os, "_exit", fake_exit)
+    monkeypatch.delenv("CRABGAIT_CLEAN_EXIT", raising=False)
+    monkeypatch.delenv("CRABGAIT_COORDINATOR", raising=False)
+    if sys.gettrace() is None and sys.getprofile() is None and "coverage" not in sys.modules:
+        with pytest.raises(RuntimeError, match=r"os._exit\(3\)"):
+            cli.entry()
+    stop = threading.Event()
+    worker = threading.Thread(target=stop.wait, daemon=False)
+    worker.start()
+    try:
+        with pytest.raises(SystemExit) as e:
+            cli.entry()
+        assert e.value.code == 3
+    finally:
+        stop.set()
+        worker.join()

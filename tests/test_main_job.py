@@ -102,13 +102,17 @@ def test_the_normal_exit_is_kept_while_a_thread_still_works(monkeypatch):
     monkeypatch.setattr(cli.os, "_exit", fake_exit)
     monkeypatch.delenv("CRABGAIT_CLEAN_EXIT", raising=False)
     monkeypatch.delenv("CRABGAIT_COORDINATOR", raising=False)
-    if sys.gettrace() is None and sys.getprofile() is None and "coverage" not in sys.modules:
-        with pytest.raises(RuntimeError, match=r"os._exit\(3\)"):
-            cli.entry()
+    # the threads entry() sees, whatever runs this test (pytest-xdist's own threads included)
+    main_thread, daemon = threading.main_thread(), threading.Thread(target=lambda: None, daemon=True)
     stop = threading.Event()
     worker = threading.Thread(target=stop.wait, daemon=False)
     worker.start()
     try:
+        if sys.gettrace() is None and sys.getprofile() is None and "coverage" not in sys.modules:
+            monkeypatch.setattr(threading, "enumerate", lambda: [main_thread, daemon])
+            with pytest.raises(RuntimeError, match=r"os._exit\(3\)"):
+                cli.entry()
+        monkeypatch.setattr(threading, "enumerate", lambda: [main_thread, daemon, worker])
         with pytest.raises(SystemExit) as e:
             cli.entry()
         assert e.value.code == 3

@@ -653,14 +653,12 @@ def cmd_optimize(args) -> int:
     cfg = load_optimize_config(args.config)
     out = _out_dir(args.out)
     _setup_jax(cfg.dtype == "float64")
-    import jax.numpy as jnp
 
     from .optimize import optimize_gait
-    from .params import to_model
     from .plots import convergence
     from .provenance import provenance, to_json
     from .robot import load_robot
-    from .run import Segment, save_run_npz, simulate_run
+    from .run import save_run_npz
 
     quiet = args.quiet or bool(os.environ.get("CI"))
     log = (lambda s: None) if quiet else (lambda s: print(s, flush=True))
@@ -670,21 +668,9 @@ def cmd_optimize(args) -> int:
     results, hist = {}, {}
     robot = load_robot(cfg.robot)
 
-    def best_run(g, params_si):  # the best start's run file: simulate_run in the config's precision
-        gp, cur = to_model(dict(params_si), jnp.dtype(cfg.dtype))
-        return simulate_run(robot, [Segment("walk", gp, g, cfg.motion, 1)], cfg.samples_per_phase, cur)
-
-    # The best runs' programs do not depend on the optimum's values, only on the gait and shapes:
-    # one thread traces and compiles them (at the bounds' mid-points) while the optimiser works,
-    # so the run file at the end costs its evaluation only.
-    from concurrent.futures import ThreadPoolExecutor
-
-    mid = {k: 0.5 * (lo + hi) for k, (lo, hi) in cfg.bounds.items()}
-    pool = ThreadPoolExecutor(1)
-    warm = {g: pool.submit(best_run, g, {**cfg.fixed, **mid}) for g in cfg.gaits}
     for g in cfg.gaits:
         r = optimize_gait(cfg, g, log)
-        h = r.pop("history")
+        h, run = r.pop("history"), r.pop("run")
         for k, v in h.items():
             hist[f"{g}_{k}"] = v
         for k in ("all_params", "all_feasible", "all_objective_hard"):
@@ -700,15 +686,9 @@ def cmd_optimize(args) -> int:
               f"{r['margins_hard_min'][cfg.margin]:.3f} m, params "
               + ", ".join(f"{k}={v:.4g}" for k, v in r["params"].items())
               + f" ({r['feasible_starts']}/{cfg.starts} starts feasible, {r['wall_s']:.1f} s)", flush=True)
-        try:  # a warm-up that failed (it cannot differ from the call below) raises there
-            warm[g].result()
-        except Exception:
-            pass
-        res = best_run(g, r["params_si"])
-        save_run_npz(out / f"best_{g}.npz", robot, res,
+        save_run_npz(out / f"best_{g}.npz", robot, run,
                      {"robot": cfg.robot, "from": "optimize", "gait": g, "params_si": r["params_si"],
                       "optimize_config": cfg.canonical(), "samples_per_phase": cfg.samples_per_phase})
-    pool.shutdown()
     best = {"results": results, **provenance(cfg.canonical())}
     write_text(out / "best.json", to_json(best))
     savez(out / "history.npz", **hist)

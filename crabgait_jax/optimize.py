@@ -27,11 +27,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._threads import in_thread
 from .config import MISSING, Ctx, read_toml, resolve_config
 from .params import canonical_name, check_value, read_values, resolve_name, to_model
+from .pipeline import MARGIN_NAMES
 
-__all__ = ["OptimizeConfig", "load_optimize_config", "parse_optimize_config", "optimize_gait",
-           "OBJECTIVES", "MARGINS", "GRADIENTS", "fd_stencil", "central_difference"]
+__all__ = ["OptimizeConfig", "load_optimize_config", "parse_optimize_config", "optimize_gait", "best_run",
+           "run_cycle_minima", "OBJECTIVES", "MARGINS", "GRADIENTS", "fd_stencil", "central_difference"]
 
 OBJECTIVES = ("max_speed", "max_margin", "weighted")
 MARGINS = ("ssm", "ssm_fluid", "nesm", "force_angle", "nesm_fluid")
@@ -40,6 +42,11 @@ SCHEDULES = ("constant", "cosine", "exponential")
 POLISH_STARTS = 8  # feasible starts refined on the hard metrics after the gradient phase
 # the smooth companions of the pipeline's metrics that the penalties use
 _SMOOTH_METRICS = ("limit_violation_soft", "joint_speed_ratio_soft", "ik_residual_soft")
+#: what every problem reads from the kernel besides its own margin: the objective's speed, the
+#: hard verdict (static stability, ``ssm`` and ``ssm_fluid`` above 0, is every objective's floor)
+#: and the reported joint speeds
+_VERDICT_METRICS = ("speed", "reachable", "within_limits", "joint_speed_max", "joint_speed_ratio",
+                    "ik_residual_max", "feasible", "ssm_min", "ssm_fluid_min")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,6 +228,12 @@ class Problem:
         self.hi = {k: v[1] for k, v in cfg.bounds.items()}
         self.dtype = np.dtype(cfg.dtype)
         self._kernel = self._prepare = None
+        m = cfg.margin
+        #: the metrics the problem reads (objective, penalties, verdict), and all the kernel
+        #: computes: the other margins of the report come from the best start's run
+        #: (:func:`optimize_gait`), which keeps them out of the program the optimiser compiles
+        self.metric_names = _VERDICT_METRICS + tuple(dict.fromkeys(
+            k for k in (f"{m}_min", f"{m}_soft") + _SMOOTH_METRICS if k not in _VERDICT_METRICS))
 
     def params(self, z: dict) -> dict:
         return {k: bounded(z[k], self.lo[k], self.hi[k]) for k in self.names}
@@ -242,10 +255,9 @@ class Problem:
         :attr:`OptimizeConfig.program`: the per-gait program (margins per support pattern) or
         the shared one (the schedule as data: margins on six feet with contact masks, one program
         for every gait) — every parameter an input (so other fixed values, bounds or tuned names
-        reuse the compiled program), kept traced and compiled between runs by the kernel store
+        reuse the compiled program; another margin is another program), kept traced and compiled between runs by the kernel store
         and the compilation cache. Robots without the closed-form IK take the per-gait program
         (``vmap(cycle_metrics)``)."""
-        from .pipeline import METRIC_NAMES
         from .sweep import CALL_SETS, SweepConfig, make_kernel
 
         if self._kernel is None:
@@ -253,8 +265,7 @@ class Problem:
             scfg = SweepConfig(c.robot, (self.schedule.gait,), c.motion, c.samples_per_phase, CALL_SETS,
                                {}, (), dtype=c.dtype, temperature=c.temperature,
                                kernel=c.program if self.robot.closed_form else "per_gait")
-            self._kernel = make_kernel(self.robot, self.schedule, scfg,
-                                       metrics=METRIC_NAMES + _SMOOTH_METRICS)
+            self._kernel = make_kernel(self.robot, self.schedule, scfg, metrics=self.metric_names)
         return self._kernel
 
     def metrics_batch(self, z: dict) -> dict:
@@ -288,13 +299,15 @@ class Problem:
         return {k: jnp.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     def metrics(self, z: dict) -> dict:
+        """The per-set pipeline's :attr:`metric_names` at one point ``z`` (scalar leaves)."""
         from .pipeline import cycle_metrics
 
         flat = {**self.cfg.fixed, **self.params(z)}
         gp, cur = to_model(flat, self.dtype)
         # contact flags as data: under jacfwd the per-pattern program compiles ~1.6 x slower
-        return cycle_metrics(self.robot, self.schedule, gp, cur, self.cfg.samples_per_phase,
-                             self.cfg.temperature, static_support=False)
+        m = cycle_metrics(self.robot, self.schedule, gp, cur, self.cfg.samples_per_phase,
+                          self.cfg.temperature, static_support=False)
+        return {k: m[k] for k in self.metric_names}
 
     def terms(self, m: dict, soft: bool = True) -> tuple:
         """(objective to minimise, constraint violations ``(n,)`` scaled to ~1 at 0.1 m / 10 %)."""
@@ -434,7 +447,9 @@ _STEPS_KEPT = 6
 
 
 def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
-    """Run the multi-start optimisation of one gait. Returns the best start and the history."""
+    """Run the multi-start optimisation of one gait. Returns the best start (its values, verdict
+    and every margin's cycle minimum), the history, and ``run``: the best start's run
+    (:func:`best_run`; ``crabgait optimize`` writes it as ``best_<gait>.npz``)."""
     from .gaits import get_schedule
     from .robot import load_robot
 
@@ -457,6 +472,11 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     loss1 = lambda z, mu: prob.loss(z, mu)  # noqa: E731
     key = (json.dumps(cfg.canonical(), sort_keys=True), gait)
     t_start = time.perf_counter()
+    # the best start's run (below) compiles programs that depend on the gait and shapes only:
+    # a thread readies them at the bounds' mid-points while the optimiser compiles and steps
+    warm = None if key in _STEPS else in_thread(
+        best_run, cfg, gait, {**cfg.fixed, **{k: 0.5 * (lo + hi) for k, (lo, hi) in cfg.bounds.items()}},
+        name="crabgait-best-run")
     mu0 = jax.device_put(jnp.asarray(mu_at(0), cfg.dtype), dev)
     if key in _STEPS:  # the same problem in this process: reuse the compiled functions
         _STEPS.move_to_end(key)
@@ -524,25 +544,55 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         best = int(np.argmin([v["violation"] for v in verdicts]))
         n_polish = 0
     t_polish = time.perf_counter() - t0
-    wall = time.perf_counter() - t_start
     m = {k: v[best] for k, v in final_m.items()}
     full = {**cfg.fixed, **{k: float(params[k][best]) for k in prob.names}}
+    if warm is not None:
+        try:  # a warm-up that failed (it cannot differ from the call below) raises there
+            warm.result()
+        except Exception:
+            pass
+    t0 = time.perf_counter()
+    run = best_run(cfg, gait, full)
+    cycle = run_cycle_minima(run, prob.schedule.num_phases * cfg.samples_per_phase)
+    t_run = time.perf_counter() - t0
+    wall = time.perf_counter() - t_start
     return {
         "gait": gait, "feasible": bool(feas[best]), "feasible_starts": int(feas.sum()),
         "params": {cfg.bound_names[k]: _to_config_units(cfg.bound_names[k], float(params[k][best]))
                    for k in prob.names},
         "params_si": full,
         "speed": float(m["speed"]),
-        "margins_hard_min": {k: float(m[f"{k}_min"]) for k in ("ssm", "ssm_fluid", "nesm", "force_angle",
-                                                                "longitudinal", "nesm_fluid")},
+        # the kernel's where it computes them (the verdict's), else the best start's run's
+        "margins_hard_min": {k: float(m[f"{k}_min"]) if f"{k}_min" in m else cycle[k] for k in MARGIN_NAMES},
         "joint_speed_max": float(m["joint_speed_max"]), "joint_speed_ratio": float(m["joint_speed_ratio"]),
         "reachable": bool(m["reachable"]),
         "slack": verdicts[best]["slack"], "objective_hard": float(hard_obj[best]),
         "steps": n, "starts": cfg.starts, "wall_s": wall, "compile_s": t_compile,
-        "steps_s": t_steps, "polish_s": t_polish,
+        "steps_s": t_steps, "polish_s": t_polish, "run_s": t_run,
         "best_start": best, "history": hist, "nonfinite_gradients": n_bad, "polish_steps": n_polish,
-        "all_params": params, "all_feasible": feas, "all_objective_hard": hard_obj,
+        "all_params": params, "all_feasible": feas, "all_objective_hard": hard_obj, "run": run,
     }
+
+
+def best_run(cfg: OptimizeConfig, gait: str, params_si: dict):
+    """The run file of one parameter set ``params_si`` (flat SI values, the fixed ones included):
+    one cycle of ``gait`` from its steady-state footprint (:func:`crabgait_jax.run.simulate_run`
+    in the config's precision) → :class:`crabgait_jax.run.RunResult`. Its first ``K = phases ·
+    samples_per_phase`` samples are the kernel's cycle (:func:`run_cycle_minima`), then the
+    final sample with every foot down."""
+    from .robot import load_robot
+    from .run import Segment, simulate_run
+
+    gp, cur = to_model(dict(params_si), jnp.dtype(cfg.dtype))
+    return simulate_run(load_robot(cfg.robot), [Segment("walk", gp, gait, cfg.motion, 1)],
+                        cfg.samples_per_phase, cur)
+
+
+def run_cycle_minima(run, samples: int) -> dict:
+    """``{margin: min over the run's first samples}`` for every name of
+    :data:`crabgait_jax.pipeline.MARGIN_NAMES`, ``samples`` the cycle's: a :func:`best_run`'s
+    cycle minima are the kernel's ``<margin>_min`` of the same set (tested: float64 to 1e-12)."""
+    return {k: float(np.min(run[k][:samples])) for k in MARGIN_NAMES}
 
 
 def _directions(d: int) -> np.ndarray:

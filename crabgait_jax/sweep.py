@@ -374,10 +374,10 @@ def _prepare_shared(robot, schedules, cfg: SweepConfig):
     compile cache: ≈ 0.8 s deserialising, which releases the GIL, so what this thread does next
     (the results store's opening) runs beside it. Returns a ``Future`` of the program
     (``make_kernel(...).fn``); the sweep's first call then finds it compiled in this process."""
-    from concurrent.futures import ThreadPoolExecutor
-
     import jax
     from jax.sharding import SingleDeviceSharding
+
+    from ._threads import in_thread
 
     kern = make_kernel(robot, schedules[0], cfg)
     on = SingleDeviceSharding(jax.local_devices()[0])  # the first shard's (_dispatch_sharded)
@@ -389,11 +389,7 @@ def _prepare_shared(robot, schedules, cfg: SweepConfig):
         lowered.compile()
         return kern.fn
 
-    pool = ThreadPoolExecutor(1, thread_name_prefix="crabgait-prepare")
-    try:
-        return pool.submit(compiled)
-    finally:
-        pool.shutdown(wait=False)  # the thread ends with its one task
+    return in_thread(compiled, name="crabgait-prepare")
 
 
 def open_finished(out_dir: str | Path):

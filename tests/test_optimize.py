@@ -44,6 +44,30 @@ def test_result_is_feasible_under_hard_metrics(smoke):
     assert r["nonfinite_gradients"] == 0
 
 
+def test_report_has_every_margins_cycle_minimum(smoke):
+    """The optimiser's kernel computes the problem's metrics only (its margin, the verdict's ssm
+    and ssm_fluid); the report's other margins are the best start's run's cycle minima. Each of
+    the six equals the per-set pipeline's cycle minimum at the best parameters (float64, 1e-12),
+    and the run's cycle gives the kernel's margins too."""
+    import jax
+
+    from crabgait_jax.optimize import run_cycle_minima
+    from crabgait_jax.params import to_model
+    from crabgait_jax.pipeline import MARGIN_NAMES, cycle_metrics
+
+    cfg, r = smoke
+    robot, sched = load_robot(cfg.robot), get_schedule("3c", cfg.motion)
+    names = Problem(cfg, robot, sched).metric_names
+    assert {"ssm_min", "ssm_soft", "ssm_fluid_min", "feasible", "speed"} <= set(names)
+    assert not {"nesm_min", "nesm_fluid_soft", "force_angle_min", "longitudinal_min"} & set(names)
+    gp, cur = to_model(r["params_si"], jnp.float64)
+    ref = jax.jit(lambda p, c: cycle_metrics(robot, sched, p, c, cfg.samples_per_phase, cfg.temperature))(gp, cur)
+    cycle = run_cycle_minima(r["run"], sched.num_phases * cfg.samples_per_phase)
+    for k in MARGIN_NAMES:
+        assert r["margins_hard_min"][k] == pytest.approx(float(ref[f"{k}_min"]), abs=1e-12), k
+        assert cycle[k] == pytest.approx(float(ref[f"{k}_min"]), abs=1e-12), k
+
+
 def test_bounds_never_left(smoke):
     cfg, r = smoke
     for k, (lo, hi) in cfg.bounds.items():

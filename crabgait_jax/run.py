@@ -61,8 +61,10 @@ class RunResult:
         return self.arrays[k]
 
 
-def _walk_cycle(robot, schedule: Schedule, params, n, walk_xy, walk_yaw, feet):
-    return cycle_kinematics(robot, schedule, params, n, walk_xy, walk_yaw, feet)
+def _walk_cycle(robot, schedule: Schedule, params, n, walk_xy, walk_yaw, feet, steady):
+    # ``steady`` (a bool as data): from the steady-state footprint, not ``feet`` — the run's
+    # first cycle and the others are then one program (each compiles in ≈ 2 s)
+    return cycle_kinematics(robot, schedule, params, n, walk_xy, walk_yaw, feet, steady)
 
 
 def _posture_phase(n, period, walk_xy, walk_yaw, h0, h1, p0, p1, c0, c1, feet):
@@ -107,7 +109,7 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
                  centre=p0.centre)
     if first.kind == "walk":
         kin0 = _walk_cycle(robot, get_schedule(first.gait, first.motion, gaits_path), p0, n,
-                           state["xy"], state["yaw"], None)
+                           state["xy"], state["yaw"], zeros(6, 3), np.True_)
         feet0 = np.array(kin0["feet_ground"])[0]
         feet0[:, 2] = 0.0
         state["feet"] = feet0
@@ -153,7 +155,7 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
         tabs = cycle_tables(sched, n)
         gi = names.index(seg.gait)
         for _ in range(seg.cycles):
-            kin = _walk_cycle(robot, sched, prm, n, state["xy"], state["yaw"], state["feet"])
+            kin = _walk_cycle(robot, sched, prm, n, state["xy"], state["yaw"], state["feet"], np.False_)
             direction = np.asarray(_direction(prm, np.asarray(kin["body_pose"])[:, 5]
                                               - np.asarray(prm.posture)[2]))
             emit(kin, gi, si, tabs.phase.copy(), tabs.contact.copy(), direction)

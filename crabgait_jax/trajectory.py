@@ -224,11 +224,12 @@ def steady_state_start(robot: Robot, schedule: Schedule, params: GaitParams, n: 
 
 
 def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: int,
-                     walk_xy=None, walk_yaw=None, feet_start=None):
+                     walk_xy=None, walk_yaw=None, feet_start=None, from_steady=None):
     """One cycle of feet and body, before IK (single parameter set; ``vmap`` for batches).
 
     Starts from the walking pose (``walk_xy (2,)``, ``walk_yaw ()``, default the origin) with the
-    feet at ``feet_start (6, 3)`` in G (default: the steady state). Returns ``dict`` with
+    feet at ``feet_start (6, 3)`` in G (default: the steady state; ``from_steady``, a traced bool:
+    the steady state where true, so that both starts are one compiled program). Returns ``dict`` with
     ``feet_ground (K, 6, 3)``, ``feet_body (K, 6, 3)``, ``body_pose (K, 6)``, ``t (K,)`` (from 0)
     and the end state ``walk_xy``, ``walk_yaw``, ``feet`` (the feet after the cycle, ``P_last``).
     """
@@ -241,9 +242,9 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
     post_h = _displace(jnp.ones((), dt), params.stride, params.turn,
                        _displace(beta_mid, params.stride, params.turn, nom))
     post = _to_ground(walk_xy, walk_yaw, post_h)
-    if feet_start is None:
-        feet_start = _to_ground(walk_xy, walk_yaw, _displace(beta_mid, params.stride,
-                                                             params.turn, nom))
+    if feet_start is None or from_steady is not None:
+        steady = _to_ground(walk_xy, walk_yaw, _displace(beta_mid, params.stride, params.turn, nom))
+        feet_start = steady if feet_start is None else jnp.where(from_steady, steady, feet_start)
     sigma = jnp.asarray(tabs.sigma, dt)[..., None]  # (K, 6, 1)
     feet = feet_start[None] + sigma * (post - feet_start)[None]  # eq 6, n = 1 in x, y (chord for rotation)
     feet = feet.at[..., 2].set(params.lift * jnp.asarray(tabs.lift, dt))  # eq 6, n = 2 in z

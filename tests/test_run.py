@@ -182,6 +182,18 @@ def test_plot_cli(tmp_path):
         assert f.exists() and f.stat().st_size > 1000, name
 
 
+def test_first_cycle_and_the_next_are_one_program(robot, monkeypatch):
+    """A run's first cycle starts from the steady-state footprint, the next from where the last
+    ended: one compiled cycle program for both (the start is data), with the feet on the ground
+    continuing from one cycle into the next."""
+    from crabgait_jax import run
+
+    monkeypatch.setattr(run._walk_cycle, "_programs", {})
+    a = simulate_run(robot, [Segment("walk", gait_params(stride=(0.3, 0.0)), "3c", cycles=2)], 4).arrays
+    assert len(run._walk_cycle._programs) == 1
+    assert _slip(a) < 1e-9
+
+
 def test_stored_run_programs_give_the_plain_jit_bits(robot, monkeypatch):
     """The run's programs are ``kernel_store.stored_jit``s (traced once, kept in the compile
     cache's store): a run through them — exported, then loaded from the store by a process that

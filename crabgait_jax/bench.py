@@ -443,8 +443,8 @@ def bench_time_to_answer(quick: bool, log=print) -> dict:
 def _optimize_time_to_answer(d: Path, env: dict, log=print) -> dict:
     """``crabgait optimize`` as a fresh process: the speed config restricted to one gait (3c) with
     an empty compile cache of its own (cold), then with other fixed values (warm). Process wall
-    time, and the optimiser's own wall / compile / steps / polish seconds (the rest is starting
-    Python and JAX, the best start's run file and the plot)."""
+    time, and the optimiser's own wall / compile / steps / polish / best-run seconds (the rest is
+    starting Python and JAX, writing the files and the plot)."""
     from .config import config_dir, read_toml
 
     name = "speed"
@@ -466,9 +466,10 @@ def _optimize_time_to_answer(d: Path, env: dict, log=print) -> dict:
             raise RuntimeError(f"time-to-answer optimize ({label}) failed: {p.stderr[-2000:]}")
         r = next(iter(json.loads((d / f"optimize-{label}" / "best.json").read_text())["results"].values()))
         out[label] = {"wall_s": wall, "optimizer_wall_s": r["wall_s"],
-                      **{k: r[k] for k in ("compile_s", "steps_s", "polish_s")}}
+                      **{k: r[k] for k in ("compile_s", "steps_s", "polish_s", "best_run_s")}}
         log(f"  optimize {label}: {wall:.1f} s wall (optimiser {r['wall_s']:.1f} s: compile "
-            f"{r['compile_s']:.1f} s, steps {r['steps_s']:.1f} s, polish {r['polish_s']:.1f} s)")
+            f"{r['compile_s']:.1f} s, steps {r['steps_s']:.1f} s, polish {r['polish_s']:.1f} s, "
+            f"best run {r['best_run_s']:.1f} s)")
     return out
 
 

@@ -568,7 +568,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         "reachable": bool(m["reachable"]),
         "slack": verdicts[best]["slack"], "objective_hard": float(hard_obj[best]),
         "steps": n, "starts": cfg.starts, "wall_s": wall, "compile_s": t_compile,
-        "steps_s": t_steps, "polish_s": t_polish, "run_s": t_run,
+        "steps_s": t_steps, "polish_s": t_polish, "best_run_s": t_run,
         "best_start": best, "history": hist, "nonfinite_gradients": n_bad, "polish_steps": n_polish,
         "all_params": params, "all_feasible": feas, "all_objective_hard": hard_obj, "run": run,
     }

@@ -68,6 +68,25 @@ def test_report_has_every_margins_cycle_minimum(smoke):
         assert cycle[k] == pytest.approx(float(ref[f"{k}_min"]), abs=1e-12), k
 
 
+@pytest.mark.parametrize("objective", ["max_speed", "max_margin", "weighted"])
+@pytest.mark.parametrize("margin", ["ssm", "ssm_fluid", "nesm", "force_angle", "nesm_fluid"])
+def test_the_problem_reads_only_the_metrics_its_kernel_computes(objective, margin):
+    """Every objective on every margin: the penalties (soft and hard) and the verdict run on a
+    dict of the problem's ``metric_names`` alone (a KeyError here would be a metric the
+    optimiser's kernel no longer returns)."""
+    cfg = parse_optimize_config({**copy.deepcopy(RAW), "objective": objective, "margin": margin,
+                                 "required_speed": 0.05}, "smoke.toml")
+    prob = Problem(cfg, load_robot("cr200"), get_schedule("3c"))
+    names = prob.metric_names
+    assert len(set(names)) == len(names) and {f"{margin}_min", f"{margin}_soft"} <= set(names)
+    m = {k: np.full(3, 0.5) for k in names}
+    m.update(reachable=np.ones(3, bool), within_limits=np.ones(3, bool), feasible=np.ones(3, bool))
+    for soft in (True, False):
+        obj, viol = prob.terms(m, soft)
+        assert np.asarray(obj).shape == (3,) and np.asarray(viol).shape[1] == 3
+    assert prob.verdict({k: v[0] for k, v in m.items()})["feasible"] in (True, False)
+
+
 def test_bounds_never_left(smoke):
     cfg, r = smoke
     for k, (lo, hi) in cfg.bounds.items():

@@ -22,7 +22,7 @@ run: $(STAMP)
 	$(BIN)/crabgait sweep default --out results/default
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist worksteal
+	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=25
 
 demo: $(STAMP)
 	$(BIN)/crabgait demo --out results/demo

@@ -255,9 +255,9 @@ class Problem:
         :attr:`OptimizeConfig.program`: the per-gait program (margins per support pattern) or
         the shared one (the schedule as data: margins on six feet with contact masks, one program
         for every gait) — every parameter an input (so other fixed values, bounds or tuned names
-        reuse the compiled program; another margin is another program), kept traced and compiled between runs by the kernel store
-        and the compilation cache. Robots without the closed-form IK take the per-gait program
-        (``vmap(cycle_metrics)``)."""
+        reuse the compiled program; another margin is another program), kept traced and
+        compiled between runs by the kernel store and the compilation cache. Robots without the
+        closed-form IK take the per-gait program (``vmap(cycle_metrics)``)."""
         from .sweep import CALL_SETS, SweepConfig, make_kernel
 
         if self._kernel is None:

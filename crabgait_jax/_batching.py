@@ -9,8 +9,9 @@ from __future__ import annotations
 import functools
 
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["batched", "per_leg"]
+__all__ = ["batched", "per_leg", "pad_index"]
 
 
 def batched(signature: str):
@@ -33,3 +34,10 @@ def per_leg(c, like):
     value ``like (6, *batch)``, in its dtype."""
     c = jnp.asarray(c, like.dtype)
     return c.reshape(c.shape + (1,) * (like.ndim - c.ndim))
+
+
+def pad_index(start: int, size: int, n: int) -> np.ndarray:
+    """Indices ``start … start + size − 1`` into ``n`` items, those past the end repeating the
+    last: a fixed-size call padded with copies of a real item (finite, in the domain), whose
+    results past ``n`` are dropped."""
+    return np.minimum(np.arange(start, start + size), n - 1)

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._batching import pad_index
 from ._threads import in_thread
 from .config import MISSING, Ctx, read_toml, resolve_config
 from .params import canonical_name, check_value, read_values, resolve_name, to_model
@@ -284,7 +285,7 @@ class Problem:
             def prepare(z):
                 flat = self.flat_batch(z)
                 n = next(iter(flat.values())).shape[0]
-                idx = np.minimum(np.arange(-(-n // CALL_SETS) * CALL_SETS), n - 1)
+                idx = pad_index(0, -(-n // CALL_SETS) * CALL_SETS, n)
                 return {k: v[idx] for k, v in flat.items()}
 
             self._prepare = jax.jit(prepare)

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batching import pad_index
 from .dynamics import Dynamics
 from .hydro import body_wrenches
 from .loads import Current
@@ -277,7 +278,7 @@ def _mjx_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks,
     group = W if jax.default_backend() != "cpu" else min(W, MJX_CPU_WORLDS)
     outs = []
     for lo in range(0, W, group):
-        idx = np.minimum(np.arange(lo, lo + group), W - 1)
+        idx = pad_index(lo, group, W)
         ctrl_c = np.transpose(ctrl[idx, :n_chunks * hold].reshape(group, n_chunks, hold, nu), (1, 2, 0, 3))
         with jax.numpy_rank_promotion("allow"):  # MJX's own code broadcasts implicitly
             q0, (qp, touch) = run(jnp.asarray(qpos0[idx]), jnp.asarray(ctrl_c),

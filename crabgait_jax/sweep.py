@@ -453,6 +453,7 @@ def evaluate_sets(cfg: SweepConfig, gait_index: int, full: dict) -> dict:
     compile cache (``crabgait validate`` after a sweep: no kernel compile)."""
     import jax
 
+    from ._batching import pad_index
     from .robot import load_robot
 
     robot = load_robot(cfg.robot).astype(cfg.dtype)
@@ -461,7 +462,7 @@ def evaluate_sets(cfg: SweepConfig, gait_index: int, full: dict) -> dict:
     dev = jax.devices()[0]
     out = []
     for lo in range(0, n, CALL_SETS):
-        idx = np.minimum(np.arange(lo, lo + CALL_SETS), n - 1)  # pad with the last set
+        idx = pad_index(lo, CALL_SETS, n)
         res = kernel(jax.device_put({k: np.asarray(v)[idx].astype(cfg.dtype) for k, v in full.items()}, dev))
         out.append({k: np.asarray(v)[:min(CALL_SETS, n - lo)] for k, v in res.items()})
     return {k: np.concatenate([o[k] for o in out]) for k in RESULT_METRICS}
@@ -709,6 +710,7 @@ def _run_per_gait(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, 
     its gait's program, written when its calls are back. Returns what :func:`_run_mixed` does."""
     import jax
 
+    from ._batching import pad_index
     from .store import sets_for
 
     kernels, block_times, run_s, computed = {}, {}, 0.0, 0
@@ -724,7 +726,7 @@ def _run_per_gait(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, 
         pending = []  # every call of the chunk is dispatched before the first is awaited,
         # so the host prepares call i + 1 while the devices compute call i
         for blo in range(0, hi - lo, C):
-            idx = np.minimum(np.arange(blo, blo + C), hi - lo - 1)  # pad with the last set
+            idx = pad_index(blo, C, hi - lo)
             per = C // nproc
             local = {k: v[idx][pid * per:(pid + 1) * per].astype(cfg.dtype) for k, v in full.items()}
             arr = {k: jax.make_array_from_process_local_data(sharding, v) for k, v in local.items()}
@@ -770,6 +772,7 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
     counts the wait for the program and its first call's excess over a steady call."""
     import jax
 
+    from ._batching import pad_index
     from .store import sets_for
 
     if not jobs:
@@ -788,7 +791,7 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
             sets = sets_for(cfg, lo, hi)
             full = _flat_values(cfg, sets, n)
             nb = -(-n // BLOCK)
-            idx = np.minimum(np.arange(nb * BLOCK), n - 1)  # pad with the last set
+            idx = pad_index(0, nb * BLOCK, n)
             full = {k: np.asarray(v)[idx].astype(cfg.dtype) for k, v in full.items()}
             job = {"gi": gi, "ci": ci, "n": n, "sets": sets, "nb": nb, "left": nb,
                    "out": {k: [None] * nb for k in RESULT_METRICS}}

@@ -5,6 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from crabgait_jax import ik as ik_mod
 from crabgait_jax.gaits import get_schedule
@@ -184,3 +186,17 @@ def test_padded_periodic_rate_is_the_cycles_own(k_gait, pad, seed):
     got = np.asarray(padded_periodic_rate(jnp.asarray(qp), 0.1, tabs))
     np.testing.assert_array_equal(got[..., :k_gait], np.asarray(periodic_rate(jnp.asarray(q), 0.1, -1)))
     assert np.all(got[..., k_gait:] == 0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 50), st.integers(1, 40), st.integers(1, 60))
+def test_pad_index_repeats_the_last_item(start, size, n):
+    """A padded call's indices: ``start …`` up to the last item, then copies of the last."""
+    from crabgait_jax._batching import pad_index
+
+    start = min(start, n - 1)
+    idx = pad_index(start, size, n)
+    assert idx.shape == (size,) and idx.min() >= 0 and idx.max() <= n - 1
+    real = min(size, n - start)
+    np.testing.assert_array_equal(idx[:real], np.arange(start, start + real))
+    assert np.all(idx[real:] == n - 1)

@@ -237,13 +237,10 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
     tabs = cycle_tables(schedule, n)
     walk_xy = jnp.zeros(2, dt) if walk_xy is None else walk_xy
     walk_yaw = jnp.zeros((), dt) if walk_yaw is None else walk_yaw
-    nom = nominal_footprint(robot).astype(dt)
-    beta_mid = jnp.asarray(tabs.beta_mid, dt)
-    post_h = _displace(jnp.ones((), dt), params.stride, params.turn,
-                       _displace(beta_mid, params.stride, params.turn, nom))
-    post = _to_ground(walk_xy, walk_yaw, post_h)
+    start_h = steady_state_start(robot, schedule, params, n)  # at the walking frame's origin
+    post = _to_ground(walk_xy, walk_yaw, _displace(jnp.ones((), dt), params.stride, params.turn, start_h))
     if feet_start is None or from_steady is not None:
-        steady = _to_ground(walk_xy, walk_yaw, _displace(beta_mid, params.stride, params.turn, nom))
+        steady = _to_ground(walk_xy, walk_yaw, start_h)
         feet_start = steady if feet_start is None else jnp.where(from_steady, steady, feet_start)
     sigma = jnp.asarray(tabs.sigma, dt)[..., None]  # (K, 6, 1)
     feet = feet_start[None] + sigma * (post - feet_start)[None]  # eq 6, n = 1 in x, y (chord for rotation)

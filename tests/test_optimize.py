@@ -48,24 +48,45 @@ def test_report_has_every_margins_cycle_minimum(smoke):
     """The optimiser's kernel computes the problem's metrics only (its margin, the verdict's ssm
     and ssm_fluid); the report's other margins are the best start's run's cycle minima. Each of
     the six equals the per-set pipeline's cycle minimum at the best parameters (float64, 1e-12),
-    and the run's cycle gives the kernel's margins too."""
+    and a run's cycle gives the pipeline's margins at random sets across wide ranges too."""
     import jax
 
     from crabgait_jax.optimize import run_cycle_minima
     from crabgait_jax.params import to_model
     from crabgait_jax.pipeline import MARGIN_NAMES, cycle_metrics
 
+    from crabgait_jax.optimize import best_run
+
     cfg, r = smoke
     robot, sched = load_robot(cfg.robot), get_schedule("3c", cfg.motion)
     names = Problem(cfg, robot, sched).metric_names
     assert {"ssm_min", "ssm_soft", "ssm_fluid_min", "feasible", "speed"} <= set(names)
     assert not {"nesm_min", "nesm_fluid_soft", "force_angle_min", "longitudinal_min"} & set(names)
-    gp, cur = to_model(r["params_si"], jnp.float64)
-    ref = jax.jit(lambda p, c: cycle_metrics(robot, sched, p, c, cfg.samples_per_phase, cfg.temperature))(gp, cur)
-    cycle = run_cycle_minima(r["run"], sched.num_phases * cfg.samples_per_phase)
+    ref_fn = jax.jit(lambda p, c: cycle_metrics(robot, sched, p, c, cfg.samples_per_phase, cfg.temperature))
+    K = sched.num_phases * cfg.samples_per_phase
+
+    def reference(params_si):
+        return ref_fn(*to_model(params_si, jnp.float64))
+
+    ref = reference(r["params_si"])
+    cycle = run_cycle_minima(r["run"], K)
     for k in MARGIN_NAMES:
         assert r["margins_hard_min"][k] == pytest.approx(float(ref[f"{k}_min"]), abs=1e-12), k
         assert cycle[k] == pytest.approx(float(ref[f"{k}_min"]), abs=1e-12), k
+    # the run's cycle is the kernel's far from the optimum too: sets across wide ranges (strides
+    # past the workspace, low and high bodies, strong currents from any side), both verdicts
+    rng = np.random.default_rng(7)
+    reach = []
+    for _ in range(8):
+        p = {"stride": rng.uniform(0.02, 2.0), "period": rng.uniform(0.6, 3.0),
+             "lift": rng.uniform(0.05, 0.3), "body_height": rng.uniform(0.3, 1.0),
+             "current_speed": rng.uniform(0.0, 1.5), "current_direction_deg": rng.uniform(0.0, 360.0)}
+        ref = reference(p)
+        cycle = run_cycle_minima(best_run(cfg, "3c", p), K)
+        reach.append(bool(ref["reachable"]))
+        for k in MARGIN_NAMES:
+            assert cycle[k] == pytest.approx(float(ref[f"{k}_min"]), abs=1e-12), (k, p)
+    assert any(reach) and not all(reach), reach
 
 
 @pytest.mark.parametrize("objective", ["max_speed", "max_margin", "weighted"])

@@ -21,6 +21,8 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
+from . import compile_options
+
 __all__ = ["exported_kernel", "source_digest", "stored_jit"]
 
 
@@ -43,11 +45,13 @@ def _folder() -> Path | None:
 
 
 def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool = True,
-                    name: str | None = None):
+                    name: str | None = None, compiler_options: dict | None = None):
     """``jax.jit`` of ``Exported.call`` for ``jax.jit(fn)`` at the shapes of ``example_args``
     (``jax.ShapeDtypeStruct`` pytrees): loaded from the store when a matching artifact exists,
     else exported (and stored when the store is on and ``use_store``). ``name``: the compiled
-    program's (``jit_<name>`` in the compile cache; default ``call``)."""
+    program's (``jit_<name>`` in the compile cache; default ``call``). ``compiler_options``: XLA's
+    for the compile (:mod:`crabgait_jax.compile_options`; the stored artifact is the traced program,
+    the same whatever the options)."""
     import jax
     from jax import export
 
@@ -75,13 +79,13 @@ def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool 
             except (OSError, ValueError):  # a read-only cache, or a result type export cannot
                 pass  # serialize: the run goes on without storing
     if name is None:
-        return jax.jit(exp.call)
+        return jax.jit(exp.call, compiler_options=compiler_options)
 
     def call(*args):
         return exp.call(*args)
 
     call.__name__ = call.__qualname__ = name
-    return jax.jit(call)
+    return jax.jit(call, compiler_options=compiler_options)
 
 
 class stored_jit:
@@ -94,14 +98,15 @@ class stored_jit:
     key): with the store or without it, fresh or loaded, the same program and the same bits
     (tested). Tracers (a call under another transformation) and weak-typed Python scalars take
     the plain ``jax.jit`` — the same function, compiled as part of the caller's program (float
-    rounding may differ in the last place, as between any two programs)."""
+    rounding may differ in the last place, as between any two programs). ``compiler_options``: a
+    preset of :mod:`crabgait_jax.compile_options` for the stored programs' compiles."""
 
-    def __init__(self, fn, static_argnames: tuple = ()):
+    def __init__(self, fn, static_argnames: tuple = (), compiler_options: dict | None = None):
         import inspect
 
         import jax
 
-        self.fn, self.static = fn, tuple(static_argnames)
+        self.fn, self.static, self.preset = fn, tuple(static_argnames), compiler_options
         self.jitted = jax.jit(fn, static_argnames=self.static)
         self.signature = inspect.signature(fn)
         self.name = f"{fn.__module__}.{fn.__qualname__}"
@@ -132,6 +137,7 @@ class stored_jit:
             example = tuple(jax.ShapeDtypeStruct(s, np.dtype(d)) for s, d in avals)
             prog = exported_kernel(flat, example, {"kind": "stored_jit", "fn": self.name,
                                                   "static": key[0], "tree": key[1], "avals": key[2]},
-                                   name=self.fn.__name__)
+                                   name=self.fn.__name__,
+                                   compiler_options=compile_options.for_program(self.preset))
             self._programs[key] = prog
         return prog(*leaves)

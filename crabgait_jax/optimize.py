@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -257,8 +258,11 @@ class Problem:
         the shared one (the schedule as data: margins on six feet with contact masks, one program
         for every gait) — every parameter an input (so other fixed values, bounds or tuned names
         reuse the compiled program; another margin is another program), kept traced and
-        compiled between runs by the kernel store and the compilation cache. Robots without the
-        closed-form IK take the per-gait program (``vmap(cycle_metrics)``)."""
+        compiled between runs by the kernel store and the compilation cache; compiled with
+        :data:`crabgait_jax.compile_options.FEW_CALLS` (a few hundred calls: LLVM ``-O1`` and
+        XLA's loop emitters compile it in half the time at the same speed a call, measured).
+        Robots without the closed-form IK take the per-gait program (``vmap(cycle_metrics)``)."""
+        from .compile_options import FEW_CALLS
         from .sweep import CALL_SETS, SweepConfig, make_kernel
 
         if self._kernel is None:
@@ -266,7 +270,8 @@ class Problem:
             scfg = SweepConfig(c.robot, (self.schedule.gait,), c.motion, c.samples_per_phase, CALL_SETS,
                                {}, (), dtype=c.dtype, temperature=c.temperature,
                                kernel=c.program if self.robot.closed_form else "per_gait")
-            self._kernel = make_kernel(self.robot, self.schedule, scfg, metrics=self.metric_names)
+            self._kernel = make_kernel(self.robot, self.schedule, scfg, metrics=self.metric_names,
+                                       compiler_options=FEW_CALLS)
         return self._kernel
 
     def metrics_batch(self, z: dict) -> dict:
@@ -425,7 +430,9 @@ def _make_fd_step(prob, opt, starts: int) -> _Steps:
 
 
 def _make_step(prob, opt, loss1):
-    @jax.jit
+    from .compile_options import FEW_CALLS, for_program
+
+    @functools.partial(jax.jit, compiler_options=for_program(FEW_CALLS))
     def step(z, state, mu):
         def one(zi, si):
             # forward mode: a handful of tuned parameters, and far quicker to compile than reverse
@@ -437,7 +444,8 @@ def _make_step(prob, opt, loss1):
 
         return jax.vmap(one)(z, state)
 
-    return step, jax.jit(jax.vmap(prob.metrics)), jax.jit(jax.vmap(prob.params))
+    return (step, jax.jit(jax.vmap(prob.metrics), compiler_options=for_program(FEW_CALLS)),
+            jax.jit(jax.vmap(prob.params)))
 
 
 # The compiled functions of the last problems solved in this process (one per gait of a config):

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .gaits import Schedule, get_schedule, gait_names
+from .compile_options import ONE_CALL
 from .kernel_store import stored_jit
 from .loads import Current
 from .pipeline import motion_direction, sample_margins
@@ -81,8 +82,9 @@ def _posture_phase(n, period, walk_xy, walk_yaw, h0, h1, p0, p1, c0, c1, feet):
                 body_pose=body_pose_vector(xy, yaw, h, post, cen), t=u * period)
 
 
-_walk_cycle = stored_jit(_walk_cycle, static_argnames=("schedule", "n"))
-_posture_phase = stored_jit(_posture_phase, static_argnames=("n",))
+# called once or a few times per run on one run's samples: compiled for a quick compile
+_walk_cycle = stored_jit(_walk_cycle, static_argnames=("schedule", "n"), compiler_options=ONE_CALL)
+_posture_phase = stored_jit(_posture_phase, static_argnames=("n",), compiler_options=ONE_CALL)
 
 
 def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int = 16,
@@ -188,9 +190,9 @@ def _margins(robot, q, pose, feet, contact, cur, direction):
     return sample_margins(robot, q, pose, feet, contact, c, direction)
 
 
-_direction = stored_jit(motion_direction)
-_trajectory_ik = stored_jit(solve_trajectory_ik, static_argnames=("method",))
-_margins = stored_jit(_margins)
+_direction = stored_jit(motion_direction, compiler_options=ONE_CALL)
+_trajectory_ik = stored_jit(solve_trajectory_ik, static_argnames=("method",), compiler_options=ONE_CALL)
+_margins = stored_jit(_margins, compiler_options=ONE_CALL)
 
 
 def unreachable_report(robot: Robot, result: RunResult, limit: int = 3) -> list[str]:

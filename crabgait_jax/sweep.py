@@ -261,7 +261,8 @@ def shared_samples(cfg: SweepConfig) -> int:
     return max(s.num_phases for s in _schedules(cfg)) * cfg.samples_per_phase
 
 
-def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metrics: tuple = RESULT_METRICS):
+def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metrics: tuple = RESULT_METRICS,
+                compiler_options: dict | None = None):
     """``params → metrics`` for one gait; inputs ``{canonical name: (CALL_SETS,)}``, evaluated
     as ``lax.map`` over ``CALL_BLOCKS`` sub-batches of ``BLOCK`` sets, each by
     :func:`crabgait_jax.pipeline.cycle_metrics_batch`.
@@ -278,7 +279,8 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
     bit-identical whatever the device count. It runs as a ``jax.export`` artifact, kept between
     runs by :mod:`crabgait_jax.kernel_store` when the compile cache is on (``use_store=False``:
     traced here, for timing the trace). ``metrics``: the metrics it returns (the optimiser asks for
-    the soft companions too).
+    the soft companions too). ``compiler_options``: a preset of :mod:`crabgait_jax.compile_options`
+    (the sweep's keep XLA's defaults; the optimiser's kernel compiles with ``FEW_CALLS``).
     """
     import jax
 
@@ -290,7 +292,7 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
     tabs = _tables(schedule, cfg, K) if shared else None  # this gait's tables: the shared program's data
     metrics = tuple(metrics)
     key = (robot.fingerprint(), None if shared else schedule, K, cfg.samples_per_phase,
-           cfg.temperature, cfg.dtype, use_store, metrics)
+           cfg.temperature, cfg.dtype, use_store, metrics, repr(sorted((compiler_options or {}).items())))
     dtype = np.dtype(cfg.dtype)
     fn = _KERNELS.get(key)
     if fn is None:  # one compiled program per process for the same gait (or K) and settings
@@ -322,7 +324,10 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
             desc.update(kind="sweep_kernel_shared", samples=K, tables="per_sub_batch")
         else:
             desc["schedule"] = dataclasses.asdict(schedule)
-        fn = exported_kernel(kernel, example, desc, use_store=use_store)
+        from .compile_options import for_program
+
+        fn = exported_kernel(kernel, example, desc, use_store=use_store,
+                             compiler_options=for_program(compiler_options))
         if use_store:
             _KERNELS[key] = fn
     return _WithTables(fn, tabs) if shared else fn

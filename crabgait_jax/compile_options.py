@@ -1,0 +1,47 @@
+"""Per-program XLA compile options: how hard XLA optimises a program, chosen by how often the
+program runs against how long it takes to compile.
+
+The sweep's kernels run over thousands of sets and keep XLA's defaults (LLVM ``-O3``, the MLIR
+fusion emitters). Two kinds of program are compile-bound and take cheaper settings, as
+``jax.jit(..., compiler_options=...)`` on the CPU backend:
+
+- :data:`FEW_CALLS` — the optimiser's kernel (a few hundred calls of ``CALL_SETS`` sets): LLVM
+  ``-O1`` and XLA's loop emitters. Measured (the speed config's kernel for 3c, 8 samples per
+  phase, float32, this project's 2-core CPU, each compiled fresh in its own process, interleaved):
+  compile 8.4 / 8.6 s against 18.0 / 17.5 s at the defaults, a call of 512 sets 15.4 / 14.6 ms
+  against 12.5 / 14.7 ms (docs/performance.md, seventh pass).
+- :data:`ONE_CALL` — the run simulation's programs (``crabgait simulate``, the optimiser's best
+  run: each called once or a few times per command on one run's samples): LLVM ``-O0`` and the
+  loop emitters.
+
+The same XLA operations run; only the machine code generated for them differs, which can move
+float results in the last place (as between any two programs; a cached executable is the one a
+fresh compile with the same options builds, the same bits: the options are in the compile
+cache's key). Where the caller's ``XLA_FLAGS`` already set an option (the test suite compiles
+everything at ``-O0``), the caller's value holds. Off the CPU backend every program keeps the
+defaults (nothing here was measured on a GPU).
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["FEW_CALLS", "ONE_CALL", "for_program"]
+
+FEW_CALLS = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
+ONE_CALL = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+
+
+def for_program(preset: dict | None) -> dict | None:
+    """The options of ``preset`` to pass to ``jax.jit(compiler_options=...)`` here and now:
+    without those the caller's ``XLA_FLAGS`` name, ``None`` when nothing is left or the default
+    backend is not the CPU. Call it when the program is made (after the backend is chosen)."""
+    if not preset:
+        return None
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return None
+    flags = os.environ.get("XLA_FLAGS", "")
+    kept = {k: v for k, v in preset.items() if f"--{k}" not in flags}
+    return kept or None

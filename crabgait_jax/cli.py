@@ -648,26 +648,39 @@ def _register_sweep(sub):
 
 
 def cmd_optimize(args) -> int:
+    import importlib.util
+
+    from ._plot_worker import PlotWorkers
     from .optimize import load_optimize_config
 
     cfg = load_optimize_config(args.config)
     out = _out_dir(args.out)
-    _setup_jax(cfg.dtype == "float64")
+    # the convergence plot is drawn by a worker process started now: its matplotlib import runs
+    # beside JAX's start-up, its drawing beside the writing of the other files (≈ 1-2 s of a warm
+    # run measured; a worker that cannot start or fails leaves the plot to this process)
+    with PlotWorkers(1 if importlib.util.find_spec("matplotlib") else 0) as workers:
+        _setup_jax(cfg.dtype == "float64")
+        quiet = args.quiet or bool(os.environ.get("CI"))
+        log = (lambda s: None) if quiet else (lambda s: print(s, flush=True))
+        print(f"optimize {cfg.file}: {cfg.objective} on {cfg.margin}, {len(cfg.gaits)} gait(s), "
+              f"{cfg.starts} starts x {cfg.steps} steps ({cfg.optimizer}, {cfg.schedule} lr "
+              f"{cfg.learning_rate}) -> {out}", flush=True)
+        code = _optimize_gaits(cfg, out, log, workers)
+    print(f"wrote {out / 'best.json'}, history.npz, convergence.png, best_<gait>.npz")
+    return code
 
+
+def _optimize_gaits(cfg, out, log, workers) -> int:
+    """:func:`cmd_optimize`'s work: each gait's optimisation and run file, then ``best.json``,
+    ``history.npz`` and the convergence plot (by ``workers``, beside the files); the exit code."""
+    from ._threads import in_thread
     from .optimize import optimize_gait
-    from .plots import convergence
     from .provenance import provenance, to_json
     from .robot import load_robot
     from .run import save_run_npz
 
-    quiet = args.quiet or bool(os.environ.get("CI"))
-    log = (lambda s: None) if quiet else (lambda s: print(s, flush=True))
-    print(f"optimize {cfg.file}: {cfg.objective} on {cfg.margin}, {len(cfg.gaits)} gait(s), "
-          f"{cfg.starts} starts x {cfg.steps} steps ({cfg.optimizer}, {cfg.schedule} lr "
-          f"{cfg.learning_rate}) -> {out}", flush=True)
     results, hist = {}, {}
     robot = load_robot(cfg.robot)
-
     for g in cfg.gaits:
         r = optimize_gait(cfg, g, log)
         h, run = r.pop("history"), r.pop("run")
@@ -689,11 +702,12 @@ def cmd_optimize(args) -> int:
         save_run_npz(out / f"best_{g}.npz", robot, run,
                      {"robot": cfg.robot, "from": "optimize", "gait": g, "params_si": r["params_si"],
                       "optimize_config": cfg.canonical(), "samples_per_phase": cfg.samples_per_phase})
+    drawn = in_thread(workers.run, [("convergence", (out / "convergence.png", hist, list(cfg.gaits)), {})],
+                      name="crabgait-plot")
     best = {"results": results, **provenance(cfg.canonical())}
     write_text(out / "best.json", to_json(best))
     savez(out / "history.npz", **hist)
-    convergence(out / "convergence.png", hist, list(cfg.gaits))
-    print(f"wrote {out / 'best.json'}, history.npz, convergence.png, best_<gait>.npz")
+    drawn.result()
     return 0 if all(r["feasible"] for r in results.values()) else 1
 
 

@@ -21,8 +21,9 @@ import numpy as np
 __all__ = ["run_bench"]
 
 
-def _median_time(fn, repeats: int, min_time: float = 0.0) -> float:
-    fn()  # warm-up (compile)
+def _median_time(fn, repeats: int, min_time: float = 0.0, warmup: bool = True) -> float:
+    if warmup:  # (compile; NumPy code has nothing to warm up)
+        fn()
     ts = []
     t_all = time.perf_counter()
     while len(ts) < repeats or (time.perf_counter() - t_all < min_time and len(ts) < 50):
@@ -165,8 +166,10 @@ def bench_ik(robot, n, repeats, lm_iterations=30, lm_n=None):
         qf, _ = jax.lax.fori_loop(0, lm_iterations, body, (q0, jnp.asarray(1e-2, target.dtype)))
         return qf
 
-    def lm(t):  # t (N, 6, 3)
-        return jnp.stack([jax.vmap(lambda x, i=i: lm_leg(x, i))(t[:, i]) for i in range(6)], 1)
+    def lm(t):  # t (N, 6, 3): every leg of every robot, one copy of the solver (vmapped over the
+        # leg index too: six unrolled copies compiled 6 x longer, ≈ 11 s of the quick bench at -O0)
+        legs = jnp.arange(6)
+        return jax.vmap(jax.vmap(lm_leg), in_axes=(0, None))(t, legs)
 
     lmj = jax.jit(lm)
     lm_n = n if lm_n is None else min(int(lm_n), n)
@@ -244,7 +247,7 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
         return ref.pipeline(robot, schedule, spp, x["stride"][sl], x["period"][sl], x["lift"][sl],
                             x["body_height"][sl], x["current_speed"][sl], x["current_direction"][sl])
 
-    t_np = _median_time(np_run, max(3, repeats // 2))
+    t_np = _median_time(np_run, max(1, repeats // 2), warmup=False)  # quick: one call (≈ 1.1 s)
     o_np = np_run()
     agree = max(float(np.max(np.abs(np.asarray(out[k], np.float64) - o_np[k]))) for k in
                 ("ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "nesm_fluid_min"))

@@ -63,3 +63,31 @@ def test_the_optimisers_kernel_and_the_runs_programs_ask_for_their_presets(monke
     assert seen == [FEW_CALLS, None] and len(sweep._KERNELS) == 2
     for f in (run._walk_cycle, run._posture_phase, run._direction, run._trajectory_ik, run._margins):
         assert f.preset is ONE_CALL, f.name
+
+
+def test_the_options_are_in_the_compile_caches_key(tmp_path):
+    """One function compiled with XLA's defaults and with each preset: three cache entries, so a
+    cached executable is never served for other options (a fresh interpreter: its own cache)."""
+    import os
+    import subprocess
+    import sys
+
+    code = f"""
+import os, jax, jax.numpy as jnp
+from crabgait_jax.compile_options import FEW_CALLS, ONE_CALL
+jax.config.update("jax_compilation_cache_dir", {str(tmp_path)!r})
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+x = jnp.linspace(0.0, 1.0, 7)
+f = lambda v: jnp.sin(v) * jnp.cos(2.0 * v)
+counts = []
+for opts in (None, FEW_CALLS, ONE_CALL, FEW_CALLS):
+    jax.block_until_ready(jax.jit(f, compiler_options=opts)(x))
+    counts.append(len([p for p in os.listdir({str(tmp_path)!r}) if "jit__lambda" in p]))
+print(counts)
+"""
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**env, "JAX_PLATFORMS": "cpu"})
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.strip().splitlines()[-1] == "[1, 2, 3, 3]"  # the second FEW_CALLS: a hit

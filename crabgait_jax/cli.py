@@ -648,17 +648,16 @@ def _register_sweep(sub):
 
 
 def cmd_optimize(args) -> int:
-    import importlib.util
-
     from ._plot_worker import PlotWorkers
     from .optimize import load_optimize_config
+    from .sweep import default_plot_workers
 
     cfg = load_optimize_config(args.config)
     out = _out_dir(args.out)
     # the convergence plot is drawn by a worker process started now: its matplotlib import runs
     # beside JAX's start-up, its drawing beside the writing of the other files (≈ 1-2 s of a warm
     # run measured; a worker that cannot start or fails leaves the plot to this process)
-    with PlotWorkers(1 if importlib.util.find_spec("matplotlib") else 0) as workers:
+    with PlotWorkers(min(default_plot_workers(), 1)) as workers:  # one plot: one worker
         _setup_jax(cfg.dtype == "float64")
         quiet = args.quiet or bool(os.environ.get("CI"))
         log = (lambda s: None) if quiet else (lambda s: print(s, flush=True))

@@ -49,9 +49,10 @@ def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool 
     """``jax.jit`` of ``Exported.call`` for ``jax.jit(fn)`` at the shapes of ``example_args``
     (``jax.ShapeDtypeStruct`` pytrees): loaded from the store when a matching artifact exists,
     else exported (and stored when the store is on and ``use_store``). ``name``: the compiled
-    program's (``jit_<name>`` in the compile cache; default ``call``). ``compiler_options``: XLA's
-    for the compile (:mod:`crabgait_jax.compile_options`; the stored artifact is the traced program,
-    the same whatever the options)."""
+    program's (``jit_<name>`` in the compile cache; default ``call``). ``compiler_options``: a
+    preset of :mod:`crabgait_jax.compile_options` for the compile, resolved here
+    (:func:`~crabgait_jax.compile_options.for_program`; the stored artifact is the traced
+    program, the same whatever the options)."""
     import jax
     from jax import export
 
@@ -78,6 +79,7 @@ def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool 
                 _atomic.write_bytes(path, bytes(exp.serialize()))
             except (OSError, ValueError):  # a read-only cache, or a result type export cannot
                 pass  # serialize: the run goes on without storing
+    compiler_options = compile_options.for_program(compiler_options)
     if name is None:
         return jax.jit(exp.call, compiler_options=compiler_options)
 
@@ -138,6 +140,6 @@ class stored_jit:
             prog = exported_kernel(flat, example, {"kind": "stored_jit", "fn": self.name,
                                                   "static": key[0], "tree": key[1], "avals": key[2]},
                                    name=self.fn.__name__,
-                                   compiler_options=compile_options.for_program(self.preset))
+                                   compiler_options=self.preset)
             self._programs[key] = prog
         return prog(*leaves)

@@ -324,10 +324,7 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
             desc.update(kind="sweep_kernel_shared", samples=K, tables="per_sub_batch")
         else:
             desc["schedule"] = dataclasses.asdict(schedule)
-        from .compile_options import for_program
-
-        fn = exported_kernel(kernel, example, desc, use_store=use_store,
-                             compiler_options=for_program(compiler_options))
+        fn = exported_kernel(kernel, example, desc, use_store=use_store, compiler_options=compiler_options)
         if use_store:
             _KERNELS[key] = fn
     return _WithTables(fn, tabs) if shared else fn

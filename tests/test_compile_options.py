@@ -91,3 +91,44 @@ print(counts)
                        env={**env, "JAX_PLATFORMS": "cpu"})
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.strip().splitlines()[-1] == "[1, 2, 3, 3]"  # the second FEW_CALLS: a hit
+
+
+def test_the_optimisers_kernel_under_its_options_is_the_per_set_model_across_the_domain(monkeypatch):
+    """The optimiser's kernel compiled as shipped (``FEW_CALLS``: the suite's flags cleared) gives
+    the per-set pipeline's metrics (float64, to 1e-12 relative; every verdict the same) at 256
+    random points across wide bounds — stride to 2 m, body 0.3-1 m, periods 0.5-4 s, currents to
+    1.5 m/s from any side, each within 0.25 % of its ends — reachable and unreachable, feasible
+    and infeasible ones among them."""
+    import copy
+
+    import jax
+    import numpy as np
+
+    from crabgait_jax.config import config_dir, read_toml
+    from crabgait_jax.gaits import get_schedule
+    from crabgait_jax.optimize import Problem, parse_optimize_config
+    from crabgait_jax.robot import load_robot
+
+    raw = {**copy.deepcopy(read_toml(config_dir() / "optimize" / "smoke.toml")),
+           "bounds": {"stride": [0.02, 2.0], "period": [0.5, 4.0], "body_height": [0.3, 1.0],
+                      "current_speed": [0.0, 1.5], "current_direction_deg": [-180.0, 180.0]},
+           "fixed": {"lift": 0.2}, "margin": "ssm_fluid", "margin_floor": 0.1, "dtype": "float64"}
+    cfg = parse_optimize_config(raw, "domain.toml")
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setattr(sweep, "_KERNELS", {})
+    monkeypatch.setattr(kernel_store, "_folder", lambda: None)
+    assert for_program(FEW_CALLS) == FEW_CALLS
+    prob = Problem(cfg, load_robot("cr200"), get_schedule("4d"))
+    rng = np.random.default_rng(11)
+    z = {k: jnp.asarray(rng.uniform(-6.0, 6.0, 256)) for k in prob.names}
+    got = prob.metrics_batch(z)
+    monkeypatch.undo()
+    ref = jax.jit(jax.vmap(prob.metrics))(z)
+    for k in prob.metric_names:
+        a, b = np.asarray(got[k]), np.asarray(ref[k])
+        if a.dtype == bool:
+            assert np.array_equal(a, b), k
+        else:
+            assert np.all(np.abs(a - b) <= 1e-12 * np.maximum(1.0, np.abs(b))), (k, np.max(np.abs(a - b)))
+    reach, feas = np.asarray(got["reachable"]), np.asarray(got["feasible"])
+    assert 0 < reach.sum() < reach.size and 0 < feas.sum() < feas.size

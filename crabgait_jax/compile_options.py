@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["FEW_CALLS", "ONE_CALL", "for_program"]
+__all__ = ["FEW_CALLS", "ONE_CALL", "for_program", "preset_jit"]
 
 FEW_CALLS = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
 ONE_CALL = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
@@ -45,3 +45,11 @@ def for_program(preset: dict | None) -> dict | None:
     flags = os.environ.get("XLA_FLAGS", "")
     kept = {k: v for k, v in preset.items() if f"--{k}" not in flags}
     return kept or None
+
+
+def preset_jit(fn, preset: dict | None, **jit_kwargs):
+    """``jax.jit(fn, compiler_options=for_program(preset), **jit_kwargs)``: make it when the
+    backend is chosen (the options are resolved here)."""
+    import jax
+
+    return jax.jit(fn, compiler_options=for_program(preset), **jit_kwargs)

@@ -30,6 +30,8 @@ import optax
 
 from ._batching import pad_index
 from ._threads import in_thread
+from .compile_options import FEW_CALLS, ONE_CALL
+from .compile_options import preset_jit as _jit
 from .config import MISSING, Ctx, read_toml, resolve_config
 from .params import canonical_name, check_value, read_values, resolve_name, to_model
 from .pipeline import MARGIN_NAMES
@@ -262,7 +264,6 @@ class Problem:
         :data:`crabgait_jax.compile_options.FEW_CALLS` (a few hundred calls: LLVM ``-O1`` and
         XLA's loop emitters compile it in half the time at the same speed a call, measured).
         Robots without the closed-form IK take the per-gait program (``vmap(cycle_metrics)``)."""
-        from .compile_options import FEW_CALLS
         from .sweep import CALL_SETS, SweepConfig, make_kernel
 
         if self._kernel is None:
@@ -276,24 +277,19 @@ class Problem:
 
     def metrics_batch(self, z: dict) -> dict:
         """The metrics of :meth:`metrics` at a batch of points (every leaf of ``z`` ``(n,)``) →
-        ``{metric: (n,)}``, by :meth:`kernel` in calls of ``CALL_SETS`` points (the last padded
-        with its last point). The same values as :meth:`metrics` (tested)."""
+        ``{metric: (n,)}`` NumPy arrays, by :meth:`kernel` in calls of ``CALL_SETS`` points (the
+        last padded with its last point). The same values as :meth:`metrics` (tested)."""
         n = next(iter(z.values())).shape[0]
-        return {k: v[:n] for k, v in self.metrics_padded(z).items()}
+        return {k: np.asarray(v)[:n] for k, v in self.metrics_padded(z).items()}
 
     def metrics_padded(self, z: dict) -> dict:
         """:meth:`metrics_batch` before dropping the padding: ``{metric: (m,)}``, ``m`` the next
         multiple of ``CALL_SETS``."""
         from .sweep import CALL_SETS
 
-        if self._prepare is None:  # z -> every parameter, padded to whole kernel calls: one program
-            def prepare(z):
-                flat = self.flat_batch(z)
-                n = next(iter(flat.values())).shape[0]
-                idx = pad_index(0, -(-n // CALL_SETS) * CALL_SETS, n)
-                return {k: v[idx] for k, v in flat.items()}
-
-            self._prepare = jax.jit(prepare)
+        if self._prepare is None:  # z -> every parameter: one program (per size of whole calls)
+            self._prepare = _jit(self.flat_batch, FEW_CALLS)
+        z = pad_calls(z, CALL_SETS)  # NumPy here, unless z is whole calls (a step's stencil)
         # committed to one device whatever the caller passes (NumPy, or a step's outputs): jit
         # compiles a program per input placement
         flat = self._prepare(jax.device_put(z, jax.devices()[0]))
@@ -315,28 +311,29 @@ class Problem:
                           self.cfg.temperature, static_support=False)
         return {k: m[k] for k in self.metric_names}
 
-    def terms(self, m: dict, soft: bool = True) -> tuple:
-        """(objective to minimise, constraint violations ``(n,)`` scaled to ~1 at 0.1 m / 10 %)."""
+    def terms(self, m: dict, soft: bool = True, xp=jnp) -> tuple:
+        """(objective to minimise, constraint violations ``(n,)`` scaled to ~1 at 0.1 m / 10 %).
+        ``xp``: the array module (``numpy`` for host arrays: no device program)."""
         cfg = self.cfg
         suf = "_soft" if soft else "_min"
         margin = m[f"{cfg.margin}{suf}"]
         speed = m["speed"]
         viol = [
-            jnp.maximum(m["joint_speed_ratio_soft" if soft else "joint_speed_ratio"] - 1.0, 0.0) / 0.1,
+            xp.maximum(m["joint_speed_ratio_soft" if soft else "joint_speed_ratio"] - 1.0, 0.0) / 0.1,
             (m["limit_violation_soft"] if soft else 0.0 * speed) / 0.05,
             (m["ik_residual_soft"] if soft else m["ik_residual_max"] * 0.0) / 0.01,
         ]
         if cfg.objective in ("max_speed", "weighted"):
-            viol.append(jnp.maximum(cfg.margin_floor - margin, 0.0) / 0.1)
+            viol.append(xp.maximum(cfg.margin_floor - margin, 0.0) / 0.1)
         if cfg.objective in ("max_margin", "weighted"):
-            viol.append(jnp.maximum(cfg.required_speed - speed, 0.0) / (0.1 * cfg.speed_scale))
+            viol.append(xp.maximum(cfg.required_speed - speed, 0.0) / (0.1 * cfg.speed_scale))
         if cfg.objective == "max_speed":
             obj = -speed / cfg.speed_scale
         elif cfg.objective == "max_margin":
             obj = -margin / 0.1
         else:
             obj = -(cfg.weights[0] * speed / cfg.speed_scale + cfg.weights[1] * margin / 0.1)
-        return obj, jnp.stack(viol)
+        return obj, xp.stack(viol)
 
     def loss(self, z: dict, mu) -> tuple:
         m = self.metrics(z)
@@ -344,8 +341,9 @@ class Problem:
         return obj + mu * jnp.sum(viol**2), (obj, viol, m["speed"], m[f"{self.cfg.margin}_soft"])
 
     def hard_objective(self, m: dict) -> np.ndarray:
-        """The objective of :meth:`terms` on the hard metrics, as NumPy, over a batch ``(n,)``."""
-        return np.asarray(self.terms(m, soft=False)[0], float)
+        """The objective of :meth:`terms` on the hard metrics, as NumPy, over a batch ``(n,)``
+        (computed by NumPy on the host)."""
+        return np.asarray(self.terms({k: np.asarray(v) for k, v in m.items()}, soft=False, xp=np)[0], float)
 
     def verdict(self, m: dict) -> dict:
         """Hard re-check of one start: feasibility under the non-smooth metrics."""
@@ -369,7 +367,7 @@ class Problem:
 
 class _Steps(NamedTuple):
     """The compiled functions of one problem: ``step(z, state, mu) → (z, state, loss, (objective,
-    violations, speed, soft margin, non-finite gradient entries))`` over all starts, ``metrics(z)``
+    sum of squared violations, speed, soft margin, non-finite gradient entries))`` over all starts, ``metrics(z)``
     (the hard re-check of the starts), ``evaluate`` / ``batch`` (metrics of any ``batch`` points:
     the polish) and ``params(z)``."""
 
@@ -378,6 +376,20 @@ class _Steps(NamedTuple):
     evaluate: Callable
     batch: int
     params: Callable
+
+
+def pad_calls(z: dict, size: int) -> dict:
+    """``z`` (every leaf ``(n,)``) padded to the next multiple of ``size`` points with copies of
+    its last (:func:`crabgait_jax._batching.pad_index`): as it is when whole, else NumPy (host)
+    arrays, or ``jnp`` ones when ``z``'s leaves are tracers."""
+    n = next(iter(z.values())).shape[0]
+    m = -(-n // size) * size
+    if m == n:
+        return z
+    idx = pad_index(0, m, n)
+    if any(isinstance(v, jax.core.Tracer) for v in z.values()):
+        return {k: v[idx] for k, v in z.items()}
+    return {k: np.asarray(v)[idx] for k, v in z.items()}
 
 
 def fd_stencil(z: dict, names: tuple, h: float, dtype) -> dict:
@@ -417,35 +429,38 @@ def _make_fd_step(prob, opt, starts: int) -> _Steps:
         bad = sum((~jnp.isfinite(g[k])).astype(jnp.int32) for k in names)
         g = {k: jnp.where(jnp.isfinite(v), v, 0.0) for k, v in g.items()}
         upd, state = jax.vmap(opt.update)(g, state, z)
-        aux = (obj[:starts], viol[:, :starts].T, m["speed"][:starts],
+        aux = (obj[:starts], jnp.sum(viol[:, :starts].T ** 2, -1), m["speed"][:starts],
                m[f"{prob.cfg.margin}_soft"][:starts], bad)
         return optax.apply_updates(z, upd), state, loss[0], aux
 
-    stencil, update = jax.jit(lambda z: fd_stencil(z, names, h, dt)), jax.jit(update)
+    # the stencil's points padded to whole kernel calls in the same program
+    stencil = _jit(lambda z: pad_calls(fd_stencil(z, names, h, dt), CALL_SETS), FEW_CALLS)
+    update = _jit(update, FEW_CALLS)
 
     def step(z, state, mu):
         return update(z, state, mu, prob.metrics_padded(stencil(z)))
 
-    return _Steps(step, prob.metrics_batch, prob.metrics_batch, CALL_SETS, jax.jit(prob.params))
+    return _Steps(step, prob.metrics_batch, prob.metrics_batch, CALL_SETS, _jit(prob.params, FEW_CALLS))
 
 
 def _make_step(prob, opt, loss1):
-    from .compile_options import FEW_CALLS, for_program
+    from .compile_options import for_program
 
     @functools.partial(jax.jit, compiler_options=for_program(FEW_CALLS))
     def step(z, state, mu):
         def one(zi, si):
             # forward mode: a handful of tuned parameters, and far quicker to compile than reverse
-            g, (val, aux) = jax.jacfwd(lambda zz: _with_value(loss1(zz, mu)), has_aux=True)(zi)
+            g, (val, (obj, viol, speed, margin)) = jax.jacfwd(lambda zz: _with_value(loss1(zz, mu)),
+                                                              has_aux=True)(zi)
             bad = sum(jnp.sum(~jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(g))
             g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
             upd, si = opt.update(g, si, zi)
-            return optax.apply_updates(zi, upd), si, val, aux + (bad,)
+            return optax.apply_updates(zi, upd), si, val, (obj, jnp.sum(viol**2), speed, margin, bad)
 
         return jax.vmap(one)(z, state)
 
     return (step, jax.jit(jax.vmap(prob.metrics), compiler_options=for_program(FEW_CALLS)),
-            jax.jit(jax.vmap(prob.params)))
+            _jit(jax.vmap(prob.params), FEW_CALLS))
 
 
 # The compiled functions of the last problems solved in this process (one per gait of a config):
@@ -469,10 +484,12 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     # committed to the device from the start, as every step's outputs are: jit compiles a program
     # per input placement, and uncommitted first inputs would compile the pipeline twice
     dev = jax.devices()[0]
-    z0 = jax.device_put({k: jnp.asarray(rng.uniform(-2.0, 2.0, cfg.starts), cfg.dtype)
+    # host values put on the device, and the optimiser's state by one small program: no eager
+    # operation compiles a program of its own (each costs ≈ 0.05-0.3 s cold, a cache read warm)
+    z0 = jax.device_put({k: np.asarray(rng.uniform(-2.0, 2.0, cfg.starts), cfg.dtype)
                          for k in prob.names}, dev)
     opt = _optimizer(cfg)
-    state = jax.device_put(jax.vmap(opt.init)(z0), dev)
+    state = jax.device_put(_jit(jax.vmap(opt.init), ONE_CALL)(z0), dev)
     n = cfg.steps
 
     def mu_at(step):
@@ -486,7 +503,8 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     warm = None if key in _STEPS else in_thread(
         best_run, cfg, gait, {**cfg.fixed, **{k: 0.5 * (lo + hi) for k, (lo, hi) in cfg.bounds.items()}},
         name="crabgait-best-run")
-    mu0 = jax.device_put(jnp.asarray(mu_at(0), cfg.dtype), dev)
+    mus = [jax.device_put(np.asarray(mu_at(s), cfg.dtype), dev) for s in range(n)]
+    mu0 = mus[0]
     if key in _STEPS:  # the same problem in this process: reuse the compiled functions
         _STEPS.move_to_end(key)
         fns = _STEPS[key]
@@ -515,20 +533,19 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     names = ("loss", "objective", "violation", "speed", "margin", "nonfinite_grad")
     rows = []  # each step's history on the device: the steps queue up without waiting for the host
     z = z0
-    mus = jax.device_put(jnp.asarray([mu_at(s) for s in range(n)], cfg.dtype), dev)
     for s in range(n):
-        z, state, val, (obj, viol, speed, margin, bad) = step(z, state, mus[s])
-        rows.append((val, obj, jnp.sum(viol**2, -1), speed, margin, bad))
+        z, state, val, aux = step(z, state, mus[s])
+        rows.append((val, *aux))
         if s % max(n // 10, 1) == 0 or s == n - 1:
-            log(f"  {gait} step {s + 1}/{n}: best objective {float(jnp.min(obj)):.4f}, "
-                f"min violation {float(jnp.min(rows[-1][2])):.2e}")
-    hist = {k: np.asarray(jnp.stack([r[i] for r in rows]), np.float64) for i, k in enumerate(names)}
+            log(f"  {gait} step {s + 1}/{n}: best objective {np.min(np.asarray(aux[0])):.4f}, "
+                f"min violation {np.min(np.asarray(aux[1])):.2e}")
+    rows = jax.device_get(rows)
+    hist = {k: np.stack([r[i] for r in rows]).astype(np.float64) for i, k in enumerate(names)}
     t_steps = time.perf_counter() - t0
     n_bad = int(hist["nonfinite_grad"].sum())
     if n_bad:
         log(f"  {gait}: warning: {n_bad} non-finite gradient entries were replaced by 0")
-    final_m = metrics_fn(z)
-    final_m = {k: np.array(v) for k, v in final_m.items()}
+    final_m = {k: np.array(v) for k, v in metrics_fn(z).items()}
     params = {k: np.asarray(v) for k, v in params_fn(z).items()}
     verdicts = [prob.verdict({k: v[i] for k, v in final_m.items()}) for i in range(cfg.starts)]
     hard_obj = prob.hard_objective(final_m)
@@ -538,16 +555,18 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         # polish: a pattern search on the hard metrics from the best few feasible starts pushes
         # each onto the active constraints that the smooth penalties approach from inside
         order = np.flatnonzero(feas)[np.argsort(hard_obj[feas])][:POLISH_STARTS]
-        polished, n_polish = _polish(prob, fns.evaluate, [{k: np.asarray(v[i]) for k, v in z.items()}
-                                                          for i in order], hard_obj[order], fns.batch)
+        z = {k: np.array(v) for k, v in z.items()}
+        polished, n_polish = _polish(prob, fns.evaluate, [{k: v[i] for k, v in z.items()} for i in order],
+                                     hard_obj[order], fns.batch)
         for i, (zb, mb, ob, vb) in zip(order, polished):
             if mb is not None and ob < hard_obj[i]:
-                z = {k: jnp.asarray(z[k]).at[i].set(zb[k]) for k in z}
+                for k in z:
+                    z[k][i] = zb[k]
                 for k in final_m:
                     final_m[k][i] = mb[k]
                 hard_obj[i] = ob
                 verdicts[i] = vb
-        params = {k: np.asarray(v) for k, v in params_fn(z).items()}
+        params = {k: np.asarray(v) for k, v in params_fn(jax.device_put(z, dev)).items()}
         best = int(np.flatnonzero(feas)[np.argmin(hard_obj[feas])])
     else:
         best = int(np.argmin([v["violation"] for v in verdicts]))
@@ -592,9 +611,16 @@ def best_run(cfg: OptimizeConfig, gait: str, params_si: dict):
     from .robot import load_robot
     from .run import Segment, simulate_run
 
-    gp, cur = to_model(dict(params_si), jnp.dtype(cfg.dtype))
+    gp, cur = _to_model(np.dtype(cfg.dtype).name)(dict(params_si))
     return simulate_run(load_robot(cfg.robot), [Segment("walk", gp, gait, cfg.motion, 1)],
                         cfg.samples_per_phase, cur)
+
+
+@functools.lru_cache(maxsize=None)
+def _to_model(dtype: str):
+    """:func:`crabgait_jax.params.to_model` in ``dtype`` as one small program (eager, it compiles
+    five)."""
+    return _jit(lambda flat: to_model(flat, np.dtype(dtype)), ONE_CALL)
 
 
 def run_cycle_minima(run, samples: int) -> dict:
@@ -649,7 +675,7 @@ def _polish(prob, metrics_fn, z_starts: list, objs, batch: int, iterations: int 
         for b0 in range(0, len(cands), batch):
             chunk = cands[b0:b0 + batch]
             pad = [chunk[0][1]] * (batch - len(chunk))
-            zb = {k: jnp.asarray(np.stack([c[k] for _, c in chunk] + [c[k] for c in pad])) for k in names}
+            zb = {k: np.stack([c[k] for _, c in chunk] + [c[k] for c in pad]) for k in names}
             mb = {k: np.asarray(v) for k, v in metrics_fn(zb).items()}
             ob = prob.hard_objective(mb)
             used += 1

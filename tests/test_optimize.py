@@ -201,6 +201,42 @@ def test_bad_configs(over, field, msg):
     assert field in str(e.value) and msg in str(e.value), str(e.value)
 
 
+#: the programs ``crabgait optimize`` compiles (the default central-difference gradient): its
+#: own — the optimiser's state, the stencil, the parameters to the kernel's inputs, the kernel
+#: (``call``: a stored program), the update, the re-check's parameters, the best run's values —
+#: and the best run's five stored programs. An eager JAX operation on the optimiser's path would
+#: compile one more (``jit(stack)``, ``jit(dynamic_slice)``, ...): each costs 0.05-0.3 s cold and
+#: a cache read warm (47 programs cold before they were removed, 14 since).
+_OPTIMIZE_PROGRAMS = {"init_fn", "<lambda>", "flat_batch", "call", "update", "params",
+                      "_walk_cycle", "motion_direction", "_posture_phase", "solve_trajectory_ik",
+                      "_margins"}
+
+
+def _compiled_programs(stderr: str) -> list:
+    import re
+
+    return re.findall(r"Finished XLA compilation of jit\((.*?)\) in", stderr)
+
+
+def test_cli_compiles_only_its_own_programs(tmp_path):
+    """No eager operation compiles a program of its own on the optimiser's path (a fresh process,
+    the compile cache off: every program it runs is compiled and logged)."""
+    import os
+
+    cfg = tmp_path / "o.toml"
+    cfg.write_text((config_dir() / "optimize" / "smoke.toml").read_text().replace("steps = 60", "steps = 3"))
+    p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "optimize", str(cfg), "--out",
+                        str(tmp_path / "o"), "--quiet", "--no-cache"], capture_output=True, text=True,
+                       env={**os.environ, "JAX_LOG_COMPILES": "1"})
+    assert p.returncode in (0, 1), p.stderr[-3000:]
+    names = _compiled_programs(p.stderr)
+    assert "call" in names and "_margins" in names, names  # the log is read
+    assert set(names) <= _OPTIMIZE_PROGRAMS, sorted(set(names) - _OPTIMIZE_PROGRAMS)
+    best = json.loads((tmp_path / "o" / "best.json").read_text())["results"]["3c"]
+    assert best["polish_steps"] > 0  # the polish ran (its evaluations compile nothing new)
+    assert len(names) <= len(_OPTIMIZE_PROGRAMS) + 1, names  # each once (two lambdas)
+
+
 def test_cli_outputs(tmp_path):
     cfg = tmp_path / "o.toml"
     # the forward-mode AD step (gradient = "forward"; the smoke fixture runs the default one)

@@ -142,4 +142,7 @@ class stored_jit:
                                    name=self.fn.__name__,
                                    compiler_options=self.preset)
             self._programs[key] = prog
-        return prog(*leaves)
+        # every input committed to the default device: jit compiles a program per input placement,
+        # and a run mixes host arrays with the previous program's outputs (a second cycle compiled
+        # the cycle program again: 0.4 s cold, a cache read warm)
+        return prog(*jax.device_put(leaves, jax.config.jax_default_device or jax.devices()[0]))

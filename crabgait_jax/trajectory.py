@@ -71,7 +71,13 @@ def gait_params(stride=(0.3, 0.0), turn=0.0, period=2.0, lift=0.2, body_height=0
                 posture=(0.0,) * 6, centre=(0.0, 0.0, 0.0), dtype=None) -> GaitParams:
     """Build :class:`GaitParams` from Python or array values (defaults: the paper's T = 2 s)."""
     dt = dtype or jnp.result_type(float)
-    f = lambda x: jnp.asarray(x, dt)  # noqa: E731
+    # Python and NumPy values converted on the host and put on the device (an eager conversion,
+    # and jnp.asarray of a NumPy array, compile a small program each)
+    def f(x):
+        if any(isinstance(v, jax.Array) for v in jax.tree.leaves(x)):  # JAX values, tracers
+            return jnp.asarray(x, dt)
+        return jax.device_put(np.asarray(x, dt))
+
     return GaitParams(f(stride), f(turn), f(period), f(lift), f(body_height), f(posture), f(centre))
 
 

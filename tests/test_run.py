@@ -189,8 +189,11 @@ def test_first_cycle_and_the_next_are_one_program(robot, monkeypatch):
     from crabgait_jax import run
 
     monkeypatch.setattr(run._walk_cycle, "_programs", {})
-    a = simulate_run(robot, [Segment("walk", gait_params(stride=(0.3, 0.0)), "3c", cycles=2)], 4).arrays
+    a = simulate_run(robot, [Segment("walk", gait_params(stride=(0.3, 0.0)), "3c", cycles=3)], 4).arrays
     assert len(run._walk_cycle._programs) == 1
+    # compiled once: the first cycle's host inputs and the next ones' device inputs (the last
+    # cycle's outputs) are one placement
+    assert next(iter(run._walk_cycle._programs.values()))._cache_size() == 1
     assert _slip(a) < 1e-9
 
 

@@ -444,9 +444,6 @@ def _make_fd_step(prob, opt, starts: int) -> _Steps:
 
 
 def _make_step(prob, opt, loss1):
-    from .compile_options import for_program
-
-    @functools.partial(jax.jit, compiler_options=for_program(FEW_CALLS))
     def step(z, state, mu):
         def one(zi, si):
             # forward mode: a handful of tuned parameters, and far quicker to compile than reverse
@@ -459,8 +456,7 @@ def _make_step(prob, opt, loss1):
 
         return jax.vmap(one)(z, state)
 
-    return (step, jax.jit(jax.vmap(prob.metrics), compiler_options=for_program(FEW_CALLS)),
-            _jit(jax.vmap(prob.params), FEW_CALLS))
+    return (_jit(step, FEW_CALLS), _jit(jax.vmap(prob.metrics), FEW_CALLS), _jit(jax.vmap(prob.params), FEW_CALLS))
 
 
 # The compiled functions of the last problems solved in this process (one per gait of a config):
@@ -500,12 +496,13 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     t_start = time.perf_counter()
     # the best start's run (below) compiles programs that depend on the gait and shapes only:
     # a thread readies them at the bounds' mid-points while the optimiser compiles and steps
-    warm = None if key in _STEPS else in_thread(
+    cached = key in _STEPS  # the same problem earlier in this process: its compiled functions
+    warm = None if cached else in_thread(
         best_run, cfg, gait, {**cfg.fixed, **{k: 0.5 * (lo + hi) for k, (lo, hi) in cfg.bounds.items()}},
         name="crabgait-best-run")
     mus = [jax.device_put(np.asarray(mu_at(s), cfg.dtype), dev) for s in range(n)]
     mu0 = mus[0]
-    if key in _STEPS:  # the same problem in this process: reuse the compiled functions
+    if cached:
         _STEPS.move_to_end(key)
         fns = _STEPS[key]
     elif cfg.gradient == "central_difference":

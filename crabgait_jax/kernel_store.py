@@ -51,7 +51,7 @@ def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool 
     else exported (and stored when the store is on and ``use_store``). ``name``: the compiled
     program's (``jit_<name>`` in the compile cache; default ``call``). ``compiler_options``: a
     preset of :mod:`crabgait_jax.compile_options` for the compile, resolved here
-    (:func:`~crabgait_jax.compile_options.for_program`; the stored artifact is the traced
+    (:func:`~crabgait_jax.compile_options.preset_jit`; the stored artifact is the traced
     program, the same whatever the options)."""
     import jax
     from jax import export
@@ -79,15 +79,14 @@ def exported_kernel(fn, example_args: tuple, description: dict, use_store: bool 
                 _atomic.write_bytes(path, bytes(exp.serialize()))
             except (OSError, ValueError):  # a read-only cache, or a result type export cannot
                 pass  # serialize: the run goes on without storing
-    compiler_options = compile_options.for_program(compiler_options)
     if name is None:
-        return jax.jit(exp.call, compiler_options=compiler_options)
+        return compile_options.preset_jit(exp.call, compiler_options)
 
     def call(*args):
         return exp.call(*args)
 
     call.__name__ = call.__qualname__ = name
-    return jax.jit(call, compiler_options=compiler_options)
+    return compile_options.preset_jit(call, compiler_options)
 
 
 class stored_jit:

@@ -108,6 +108,40 @@ def test_the_problem_reads_only_the_metrics_its_kernel_computes(objective, margi
     assert prob.verdict({k: v[0] for k, v in m.items()})["feasible"] in (True, False)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("objective", ["max_speed", "max_margin", "weighted"])
+def test_hard_objective_on_the_host_is_the_device_terms(objective, dtype):
+    """The hard objective and violations computed by NumPy on the host (``Problem.hard_objective``,
+    ``terms(..., xp=np)``) are the ``jnp`` ones at random metrics across every range — margins far
+    below and above the floor (and infinite: no support pattern), speeds from 0 to past the
+    required one, joint-speed ratios from 0 to 3, unreachable sets: the same violated constraints
+    and infinities, values within a few ulps of their scale (NumPy divides by a scalar correctly
+    rounded; XLA multiplies by its reciprocal, one ulp off in 15 % of float32 quotients)."""
+    rng = np.random.default_rng(7)
+    cfg = parse_optimize_config({**copy.deepcopy(RAW), "objective": objective, "margin": "ssm_fluid",
+                                 "required_speed": 0.05, "margin_floor": 0.1}, "smoke.toml")
+    prob = Problem(cfg, load_robot("cr200"), get_schedule("3c"))
+    n = 4096
+    m = {k: rng.uniform(-2.0, 2.0, n).astype(dtype) for k in prob.metric_names}
+    m["speed"] = rng.uniform(0.0, 0.3, n).astype(dtype)
+    m["joint_speed_ratio"] = rng.uniform(0.0, 3.0, n).astype(dtype)
+    m["ik_residual_max"] = rng.uniform(0.0, 0.1, n).astype(dtype)
+    m["ssm_fluid_min"][:8] = [np.inf, -np.inf, 0.1, 0.0, -0.0, 1e-30, -1e30, 1e30]
+    m.update(reachable=rng.random(n) < 0.7, within_limits=rng.random(n) < 0.7, feasible=rng.random(n) < 0.5)
+    host_obj, host_viol = prob.terms(m, soft=False, xp=np)
+    dev_obj, dev_viol = prob.terms({k: jnp.asarray(v) for k, v in m.items()}, soft=False)
+    dev_obj, dev_viol = np.asarray(dev_obj), np.asarray(dev_viol)
+    assert host_obj.dtype == dev_obj.dtype == host_viol.dtype == dev_viol.dtype == dtype
+    np.testing.assert_array_equal(host_viol > 0, dev_viol > 0)  # the same constraints violated
+    np.testing.assert_array_equal(np.isinf(host_viol), np.isinf(dev_viol))
+    np.testing.assert_array_equal(np.isinf(host_obj), np.isinf(dev_obj))
+    # a few ulps of the array's scale (the weighted objective is a difference of terms ~20)
+    eps = 8 * np.finfo(dtype).eps
+    for h, d in ((host_obj, dev_obj), (host_viol, dev_viol)):
+        np.testing.assert_allclose(h, d, rtol=eps, atol=eps * np.max(np.abs(h[np.isfinite(h)])))
+    np.testing.assert_array_equal(prob.hard_objective(m), host_obj.astype(float))
+
+
 def test_bounds_never_left(smoke):
     cfg, r = smoke
     for k, (lo, hi) in cfg.bounds.items():

@@ -145,3 +145,25 @@ def test_grad_through_trajectory(robot):
     g = jax.grad(f)(x)
     assert bool(jnp.all(jnp.isfinite(g)))
     check_grads(f, (x,), order=1, modes=("rev",), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_gait_params_converts_every_kind_of_value_as_jnp_asarray(dtype):
+    """``gait_params`` converts host values on the host (no device program) and JAX values and
+    tracers with ``jnp.asarray``: every field the bits of ``jnp.asarray(value, dtype)``, for
+    Python floats and ints, tuples mixing floats and JAX scalars, NumPy arrays of another
+    precision, extreme magnitudes, and under ``jit``."""
+    rng = np.random.default_rng(3)
+    vals = dict(stride=(float(rng.uniform(-2, 2)), jnp.asarray(rng.uniform(-2, 2))),
+                turn=int(rng.integers(-3, 3)), period=np.float64(rng.uniform(0.05, 50.0)),
+                lift=1e-30, body_height=np.asarray(1e30), posture=rng.uniform(-1, 1, 6),
+                centre=[0.0, -0.0, float(rng.uniform(-5, 5))])
+    p = gait_params(**vals, dtype=dtype)
+    for k, v in vals.items():
+        got, want = np.asarray(getattr(p, k)), np.asarray(jnp.asarray(v, dtype))
+        assert got.dtype == want.dtype and got.shape == want.shape, k
+        np.testing.assert_array_equal(got, want, err_msg=k)
+        assert np.array_equal(np.signbit(got), np.signbit(want)), k
+    traced = jax.jit(lambda s, t: gait_params(stride=(s, 0.0), period=t, dtype=dtype))(0.25, 1.5)
+    np.testing.assert_array_equal(np.asarray(traced.stride), np.asarray(jnp.asarray((0.25, 0.0), dtype)))
+    assert np.asarray(traced.period).dtype == np.dtype(dtype)

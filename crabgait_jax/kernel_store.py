@@ -22,6 +22,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from . import compile_options
+from ._devices import default_device
 
 __all__ = ["exported_kernel", "source_digest", "stored_jit"]
 
@@ -144,15 +145,4 @@ class stored_jit:
         # every input committed to the default device: jit compiles a program per input placement,
         # and a run mixes host arrays with the previous program's outputs (a second cycle compiled
         # the cycle program again: 0.4 s cold, a cache read warm)
-        return prog(*jax.device_put(leaves, _default_device()))
-
-
-def _default_device():
-    """The device a stored program's inputs are committed to: ``jax_default_device`` (a device,
-    or a platform name) or the first device."""
-    import jax
-
-    dev = jax.config.jax_default_device
-    if isinstance(dev, str):
-        return jax.devices(dev)[0]
-    return dev if dev is not None else jax.devices()[0]
+        return prog(*jax.device_put(leaves, default_device()))

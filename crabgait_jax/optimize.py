@@ -29,7 +29,7 @@ import numpy as np
 import optax
 
 from ._batching import pad_index
-from ._threads import in_thread
+from ._devices import default_device, in_thread_on_device
 from .compile_options import FEW_CALLS, ONE_CALL
 from .compile_options import preset_jit as _jit
 from .config import MISSING, Ctx, read_toml, resolve_config
@@ -292,7 +292,7 @@ class Problem:
         z = pad_calls(z, CALL_SETS)  # NumPy here, unless z is whole calls (a step's stencil)
         # committed to one device whatever the caller passes (NumPy, or a step's outputs): jit
         # compiles a program per input placement
-        flat = self._prepare(jax.device_put(z, jax.devices()[0]))
+        flat = self._prepare(jax.device_put(z, default_device()))
         m = next(iter(flat.values())).shape[0]
         kern = self.kernel()
         if m == CALL_SETS:
@@ -479,7 +479,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     rng = np.random.default_rng(cfg.seed)
     # committed to the device from the start, as every step's outputs are: jit compiles a program
     # per input placement, and uncommitted first inputs would compile the pipeline twice
-    dev = jax.devices()[0]
+    dev = default_device()
     # host values put on the device, and the optimiser's state by one small program: no eager
     # operation compiles a program of its own (each costs ≈ 0.05-0.3 s cold, a cache read warm)
     z0 = jax.device_put({k: np.asarray(rng.uniform(-2.0, 2.0, cfg.starts), cfg.dtype)
@@ -497,7 +497,7 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     # the best start's run (below) compiles programs that depend on the gait and shapes only:
     # a thread readies them at the bounds' mid-points while the optimiser compiles and steps
     cached = key in _STEPS  # the same problem earlier in this process: its compiled functions
-    warm = None if cached else in_thread(
+    warm = None if cached else in_thread_on_device(
         best_run, cfg, gait, {**cfg.fixed, **{k: 0.5 * (lo + hi) for k, (lo, hi) in cfg.bounds.items()}},
         name="crabgait-best-run")
     mus = [jax.device_put(np.asarray(mu_at(s), cfg.dtype), dev) for s in range(n)]

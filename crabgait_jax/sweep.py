@@ -456,12 +456,13 @@ def evaluate_sets(cfg: SweepConfig, gait_index: int, full: dict) -> dict:
     import jax
 
     from ._batching import pad_index
+    from ._devices import default_device
     from .robot import load_robot
 
     robot = load_robot(cfg.robot).astype(cfg.dtype)
     kernel = make_kernel(robot, _schedules(cfg)[gait_index], cfg)
     n = len(next(iter(full.values())))
-    dev = jax.devices()[0]
+    dev = default_device()
     out = []
     for lo in range(0, n, CALL_SETS):
         idx = pad_index(lo, CALL_SETS, n)

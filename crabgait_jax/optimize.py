@@ -492,7 +492,8 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         return cfg.penalty * cfg.penalty_growth ** (step / max(n - 1, 1))
 
     loss1 = lambda z, mu: prob.loss(z, mu)  # noqa: E731
-    key = (json.dumps(cfg.canonical(), sort_keys=True), gait)
+    # (the device too: the forward-mode step is compiled ahead of time for its inputs' device)
+    key = (json.dumps(cfg.canonical(), sort_keys=True), gait, str(dev))
     t_start = time.perf_counter()
     # the best start's run (below) compiles programs that depend on the gait and shapes only:
     # a thread readies them at the bounds' mid-points while the optimiser compiles and steps

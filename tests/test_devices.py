@@ -58,15 +58,26 @@ with jax.default_device(d1):
 assert np.isfinite(r["speed"]) and r["run"]["q"].shape[1:] == (6, 4), r["speed"]
 assert seen and all(d == d1 for d in seen), sorted({str(d) for d in seen})
 print("placements", len(seen))
+# the same problem on another device in the same process: the forward-mode step is compiled ahead
+# of time for its inputs' device, so the kept compiled functions are per device too
+jax.device_put = put
+raw["gradient"] = "forward"
+fwd = parse_optimize_config(copy.deepcopy(raw), "smoke.toml")
+with jax.default_device(d1):
+    a = optimize_gait(fwd, "3c")
+b = optimize_gait(fwd, "3c")
+assert a["speed"] == b["speed"] and a["params"] == b["params"], (a["params"], b["params"])
+print("both devices")
 """
 
 
 def test_optimiser_and_its_best_run_commit_to_the_default_device(tmp_path):
     """With two CPU devices and ``jax.default_device(devices[1])``, every input the optimiser,
     its kernel calls and its best run's stored programs (compiled in a thread) commit goes to
-    device 1 — none to the first device."""
+    device 1 — none to the first device; the same problem then solved on device 0 in the same
+    process (the forward-mode step, compiled ahead of time) gives the same optimum."""
     env = {**os.environ, "JAX_NUM_CPU_DEVICES": "2", "JAX_PLATFORMS": "cpu"}
     p = subprocess.run([sys.executable, "-c", _SCRIPT], capture_output=True, text=True, env=env,
                        cwd=tmp_path, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
-    assert "placements" in p.stdout
+    assert "placements" in p.stdout and "both devices" in p.stdout

@@ -274,7 +274,8 @@ def margins(feet, contact, com, F, M, forces=None, points=None):
     others = contact[..., None, :] & (idx[None, :] != i[:, None]) & (idx[None, :] != j[:, None])
     left = np.all(np.where(others, s >= -tol, True), -1)
     right = np.all(np.where(others, s <= tol, True), -1)
-    both = contact[..., i] & contact[..., j] & ((e**2).sum(-1) > 0)
+    lim = 1e-5 if dt == np.float32 else 1e-9
+    both = contact[..., i] & contact[..., j] & ((e**2).sum(-1) > lim * lim)  # closer: one point
     A = np.concatenate([a, b], -2)
     E = np.concatenate([e, -e], -2)
     valid = np.concatenate([both & left, both & right], -1)

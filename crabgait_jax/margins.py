@@ -16,7 +16,10 @@
   ``−τ log Σ exp(−x/τ)``, within ``τ log K`` below the hard minimum (default τ = 0.01).
 
 Hull edges are found without sorting: the segment between two contact feet is an edge when every
-other contact foot lies on one side of it. All functions broadcast over leading batch dims:
+other contact foot lies on one side of it. The batch forms (:func:`all_margins_soa`,
+:func:`all_margins_masked_soa`: the pipeline's, whose feet in contact lie on z = 0) then keep
+the valid pairs in one slot per foot — the edge that starts there: six edges evaluated, not 15
+pairs — which gives the same margins (see ``_per_foot``). All functions broadcast over leading batch dims:
 feet ``(..., 6, 3)`` (or ``(..., 6, 2)``), contact ``(..., 6)``, points ``(..., 2)``/``(..., 3)``.
 If fewer than two feet are in contact the margins are ``NO_SUPPORT`` (a large negative number),
 never NaN.
@@ -56,11 +59,12 @@ def _pair_tables(n: int):
 
 
 class _Edges(NamedTuple):
-    """Hull edges of the contact feet, one per foot pair (``P = n(n−1)/2``), one ``(P,)`` array
+    """Hull edges of the contact feet, one per slot — a foot pair (``P = n(n−1)/2`` slots) or,
+    compacted, a foot (``n`` slots: the edge that starts there; see :func:`_edges`) — one array
     per coordinate (structure of arrays: XLA CPU vectorises these as wide element-wise loops):
     start ``ax, ay, az``, counter-clockwise edge vector ``ex, ey, ez`` (interior on the left in
-    the ground plane), ``valid`` (the pair is a hull edge) and ``degenerate`` (every contact foot
-    lies on its line: the support is a segment, seen from both sides)."""
+    the ground plane), ``valid`` (the slot holds a hull edge) and ``degenerate`` (every contact
+    foot lies on its line: the support is a segment, seen from both sides)."""
 
     ax: jax.Array
     ay: jax.Array
@@ -72,12 +76,19 @@ class _Edges(NamedTuple):
     degenerate: jax.Array
 
 
-def _edges(feet, contact) -> _Edges:
-    """Hull edges of ``feet (n, 2 or 3)``; ``contact (n,)`` bool, or ``None`` when every foot is
-    in contact (a static support pattern: the masks vanish at trace time).
+def _edges(feet, contact, per_foot: bool = False) -> _Edges:
+    """Hull edges of ``feet (n, 2 or 3)`` (or ``(n, 2 or 3, ...)``: any trailing batch axes);
+    ``contact (n,)`` bool (broadcasting against them), or ``None`` when every foot is in contact
+    (a static support pattern: the masks vanish at trace time).
 
     Without sorting: the segment between two contact feet is an edge when every other contact foot
-    lies on one side of it; it is oriented so that they lie on its left.
+    lies on one side of it (within 1e-9 of its length in float64, 1e-5 in float32); it is
+    oriented so that they lie on its left. Two feet closer than 1e-9 m (float64; 1e-5 m in
+    float32) are one point: their pair is no edge (a pair a hair apart would be an edge of any
+    direction through the corner it sits at). ``per_foot``: compacted
+    to one slot per foot (:func:`_per_foot`; fewer slots than the ``n(n−1)/2`` pairs where
+    ``n > 3``, six instead of 15 for six feet) — the same margins when the feet in contact lie
+    on one plane (the pipeline's: z = 0).
     """
     n = feet.shape[0]
     i, j, oth = _pair_tables(n)
@@ -87,21 +98,83 @@ def _edges(feet, contact) -> _Edges:
     ex, ey = bx - ax, by - ay
     side = ex[:, None] * (fy[oth] - ay[:, None]) - ey[:, None] * (fx[oth] - ax[:, None])  # (P, n-2)
     ee = ex * ex + ey * ey
-    tol = ((1e-9 if feet.dtype == jnp.float64 else 1e-5) * (ee + 1e-30))[:, None]
+    rel = 1e-9 if feet.dtype == jnp.float64 else 1e-5
+    tol = (rel * (ee + 1e-30))[:, None]
+    apart = ee > rel * rel  # feet closer than `rel` metres are one point: their pair is no edge
     if contact is None:
         left, right = jnp.all(side >= -tol, 1), jnp.all(side <= tol, 1)
-        both = ee > 0
+        both = apart
     else:
         others = contact[oth]
         left = jnp.all(jnp.where(others, side >= -tol, True), 1)
         right = jnp.all(jnp.where(others, side <= tol, True), 1)
-        both = contact[i] & contact[j] & (ee > 0)
+        both = contact[i] & contact[j] & apart
+    valid = both & (left | right)
+    if per_foot and n > 3:
+        return _per_foot(fx, fy, fz, ee, valid, left, right)
     flip = ~left
     pick = lambda u, v: jnp.where(flip, v, u)  # noqa: E731
     sgn = jnp.where(flip, -1.0, 1.0).astype(feet.dtype)
-    valid = both & (left | right)
     return _Edges(pick(ax, bx), pick(ay, by), pick(az, bz), sgn * ex, sgn * ey, sgn * (bz - az),
                   valid, valid & left & right)
+
+
+def _per_foot(fx, fy, fz, ee, valid, left, right) -> _Edges:
+    """The pair edges of :func:`_edges` (``ee`` their squared plan lengths, ``valid``, ``left``,
+    ``right``, each ``(P, ...)``; feet ``fx, fy, fz (n, ...)``) in one slot per foot: the valid
+    pair oriented to start at that foot — the last in pair order where several do (its other
+    foot the highest-indexed it can be). Measured on the sweep's
+    shared program (six feet with contact masks, float32): a call of 512 sets median 143 ms
+    against 207 ms with the 15 pair slots, four interleaved pairs; its compilation unchanged.
+
+    With the feet in contact on one plane the margins are those of the pair slots. Every margin
+    is a minimum (or an "all") over the edges of terms that depend on an edge's *line* only —
+    the signed distances, the tip-over axes (the energy terms ``A``, ``B`` and the force angle's
+    lever do not change when the axis point slides along the axis) — except the distances to the
+    segments outside the support and the longitudinal margin's ray hits, which depend on the
+    segments' union. A foot starts two or more valid pairs only where further contact feet lie
+    on its edge's line (within the tolerance). Along a hull edge with feet ``p1 … pm`` in
+    counter-clockwise order each ``pa`` starts pairs to later ones only, so whichever it keeps,
+    the kept segments join every foot of the edge to ``pm``: their union is the whole edge, and
+    its line keeps a slot. A support that is a segment (every pair seen from both sides) orients
+    its pairs by index, and each foot keeps a pair to a higher-indexed foot wherever one lies
+    apart from it, so again the kept segments join every foot to the highest-indexed one: the
+    whole segment. Hence: exactly the same floats where no foot starts two pairs (the same start,
+    and ``−(b − a) = a − b``), the same up to rounding on collinear feet, and within the
+    tolerance (1e-5 of the edge in float32, 1e-9 in float64) on nearly collinear ones —
+    tested
+    against the pair slots on lattice feet. (Feet in contact at different heights and in line
+    in the plan view are not on one line in space: there the pairs keep the chord over the middle
+    foot as a tip-over axis too, the slots only the axes between neighbours — why the per-sample
+    functions, which take any feet, keep the pairs.)
+    """
+    n = fx.shape[0]
+    pair, end, first = _foot_tables(n)  # (n, n − 1): the pairs that may start at each foot
+    ok = valid[pair] & jnp.where(_bcast(first, valid), left[pair], ~left[pair])  # (n, n − 1, ...)
+    deg = left[pair] & right[pair]
+    bx, by, bz, dg = fx, fy, fz, jnp.zeros_like(valid[:n])
+    ex, ey, ez = fx[end], fy[end], fz[end]
+    for c in range(n - 1):  # the last valid one in pair order: one pair per slot
+        bx, by, bz = (jnp.where(ok[:, c], v[:, c], u) for u, v in ((bx, ex), (by, ey), (bz, ez)))
+        dg = jnp.where(ok[:, c], deg[:, c], dg)
+    has = jnp.any(ok, 1)
+    return _Edges(fx, fy, fz, bx - fx, by - fy, bz - fz, has, has & dg)
+
+
+def _bcast(table, like):
+    """A static ``(n, m)`` table shaped to broadcast against ``like[pair]`` ``(n, m, ...)``."""
+    return table.reshape(table.shape + (1,) * (like.ndim - 1))
+
+
+@lru_cache(maxsize=None)
+def _foot_tables(n: int):
+    """For each foot ``s`` the ``n − 1`` pairs holding it: pair index, the other foot, and whether
+    ``s`` is the pair's first foot (``(n, n − 1)`` each)."""
+    i, j, _ = _pair_tables(n)
+    rows = [[(p, j[p] if i[p] == s else i[p], i[p] == s) for p in range(len(i)) if s in (i[p], j[p])]
+            for s in range(n)]
+    pair, end, first = (np.array([[r[k] for r in row] for row in rows]) for k in range(3))
+    return pair, end, first.astype(bool)
 
 
 def _line_dist(ed: _Edges, px, py):
@@ -323,10 +396,12 @@ def energy_margin(feet, contact, forces, points):
     return f(feet, contact, forces, points)
 
 
-def _all_core(feet, contact, com, gpt, down, direction, force, moment_com, tensor, one=None):
+def _all_core(feet, contact, com, gpt, down, direction, force, moment_com, tensor, one=None,
+              per_foot=None):
     """Every margin of one support state, sharing one edge search. ``contact`` may be ``None``;
-    ``one``: a run-time 1.0 to have XLA keep the edges in memory (see :mod:`crabgait_jax._fusion`)."""
-    ed = keep(_edges(feet, contact), one)
+    ``one``: a run-time 1.0 to have XLA keep the edges in memory (see :mod:`crabgait_jax._fusion`);
+    ``per_foot``: the edge form (:func:`_edges`; the default, as everywhere)."""
+    ed = keep(_edges(feet, contact, per_foot), one)
     s, ld = _ssm_edges(ed, com)
     return (s, _long_edges(ed, com, direction, s),
             jnp.where(down, _ssm_edges(ed, gpt)[0], NO_SUPPORT),
@@ -422,7 +497,9 @@ def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, te
     ``com``, ``force``, ``moment`` (about G's origin) ``(3, ..., K)``, ``direction (2, ..., K)``
     and the loads' ``tensor`` (3 × 3 of ``(..., K)``; see :class:`crabgait_jax.loads.Loads`)
     — arrays or lists of ``(..., K)`` arrays. Returns the dict of :func:`all_margins`, ``(..., K)``:
-    the values of :func:`all_margins_static`, by the same per-sample cores on wide arrays.
+    the values of :func:`all_margins_static`, by the same per-sample cores on wide arrays, with
+    the hull edges in one slot per foot (``_per_foot``): the feet in contact must lie on one
+    plane, as the pipeline's do (z = 0 by construction).
     """
     F, C = force, com
     down, gpt, moment_com = _soa_load_terms(force, moment, com)
@@ -439,7 +516,8 @@ def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, te
         f_g = jnp.stack([jnp.stack([take(feet[i][c]) for c in range(3)]) for i in legs])
         vec = lambda v, n: [take(v[c]) for c in range(n)]  # noqa: E731
         results.append(_all_core(f_g, None, vec(C, 3), vec(gpt, 2), take(down), vec(direction, 2),
-                                 vec(F, 3), vec(moment_com, 3), [vec(row, 3) for row in tensor], one))
+                                 vec(F, 3), vec(moment_com, 3), [vec(row, 3) for row in tensor], one,
+                                 per_foot=True))
     return _reassemble(groups, results)
 
 
@@ -458,13 +536,15 @@ def all_margins_masked_soa(feet, contact, com, force, moment, direction, tensor,
     """:func:`all_margins_soa` with the support schedule as *data*: ``contact (K, 6)`` bool (an
     array, traced or not), every sample evaluated on all six feet with the contact masks (15
     candidate edges). One program then serves any schedule of ``K`` samples (the sweep's shared
-    kernel); the values are those of the per-pattern evaluation (tested)."""
+    kernel); the values are those of the per-pattern evaluation (tested). The hull edges in one
+    slot per foot, six instead of 15 pairs: the feet in contact on one plane (see
+    :func:`all_margins_soa`)."""
     F, C = force, com
     down, gpt, moment_com = _soa_load_terms(force, moment, com)
     mask = jnp.swapaxes(jnp.asarray(contact), 0, 1).reshape((6,) + (1,) * (down.ndim - 1) + (-1,))
     f_g = jnp.stack([jnp.stack([feet[i][c] for c in range(3)]) for i in range(6)])
     res = _all_core(f_g, mask, list(C), gpt, down, list(direction), list(F), moment_com,
-                    [list(row) for row in tensor], one)
+                    [list(row) for row in tensor], one, per_foot=True)
     return dict(zip(_ORDER, res))
 
 

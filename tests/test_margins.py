@@ -383,15 +383,19 @@ def test_energy_margin_buoyancy_hand_values():
 
 
 def test_degenerate_supports_never_read_stable():
-    """Two contact feet at one point with the COM 3.2 m away (the issue's case), one foot, no
-    foot: NO_SUPPORT for every margin; two distinct feet: minus the distance to the segment."""
+    """Two contact feet at one point with the COM 3.2 m away (the issue's case), or 1e-10 m
+    apart, one foot, no foot: NO_SUPPORT for every margin; two distinct feet: minus the distance to the segment."""
     from crabgait_jax.margins import NO_SUPPORT, energy_margin
 
     feet = np.array(SQUARE, float)
     feet[1] = feet[0]
     com = _f([feet[0, 0] + 3.2, feet[0, 1], 0.6])
     L = _gravity_loads(com)
-    for contact in ([True, True, False, False, False, False], [True] + [False] * 5, [False] * 6):
+    cases = [[True, True, False, False, False, False], [True] + [False] * 5, [False] * 6]
+    for contact in cases + ["apart"]:
+        if contact == "apart":  # 1e-10 m apart: one point too (closer than 1e-9 m)
+            feet[1, 1] += 1e-10
+            contact = cases[0]
         c = jnp.asarray(contact)
         m = all_margins(_f(feet), c, com, L, _f([1.0, 0.0]))
         for name, v in m.items():
@@ -452,3 +456,110 @@ def test_property_no_margin_positive_unless_strictly_inside(seed):
         p = gp if name in ("ssm_fluid", "nesm_fluid", "energy", "force_angle") else com[:2]  # force angle: the net force line
         if not strictly_inside(p):
             assert float(v) <= 0.0, (name, float(v), kind, contact)
+
+
+_ALL_SIG = "(6,3),(6),(3),(2),(),(2),(3),(3),(3,3)->(),(),(),(),(),()"
+
+
+def _margins_by_form(feet, contact, com, loads, direction, per_foot):
+    """``all_margins``' values with the pair slots (``per_foot=False``, every valid foot pair an
+    edge) or the per-foot slots (``True``, what every margin uses for six feet)."""
+    import functools
+
+    from crabgait_jax.margins import _ORDER, _all_core
+
+    gpt, down = ground_point(loads)
+    moment_com = loads.moment - jnp.cross(com, loads.force)
+    f = jnp.vectorize(functools.partial(_all_core, per_foot=per_foot), signature=_ALL_SIG)
+    out = f(feet, contact, com, gpt, down, direction[..., :2], loads.force, moment_com, loads.tensor)
+    return dict(zip(_ORDER, (np.asarray(v) for v in out)))
+
+
+def _lattice_supports(seed, n, jitter=0.0):
+    """Feet in contact on z = 0 (as the pipeline's), on a 5 × 5 lattice of 0.5 m (exact floats: many feet in line along hull edges,
+    coincident feet, supports that are segments), random contact sets, centres of mass (some on
+    lattice points: on edges and corners) and loads; ``jitter``: each foot moved by up to that
+    (nearly collinear feet, within the edge search's tolerance)."""
+    rng = np.random.default_rng(seed)
+    feet = np.zeros((n, 6, 3))
+    feet[..., :2] = rng.integers(-2, 3, (n, 6, 2)) * 0.5
+    line = rng.random(n) < 0.2  # every foot on one lattice line
+    t = rng.integers(-2, 3, (n, 6, 1)) * 0.5
+    d = rng.integers(-1, 2, (n, 1, 2))
+    d[(d == 0).all(-1)[:, 0]] = [1, 1]
+    feet[line, :, :2] = (rng.integers(-1, 2, (n, 1, 2)) * 0.5 + t * d)[line]
+    feet[..., :2] += rng.uniform(-jitter, jitter, (n, 6, 2))
+    contact = rng.random((n, 6)) < rng.uniform(0.3, 1.0, (n, 1))
+    feet[..., 2] = np.where(contact, 0.0, rng.uniform(0.05, 0.4, (n, 6)))  # lifted feet anywhere
+    com = np.concatenate([rng.uniform(-1.2, 1.2, (n, 2)), rng.uniform(0.4, 0.9, (n, 1))], -1)
+    on = rng.random(n) < 0.25
+    com[on, :2] = rng.integers(-2, 3, (int(on.sum()), 2)) * 0.5
+    F = np.concatenate([rng.uniform(-300, 300, (n, 2)), -rng.uniform(500, 2000, (n, 1))], -1)
+    dm = rng.uniform(-50, 50, (n, 3))
+    couple = 0.5 * np.stack([np.stack([0 * dm[:, 0], dm[:, 2], -dm[:, 1]], -1),
+                             np.stack([-dm[:, 2], 0 * dm[:, 0], dm[:, 0]], -1),
+                             np.stack([dm[:, 1], -dm[:, 0], 0 * dm[:, 0]], -1)], -2)
+    M = np.cross(com, F) + dm
+    loads = Loads(_f(F), _f(M), _f(com), _f(F), _f(F), _f(F), _f(com[:, :, None] * F[:, None, :] + couple))
+    direction = rng.normal(size=(n, 2))
+    return feet, contact, com, loads, direction
+
+
+@pytest.mark.parametrize("jitter, atol", [(0.0, 1e-12), (1e-11, 1e-9), (1e-6, 1e-8)])
+def test_per_foot_edges_give_the_pair_edges_margins(jitter, atol):
+    """The per-foot slots (at most six edges, the hull edge that starts at each foot) against
+    every valid foot pair as an edge, on lattice feet — collinear along hull edges, coincident,
+    all in one line — with random contact sets and points on edges and corners (float64): the
+    same values to rounding, and to the edge search's tolerance where the feet are moved a
+    little (by up to 1e-11 m: nearly collinear, and nearly coincident feet are one point; by up
+    to 1e-6 m: apart, and a few nearly collinear within the tolerance). The
+    sweep's masked form (structure of arrays, contact as data) gives them too."""
+    from crabgait_jax.margins import _ORDER, all_margins_masked_soa
+
+    feet, contact, com, loads, direction = _lattice_supports(11, 3000, jitter)
+    args = (_f(feet), jnp.asarray(contact), _f(com), loads, _f(direction))
+    pairs = _margins_by_form(*args, per_foot=False)
+    slots = _margins_by_form(*args, per_foot=True)
+    soa = all_margins_masked_soa(_f(np.moveaxis(feet, 0, -1)), jnp.asarray(contact), _f(com.T),
+                                 loads.force.T, loads.moment.T, _f(direction.T),
+                                 [[loads.tensor[:, r, c] for c in range(3)] for r in range(3)])
+    strict = []
+    for name in _ORDER:
+        np.testing.assert_allclose(slots[name], pairs[name], rtol=0, atol=atol, err_msg=name)
+        np.testing.assert_allclose(np.asarray(soa[name]), pairs[name], rtol=0, atol=atol, err_msg=name)
+        strict.append(np.mean((pairs[name] > 0) & (pairs[name] != NO_SUPPORT)))
+    # the cases are there: supports, stable and not, segments, feet in line along an edge
+    assert min(strict) > 0.05 and np.mean(pairs["ssm"] == NO_SUPPORT) < 0.2
+    assert np.mean(pairs["ssm"] < 0) > 0.2
+
+
+def test_uneven_feet_in_line_keep_the_chord_axis():
+    """Feet in contact at different heights: a rectangle with a fifth foot in the middle of its
+    front edge, raised 0.1 m. In the plan view the three front feet are in line, in space they
+    are not: the per-sample margins keep every pair as a tip-over axis, the chord between the
+    front corners included (here it decides NESM: the smallest rise, computed by hand), where the
+    per-foot slots — for the pipeline's feet, on z = 0 — keep the axes between neighbours only."""
+    from crabgait_jax.margins import energy_margin
+
+    feet = np.array([[1.0, 0.8, 0.0], [5.0, 5.0, 0.5], [-1.0, 0.8, 0.0], [-1.0, -0.8, 0.0], [1.0, -0.8, 0.0],
+                     [0.0, 0.8, 0.1]])  # foot 2 lifted; the front edge is feet 1, 6, 3
+    contact = np.array([True, False, True, True, True, True])
+    com = np.array([0.1, 0.55, 0.6])
+
+    def rise(a, b):  # the least rise of the COM turning about the axis a → b (Hirose)
+        u = (b - a) / np.linalg.norm(b - a)
+        r = com - a
+        q = r - (r @ u) * u
+        return a[2] + (r @ u) * u[2] + np.linalg.norm(q) * math.sqrt(1 - u[2] ** 2) - com[2]
+
+    hull = [0, 5, 2, 3, 4]  # counter-clockwise seen from above
+    neighbours = min(rise(feet[hull[k]], feet[hull[(k + 1) % 5]]) for k in range(5))
+    chord = rise(feet[2], feet[0])
+    assert 0 < chord < neighbours
+    g = _gravity_loads(com)
+    c = jnp.asarray(contact)
+    assert float(nesm(_f(feet), c, _f(com))) == pytest.approx(chord, abs=1e-12)
+    assert float(energy_margin(_f(feet), c, g.force[None], _f(com[None]))) == pytest.approx(chord, abs=1e-12)
+    assert float(all_margins(_f(feet), c, _f(com), g, _f([1.0, 0.0]))["nesm"]) == pytest.approx(chord, abs=1e-12)
+    slots = _margins_by_form(_f(feet), c, _f(com), g, _f([1.0, 0.0]), True)
+    assert float(slots["nesm"]) == pytest.approx(neighbours, abs=1e-12)

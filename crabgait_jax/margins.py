@@ -85,10 +85,10 @@ def _edges(feet, contact, per_foot: bool = False) -> _Edges:
     lies on one side of it (within 1e-9 of its length in float64, 1e-5 in float32); it is
     oriented so that they lie on its left. Two feet closer than 1e-9 m (float64; 1e-5 m in
     float32) are one point: their pair is no edge (a pair a hair apart would be an edge of any
-    direction through the corner it sits at). ``per_foot``: compacted
-    to one slot per foot (:func:`_per_foot`; fewer slots than the ``n(n−1)/2`` pairs where
-    ``n > 3``, six instead of 15 for six feet) — the same margins when the feet in contact lie
-    on one plane (the pipeline's: z = 0).
+    direction through the corner it sits at). ``per_foot``: the valid pairs compacted to one slot
+    per foot (:func:`_per_foot`; where ``n > 3``, which gives fewer slots than the ``n(n−1)/2``
+    pairs: six instead of 15 for six feet) — the same margins when the feet in contact lie on one
+    plane (the pipeline's: z = 0).
     """
     n = feet.shape[0]
     i, j, oth = _pair_tables(n)
@@ -123,10 +123,10 @@ def _per_foot(fx, fy, fz, ee, valid, left, right) -> _Edges:
     """The pair edges of :func:`_edges` (``ee`` their squared plan lengths, ``valid``, ``left``,
     ``right``, each ``(P, ...)``; feet ``fx, fy, fz (n, ...)``) in one slot per foot: the valid
     pair oriented to start at that foot — the last in pair order where several do (its other
-    foot the highest-indexed it can be). Measured on the sweep's
-    shared program (six feet with contact masks, float32): a call of 512 sets median 124 ms
-    against 225 ms with the 15 pair slots, four interleaved pairs; it compiles in about the same
-    time (12.8 / 14.5 s against 12.9 / 13.6 s).
+    foot the highest-indexed it can be). Measured on the sweep's shared program (six feet with
+    contact masks, float32): a call of 512 sets median 124 ms against 225 ms with the 15 pair
+    slots, four interleaved pairs; it compiles in about the same time (12.8 / 14.5 s against
+    12.9 / 13.6 s).
 
     With the feet in contact on one plane the margins are those of the pair slots. Every margin
     is a minimum (or an "all") over the edges of terms that depend on an edge's *line* only —
@@ -142,8 +142,7 @@ def _per_foot(fx, fy, fz, ee, valid, left, right) -> _Edges:
     apart from it, so again the kept segments join every foot to the highest-indexed one: the
     whole segment. Hence: exactly the same floats where no foot starts two pairs (the same start,
     and ``−(b − a) = a − b``), the same up to rounding on collinear feet, and within the
-    tolerance (1e-5 of the edge in float32, 1e-9 in float64) on nearly collinear ones —
-    tested
+    tolerance (1e-5 of the edge in float32, 1e-9 in float64) on nearly collinear ones — tested
     against the pair slots on lattice feet. (Feet in contact at different heights and in line
     in the plan view are not on one line in space: there the pairs keep the chord over the middle
     foot as a tip-over axis too, the slots only the axes between neighbours — why the per-sample
@@ -398,10 +397,11 @@ def energy_margin(feet, contact, forces, points):
 
 
 def _all_core(feet, contact, com, gpt, down, direction, force, moment_com, tensor, one=None,
-              per_foot=None):
+              per_foot=False):
     """Every margin of one support state, sharing one edge search. ``contact`` may be ``None``;
     ``one``: a run-time 1.0 to have XLA keep the edges in memory (see :mod:`crabgait_jax._fusion`);
-    ``per_foot``: the edge form (:func:`_edges`; the default, as everywhere)."""
+    ``per_foot``: the edge slots (:func:`_edges`): every valid pair (the per-sample functions'),
+    or one per foot (the batch forms')."""
     ed = keep(_edges(feet, contact, per_foot), one)
     s, ld = _ssm_edges(ed, com)
     return (s, _long_edges(ed, com, direction, s),

@@ -19,8 +19,9 @@ Hull edges are found without sorting: the segment between two contact feet is an
 other contact foot lies on one side of it. The batch forms (:func:`all_margins_soa`,
 :func:`all_margins_masked_soa`: the pipeline's, whose feet in contact lie on z = 0) then keep
 the valid pairs in one slot per foot — the edge that starts there: six edges evaluated, not 15
-pairs — which gives the same margins (see ``_per_foot``). All functions broadcast over leading batch dims:
-feet ``(..., 6, 3)`` (or ``(..., 6, 2)``), contact ``(..., 6)``, points ``(..., 2)``/``(..., 3)``.
+pairs — which gives the same margins (see ``_per_foot``). All functions broadcast over leading
+batch dims: feet ``(..., 6, 3)`` (or ``(..., 6, 2)``), contact ``(..., 6)``, points ``(..., 2)``/
+``(..., 3)``.
 If fewer than two feet are in contact the margins are ``NO_SUPPORT`` (a large negative number),
 never NaN.
 """

@@ -384,7 +384,8 @@ def test_energy_margin_buoyancy_hand_values():
 
 def test_degenerate_supports_never_read_stable():
     """Two contact feet at one point with the COM 3.2 m away (the issue's case), or 1e-10 m
-    apart, one foot, no foot: NO_SUPPORT for every margin; two distinct feet: minus the distance to the segment."""
+    apart, one foot, no foot: NO_SUPPORT for every margin; two distinct feet: minus the distance
+    to the segment."""
     from crabgait_jax.margins import NO_SUPPORT, energy_margin
 
     feet = np.array(SQUARE, float)
@@ -463,7 +464,7 @@ _ALL_SIG = "(6,3),(6),(3),(2),(),(2),(3),(3),(3,3)->(),(),(),(),(),()"
 
 def _margins_by_form(feet, contact, com, loads, direction, per_foot):
     """``all_margins``' values with the pair slots (``per_foot=False``, every valid foot pair an
-    edge) or the per-foot slots (``True``, what every margin uses for six feet)."""
+    edge: the per-sample functions') or the per-foot slots (``True``: the batch forms')."""
     import functools
 
     from crabgait_jax.margins import _ORDER, _all_core
@@ -476,10 +477,11 @@ def _margins_by_form(feet, contact, com, loads, direction, per_foot):
 
 
 def _lattice_supports(seed, n, jitter=0.0):
-    """Feet in contact on z = 0 (as the pipeline's), on a 5 × 5 lattice of 0.5 m (exact floats: many feet in line along hull edges,
-    coincident feet, supports that are segments), random contact sets, centres of mass (some on
-    lattice points: on edges and corners) and loads; ``jitter``: each foot moved by up to that
-    (nearly collinear feet, within the edge search's tolerance)."""
+    """Feet in contact on z = 0 (as the pipeline's), on a 5 × 5 lattice of 0.5 m (exact floats:
+    many feet in line along hull edges, coincident feet, supports that are segments), random
+    contact sets, centres of mass (some on lattice points: on edges and corners) and loads;
+    ``jitter``: each foot moved by up to that (nearly collinear feet, within the edge search's
+    tolerance)."""
     rng = np.random.default_rng(seed)
     feet = np.zeros((n, 6, 3))
     feet[..., :2] = rng.integers(-2, 3, (n, 6, 2)) * 0.5

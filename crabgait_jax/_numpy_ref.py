@@ -269,12 +269,12 @@ def margins(feet, contact, com, F, M, forces=None, points=None):
     e = b - a
     rel = xy[..., None, :, :] - a[..., :, None, :]
     s = e[..., :, None, 0] * rel[..., 1] - e[..., :, None, 1] * rel[..., 0]
-    tol = (1e-5 if dt == np.float32 else 1e-9) * ((e**2).sum(-1)[..., None] + 1e-30)
+    lim = 1e-5 if dt == np.float32 else 1e-9  # the side tolerance per edge length, and metres
+    tol = lim * ((e**2).sum(-1)[..., None] + 1e-30)
     idx = np.arange(6)
     others = contact[..., None, :] & (idx[None, :] != i[:, None]) & (idx[None, :] != j[:, None])
     left = np.all(np.where(others, s >= -tol, True), -1)
     right = np.all(np.where(others, s <= tol, True), -1)
-    lim = 1e-5 if dt == np.float32 else 1e-9
     both = contact[..., i] & contact[..., j] & ((e**2).sum(-1) > lim * lim)  # closer: one point
     A = np.concatenate([a, b], -2)
     E = np.concatenate([e, -e], -2)

@@ -112,7 +112,7 @@ def _edges(feet, contact, per_foot: bool = False) -> _Edges:
         both = contact[i] & contact[j] & apart
     valid = both & (left | right)
     if per_foot and n > 3:
-        return _per_foot(fx, fy, fz, ee, valid, left, right)
+        return _per_foot(fx, fy, fz, valid, left, right)
     flip = ~left
     pick = lambda u, v: jnp.where(flip, v, u)  # noqa: E731
     sgn = jnp.where(flip, -1.0, 1.0).astype(feet.dtype)
@@ -120,14 +120,13 @@ def _edges(feet, contact, per_foot: bool = False) -> _Edges:
                   valid, valid & left & right)
 
 
-def _per_foot(fx, fy, fz, ee, valid, left, right) -> _Edges:
-    """The pair edges of :func:`_edges` (``ee`` their squared plan lengths, ``valid``, ``left``,
-    ``right``, each ``(P, ...)``; feet ``fx, fy, fz (n, ...)``) in one slot per foot: the valid
-    pair oriented to start at that foot — the last in pair order where several do (its other
-    foot the highest-indexed it can be). Measured on the sweep's shared program (six feet with
-    contact masks, float32): a call of 512 sets median 124 ms against 225 ms with the 15 pair
-    slots, four interleaved pairs; it compiles in about the same time (12.8 / 14.5 s against
-    12.9 / 13.6 s).
+def _per_foot(fx, fy, fz, valid, left, right) -> _Edges:
+    """The pair edges of :func:`_edges` (``valid``, ``left``, ``right``, each ``(P, ...)``; feet
+    ``fx, fy, fz (n, ...)``) in one slot per foot: the valid pair oriented to start at that foot
+    — the last in pair order where several do (its other foot the highest-indexed it can be).
+    Measured on the sweep's shared program (six feet with contact masks, float32): a call of 512
+    sets median 124 ms against 225 ms with the 15 pair slots, four interleaved pairs; it compiles
+    in about the same time (12.8 / 14.5 s against 12.9 / 13.6 s).
 
     With the feet in contact on one plane the margins are those of the pair slots. Every margin
     is a minimum (or an "all") over the edges of terms that depend on an edge's *line* only —
@@ -151,7 +150,8 @@ def _per_foot(fx, fy, fz, ee, valid, left, right) -> _Edges:
     """
     n = fx.shape[0]
     pair, end, first = _foot_tables(n)  # (n, n − 1): the pairs that may start at each foot
-    ok = valid[pair] & jnp.where(_bcast(first, valid), left[pair], ~left[pair])  # (n, n − 1, ...)
+    first = first.reshape(first.shape + (1,) * (valid.ndim - 1))  # against (n, n − 1, ...)
+    ok = valid[pair] & (left[pair] == first)  # valid, and oriented to start at the slot's foot
     deg = left[pair] & right[pair]
     bx, by, bz, dg = fx, fy, fz, jnp.zeros_like(valid[:n])
     ex, ey, ez = fx[end], fy[end], fz[end]
@@ -160,11 +160,6 @@ def _per_foot(fx, fy, fz, ee, valid, left, right) -> _Edges:
         dg = jnp.where(ok[:, c], deg[:, c], dg)
     has = jnp.any(ok, 1)
     return _Edges(fx, fy, fz, bx - fx, by - fy, bz - fz, has, has & dg)
-
-
-def _bcast(table, like):
-    """A static ``(n, m)`` table shaped to broadcast against ``like[pair]`` ``(n, m, ...)``."""
-    return table.reshape(table.shape + (1,) * (like.ndim - 1))
 
 
 @lru_cache(maxsize=None)

@@ -9,7 +9,10 @@ fusion emitters). Two kinds of program are compile-bound and take cheaper settin
   ``-O1`` and XLA's loop emitters. Measured (the speed config's kernel for 3c, 8 samples per
   phase, float32, this project's 2-core CPU, each compiled fresh in its own process, interleaved):
   compile 8.4 / 8.6 s against 18.0 / 17.5 s at the defaults, a call of 512 sets 15.4 / 14.6 ms
-  against 12.5 / 14.7 ms (docs/performance.md, seventh pass).
+  against 12.5 / 14.7 ms (docs/performance.md, seventh pass). A program made by
+  :func:`crabgait_jax.sweep.make_kernel` with it also takes the IK search as a loop
+  (``search_loop`` of :func:`crabgait_jax.ik.closed_form_soa`: compiled ≈ 12 % faster under
+  the loop emitters; eleventh pass).
 - :data:`ONE_CALL` — the run simulation's programs (``crabgait simulate``, the optimiser's best
   run: each called once or a few times per command on one run's samples): LLVM ``-O0`` and the
   loop emitters.

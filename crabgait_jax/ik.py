@@ -204,7 +204,7 @@ _SEARCH_SHARE = 32
 _KNEE_TIE, _YAW_TIE = 1e-6, 2e-6
 
 
-def closed_form_soa(robot: Robot, x, y, z, one=None):
+def closed_form_soa(robot: Robot, x, y, z, one=None, search_loop: bool = False):
     """The complete, limit-aware closed-form IK in structure-of-arrays form: target coordinates in
     B ``x, y, z (6, *batch)`` → joint angles (a list of 4 ``(6, *batch)`` arrays, wrapped to
     within π of the nominal stance) and ``found (6, *batch)``: a solution within the joint limits
@@ -228,6 +228,17 @@ def closed_form_soa(robot: Robot, x, y, z, one=None):
     32nd of the targets (``jnp.nonzero`` with a static size) and scattered back, pass after
     pass until none is left (a ``lax.scan`` of ``lax.cond``, so passes with nothing left cost
     nothing; the same values as searching every target, by the same code). ``one``: see :mod:`crabgait_jax._fusion`.
+
+    ``search_loop``: the search's two yaw branches as two passes of one loop body instead of
+    unrolled — the same candidates and the same choice, the values the same to rounding
+    (measured on targets across the workspace boundary: float32 angles within 1.2e-6 rad,
+    float64 within 1e-15; the default sweep's results with it bit for bit).
+    For programs compiled with XLA's loop emitters (:data:`crabgait_jax.compile_options.
+    FEW_CALLS`, the optimiser's kernel): they compile it ≈ 12 % faster at the same speed (the
+    speed config's 3c kernel 6.5-6.7 s against 7.5-7.7 s, this 2-core CPU); under the fusion
+    emitters (the sweep's programs) it compiles no faster and runs ≈ 1.3 x slower (the shared
+    program's call of 512 sets 121-129 ms against 98-102 ms), so they keep the unrolled form
+    (docs/performance.md, eleventh pass).
     """
     col = lambda c: per_leg(c, x)  # noqa: E731
     q, found = _search(robot, col, x, y, z, False, one)
@@ -245,7 +256,7 @@ def closed_form_soa(robot: Robot, x, y, z, one=None):
         leg = safe // per
         # per-leg constants per gathered target, with a leading candidate axis of 1
         col_g = lambda c: jnp.broadcast_to(jnp.asarray(c, x.dtype), (legs,))[leg][None]  # noqa: E731
-        qs, ok = _search(robot, col_g, *(v[safe][None] for v in flat), True, one)
+        qs, ok = _search(robot, col_g, *(v[safe][None] for v in flat), True, one, search_loop)
         qf = [qk.at[idx].set(v, mode="drop") for qk, v in zip(qf, qs)]
         return qf, fd.at[idx].set(ok, mode="drop"), todo.at[idx].set(False, mode="drop")
 
@@ -257,10 +268,11 @@ def closed_form_soa(robot: Robot, x, y, z, one=None):
     return [qk.reshape(shape) for qk in qf], fd.reshape(shape)
 
 
-def _search(robot: Robot, col, x, y, z, full: bool, one=None):
+def _search(robot: Robot, col, x, y, z, full: bool, one=None, loop: bool = False):
     """:func:`closed_form_soa` on targets ``x, y, z``, per-leg constants shaped by ``col``:
     ``full`` False the rule's solution (targets ``(6, *batch)``), True the search over every
-    candidate (targets ``(1, M)``, candidates along the leading axis; returns ``(M,)``)."""
+    candidate (targets ``(1, M)``, candidates along the leading axis; returns ``(M,)``); ``loop``:
+    its two yaw branches by one loop body (:func:`closed_form_soa`'s ``search_loop``)."""
     dtype = x.dtype
     tol = _limit_tol(dtype)
     d, a = robot.dh_d, robot.dh_a
@@ -289,13 +301,14 @@ def _search(robot: Robot, col, x, y, z, full: bool, one=None):
     def to_q(k, th):
         return qn[k] + wrap_angle(th - offs[k] - qn[k])
 
-    cols = None
-    for flip, r in ((0, radial), (1, -radial))[:2 if full else 1]:  # joint 1 facing the target, or turned by π
+    def branch(r, flip):
+        """The candidates of one yaw branch — joint 1 facing the target (``r = radial``, ``flip``
+        0) or turned by π (``r = −radial``, ``flip`` 1) — along a leading axis: ``(cost (C, *t),
+        [q1, q2, q3, q4] (C, *t))``, the cost ∞ where infeasible."""
         q1 = keep(to_q(0, _angle_diff(ry, rx, -sig * lateral, r)), one)
         q1_ok = (q1 >= lo[0]) & (q1 <= hi[0]) & (radial2 >= 0)
         X = r - a0
         cands = _planar_candidates(X, Y, a1, a2, a3, phi0, knee, bounds, one, full)
-        # every candidate of this yaw branch along one leading axis: (C, *targets)
         th2, th3, th4, phi, exists = (jnp.concatenate([jnp.broadcast_to(c[i], c[0].shape) for c in cands])
                                       for i in range(5))
         q = [jnp.broadcast_to(q1, th2.shape), to_q(1, th2), to_q(2, th3), to_q(3, th4)]
@@ -308,16 +321,30 @@ def _search(robot: Robot, col, x, y, z, full: bool, one=None):
             ok = ok & (q[k] >= lo[k]) & (q[k] <= hi[k])
         cost = (jnp.abs(wrap_angle(phi - phi0)) + _KNEE_TIE * (wrap_angle(th3) * knee < 0)
                 + _YAW_TIE * flip)
-        part = [jnp.where(ok, cost, jnp.inf)] + q
-        cols = part if cols is None else [jnp.concatenate([u, v]) for u, v in zip(cols, part)]
+        return jnp.where(ok, cost, jnp.inf), q
+
     if not full:  # the rule's own solution, (6, *batch)
-        return keep(cols[1:], one), jnp.isfinite(cols[0])
-    # the first candidate is the rule's own solution: the answer where nothing is feasible
-    best = jnp.argmin(cols[0], axis=0)
-    pick = lambda v: jnp.take_along_axis(v, best[None], 0)[0]  # noqa: E731
-    q = [pick(v) for v in cols[1:]]
-    found = jnp.isfinite(pick(cols[0]))
-    return keep(q, one), found
+        cost, q = branch(radial, 0)
+        return keep(q, one), jnp.isfinite(cost)
+
+    def first_cheapest(cost, q):  # the first candidate of least cost along the leading axis
+        best = jnp.argmin(cost, axis=0)
+        pick = lambda v: jnp.take_along_axis(v, best[None], 0)[0]  # noqa: E731
+        return pick(cost), [pick(v) for v in q]
+
+    # The facing branch's first candidate is the rule's own solution: the answer where nothing
+    # is feasible.
+    if not loop:  # both branches' 36 candidates along one axis
+        (c0, q0), (c1, q1) = branch(radial, 0), branch(-radial, 1)
+        cost, q = first_cheapest(jnp.concatenate([c0, c1]), [jnp.concatenate(u) for u in zip(q0, q1)])
+        return keep(q, one), jnp.isfinite(cost)
+    # the two branches as two passes of one loop body (XLA compiles the candidates' code once):
+    # each pass keeps its first cheapest; the turned branch wins only where strictly cheaper —
+    # the candidate the argmin over both branches' 36 in order picks
+    _, (cost, q) = jax.lax.scan(lambda _, flip: (None, first_cheapest(*branch((1.0 - 2.0 * flip) * radial, flip))),
+                                None, jnp.asarray([0.0, 1.0], x.dtype))
+    turned = cost[1] < cost[0]
+    return keep([jnp.where(turned, v[1], v[0]) for v in q], one), jnp.isfinite(jnp.minimum(cost[0], cost[1]))
 
 
 @batched("(6,4)->(6,3,4)")

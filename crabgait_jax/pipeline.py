@@ -174,7 +174,7 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
 
 def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
                         samples_per_phase: int = 16,
-                        temperature: float = SOFT_MIN_TEMPERATURE) -> dict:
+                        temperature: float = SOFT_MIN_TEMPERATURE, search_loop: bool = False) -> dict:
     """:func:`cycle_metrics` of a batch of parameter sets (every leaf of ``params`` and ``cur``
     with one leading batch axis ``B``) → a dict of ``(B,)`` arrays: the same metrics, computed
     batch-minor (what the sweep kernel runs).
@@ -189,7 +189,9 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     sample axes (:func:`_cycle_verdicts_soa`, which the per-set path shares). In float32 the
     sines, cosines, ``atan2`` and ``arccos`` are :mod:`crabgait_jax._fastmath`'s vectorisable
     forms. Robots without the closed-form IK take ``vmap(cycle_metrics)``.
-    Agrees with ``vmap(cycle_metrics)`` to float rounding (tested, float64).
+    Agrees with ``vmap(cycle_metrics)`` to float rounding (tested, float64). ``search_loop``:
+    the IK search's form (:func:`crabgait_jax.ik.closed_form_soa`; for programs compiled with
+    XLA's loop emitters).
     """
     padded = isinstance(schedule, ScheduleTables)
     if not robot.closed_form:
@@ -206,7 +208,7 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     kin = cycle_kinematics_soa(robot, schedule, params, n, one)
     # IK targets: one contiguous (6, N) row per coordinate, samples (set-major) as the minor axis
     x, y, z = keep([c.reshape(6, N) for c in kin["feet_body"]], one)
-    q, geom_ok = closed_form_soa(robot, x, y, z, one)
+    q, geom_ok = closed_form_soa(robot, x, y, z, one, search_loop)
     qn = robot.q_nominal.astype(x.dtype)
     q = keep([jnp.where(jnp.isfinite(qk), qk, qn[:, k, None]) for k, qk in enumerate(q)], one)
     off = joint_thetas(robot, jnp.zeros_like(qn))

@@ -280,7 +280,9 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
     runs by :mod:`crabgait_jax.kernel_store` when the compile cache is on (``use_store=False``:
     traced here, for timing the trace). ``metrics``: the metrics it returns (the optimiser asks for
     the soft companions too). ``compiler_options``: a preset of :mod:`crabgait_jax.compile_options`
-    (the sweep's keep XLA's defaults; the optimiser's kernel compiles with ``FEW_CALLS``).
+    (the sweep's keep XLA's defaults; the optimiser's kernel compiles with ``FEW_CALLS``, and a
+    preset with XLA's loop emitters takes the IK search as a loop: ``search_loop`` of
+    :func:`crabgait_jax.ik.closed_form_soa`).
     """
     import jax
 
@@ -288,6 +290,9 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
     from .pipeline import cycle_metrics_batch
 
     shared = cfg.program == "shared"
+    # the IK search as a loop where XLA's loop emitters compile the program (the optimiser's
+    # FEW_CALLS): compiled faster at the same speed; the fusion emitters run it slower
+    search_loop = (compiler_options or {}).get("xla_cpu_use_fusion_emitters", True) is False
     K = shared_samples(cfg) if shared else None
     tabs = _tables(schedule, cfg, K) if shared else None  # this gait's tables: the shared program's data
     metrics = tuple(metrics)
@@ -301,7 +306,7 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
         def block(flat, tables):  # {name: (BLOCK,)} -> {metric: (BLOCK,)}
             gp, cur = to_model(flat, dtype)
             m = cycle_metrics_batch(robot, schedule if tables is None else ScheduleTables(**tables), gp,
-                                    cur, cfg.samples_per_phase, cfg.temperature)
+                                    cur, cfg.samples_per_phase, cfg.temperature, search_loop)
             return {k: m[k] for k in metrics}
 
         def kernel(flat, tables=None):  # {name: (CALL_SETS,)}; the shared program's tables as a
@@ -318,7 +323,8 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
         example = ({k: jax.ShapeDtypeStruct((CALL_SETS,), dtype) for k in PARAMS},)
         desc = {"kind": "sweep_kernel", "robot": robot.fingerprint(),
                 "samples_per_phase": cfg.samples_per_phase, "temperature": cfg.temperature,
-                "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": metrics}
+                "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": metrics,
+                "ik_search_loop": search_loop}
         if shared:
             example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct((CALL_BLOCKS,) + v.shape, v.dtype), tabs),)
             desc.update(kind="sweep_kernel_shared", samples=K, tables="per_sub_batch")

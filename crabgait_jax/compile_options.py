@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["FEW_CALLS", "ONE_CALL", "for_program", "preset_jit"]
+__all__ = ["FEW_CALLS", "ONE_CALL", "for_program", "loop_emitters", "preset_jit"]
 
 FEW_CALLS = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
 ONE_CALL = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
@@ -48,6 +48,17 @@ def for_program(preset: dict | None) -> dict | None:
     flags = os.environ.get("XLA_FLAGS", "")
     kept = {k: v for k, v in preset.items() if f"--{k}" not in flags}
     return kept or None
+
+
+def loop_emitters(preset: dict | None) -> bool:
+    """Whether ``preset`` compiles with XLA CPU's loop emitters here (the CPU backend: elsewhere
+    no preset applies, as in :func:`for_program`) — the preset's own choice, whatever the
+    caller's ``XLA_FLAGS`` say, so that the traced program does not depend on them. Programs
+    traced differently for them: the IK search as a loop (``search_loop`` of
+    :func:`crabgait_jax.ik.closed_form_soa`)."""
+    import jax
+
+    return jax.default_backend() == "cpu" and (preset or {}).get("xla_cpu_use_fusion_emitters", True) is False
 
 
 def preset_jit(fn, preset: dict | None, **jit_kwargs):

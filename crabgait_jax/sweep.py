@@ -287,14 +287,13 @@ def make_kernel(robot, schedule, cfg: SweepConfig, use_store: bool = True, metri
     import jax
 
     from .params import to_model
+    from .compile_options import loop_emitters
     from .pipeline import cycle_metrics_batch
 
     shared = cfg.program == "shared"
     # the IK search as a loop where the preset compiles with XLA CPU's loop emitters (the
-    # optimiser's FEW_CALLS): compiled faster at the same speed; the fusion emitters run it
-    # slower, and off the CPU the presets do not apply
-    search_loop = (jax.default_backend() == "cpu"
-                   and (compiler_options or {}).get("xla_cpu_use_fusion_emitters", True) is False)
+    # optimiser's FEW_CALLS): compiled faster at the same speed; the fusion emitters run it slower
+    search_loop = loop_emitters(compiler_options)
     K = shared_samples(cfg) if shared else None
     tabs = _tables(schedule, cfg, K) if shared else None  # this gait's tables: the shared program's data
     metrics = tuple(metrics)

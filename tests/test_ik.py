@@ -290,21 +290,26 @@ def test_property_complete_ik_finite_and_truthful(robot, x, y, z, leg):
 def test_search_loop_form_chooses_what_the_unrolled_form_chooses(robot, dtype):
     """The search's two yaw branches as a loop (``search_loop``, the optimiser's kernel) pick the
     candidate the unrolled form picks: the same verdicts, the same angles to rounding, on targets
-    across the workspace boundary, a fifth of them left to the search."""
+    across the workspace boundary, a fifth of them left to the search, and on targets 3-10 m
+    away in any direction (unreachable: both return the rule's solution, finite)."""
     from crabgait_jax._batching import per_leg
     from crabgait_jax.ik import _search, closed_form_soa
 
     rb = robot.astype(dtype)
     rng = np.random.default_rng(21)
     t = np.asarray(_mid_range_targets(robot, 3000, seed=22)) + rng.normal(0, 0.15, (3000, 6, 3))
-    x, y, z = (jnp.asarray(np.ascontiguousarray(t[..., c].T), dtype) for c in range(3))  # (6, 3000)
+    far = rng.normal(0, 1, (200, 6, 3))
+    far *= rng.uniform(3, 10, (200, 6, 1)) / np.linalg.norm(far, axis=-1, keepdims=True)
+    t = np.concatenate([t, far])
+    x, y, z = (jnp.asarray(np.ascontiguousarray(t[..., c].T), dtype) for c in range(3))  # (6, 3200)
     rule = jax.jit(lambda a, b, c: _search(rb, lambda v: per_leg(v, a), a, b, c, False)[1])(x, y, z)
     assert 0.1 < 1 - np.mean(np.asarray(rule)) < 0.6  # the share the search sees (≈ 19 %)
     forms = [jax.jit(lambda a, b, c, lp=lp: closed_form_soa(rb, a, b, c, search_loop=lp))(x, y, z)
              for lp in (False, True)]
     (q0, ok0), (q1, ok1) = forms
     np.testing.assert_array_equal(np.asarray(ok0), np.asarray(ok1))
-    assert 0.5 < np.mean(np.asarray(ok0)) < 0.99
-    dq = np.max(np.abs(np.stack(q0) - np.stack(q1)), axis=0)[np.asarray(ok0)]
+    assert 0.5 < np.mean(np.asarray(ok0)) < 0.99 and not np.any(np.asarray(ok0)[:, 3000:])
+    assert np.all(np.isfinite(np.stack(q0))) and np.all(np.isfinite(np.stack(q1)))
+    dq = np.max(np.abs(np.stack(q0) - np.stack(q1)), axis=0)  # every target, found or not
     tol = 1e-12 if dtype == "float64" else 1e-4  # float32: rounding near tangencies (arccos)
     assert dq.max() < tol, dq.max()

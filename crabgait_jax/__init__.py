@@ -7,12 +7,13 @@ cycle reductions → sweep / optimise → files & plots.
 __version__ = "0.1.0"
 
 # The public names load their modules on first use (PEP 562), so that importing a submodule that
-# needs no JAX (the plot workers: :mod:`crabgait_jax._plot_worker`) does not start JAX's import.
+# needs no JAX (the plot workers: :mod:`crabgait_jax.viz.plot_worker`) does not start JAX's import.
 _EXPORTS = {
-    "ConfigError": "config", "solve_ik": "ik", "solve_ik_closed_form": "ik",
-    "solve_ik_numerical": "ik", "IKResult": "ik", "forward_kinematics": "kinematics",
-    "leg_frames": "kinematics", "leg_jacobian": "kinematics", "link_coms": "kinematics",
-    "robot_com": "kinematics", "to_mjcf": "mjcf", "Robot": "robot", "load_robot": "robot",
+    "ConfigError": "io.config", "solve_ik": "model.ik", "solve_ik_closed_form": "model.ik",
+    "solve_ik_numerical": "model.ik", "IKResult": "model.ik", "forward_kinematics": "model.kinematics",
+    "leg_frames": "model.kinematics", "leg_jacobian": "model.kinematics", "link_coms": "model.kinematics",
+    "robot_com": "model.kinematics", "to_mjcf": "model.mjcf", "Robot": "model.robot",
+    "load_robot": "model.robot",
 }
 
 __all__ = [

@@ -7,7 +7,7 @@ from _common import out_dir
 
 import crabgait_jax as cg
 from crabgait_jax.gaits import get_schedule, load_gaits
-from crabgait_jax.plots import gait_diagram
+from crabgait_jax.viz.plots import gait_diagram
 from crabgait_jax.trajectory import gait_params, gait_trajectory, mean_speed
 
 out = out_dir(__file__)

@@ -5,8 +5,8 @@ import numpy as np
 from _common import out_dir
 
 import crabgait_jax as cg
-from crabgait_jax.plots import plot_run
-from crabgait_jax.run import Segment, simulate_run
+from crabgait_jax.viz.plots import plot_run
+from crabgait_jax.engine.run import Segment, simulate_run
 from crabgait_jax.trajectory import gait_params
 
 out = out_dir(__file__)

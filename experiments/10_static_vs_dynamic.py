@@ -20,9 +20,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 from _common import out_dir
 
-from crabgait_jax.provenance import provenance, to_json
+from crabgait_jax.io.provenance import provenance, to_json
 from crabgait_jax.sweep import load_sweep_config, run_sweep
-from crabgait_jax.validate import validate_sweep
+from crabgait_jax.physics.validate import validate_sweep
 
 out = out_dir(__file__, x64=False)
 n = int(sys.argv[1]) if len(sys.argv) > 1 else 240

@@ -4,7 +4,7 @@ import numpy as np
 
 # the suite's XLA_FLAGS (conftest: LLVM -O0) without a forced device count, followed by extra
 # flags: for subprocesses that set their own, so that every run of one comparison compiles alike
-from crabgait_jax.bench import _xla_flags as xla_flags  # noqa: F401
+from crabgait_jax.bench.processes import _xla_flags as xla_flags  # noqa: F401
 
 
 def tiny_sweep(stride="start = 0.1\nstop = 0.5\nnum = 5", heights="[0.5, 0.6]", chunk_size=4) -> str:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from crabgait_jax import cli
-from crabgait_jax.config import config_dir
+from crabgait_jax.io.config import config_dir
 
 
 @pytest.fixture(autouse=True)
@@ -102,7 +102,7 @@ def test_outputs_that_cannot_be_written(capsys, tmp_path, files, argv, needle):
 
 
 def test_disk_full_while_writing_is_one_line_and_leaves_nothing(capsys, tmp_path, monkeypatch):
-    from crabgait_jax import _atomic
+    from crabgait_jax.io import atomic as _atomic
 
     class Full:  # a file on a full disk: part of the data lands, then the write fails
         def __init__(self, path, mode):
@@ -153,7 +153,7 @@ def test_plot_of_anything_but_a_run(capsys, tmp_path, kind, needle):
     elif kind == "pickled":
         np.savez(p, t=np.array([{"a": 1}], dtype=object))
     elif kind == "wrong_shape":
-        from crabgait_jax.run import NPZ_FIELDS
+        from crabgait_jax.engine.run import NPZ_FIELDS
 
         _run_like(p, gait_names=np.array(["3c"]), **{k: np.zeros((5, 2)) for k in NPZ_FIELDS})
     rc, _, err = _main(capsys, "plot", str(p), "--out", str(tmp_path / "plots"))

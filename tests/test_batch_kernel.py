@@ -13,7 +13,7 @@ from crabgait_jax.gaits import get_schedule
 
 
 def _random_flat(n, seed):
-    from crabgait_jax.params import PARAMS
+    from crabgait_jax.engine.params import PARAMS
 
     rng = np.random.default_rng(seed)
     flat = {k: np.full(n, s.default) for k, s in PARAMS.items()}
@@ -31,8 +31,8 @@ def test_batch_kernel_equals_per_set_pipeline(robot, gait):
     """The sweep's batch-minor kernel (structure-of-arrays IK, leg chain, loads and margins) gives
     vmap(cycle_metrics)'s metrics: float64 to 1e-12, on postures, turns and currents of any
     direction, with infeasible and unreachable sets among them."""
-    from crabgait_jax.params import to_model
-    from crabgait_jax.pipeline import cycle_metrics, cycle_metrics_batch
+    from crabgait_jax.engine.params import to_model
+    from crabgait_jax.engine.pipeline import cycle_metrics, cycle_metrics_batch
 
     s = get_schedule(gait)
     gp, cur = to_model(_random_flat(48, 3), jnp.float64)
@@ -74,8 +74,8 @@ def test_loads_soa_equals_per_sample_loads(robot):
 def test_cycle_kinematics_soa_equals_per_set(robot, gait):
     """The batch kernel's legs-first trajectories are vmap(cycle_kinematics)'s, transposed:
     feet in G and in B, the body attitude and position (float64, 1e-12), on turns and postures."""
-    from crabgait_jax.params import to_model
-    from crabgait_jax.spatial import rpy_matrix
+    from crabgait_jax.engine.params import to_model
+    from crabgait_jax.model.spatial import rpy_matrix
     from crabgait_jax.trajectory import cycle_kinematics, cycle_kinematics_soa
 
     s = get_schedule(gait)
@@ -97,8 +97,8 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
     currents, crouched bodies where the complete IK's limit search runs) the margins agree to
     2e-6 m (measured: ≈ 3e-7 m) and reachability, limits and feasibility are the same set for set,
     except where float64 puts a margin within 1e-5 m of its threshold."""
-    from crabgait_jax.params import to_model
-    from crabgait_jax.pipeline import cycle_metrics_batch
+    from crabgait_jax.engine.params import to_model
+    from crabgait_jax.engine.pipeline import cycle_metrics_batch
 
     s = get_schedule("4c")
     flat = _random_flat(256, 11)
@@ -132,8 +132,8 @@ def test_shared_program_equals_per_gait_program(robot):
     samples, to 1e-11: 1.3e-13 measured there),
     verdicts identical; gaits padded by a whole number of cycles (3c) and by a part of one (4c: 12 samples
     into 32; unpadded tables are the optimiser's, tested there)."""
-    from crabgait_jax.params import to_model
-    from crabgait_jax.pipeline import cycle_metrics_batch
+    from crabgait_jax.engine.params import to_model
+    from crabgait_jax.engine.pipeline import cycle_metrics_batch
     from crabgait_jax.trajectory import schedule_tables
 
     n, K = 4, 32
@@ -192,7 +192,7 @@ def test_padded_periodic_rate_is_the_cycles_own(k_gait, pad, seed):
 @given(st.integers(0, 50), st.integers(1, 40), st.integers(1, 60))
 def test_pad_index_repeats_the_last_item(start, size, n):
     """A padded call's indices: ``start …`` up to the last item, then copies of the last."""
-    from crabgait_jax._batching import pad_index
+    from crabgait_jax.model.batching import pad_index
 
     start = min(start, n - 1)
     idx = pad_index(start, size, n)

@@ -11,10 +11,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from crabgait_jax import _numpy_ref as ref
+from crabgait_jax.bench import numpy_ref as ref
 from crabgait_jax.gaits import get_schedule
-from crabgait_jax.params import to_model
-from crabgait_jax.pipeline import cycle_metrics
+from crabgait_jax.engine.params import to_model
+from crabgait_jax.engine.pipeline import cycle_metrics
 
 
 def test_numpy_reference_agrees_with_jax_pipeline(robot):

@@ -68,7 +68,7 @@ def test_version_shows_platform_and_cache(tmp_path):
 
 def test_platform_choice_applies_after_the_package_imported_jax():
     code = ("import crabgait_jax, jax\n"  # the package imports JAX before the CLI sets it up
-            "from crabgait_jax.cli import _setup_jax\n"
+            "from crabgait_jax.cli.common import _setup_jax\n"
             "_setup_jax(False)\n"
             "print(jax.config.jax_platforms, jax.default_backend())\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

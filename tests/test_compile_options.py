@@ -1,4 +1,4 @@
-"""Per-program XLA compile options (:mod:`crabgait_jax.compile_options`): the caller's
+"""Per-program XLA compile options (:mod:`crabgait_jax.compile.options`): the caller's
 ``XLA_FLAGS`` win, a preset reaches XLA's compile through ``stored_jit`` and the sweep kernel,
 and the optimiser's kernel and the run's programs ask for theirs.
 
@@ -8,8 +8,10 @@ tests clear them where a preset must apply.)"""
 import jax.numpy as jnp
 import pytest
 
-from crabgait_jax import kernel_store, run, sweep
-from crabgait_jax.compile_options import FEW_CALLS, ONE_CALL, for_program
+from crabgait_jax.engine import kernel as kernel_mod
+from crabgait_jax.compile import kernel_store
+from crabgait_jax.engine import run
+from crabgait_jax.compile.options import FEW_CALLS, ONE_CALL, for_program
 
 
 def test_the_callers_xla_flags_win(monkeypatch):
@@ -37,10 +39,10 @@ def test_the_optimisers_kernel_and_the_runs_programs_ask_for_their_presets(monke
     """The optimiser's kernel is the sweep's program compiled with ``FEW_CALLS`` (a separate
     entry of the in-process kernel table from the sweep's own); the run's programs with
     ``ONE_CALL``."""
-    from crabgait_jax.config import config_dir
+    from crabgait_jax.io.config import config_dir
     from crabgait_jax.gaits import get_schedule
     from crabgait_jax.optimize import Problem, load_optimize_config
-    from crabgait_jax.robot import load_robot
+    from crabgait_jax.model.robot import load_robot
 
     monkeypatch.setenv("XLA_FLAGS", "")
     seen = []
@@ -50,17 +52,17 @@ def test_the_optimisers_kernel_and_the_runs_programs_ask_for_their_presets(monke
         return lambda *a: None
 
     monkeypatch.setattr(kernel_store, "exported_kernel", fake)
-    monkeypatch.setattr(sweep, "_KERNELS", {})
+    monkeypatch.setattr(kernel_mod, "_KERNELS", {})
     cfg = load_optimize_config(config_dir() / "optimize" / "smoke.toml")
     robot = load_robot(cfg.robot).astype(cfg.dtype)
     sched = get_schedule(cfg.gaits[0], cfg.motion)
     prob = Problem(cfg, robot, sched)
     prob.kernel()
-    scfg = sweep.SweepConfig(cfg.robot, (sched.gait,), cfg.motion, cfg.samples_per_phase, sweep.CALL_SETS,
-                             {}, (), dtype=cfg.dtype, temperature=cfg.temperature, kernel=cfg.program)
+    spec = kernel_mod.KernelSpec(cfg.samples_per_phase, cfg.temperature, cfg.dtype,
+                                 sched.num_phases * cfg.samples_per_phase if cfg.program == "shared" else None)
     # the same program without the preset (as the sweep's are): another entry, XLA's defaults
-    sweep.make_kernel(robot, sched, scfg, metrics=prob.metric_names)
-    assert seen == [FEW_CALLS, None] and len(sweep._KERNELS) == 2
+    kernel_mod.make_kernel(robot, sched, spec, metrics=prob.metric_names)
+    assert seen == [FEW_CALLS, None] and len(kernel_mod._KERNELS) == 2
     for f in (run._walk_cycle, run._posture_phase, run._direction, run._trajectory_ik, run._margins):
         assert f.preset is ONE_CALL, f.name
 
@@ -74,7 +76,7 @@ def test_the_options_are_in_the_compile_caches_key(tmp_path):
 
     code = f"""
 import os, jax, jax.numpy as jnp
-from crabgait_jax.compile_options import FEW_CALLS, ONE_CALL
+from crabgait_jax.compile.options import FEW_CALLS, ONE_CALL
 jax.config.update("jax_compilation_cache_dir", {str(tmp_path)!r})
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
@@ -104,10 +106,10 @@ def test_the_optimisers_kernel_under_its_options_is_the_per_set_model_across_the
     import jax
     import numpy as np
 
-    from crabgait_jax.config import config_dir, read_toml
+    from crabgait_jax.io.config import config_dir, read_toml
     from crabgait_jax.gaits import get_schedule
     from crabgait_jax.optimize import Problem, parse_optimize_config
-    from crabgait_jax.robot import load_robot
+    from crabgait_jax.model.robot import load_robot
 
     raw = {**copy.deepcopy(read_toml(config_dir() / "optimize" / "smoke.toml")),
            "bounds": {"stride": [0.02, 2.0], "period": [0.5, 4.0], "body_height": [0.3, 1.0],
@@ -115,7 +117,7 @@ def test_the_optimisers_kernel_under_its_options_is_the_per_set_model_across_the
            "fixed": {"lift": 0.2}, "margin": "ssm_fluid", "margin_floor": 0.1, "dtype": "float64"}
     cfg = parse_optimize_config(raw, "domain.toml")
     monkeypatch.setenv("XLA_FLAGS", "")
-    monkeypatch.setattr(sweep, "_KERNELS", {})
+    monkeypatch.setattr(kernel_mod, "_KERNELS", {})
     monkeypatch.setattr(kernel_store, "_folder", lambda: None)
     assert for_program(FEW_CALLS) == FEW_CALLS
     prob = Problem(cfg, load_robot("cr200"), get_schedule("4d"))

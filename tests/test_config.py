@@ -9,8 +9,8 @@ import tomllib
 
 import pytest
 
-from crabgait_jax.config import ConfigError, config_dir
-from crabgait_jax.robot import robot_from_dict
+from crabgait_jax.io.config import ConfigError, config_dir
+from crabgait_jax.model.robot import robot_from_dict
 
 RAW = tomllib.loads((config_dir() / "robot" / "cr200.toml").read_text())
 
@@ -124,7 +124,7 @@ def _random_robot(draw):
     scales), keeping the nominal stance within the joint limits."""
     from hypothesis import strategies as st
 
-    from crabgait_jax.robot import PLAUSIBLE
+    from crabgait_jax.model.robot import PLAUSIBLE
 
     def log(kind, lo=None):
         a, b, _ = PLAUSIBLE[kind]
@@ -163,7 +163,7 @@ def test_property_every_in_range_robot_is_finite_everywhere():
     from crabgait_jax import forward_kinematics, solve_ik
     from crabgait_jax.gaits import get_schedule
     from crabgait_jax.loads import Current, net_load
-    from crabgait_jax.pipeline import cycle_metrics
+    from crabgait_jax.engine.pipeline import cycle_metrics
     from crabgait_jax.trajectory import gait_params
 
     sched = get_schedule("3c", "straight")

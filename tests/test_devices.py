@@ -1,4 +1,4 @@
-"""One rule for the device single-device work runs on (crabgait_jax._devices): JAX's default
+"""One rule for the device single-device work runs on (crabgait_jax.compile.devices): JAX's default
 device, else the first — the optimiser, its best run's programs (also from its thread) and the
 stored run programs all commit their inputs there."""
 
@@ -8,7 +8,7 @@ import sys
 
 import jax
 
-from crabgait_jax._devices import default_device, in_thread_on_device
+from crabgait_jax.compile.devices import default_device, in_thread_on_device
 
 
 def test_default_device_is_jax_default_or_the_first():
@@ -35,7 +35,7 @@ import copy, sys
 import jax
 import numpy as np
 jax.config.update("jax_enable_x64", True)  # the smoke config's float64, as the CLI sets it
-from crabgait_jax.config import config_dir, read_toml
+from crabgait_jax.io.config import config_dir, read_toml
 from crabgait_jax.optimize import optimize_gait, parse_optimize_config
 
 raw = read_toml(config_dir() / "optimize" / "smoke.toml")

@@ -2,7 +2,7 @@
 
 Why they exist (reproduce): on jaxlib 0.10 CPU, ``jax.jit(jnp.arctan2)`` over 10^6 float32
 elements takes ≈ 23 ns per element (a scalar library call), ``jnp.arccos`` ≈ 18 ns, ``jnp.sin``
-≈ 3.6 ns, while ``jnp.exp`` takes ≈ 0.9 ns; ``crabgait_jax._fastmath``'s versions take 0.7, 1.5
+≈ 3.6 ns, while ``jnp.exp`` takes ≈ 0.9 ns; ``crabgait_jax.model.fastmath``'s versions take 0.7, 1.5
 and 0.5 (sin and cos together) ns (time ``jax.jit(f)(x).block_until_ready()``, medians of 15).
 """
 
@@ -12,7 +12,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from crabgait_jax import _fastmath as fm
+from crabgait_jax.model import fastmath as fm
 
 F32 = np.float32
 

@@ -7,9 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from crabgait_jax.config import ConfigError
+from crabgait_jax.io.config import ConfigError
 from crabgait_jax.gaits import _validate_gait, get_schedule, load_gaits
-from crabgait_jax.config import Ctx
+from crabgait_jax.io.config import Ctx
 
 DIGEST = {
     ("5d", "straight"): ([[1], [5], [3], [4], [2], [6]], [1, 2, 3, 7, 4, 5, 6, 7]),

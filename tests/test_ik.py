@@ -105,8 +105,8 @@ def test_nominal_rule_reaches_targets():
     import copy
     import tomllib
 
-    from crabgait_jax.config import config_dir
-    from crabgait_jax.robot import robot_from_dict
+    from crabgait_jax.io.config import config_dir
+    from crabgait_jax.model.robot import robot_from_dict
 
     raw = tomllib.loads((config_dir() / "robot" / "cr200.toml").read_text())
     raw = copy.deepcopy(raw)
@@ -232,7 +232,7 @@ def test_complete_ik_against_brute_force_scan(robot):
 def test_complete_ik_equals_independent_numpy_reference(robot):
     """The NumPy reference (complex planar geometry, circle intersections) gives the same
     verdicts and joint angles on targets across the workspace boundary."""
-    from crabgait_jax import _numpy_ref as ref
+    from crabgait_jax.bench import numpy_ref as ref
 
     rng = np.random.default_rng(14)
     t = np.asarray(_mid_range_targets(robot, 400, seed=15)) + rng.normal(0, 0.15, (400, 6, 3))
@@ -288,11 +288,12 @@ def test_property_complete_ik_finite_and_truthful(robot, x, y, z, leg):
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_search_loop_form_chooses_what_the_unrolled_form_chooses(robot, dtype):
-    """The search's two yaw branches as a loop (``search_loop``, the optimiser's kernel) pick the
+    """The search's two yaw branches as a loop (the policy's ``ik_search_loop``, the optimiser's kernel) pick the
     candidate the unrolled form picks: the same verdicts, the same angles to rounding, on targets
     across the workspace boundary, a fifth of them left to the search, and on targets 3-10 m
     away in any direction (unreachable: both return the rule's solution, finite)."""
-    from crabgait_jax._batching import per_leg
+    from crabgait_jax.model.batching import per_leg
+    from crabgait_jax.compile import policy
     from crabgait_jax.ik import _search, closed_form_soa
 
     rb = robot.astype(dtype)
@@ -304,8 +305,11 @@ def test_search_loop_form_chooses_what_the_unrolled_form_chooses(robot, dtype):
     x, y, z = (jnp.asarray(np.ascontiguousarray(t[..., c].T), dtype) for c in range(3))  # (6, 3200)
     rule = jax.jit(lambda a, b, c: _search(rb, lambda v: per_leg(v, a), a, b, c, False)[1])(x, y, z)
     assert 0.1 < 1 - np.mean(np.asarray(rule)) < 0.6  # the share the search sees (≈ 19 %)
-    forms = [jax.jit(lambda a, b, c, lp=lp: closed_form_soa(rb, a, b, c, search_loop=lp))(x, y, z)
-             for lp in (False, True)]
+    def traced(a, b, c, lp):
+        with policy.applied(ik_search_loop=lp):
+            return closed_form_soa(rb, a, b, c)
+
+    forms = [jax.jit(lambda a, b, c, lp=lp: traced(a, b, c, lp))(x, y, z) for lp in (False, True)]
     (q0, ok0), (q1, ok1) = forms
     np.testing.assert_array_equal(np.asarray(ok0), np.asarray(ok1))
     assert 0.5 < np.mean(np.asarray(ok0)) < 0.99 and not np.any(np.asarray(ok0)[:, 3000:])

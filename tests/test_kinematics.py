@@ -12,7 +12,7 @@ from jax.test_util import check_grads
 import crabgait_jax as cg
 from crabgait_jax.ik import analytic_jacobian
 from crabgait_jax.kinematics import dh_transform, leg_frames
-from crabgait_jax.mjcf import joint_names, mjx_model, site_names
+from crabgait_jax.model.mjcf import joint_names, mjx_model, site_names
 
 
 def _random_q(robot, n, seed=0):

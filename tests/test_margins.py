@@ -116,7 +116,7 @@ def test_force_angle_geometric_picture():
 def test_ground_point_and_fluid_margin_equals_ssm_without_current(robot):
     """Zero current, centre of buoyancy above the COM: ssm_fluid == ssm."""
     import crabgait_jax as cg
-    from crabgait_jax.robot import Robot
+    from crabgait_jax.model.robot import Robot
 
     neutral = jax.tree_util.tree_map(lambda x: x, robot)
     neutral = Robot(**{**{f: getattr(robot, f) for f in robot.__dataclass_fields__},
@@ -130,7 +130,7 @@ def test_ground_point_and_fluid_margin_equals_ssm_without_current(robot):
     assert bool(down)
     np.testing.assert_allclose(pt, loads.com[:2], atol=1e-12)
     from crabgait_jax.loads import body_frame
-    from crabgait_jax.spatial import apply
+    from crabgait_jax.model.spatial import apply
 
     R, p = body_frame(pose)
     feet = apply(R, p, cg.forward_kinematics(neutral, q))
@@ -212,7 +212,7 @@ def test_static_support_patterns_equal_traced_contact(robot):
     4c sweeps checked against the NumPy pipeline."""
     from crabgait_jax.gaits import get_schedule
     from crabgait_jax.loads import current
-    from crabgait_jax.pipeline import cycle_metrics
+    from crabgait_jax.engine.pipeline import cycle_metrics
     from crabgait_jax.trajectory import gait_params
 
     for g in ("5d", "3c"):
@@ -229,7 +229,7 @@ def test_static_support_patterns_equal_traced_contact(robot):
 def test_margins_agree_with_numpy_reference_on_random_supports():
     """Random feet and random contact sets (2 to 6 feet, collinear pairs included) against the
     independent NumPy implementation, which keeps both orientations of every foot pair."""
-    from crabgait_jax import _numpy_ref as ref
+    from crabgait_jax.bench import numpy_ref as ref
     from crabgait_jax.margins import all_margins
 
     rng = np.random.default_rng(5)
@@ -267,9 +267,9 @@ def test_loads_agree_with_numpy_reference_at_any_attitude(robot):
     """The body-frame load core against the NumPy reference, which moves every point to G and
     evaluates the drag there: random joint angles, poses with roll/pitch/yaw up to 0.5 rad,
     currents of any direction (float64, relative 1e-10)."""
-    from crabgait_jax import _numpy_ref as ref
+    from crabgait_jax.bench import numpy_ref as ref
     from crabgait_jax.ik import sample_workspace_q
-    from crabgait_jax.spatial import rpy_matrix
+    from crabgait_jax.model.spatial import rpy_matrix
 
     rng = np.random.default_rng(7)
     n = 64

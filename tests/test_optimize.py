@@ -12,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
-from crabgait_jax.config import ConfigError, config_dir, read_toml
+from crabgait_jax.io.config import ConfigError, config_dir, read_toml
 from crabgait_jax.gaits import get_schedule
 from crabgait_jax.optimize import Problem, bounded, optimize_gait, parse_optimize_config
-from crabgait_jax.robot import load_robot
+from crabgait_jax.model.robot import load_robot
 
 RAW = read_toml(config_dir() / "optimize" / "smoke.toml")
 
@@ -52,8 +52,8 @@ def test_report_has_every_margins_cycle_minimum(smoke):
     import jax
 
     from crabgait_jax.optimize import run_cycle_minima
-    from crabgait_jax.params import to_model
-    from crabgait_jax.pipeline import MARGIN_NAMES, cycle_metrics
+    from crabgait_jax.engine.params import to_model
+    from crabgait_jax.engine.pipeline import MARGIN_NAMES, cycle_metrics
 
     from crabgait_jax.optimize import best_run
 

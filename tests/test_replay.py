@@ -17,14 +17,14 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from crabgait_jax.cli import main
-from crabgait_jax.dynamics import Dynamics, load_dynamics
-from crabgait_jax.hydro import body_wrenches
+from crabgait_jax.model.dynamics import Dynamics, load_dynamics
+from crabgait_jax.model.hydro import body_wrenches
 from crabgait_jax.kinematics import foot_positions, leg_points
 from crabgait_jax.loads import current, net_load
-from crabgait_jax.mjcf import joint_names
+from crabgait_jax.model.mjcf import joint_names
 from crabgait_jax.replay import ReplayModel, plan_from_run, replay
-from crabgait_jax.run import Segment, save_run_npz, simulate_run
-from crabgait_jax.spatial import rpy_matrix
+from crabgait_jax.engine.run import Segment, save_run_npz, simulate_run
+from crabgait_jax.model.spatial import rpy_matrix
 from crabgait_jax.trajectory import gait_params
 
 from helpers import tiny_sweep
@@ -298,9 +298,9 @@ def test_bad_dynamics_tables_are_one_line(table, key, value, needle):
     named; a robot without them gets the defaults, which are the shipped CR200 values."""
     import copy
 
-    from crabgait_jax.config import ConfigError, read_toml, resolve_config
-    from crabgait_jax.dynamics import dynamics_from_dict
-    from crabgait_jax.robot import robot_from_dict
+    from crabgait_jax.io.config import ConfigError, read_toml, resolve_config
+    from crabgait_jax.model.dynamics import dynamics_from_dict
+    from crabgait_jax.model.robot import robot_from_dict
 
     raw = read_toml(resolve_config("cr200", "robot"))
     bad = copy.deepcopy(raw)

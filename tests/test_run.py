@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from crabgait_jax.run import Segment, simulate_run
-from crabgait_jax.spatial import rpy_matrix
+from crabgait_jax.engine.run import Segment, simulate_run
+from crabgait_jax.model.spatial import rpy_matrix
 from crabgait_jax.trajectory import gait_params
 
 N = 8
@@ -186,7 +186,7 @@ def test_first_cycle_and_the_next_are_one_program(robot, monkeypatch):
     """A run's first cycle starts from the steady-state footprint, the next from where the last
     ended: one compiled cycle program for both (the start is data), with the feet on the ground
     continuing from one cycle into the next."""
-    from crabgait_jax import run
+    from crabgait_jax.engine import run
 
     monkeypatch.setattr(run._walk_cycle, "_programs", {})
     a = simulate_run(robot, [Segment("walk", gait_params(stride=(0.3, 0.0)), "3c", cycles=3)], 4).arrays

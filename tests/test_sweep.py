@@ -12,7 +12,7 @@ import pytest
 
 from helpers import xla_flags
 
-from crabgait_jax.config import ConfigError
+from crabgait_jax.io.config import ConfigError
 from crabgait_jax.sweep import parse_sweep_config, run_sweep
 
 METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "reachable",
@@ -81,7 +81,8 @@ def _assert_each_gait_alone(cfg, r):
     """Each gait's metrics in results ``r`` of the shared-program sweep ``cfg`` are the bits of
     its sets through the program alone (:func:`evaluate_sets`)."""
     from crabgait_jax.store import sets_for
-    from crabgait_jax.sweep import _flat_values, evaluate_sets
+    from crabgait_jax.sweep import evaluate_sets
+    from crabgait_jax.sweep.driver import _flat_values
 
     assert cfg.program == "shared"
     n = cfg.per_gait
@@ -120,7 +121,7 @@ def test_plot_workers_draw_the_files_this_process_would(tmp_path):
     and the workers never import JAX."""
     from helpers import tiny_sweep
 
-    from crabgait_jax._plot_worker import PlotWorkers
+    from crabgait_jax.viz.plot_worker import PlotWorkers
     from crabgait_jax.sweep import open_finished, write_plots
 
     from crabgait_jax.sweep import load_sweep_config
@@ -142,7 +143,7 @@ def test_plot_workers_draw_the_files_this_process_would(tmp_path):
     for f in files:
         want = (tmp_path / "here" / f).read_bytes()
         assert (tmp_path / "w" / f).read_bytes() == want and (tmp_path / "dead" / f).read_bytes() == want, f
-    code = ("import sys\nfrom crabgait_jax._plot_worker import serve\nimport crabgait_jax.plots\n"
+    code = ("import sys\nfrom crabgait_jax.viz.plot_worker import serve\nimport crabgait_jax.viz.plots\n"
             "print('jax' in sys.modules)\n")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 0 and p.stdout.strip() == "False", p.stderr[-2000:]
@@ -154,7 +155,7 @@ def test_blitted_heatmaps_are_the_pixels_of_full_draws(tmp_path):
     cells, an all-masked map, zero contours, negative and positive colour limits)."""
     from PIL import Image
 
-    from crabgait_jax.plots import heatmaps
+    from crabgait_jax.viz.plots import heatmaps
 
     rng = np.random.default_rng(0)
     x, y = np.linspace(0.1, 0.8, 7), np.linspace(0.4, 0.75, 5)
@@ -180,7 +181,8 @@ def test_shared_and_per_gait_programs_give_the_same_sweep(tmp_path):
     kernel = "per_gait" (a program per gait) write the same results — float32, measured bit for
     bit; asserted: identical verdicts, values to float32 rounding — under their own config hashes
     (the per-gait hash is the one sweeps had before the shared program)."""
-    from crabgait_jax.sweep import SHARED_MAX_SETS, config_hash, _schedules
+    from crabgait_jax.sweep import SHARED_MAX_SETS, config_hash
+    from crabgait_jax.sweep.config import _schedules
 
     shared = parse_sweep_config(_cfg(chunk_size=64, gaits=["3d", "3c"]))  # 3c padded to 3d's cycle
     per = parse_sweep_config(_cfg(chunk_size=64, gaits=["3d", "3c"], kernel="per_gait"))
@@ -435,7 +437,7 @@ def test_old_results_never_pass_for_a_new_config(tmp_path):
 def test_results_npz_skipped_above_its_limit(tmp_path, monkeypatch):
     import xarray as xr
 
-    from crabgait_jax import sweep as sw
+    from crabgait_jax.sweep import driver as sw
 
     monkeypatch.setattr(sw, "NPZ_MAX_SETS", 10)
     lines = []
@@ -452,7 +454,7 @@ def test_pareto_front_is_the_non_dominated_set():
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    from crabgait_jax.plots import pareto_front
+    from crabgait_jax.viz.plots import pareto_front
 
     @settings(max_examples=60, deadline=None, derandomize=True)
     @given(st.lists(st.tuples(st.integers(0, 9), st.integers(0, 9)), min_size=1, max_size=40))

@@ -9,7 +9,7 @@ import pytest
 from jax.test_util import check_grads
 
 from crabgait_jax.gaits import get_schedule, load_gaits
-from crabgait_jax.posture import cosine_blend
+from crabgait_jax.gait.posture import cosine_blend
 from crabgait_jax.trajectory import (cycle_tables, gait_params, gait_trajectory, mean_speed,
                                      nominal_footprint)
 

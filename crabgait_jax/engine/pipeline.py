@@ -1,0 +1,238 @@
+"""The evaluation pipeline of one parameter set: trajectory → IK → centre of mass → loads →
+margins → cycle reductions. Pure functions of arrays; ``vmap`` them over parameter sets.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from ..model.batching import per_leg
+from ..model.fastmath import sin_cos
+from ..compile import policy
+from ..compile.policy import keep
+from ..gait.gaits import Schedule
+from ..model.ik import _limit_tol, closed_form_soa, ik_verdict
+from ..model.kinematics import joint_thetas, leg_chain_soa
+from ..model.loads import Current, loads_soa, net_load
+from ..stability.margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_masked_soa, all_margins_soa, hard_min,
+                      soft_min)
+from ..model.robot import Robot
+from ..gait.trajectory import (GaitParams, ScheduleTables, cycle_kinematics_soa, cycle_tables, gait_trajectory,
+                         mean_speed, padded_periodic_rate, periodic_rate)
+
+__all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "METRIC_NAMES", "MARGIN_NAMES"]
+
+MARGIN_NAMES = ("ssm", "ssm_fluid", "nesm", "force_angle", "longitudinal", "nesm_fluid")
+METRIC_NAMES = (
+    "speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "longitudinal_min",
+    "ssm_soft", "ssm_fluid_soft", "nesm_soft", "force_angle_soft", "reachable",
+    "within_limits", "joint_speed_max", "joint_speed_ratio", "ik_residual_max", "feasible",
+    "nesm_fluid_min", "nesm_fluid_soft",
+)
+
+
+def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction):
+    """Per-sample margins for ``q (..., 6, 4)``, ``body_pose (..., 6)``, ``feet_ground (..., 6, 3)``,
+    ``contact (..., 6)`` (a NumPy ``(K, 6)`` schedule takes the static fast path), motion
+    ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
+    (``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid``) and
+    ``com_ground (..., 3)``.
+    """
+    loads = net_load(robot, q, body_pose, cur)
+    feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
+    return dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
+
+
+def motion_direction(params: GaitParams, body_yaw):
+    """Direction of motion in G ``(..., 2)``: the stride, or the heading when the stride is zero."""
+    s, c = sin_cos(body_yaw)
+    sx, sy = params.stride[..., 0], params.stride[..., 1]
+    d = jnp.stack([c * sx - s * sy, s * sx + c * sy], -1)
+    n = jnp.sqrt(jnp.sum(d * d, -1, keepdims=True))
+    head = jnp.stack([c, s], -1)
+    return jnp.where(n > 1e-9, d / jnp.maximum(n, 1e-9), head)
+
+
+@partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "temperature", "ik", "static_support"))
+def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
+                  samples_per_phase: int = 16, temperature: float = SOFT_MIN_TEMPERATURE,
+                  ik: str = "auto", static_support: bool = True) -> dict:
+    """Scalar verdicts of one steady-state cycle (one parameter set; ``vmap`` for batches, or
+    :func:`cycle_metrics_batch` for the same values, faster).
+
+    ``*_min`` hard cycle minima, ``*_soft`` soft minima (temperature ``temperature``),
+    ``reachable`` IK reachable at every sample, ``within_limits``, ``joint_speed_max`` rad/s,
+    ``joint_speed_ratio`` max |q̇| / limit, ``feasible`` = reachable ∧ within speed limits ∧
+    ``ssm_min > 0`` ∧ ``ssm_fluid_min > 0``.
+
+    ``static_support``: evaluate the margins per support pattern of the schedule (fewer
+    operations, larger program: the fastest for sweeps) or with the contact flags as data (the
+    same values; a smaller program, which compiles faster under forward-mode differentiation).
+    """
+    tr = gait_trajectory(robot, schedule, params, samples_per_phase, ik)
+    yaw = tr.body_pose[..., 0, 5] - params.posture[2]
+    direction = jnp.broadcast_to(motion_direction(params, yaw), tr.body_pose.shape[:-1] + (2,))
+    contact = cycle_tables(schedule, samples_per_phase).contact  # NumPy: margins per support pattern
+    if not static_support:
+        contact = jnp.asarray(contact)
+    m = sample_margins(robot, tr.q, tr.body_pose, tr.feet_ground, contact, cur, direction)
+    return _cycle_verdicts(robot, schedule, params, m, tr.q, tr.reachable, tr.residual,
+                           samples_per_phase, temperature)
+
+
+def _cycle_verdicts(robot: Robot, schedule: Schedule, params: GaitParams, m: dict, q, reachable,
+                    residual, samples_per_phase: int, temperature: float) -> dict:
+    """Cycle reductions of one parameter set: margins ``m`` of ``(K,)``, ``q (K, 6, 4)``,
+    ``reachable`` and ``residual (K, 6)`` → the scalar metrics of :func:`cycle_metrics` (by
+    :func:`_cycle_verdicts_soa` on a batch of one)."""
+    legs = lambda v: jnp.swapaxes(v, 0, 1)[:, None, :]  # noqa: E731  (K, 6) -> (6, 1, K)
+    out = _cycle_verdicts_soa(robot, schedule, jax.tree.map(lambda v: v[None], params),
+                              {k: v[None] for k, v in m.items()}, [legs(q[..., k]) for k in range(4)],
+                              legs(reachable), legs(residual), samples_per_phase, temperature)
+    return {k: v[0] for k, v in out.items()}
+
+
+def _logsumexp(xs, axes):
+    """``log Σ exp`` over ``axes`` of every array in ``xs`` together (``jax.nn.logsumexp`` of
+    their concatenation, without concatenating)."""
+    hi = jax.lax.stop_gradient(jnp.max(jnp.stack([jnp.max(x, axes) for x in xs]), 0))
+    hi = jnp.where(jnp.isfinite(hi), hi, 0.0)
+    e = [jnp.sum(jnp.exp(x - jnp.expand_dims(hi, axes)), axes) for x in xs]
+    return hi + jnp.log(sum(e[1:], e[0]))
+
+
+def soft_max_excess(x, temperature, axes=None, mask=None):
+    """Smooth maximum of non-negative excesses: ``τ (log Σ exp(x/τ) − log n)`` over the ``n``
+    values of ``x`` — an array (over all its axes), or a list of arrays reduced together over
+    ``axes`` — which is 0 when nothing is exceeded and within ``τ log n`` below the hard maximum
+    otherwise. ``mask`` (broadcasting against every array): only its True entries count."""
+    xs = list(x) if isinstance(x, (list, tuple)) else [x]
+    axes = tuple(range(xs[0].ndim)) if axes is None else tuple(axes)
+    if mask is None:
+        n = sum(math.prod(v.shape[a] for a in axes) for v in xs)
+        return temperature * (_logsumexp([v / temperature for v in xs], axes) - jnp.log(n))
+    n = sum(jnp.sum(jnp.broadcast_to(mask, v.shape), axes) for v in xs)
+    xs = [jnp.where(mask, v / temperature, -jnp.inf) for v in xs]
+    return temperature * (_logsumexp(xs, axes) - jnp.log(n.astype(xs[0].dtype)))
+
+
+def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, reachable,
+                        residual, samples_per_phase: int, temperature: float) -> dict:
+    """Cycle reductions of a batch of ``B`` parameter sets, legs first and the samples minor:
+    margins ``m`` of ``(B, K)``, ``q`` 4 joint arrays ``(6, B, K)``, ``reachable`` and ``residual
+    (6, B, K)`` → the metrics of :func:`cycle_metrics`, ``(B,)`` each.
+
+    ``schedule`` a :class:`ScheduleTables` (a cycle padded with copies of its samples): the hard
+    reductions are those of the cycle as they are (copies change no minimum, maximum or "all"),
+    the joint speeds wrap at the cycle's own end, and the soft companions — sums over samples,
+    which copies would change — count the cycle's own samples only (``valid``)."""
+    col = lambda c: per_leg(c, q[0])  # noqa: E731  per-leg constants (6,) -> (6, 1, 1)
+    red = (0, 2)  # legs and samples
+    dt = (params.period / samples_per_phase)[None, :, None]
+    padded = isinstance(schedule, ScheduleTables)
+    if padded:
+        qd = [padded_periodic_rate(qk, dt, schedule) for qk in q]
+    else:
+        qd = [periodic_rate(qk, dt, -1) for qk in q]  # joint speeds, as joint_speeds_periodic
+    rate = [jnp.abs(v) / col(robot.qd_max[:, k]) for k, v in enumerate(qd)]
+    ratio = jnp.max(jnp.stack([jnp.max(r, red) for r in rate]), 0)
+    tol = _limit_tol(q[0].dtype)  # the IK's own: a solution on a limit is within it
+    within = jnp.all(jnp.stack([jnp.all((qk >= col(robot.q_min[:, k] - tol))
+                                        & (qk <= col(robot.q_max[:, k] + tol)), red)
+                                for k, qk in enumerate(q)]), 0)
+    reachable = jnp.all(reachable, red)
+    out = dict(
+        speed=mean_speed(schedule, params),
+        ssm_min=hard_min(m["ssm"]), ssm_fluid_min=hard_min(m["ssm_fluid"]),
+        nesm_min=hard_min(m["nesm"]), force_angle_min=hard_min(m["force_angle"]),
+        longitudinal_min=hard_min(m["longitudinal"]),
+        nesm_fluid_min=hard_min(m["nesm_fluid"]),
+        reachable=reachable, within_limits=within,
+        joint_speed_max=jnp.max(jnp.stack([jnp.max(jnp.abs(v), red) for v in qd]), 0),
+        joint_speed_ratio=ratio, ik_residual_max=jnp.max(residual, red),
+    )
+    out["feasible"] = (reachable & within & (ratio <= 1.0) & (out["ssm_min"] > 0)
+                       & (out["ssm_fluid_min"] > 0))
+    valid = schedule.valid if padded else None  # the cycle's own samples (None: all of them)
+
+    def own(x, fill):  # x on the cycle's own samples, ``fill`` (dropped by the sums) on the padding
+        return x if valid is None else jnp.where(valid, x, fill)
+
+    for name in ("ssm", "ssm_fluid", "nesm", "nesm_fluid", "force_angle"):
+        out[f"{name}_soft"] = soft_min(own(m[name], jnp.inf), temperature)
+    # smooth companions for gradient-based tuning (soft maxima over the cycle)
+    over = [jnp.maximum(qk - col(robot.q_max[:, k]), 0.0) + jnp.maximum(col(robot.q_min[:, k]) - qk, 0.0)
+            for k, qk in enumerate(q)]
+    out["limit_violation_soft"] = soft_max_excess(over, 0.01, red, valid)
+    out["joint_speed_ratio_soft"] = 0.005 * _logsumexp([own(r / 0.005, -jnp.inf) for r in rate], red)
+    out["ik_residual_soft"] = soft_max_excess([jnp.maximum(residual - 1e-4, 0.0)], 0.01, red, valid)
+    return out
+
+
+def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
+                        samples_per_phase: int = 16,
+                        temperature: float = SOFT_MIN_TEMPERATURE) -> dict:
+    """:func:`cycle_metrics` of a batch of parameter sets (every leaf of ``params`` and ``cur``
+    with one leading batch axis ``B``) → a dict of ``(B,)`` arrays: the same metrics, computed
+    batch-minor (what the sweep kernel runs).
+
+    Every stage runs in structure-of-arrays form, legs and coordinates first and the samples as
+    the minor axis, so XLA CPU emits it as wide element-wise loops without transposes: the cosine
+    trajectories (:func:`crabgait_jax.trajectory.cycle_kinematics_soa`, ``(6, B, K)`` per
+    coordinate), the closed-form IK, the leg chain (evaluated once for the IK residual check and
+    the loads; the per-set path evaluates it twice) and the loads on ``(6, B·K)`` rows, the
+    margins per support pattern on ``(..., B, K)`` arrays
+    (:func:`crabgait_jax.margins.all_margins_soa`) and the cycle reductions over the leg and
+    sample axes (:func:`_cycle_verdicts_soa`, which the per-set path shares). In float32 the
+    sines, cosines, ``atan2`` and ``arccos`` are :mod:`crabgait_jax.model.fastmath`'s vectorisable
+    forms. Robots without the closed-form IK take ``vmap(cycle_metrics)``.
+    Agrees with ``vmap(cycle_metrics)`` to float rounding (tested, float64). Traced with the
+    fusion policy's barriers on (:mod:`crabgait_jax.compile.policy`: the values each stage shares
+    are kept in memory, not recomputed per consumer), inside whatever else the caller's policy
+    sets (the IK search's loop form: :func:`crabgait_jax.engine.kernel.make_kernel`).
+    """
+    padded = isinstance(schedule, ScheduleTables)
+    if not robot.closed_form:
+        if padded:
+            raise ValueError("ScheduleTables (one program for all gaits) need a robot with the "
+                             "closed-form IK")
+        return jax.vmap(lambda p, c: cycle_metrics(robot, schedule, p, c, samples_per_phase,
+                                                   temperature))(params, cur)
+    n = samples_per_phase
+    B = params.period.shape[0]
+    K = schedule.beta.shape[-1] if padded else schedule.num_phases * n
+    with policy.applied(params.period, materialise=True):
+        return _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded)
+
+
+def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded):
+    N = B * K
+    kin = cycle_kinematics_soa(robot, schedule, params, n)
+    # IK targets: one contiguous (6, N) row per coordinate, samples (set-major) as the minor axis
+    x, y, z = keep([c.reshape(6, N) for c in kin["feet_body"]])
+    q, geom_ok = closed_form_soa(robot, x, y, z)
+    qn = robot.q_nominal.astype(x.dtype)
+    q = keep([jnp.where(jnp.isfinite(qk), qk, qn[:, k, None]) for k, qk in enumerate(q)])
+    off = joint_thetas(robot, jnp.zeros_like(qn))
+    origins, coms = leg_chain_soa(robot, [qk + off[:, k, None] for k, qk in enumerate(q)])
+    foot = origins[4]
+    residual, reachable = ik_verdict(robot, q, [foot[0] - x, foot[1] - y, foot[2] - z], geom_ok,
+                                     legs_first=True)
+    R_rows = [[e.reshape(N) for e in row] for row in kin["R"]]
+    p_rows = [c.reshape(N) for c in kin["p"]]
+    speed, flow = keep([jnp.repeat(cur.speed, K), jnp.repeat(cur.direction, K)])
+    ld = loads_soa(robot, origins, coms, R_rows, p_rows, speed, flow)
+    sets = lambda v: [c.reshape(B, K) for c in v]  # noqa: E731
+    d = motion_direction(params, kin["yaw"][:, 0])  # (B, 2)
+    direction = [jnp.broadcast_to(d[:, i, None], (B, K)) for i in range(2)]
+    feet_g = jnp.stack(kin["feet_ground"], 1)  # (6, 3, B, K); z = 0 in contact by construction
+    margins = all_margins_masked_soa if padded else all_margins_soa
+    m = margins(feet_g, schedule.contact if padded else cycle_tables(schedule, n).contact, sets(ld.com),
+                sets(ld.force), sets(ld.moment), direction, [sets(row) for row in ld.tensor])
+    legs = lambda v: v.reshape(6, B, K)  # noqa: E731  (6, N) -> (6, B, K): no data movement
+    return _cycle_verdicts_soa(robot, schedule, params, m, [legs(qk) for qk in q], legs(reachable),
+                               legs(residual), n, temperature)

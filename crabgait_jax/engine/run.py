@@ -1,0 +1,290 @@
+"""Runs: lists of segments with transitions through the shared control variables (Fig 5, 7).
+
+Every gait shares the state ``(φ, χ, ψ, body position, P_last)``: the held posture, the walking
+pose and the foot positions reached last. A segment starts where the previous one ended, so any
+gait may follow any other at a cycle boundary and body pose, feet and joint angles are continuous.
+When a segment asks for another posture, body height or rotation centre than the state holds, a
+posture phase of one period T (all feet down, eq 6 blend, eq 16) is inserted first.
+
+The first walking segment starts in its steady state; a run that starts with a posture segment
+starts from the nominal stance. Sample times are uniform within each segment (``samples_per_phase``
+per phase) and the run ends with one sample at its final time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..gait.gaits import Schedule, get_schedule, gait_names
+from ..compile.options import ONE_CALL
+from ..compile.kernel_store import stored_jit
+from ..model.loads import Current
+from ..engine.pipeline import motion_direction, sample_margins
+from ..gait.posture import body_pose_vector, cosine_blend, feet_in_body
+from ..model.robot import Robot
+from ..gait.trajectory import (GaitParams, cycle_kinematics, cycle_tables, nominal_footprint,
+                         solve_trajectory_ik)
+
+__all__ = ["Segment", "RunResult", "simulate_run", "unreachable_report", "save_run_npz", "load_run_npz",
+           "NPZ_FIELDS"]
+
+NPZ_FIELDS = ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_ground", "body_pose", "q",
+              "reachable", "ik_residual", "com_ground", "ssm", "ssm_fluid", "nesm", "force_angle",
+              "longitudinal", "nesm_fluid")
+
+
+@dataclasses.dataclass(frozen=True)
+class Segment:
+    """One segment of a run. ``kind``: ``"walk"`` (``cycles`` cycles of ``gait``/``motion``) or
+    ``"posture"`` (one period T from the current posture to ``params.posture`` about
+    ``params.centre``, all feet down). ``params`` holds scalar :class:`GaitParams`."""
+
+    kind: str
+    params: GaitParams
+    gait: str = ""
+    motion: str = "straight"
+    cycles: int = 1
+
+
+@dataclasses.dataclass
+class RunResult:
+    """Samples of a run as NumPy arrays (K samples); see :func:`simulate_run`."""
+
+    arrays: dict
+    gait_names: list
+    segments: list
+
+    def __getitem__(self, k):
+        return self.arrays[k]
+
+
+def _walk_cycle(robot, schedule: Schedule, params, n, walk_xy, walk_yaw, feet, steady):
+    # ``steady`` (a bool as data): from the steady-state footprint, not ``feet`` — the run's
+    # first cycle and the others are then one program (each compiles in ≈ 2 s)
+    return cycle_kinematics(robot, schedule, params, n, walk_xy, walk_yaw, feet, steady)
+
+
+def _posture_phase(n, period, walk_xy, walk_yaw, h0, h1, p0, p1, c0, c1, feet):
+    """One posture phase: every component blends with eq 6 (n = 1) from state 0 to 1 over T."""
+    u = jnp.arange(n, dtype=period.dtype) / n
+    w = cosine_blend(u)
+    h = h0 + w * (h1 - h0)
+    post = p0[None] + w[:, None] * (p1 - p0)[None]
+    cen = c0[None] + w[:, None] * (c1 - c0)[None]
+    xy = jnp.broadcast_to(walk_xy, (n, 2))
+    yaw = jnp.broadcast_to(walk_yaw, (n,))
+    fg = jnp.broadcast_to(feet, (n, 6, 3))
+    return dict(feet_ground=fg, feet_body=feet_in_body(fg, xy, yaw, h, post, cen),
+                body_pose=body_pose_vector(xy, yaw, h, post, cen), t=u * period)
+
+
+# called once or a few times per run on one run's samples: compiled for a quick compile
+_walk_cycle = stored_jit(_walk_cycle, static_argnames=("schedule", "n"), compiler_options=ONE_CALL)
+_posture_phase = stored_jit(_posture_phase, static_argnames=("n",), compiler_options=ONE_CALL)
+
+
+def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int = 16,
+                 cur: Current | None = None, ik: str = "auto", gaits_path=None) -> RunResult:
+    """Simulate a run. Returns :class:`RunResult` with arrays ``t (K,)``, ``gait (K,)`` (index into
+    ``gait_names``, −1 for posture phases), ``segment (K,)``, ``phase (K,)`` (−1 posture),
+    ``contact (K, 6)``, ``feet_body``/``feet_ground (K, 6, 3)``, ``body_pose (K, 6)``,
+    ``q (K, 6, 4)``, ``reachable``/``ik_residual (K, 6)``, ``com_ground (K, 3)`` and the margins
+    ``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid (K,)``.
+    """
+    if not segments:
+        raise ValueError("a run needs at least one segment")
+    names = gait_names(gaits_path)
+    n = samples_per_phase
+    dtype = segments[0].params.period.dtype
+    # (host arrays and NumPy arithmetic between the stored programs: an eager jnp operation
+    # compiles a small program of its own in every process, ≈ 15 ms each)
+    zeros = lambda *shape: np.zeros(shape, dtype)  # noqa: E731
+    cur = cur or Current(zeros(), zeros())
+    first = segments[0]
+    p0 = first.params
+    state = dict(xy=zeros(2), yaw=zeros(), h=p0.body_height,
+                 posture=p0.posture if first.kind == "walk" else zeros(6),
+                 centre=p0.centre)
+    if first.kind == "walk":
+        kin0 = _walk_cycle(robot, get_schedule(first.gait, first.motion, gaits_path), p0, n,
+                           state["xy"], state["yaw"], zeros(6, 3), np.True_)
+        feet0 = np.array(kin0["feet_ground"])[0]
+        feet0[:, 2] = 0.0
+        state["feet"] = feet0
+    else:
+        state["feet"] = nominal_footprint(robot).astype(dtype)
+
+    chunks, t0 = [], 0.0
+    dirs = []
+
+    def emit(kin, gait_idx, seg_idx, phase, contact, direction):
+        nonlocal t0
+        k = kin["t"].shape[0]
+        chunks.append(dict(t=np.asarray(kin["t"]) + t0, gait=np.full(k, gait_idx),
+                           segment=np.full(k, seg_idx), phase=phase, contact=contact,
+                           feet_ground=np.asarray(kin["feet_ground"]),
+                           feet_body=np.asarray(kin["feet_body"]),
+                           body_pose=np.asarray(kin["body_pose"])))
+        dirs.append(np.broadcast_to(np.asarray(direction), (k, 2)))
+
+    def posture_to(seg_idx, prm):
+        nonlocal t0
+        kin = _posture_phase(n, prm.period, state["xy"], state["yaw"], state["h"], prm.body_height,
+                             state["posture"], prm.posture,
+                             state["centre"], prm.centre, state["feet"])
+        heading = np.array([np.cos(float(state["yaw"])), np.sin(float(state["yaw"]))])
+        emit(kin, -1, seg_idx, np.full(n, -1), np.ones((n, 6), bool), heading)
+        t0 += float(prm.period)
+        state.update(h=prm.body_height, posture=prm.posture, centre=prm.centre)
+
+    for si, seg in enumerate(segments):
+        prm = seg.params
+        if seg.kind == "posture":
+            posture_to(si, prm)
+            continue
+        if seg.kind != "walk":
+            raise ValueError(f"segments[{si + 1}].kind = {seg.kind!r}: expected 'walk' or 'posture'")
+        changed = any(not np.allclose(np.asarray(state[k]), np.asarray(v), atol=1e-12)
+                      for k, v in (("h", prm.body_height), ("posture", prm.posture),
+                                   ("centre", prm.centre)))
+        if changed:
+            posture_to(si, prm)
+        sched = get_schedule(seg.gait, seg.motion, gaits_path)
+        tabs = cycle_tables(sched, n)
+        gi = names.index(seg.gait)
+        for _ in range(seg.cycles):
+            kin = _walk_cycle(robot, sched, prm, n, state["xy"], state["yaw"], state["feet"], np.False_)
+            direction = np.asarray(_direction(prm, np.asarray(kin["body_pose"])[:, 5]
+                                              - np.asarray(prm.posture)[2]))
+            emit(kin, gi, si, tabs.phase.copy(), tabs.contact.copy(), direction)
+            t0 += float(prm.period) * sched.num_phases
+            state.update(xy=kin["walk_xy"], yaw=kin["walk_yaw"], feet=kin["feet"])
+
+    # the final sample: every foot down, the state reached
+    end = _posture_phase(1, np.ones((), dtype), state["xy"], state["yaw"], state["h"], state["h"],
+                         state["posture"], state["posture"], state["centre"], state["centre"],
+                         state["feet"])
+    emit(end, chunks[-1]["gait"][-1], len(segments) - 1, np.full(1, chunks[-1]["phase"][-1]),
+         np.ones((1, 6), bool), dirs[-1][-1])
+
+    arr = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    res = _trajectory_ik(robot, arr["feet_body"], ik)
+    arr["q"] = np.asarray(res.q)
+    arr["reachable"] = np.asarray(res.reachable)
+    arr["ik_residual"] = np.asarray(res.residual)
+    m = _margins(robot, arr["q"], arr["body_pose"], arr["feet_ground"], arr["contact"], cur,
+                 np.concatenate(dirs))
+    arr.update({k: np.asarray(v) for k, v in m.items()})
+    return RunResult(arr, names, segments)
+
+
+# one compiled program each instead of dozens of op-by-op dispatches (each compiled on its first
+# use in every process: ≈ 2 s of a run's wall time)
+def _margins(robot, q, pose, feet, contact, cur, direction):
+    K = q.shape[0]
+    c = Current(jnp.broadcast_to(cur.speed, (K,)), jnp.broadcast_to(cur.direction, (K,)))
+    return sample_margins(robot, q, pose, feet, contact, c, direction)
+
+
+_direction = stored_jit(motion_direction, compiler_options=ONE_CALL)
+_trajectory_ik = stored_jit(solve_trajectory_ik, static_argnames=("method",), compiler_options=ONE_CALL)
+_margins = stored_jit(_margins, compiler_options=ONE_CALL)
+
+
+def unreachable_report(robot: Robot, result: RunResult, limit: int = 3) -> list[str]:
+    """Human lines naming leg and time for every unreachable sample group (first ``limit``);
+    ``result`` a :class:`RunResult` or a run's arrays (:func:`load_run_npz`)."""
+    reach = result["reachable"]
+    bad = np.argwhere(~reach)
+    lines = []
+    for leg in range(6):
+        ks = bad[bad[:, 1] == leg, 0]
+        if ks.size:
+            k = ks[0]
+            lines.append(f"leg {leg + 1} ({robot.leg_names[leg]}) unreachable at t = "
+                         f"{result['t'][k]:.3f} s (and {ks.size - 1} more samples); IK residual "
+                         f"{result['ik_residual'][k, leg]:.3g} m, target in B "
+                         f"{np.round(result['feet_body'][k, leg], 3).tolist()}")
+    return lines[:limit] if limit else lines
+
+
+def save_run_npz(path, robot: Robot, result: RunResult, config: dict):
+    """Write a run as the ``crabgait simulate`` ``.npz`` (plain arrays, JSON ``meta``; no pickle),
+    atomically."""
+    from pathlib import Path
+
+    from ..io import atomic as _atomic
+    from ..io.provenance import provenance, to_json
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {k: result.arrays[k] for k in NPZ_FIELDS}
+    payload["gait_names"] = np.array(result.gait_names)
+    payload["leg_names"] = np.array(robot.leg_names)
+    payload["meta"] = np.array(to_json(provenance(config)))
+    _atomic.savez(path, **payload)
+
+
+def load_run_npz(path) -> dict:
+    """Read a ``crabgait simulate`` run file back as a dict of arrays (``meta`` as a dict).
+
+    Never loads pickles. Anything that is not such a file — missing, a directory, not a zip,
+    truncated, holding object arrays, a sweep's ``results.npz``, missing run arrays or with
+    arrays of the wrong shape — is one :class:`~crabgait_jax.io.config.ConfigError` line naming the
+    file and what is wrong.
+    """
+    import json
+    import zipfile
+    from pathlib import Path
+
+    from ..io.config import ConfigError
+
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"{path}: no such file")
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a directory, expected a run .npz written by crabgait simulate")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot be read ({e.strerror or e})") from None
+    if head != b"PK\x03\x04":  # every .npz is a zip archive
+        raise ConfigError(f"{path}: not a readable .npz (not a zip archive); expected a run written "
+                          "by crabgait simulate")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except ConfigError:
+        raise
+    except ValueError as e:
+        if "pickle" in str(e):
+            raise ConfigError(f"{path}: holds object arrays (pickles), which are never loaded") from None
+        raise ConfigError(f"{path}: not a run .npz ({str(e).splitlines()[0]})") from None
+    except (zipfile.BadZipFile, EOFError, OSError) as e:
+        raise ConfigError(f"{path}: not a readable .npz (truncated or not a zip archive: "
+                          f"{str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    if "heatmap" in arrays or ("feasible" in arrays and "t" not in arrays):
+        raise ConfigError(f"{path}: is a sweep's results.npz, not a run written by crabgait simulate "
+                          "(a sweep's plots are in its heatmaps/ and pareto.png)")
+    missing = [k for k in (*NPZ_FIELDS, "gait_names") if k not in arrays]
+    if missing:
+        raise ConfigError(f"{path}: not a run written by crabgait simulate (missing arrays {missing})")
+    K = arrays["t"].shape[0] if arrays["t"].ndim == 1 else -1
+    shapes = {"t": (K,), "contact": (K, 6), "feet_ground": (K, 6, 3), "body_pose": (K, 6),
+              "q": (K, 6, 4), "ssm": (K,)}
+    for k, shp in shapes.items():
+        if K < 1 or arrays[k].shape != shp:
+            raise ConfigError(f"{path}: array {k!r} has shape {arrays[k].shape}, expected {shp} "
+                              "for a run of K samples")
+    for k in ("t", "feet_ground", "body_pose", "q"):
+        if arrays[k].dtype.kind not in "fiu":
+            raise ConfigError(f"{path}: array {k!r} has dtype {arrays[k].dtype}, expected numbers")
+    try:
+        arrays["meta"] = json.loads(str(arrays.get("meta", "{}")))
+    except json.JSONDecodeError:
+        raise ConfigError(f"{path}: its 'meta' entry is not JSON") from None
+    return arrays

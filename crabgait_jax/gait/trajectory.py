@@ -1,0 +1,388 @@
+"""Gait trajectories (eq 6-11): cosine profiles, straight / omni-directional / rotation cycles.
+
+Reading of the paper (see DIGEST.md): every phase lasts T; one cycle moves every foot and the body
+by one stride (and turns the body by ``turn`` about its own z axis), so the mean speed is
+``|stride| / (len(S) · T)``. Feet on the ground are fixed in G; a swinging foot follows eq 6 from its
+last position ``P_last`` to its target (``n = 1`` for x, y; ``n = 2`` for z, peaking at the lift
+height at T/2); the body follows eq 6 with ``n = 1`` in x, y, yaw and ``n = 0`` in z. Discontinuous
+gaits move the body only in their body phases, continuous gaits in every phase.
+
+Foot excursions are centred on the nominal stance: in the steady-state cycle each foot is seen
+from the body at its nominal position half-way through its stance. Targets for rotation follow
+eq 10 (feet rotated about the body centre by the body's turn).
+
+The sample grid of a cycle is static: ``samples_per_phase`` samples at ``u = j / n`` of each phase,
+so all cosine profiles are constants and the trajectory is a cheap, differentiable function of the
+continuous :class:`GaitParams`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache, partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model.fastmath import sin_cos
+from ..compile.policy import keep
+from ..gait.gaits import Schedule
+from ..model.ik import solve_ik
+from ..model.kinematics import foot_positions
+from ..gait.posture import body_pose_vector, feet_in_body, posture_transform
+from ..model.robot import Robot
+from ..model.spatial import wrap_angle
+
+__all__ = [
+    "GaitParams", "gait_params", "Trajectory", "CycleTables", "cycle_tables", "ScheduleTables",
+    "schedule_tables",
+    "nominal_footprint", "gait_trajectory", "cycle_kinematics", "cycle_kinematics_soa",
+    "joint_speeds_periodic", "periodic_rate", "padded_periodic_rate",
+    "mean_speed", "solve_trajectory_ik",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class GaitParams:
+    """Continuous gait parameters (a pytree; every leaf may carry leading batch dims).
+
+    ``stride (..., 2)`` m per cycle in the heading frame (x forward, y left); ``turn (...)`` rad
+    per cycle; ``period (...)`` T, s per phase; ``lift (...)`` m; ``body_height (...)`` m of the
+    walking frame above ground; ``posture (..., 6)`` held offset roll, pitch, yaw (rad), x, y,
+    z (m) about the rotation frame R; ``centre (..., 3)`` origin of R in B (m).
+    """
+
+    stride: jax.Array
+    turn: jax.Array
+    period: jax.Array
+    lift: jax.Array
+    body_height: jax.Array
+    posture: jax.Array
+    centre: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    GaitParams, data_fields=["stride", "turn", "period", "lift", "body_height", "posture", "centre"],
+    meta_fields=[])
+
+
+def gait_params(stride=(0.3, 0.0), turn=0.0, period=2.0, lift=0.2, body_height=0.6,
+                posture=(0.0,) * 6, centre=(0.0, 0.0, 0.0), dtype=None) -> GaitParams:
+    """Build :class:`GaitParams` from Python or array values (defaults: the paper's T = 2 s)."""
+    dt = dtype or jnp.result_type(float)
+    # Python and NumPy values converted on the host and put on the device (an eager conversion,
+    # and jnp.asarray of a NumPy array, compile a small program each)
+    def f(x):
+        if any(isinstance(v, jax.Array) for v in jax.tree.leaves(x)):  # JAX values, tracers
+            return jnp.asarray(x, dt)
+        return jax.device_put(np.asarray(x, dt))
+
+    return GaitParams(f(stride), f(turn), f(period), f(lift), f(body_height), f(posture), f(centre))
+
+
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+    """Samples of a gait. K samples; batch dims lead every field.
+
+    ``t (..., K)`` s; ``phase (K,)`` 0-based index into S (−1: posture phase);
+    ``contact (K, 6)`` bool; ``feet_ground (..., K, 6, 3)`` G; ``feet_body (..., K, 6, 3)`` B;
+    ``body_pose (..., K, 6)`` x, y, z, roll, pitch, yaw in G; ``q (..., K, 6, 4)``;
+    ``reachable (..., K, 6)``; ``residual (..., K, 6)`` IK error in m.
+    """
+
+    t: jax.Array
+    phase: jax.Array
+    contact: jax.Array
+    feet_ground: jax.Array
+    feet_body: jax.Array
+    body_pose: jax.Array
+    q: jax.Array
+    reachable: jax.Array
+    residual: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    Trajectory, data_fields=[f.name for f in dataclasses.fields(Trajectory)], meta_fields=[])
+
+
+@dataclasses.dataclass(frozen=True)
+class CycleTables:
+    """Static NumPy tables of one cycle sampled at ``n`` samples per phase (K = P · n).
+
+    ``u (K,)`` phase progress t/T; ``phase (K,)``; ``beta (K,)`` body progress (0 → 1 over the
+    cycle); ``sigma (K, 6)`` swing progress of each foot (0 before, eq 6 during, 1 after);
+    ``lift (K, 6)`` eq 6 z shape with n = 2 while swinging; ``contact (K, 6)``; ``beta_mid (6,)`` body
+    progress at the middle of each foot's stance (may be negative: the previous cycle).
+    """
+
+    u: np.ndarray
+    phase: np.ndarray
+    beta: np.ndarray
+    sigma: np.ndarray
+    lift: np.ndarray
+    contact: np.ndarray
+    beta_mid: np.ndarray
+
+
+@lru_cache(maxsize=256)
+def cycle_tables(schedule: Schedule, n: int) -> CycleTables:
+    P = schedule.num_phases
+    swing, frac = schedule.swing, schedule.body_fraction
+    u = np.tile(np.arange(n) / n, P)
+    phase = np.repeat(np.arange(P), n)
+    h1 = 0.5 * (1 - np.cos(np.pi * u))
+    h2 = 0.5 * (1 - np.cos(2 * np.pi * u))
+    start = np.concatenate([[0.0], np.cumsum(frac)[:-1]])
+    beta = start[phase] + frac[phase] * h1
+    sp = schedule.swing_phase  # (6,)
+    sigma = np.where(phase[:, None] < sp, 0.0, np.where(phase[:, None] > sp, 1.0, h1[:, None]))
+    in_swing = swing[phase]
+    lift = np.where(in_swing, h2[:, None], 0.0)
+    b_start = start[sp]
+    b_end = start[sp] + frac[sp]
+    beta_mid = (b_start + b_end - 1.0) / 2.0
+    return CycleTables(u, phase, beta, sigma, lift, ~in_swing, beta_mid)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleTables:
+    """A gait's cycle tables as *data* (a pytree of arrays), padded to a common sample count
+    ``K`` so that gaits of different lengths run through one compiled program
+    (:func:`crabgait_jax.engine.pipeline.cycle_metrics_batch` takes it in place of a :class:`Schedule`).
+
+    The cycle's ``k_gait = len(S) · n`` samples are repeated cyclically up to ``K``
+    (sample ``k`` holds sample ``k mod k_gait``): every per-sample value of a padded sample is a
+    copy of a real one, so hard minima, maxima and "all" verdicts over the ``K`` samples equal
+    those over the cycle; only what couples neighbouring samples (the periodic joint speeds) needs
+    ``valid`` and ``last``.
+
+    ``beta (K,)``, ``sigma (K, 6)``, ``lift (K, 6)``, ``contact (K, 6)`` as in
+    :class:`CycleTables`; ``beta_mid (6,)``; ``valid (K,)`` bool, the cycle's own samples;
+    ``last ()`` int32, the index of the cycle's last sample (``k_gait − 1``); ``num_phases ()``
+    float, ``len(S)``.
+    """
+
+    beta: jax.Array
+    sigma: jax.Array
+    lift: jax.Array
+    contact: jax.Array
+    beta_mid: jax.Array
+    valid: jax.Array
+    last: jax.Array
+    num_phases: jax.Array
+
+
+jax.tree_util.register_dataclass(
+    ScheduleTables, data_fields=[f.name for f in dataclasses.fields(ScheduleTables)], meta_fields=[])
+
+
+def schedule_tables(schedule: Schedule, n: int, num_samples: int | None = None,
+                    dtype=np.float64) -> ScheduleTables:
+    """The :class:`ScheduleTables` (NumPy leaves) of ``schedule`` at ``n`` samples per phase,
+    padded cyclically to ``num_samples`` (default: the cycle's own ``len(S) · n``)."""
+    tabs = cycle_tables(schedule, n)
+    k_gait = schedule.num_phases * n
+    K = k_gait if num_samples is None else int(num_samples)
+    if K < k_gait:
+        raise ValueError(f"num_samples = {K}: fewer than the {k_gait} samples of gait {schedule.gait!r}")
+    idx = np.arange(K) % k_gait
+    f = lambda a: np.asarray(a, dtype)  # noqa: E731
+    return ScheduleTables(beta=f(tabs.beta[idx]), sigma=f(tabs.sigma[idx]), lift=f(tabs.lift[idx]),
+                          contact=tabs.contact[idx], beta_mid=f(tabs.beta_mid),
+                          valid=np.arange(K) < k_gait, last=np.int32(k_gait - 1),
+                          num_phases=f(schedule.num_phases))
+
+
+def _tables(schedule, n: int):
+    """The per-sample tables of a static :class:`Schedule` (NumPy constants) or of a
+    :class:`ScheduleTables` (as given: data)."""
+    return schedule if isinstance(schedule, ScheduleTables) else cycle_tables(schedule, n)
+
+
+def nominal_footprint(robot: Robot):
+    """Nominal feet in the walking frame ``(6, 3)``: x, y of the nominal stance, z = 0 (ground)."""
+    f = foot_positions(robot, robot.q_nominal)
+    return f.at[:, 2].set(0.0)
+
+
+def _displace(beta, stride, turn, x):
+    """D(β): the body's motion after a fraction β of the cycle, applied to points ``x (..., 3)``."""
+    a = beta * turn
+    s, c = sin_cos(a)
+    xr = c * x[..., 0] - s * x[..., 1] + beta * stride[..., 0]
+    yr = s * x[..., 0] + c * x[..., 1] + beta * stride[..., 1]
+    return jnp.stack([xr, yr, x[..., 2]], -1)
+
+
+def _to_ground(walk_xy, walk_yaw, x):
+    s, c = sin_cos(walk_yaw)
+    return jnp.stack([walk_xy[..., 0] + c * x[..., 0] - s * x[..., 1],
+                      walk_xy[..., 1] + s * x[..., 0] + c * x[..., 1], x[..., 2]], -1)
+
+
+def steady_state_start(robot: Robot, schedule: Schedule, params: GaitParams, n: int = 1):
+    """Feet in G ``(6, 3)`` at the start of a steady-state cycle (walking frame at the origin)."""
+    tabs = cycle_tables(schedule, n)
+    nom = nominal_footprint(robot).astype(params.period.dtype)
+    beta_mid = jnp.asarray(tabs.beta_mid, params.period.dtype)
+    return _displace(beta_mid, params.stride, params.turn, nom)
+
+
+def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: int,
+                     walk_xy=None, walk_yaw=None, feet_start=None, from_steady=None):
+    """One cycle of feet and body, before IK (single parameter set; ``vmap`` for batches).
+
+    Starts from the walking pose (``walk_xy (2,)``, ``walk_yaw ()``, default the origin) with the
+    feet at ``feet_start (6, 3)`` in G (default: the steady state; ``from_steady``, a traced bool:
+    the steady state where true, so that both starts are one compiled program). Returns ``dict`` with
+    ``feet_ground (K, 6, 3)``, ``feet_body (K, 6, 3)``, ``body_pose (K, 6)``, ``t (K,)`` (from 0)
+    and the end state ``walk_xy``, ``walk_yaw``, ``feet`` (the feet after the cycle, ``P_last``).
+    """
+    dt = params.period.dtype
+    tabs = cycle_tables(schedule, n)
+    walk_xy = jnp.zeros(2, dt) if walk_xy is None else walk_xy
+    walk_yaw = jnp.zeros((), dt) if walk_yaw is None else walk_yaw
+    start_h = steady_state_start(robot, schedule, params, n)  # at the walking frame's origin
+    post = _to_ground(walk_xy, walk_yaw, _displace(jnp.ones((), dt), params.stride, params.turn, start_h))
+    if feet_start is None or from_steady is not None:
+        steady = _to_ground(walk_xy, walk_yaw, start_h)
+        feet_start = steady if feet_start is None else jnp.where(from_steady, steady, feet_start)
+    sigma = jnp.asarray(tabs.sigma, dt)[..., None]  # (K, 6, 1)
+    feet = feet_start[None] + sigma * (post - feet_start)[None]  # eq 6, n = 1 in x, y (chord for rotation)
+    feet = feet.at[..., 2].set(params.lift * jnp.asarray(tabs.lift, dt))  # eq 6, n = 2 in z
+    beta = jnp.asarray(tabs.beta, dt)
+    # body: eq 6 with n = 1 in x, y and yaw (eq 10 about its own z axis), n = 0 in z
+    s, c = sin_cos(walk_yaw)
+    bx = beta * params.stride[0]
+    by = beta * params.stride[1]
+    wxy = jnp.stack([walk_xy[0] + c * bx - s * by, walk_xy[1] + s * bx + c * by], -1)
+    wyaw = walk_yaw + beta * params.turn
+    K = beta.shape[0]
+    h = jnp.broadcast_to(params.body_height, (K,))
+    post_k = jnp.broadcast_to(params.posture, (K, 6))
+    cen_k = jnp.broadcast_to(params.centre, (K, 3))
+    feet_b = feet_in_body(feet, wxy, wyaw, h, post_k, cen_k)
+    pose = body_pose_vector(wxy, wyaw, h, post_k, cen_k)
+    t = jnp.asarray(tabs.u + tabs.phase, dt) * params.period
+    end_xy = jnp.stack([walk_xy[0] + c * params.stride[0] - s * params.stride[1],
+                        walk_xy[1] + s * params.stride[0] + c * params.stride[1]])
+    return dict(feet_ground=feet, feet_body=feet_b, body_pose=pose, t=t, walk_xy=end_xy,
+                walk_yaw=walk_yaw + params.turn, feet=post)
+
+
+def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int):
+    """:func:`cycle_kinematics` (steady state, walking frame at the origin) of a batch of
+    parameter sets (every leaf with one leading axis ``B``; ``schedule`` a static
+    :class:`Schedule`, or :class:`ScheduleTables` as data), laid out legs- and coordinates-first
+    with the samples as the minor axis: what the batch-minor kernel consumes without transposes.
+
+    Returns ``dict`` with ``feet_body`` and ``feet_ground``: lists ``[x, y, z]`` of ``(6, B, K)``;
+    ``R``: the body attitude's entries ``R[i][j] (B, K)``; ``p``: ``[x, y, z]`` of the body
+    position ``(B, K)`` in G; ``yaw (B, K)``: the walking frame's heading. The attitude entries
+    pass :func:`crabgait_jax.compile.policy.keep`.
+    The same values as ``vmap(cycle_kinematics)`` to rounding (tested, float64).
+    """
+    dt = params.period.dtype
+    tabs = _tables(schedule, n)
+    nom = nominal_footprint(robot).astype(dt)
+    beta_mid = jnp.asarray(tabs.beta_mid, dt)
+    stride, turn = params.stride[:, None, :], params.turn[:, None]  # (B, 1, 2), (B, 1)
+    nom = jnp.broadcast_to(nom, (params.period.shape[0],) + nom.shape)
+    start = _displace(beta_mid[None], stride, turn, nom)  # (B, 6, 3): feet at the cycle start
+    post = _displace(jnp.ones((), dt), stride, turn, start)  # ... and after it
+    sigma = jnp.asarray(tabs.sigma.T, dt)[:, None, :]  # (6, 1, K)
+    # per set and leg (6, B), kept: XLA would otherwise recompute their cosines at every sample
+    a0, da = keep(([start[:, :, i].T for i in range(2)],
+                   [(post - start)[:, :, i].T for i in range(2)]))
+    # eq 6, n = 1 in x, y: (6, B, K)
+    fg = [a0[i][:, :, None] + sigma * da[i][:, :, None] for i in range(2)]
+    fg.append(params.lift[None, :, None] * jnp.asarray(tabs.lift.T, dt)[:, None, :])  # n = 2 in z
+    beta = jnp.asarray(tabs.beta, dt)[None]  # (1, K)
+    wx, wy = beta * params.stride[:, 0, None], beta * params.stride[:, 1, None]  # (B, K)
+    wyaw = beta * params.turn[:, None]
+    c, s = keep(list(sin_cos(wyaw)[::-1]))
+    # (B, 3, 3), (B, 3): constant over the cycle
+    Rp, pp = keep(posture_transform(params.posture, params.centre))
+    col = lambda v: v[:, None]  # noqa: E731  (B,) -> (B, 1)
+    R = [[c * col(Rp[:, 0, j]) - s * col(Rp[:, 1, j]) for j in range(3)],
+         [s * col(Rp[:, 0, j]) + c * col(Rp[:, 1, j]) for j in range(3)],
+         [jnp.broadcast_to(col(Rp[:, 2, j]), wyaw.shape) for j in range(3)]]  # Rz(ψw) · R_posture
+    p = [wx + c * col(pp[:, 0]) - s * col(pp[:, 1]), wy + s * col(pp[:, 0]) + c * col(pp[:, 1]),
+         jnp.broadcast_to(col(params.body_height + pp[:, 2]), wyaw.shape)]
+    R, p = keep([R, p])
+    d = [fg[i] - p[i][None] for i in range(3)]
+    fb = [d[0] * R[0][i][None] + d[1] * R[1][i][None] + d[2] * R[2][i][None]
+          for i in range(3)]  # Rᵀ (f − p)
+    return dict(feet_body=fb, feet_ground=fg, R=R, p=p, yaw=wyaw)
+
+
+def solve_trajectory_ik(robot: Robot, feet_body, method: str = "auto", q_init=None):
+    """IK at every sample ``feet_body (K, 6, 3)``; the numerical solver is warm-started along time."""
+    if method == "auto":
+        method = "closed_form" if robot.closed_form else "numerical"
+    if method == "closed_form":
+        return solve_ik(robot, feet_body, method="closed_form")
+    q0 = robot.q_nominal.astype(feet_body.dtype) if q_init is None else q_init
+
+    def step(q_prev, target):
+        r = solve_ik(robot, target, q_init=q_prev, method="numerical")
+        return r.q, r
+
+    _, res = jax.lax.scan(step, q0, feet_body)
+    return res
+
+
+@partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "ik"))
+def gait_trajectory(robot: Robot, schedule: Schedule, params: GaitParams,
+                    samples_per_phase: int = 16, ik: str = "auto") -> Trajectory:
+    """One steady-state cycle of a gait for one parameter set (``jax.vmap`` it over ``params``).
+
+    ``schedule`` (static) is the gait × motion; ``params`` a :class:`GaitParams` of scalars.
+    Returns a :class:`Trajectory` with K = ``len(S) · samples_per_phase`` samples.
+    """
+    tabs = cycle_tables(schedule, samples_per_phase)
+    kin = cycle_kinematics(robot, schedule, params, samples_per_phase)
+    res = solve_trajectory_ik(robot, kin["feet_body"], ik)
+    return Trajectory(t=kin["t"], phase=jnp.asarray(tabs.phase), contact=jnp.asarray(tabs.contact),
+                      feet_ground=kin["feet_ground"], feet_body=kin["feet_body"],
+                      body_pose=kin["body_pose"], q=res.q, reachable=res.reachable,
+                      residual=res.residual)
+
+
+def joint_speeds_periodic(q, period, samples_per_phase: int):
+    """Joint speeds of a periodic cycle by central differences ``(..., K, 6, 4)`` in rad/s.
+
+    The steady-state cycle is periodic in the body frame, so sample K wraps to sample 0.
+    """
+    dt = jnp.asarray(period / samples_per_phase)[..., None, None, None]
+    return periodic_rate(q, dt, -3)
+
+
+def periodic_rate(angles, dt, axis: int):
+    """Central differences of ``angles`` along the sample ``axis`` of a periodic cycle (the last
+    sample wraps to the first; differences wrapped to [−π, π]) over ``2 dt``; ``dt`` broadcasts
+    against ``angles`` (any layout: :func:`joint_speeds_periodic` and the batch-minor kernel)."""
+    return wrap_angle(jnp.roll(angles, -1, axis) - jnp.roll(angles, 1, axis)) / (2.0 * dt)
+
+
+def padded_periodic_rate(angles, dt, tables: ScheduleTables):
+    """:func:`periodic_rate` along the last axis of a cycle padded as :class:`ScheduleTables`
+    describes: the first sample's predecessor is the cycle's last (``tables.last``), not the
+    padded end; padded samples get rate 0 (their copies of real samples would see wrong
+    neighbours). The cycle's own samples get the values :func:`periodic_rate` gives the unpadded
+    cycle."""
+    k = jnp.arange(angles.shape[-1])
+    prev = jnp.where(k == 0, jnp.take(angles, tables.last, axis=-1)[..., None],
+                     jnp.roll(angles, 1, -1))
+    rate = wrap_angle(jnp.roll(angles, -1, -1) - prev) / (2.0 * dt)
+    return jnp.where(tables.valid, rate, 0.0)
+
+
+def mean_speed(schedule, params: GaitParams):
+    """``|stride| / (len(S) · T)`` in m/s ``(...)`` (``schedule``: a :class:`Schedule` or
+    :class:`ScheduleTables`)."""
+    P = schedule.num_phases
+    if isinstance(schedule, ScheduleTables):
+        P = jnp.asarray(P, params.period.dtype)
+    return jnp.linalg.norm(params.stride, axis=-1) / (P * params.period)

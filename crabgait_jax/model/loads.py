@@ -1,0 +1,268 @@
+"""Non-contact loads on the submerged robot: gravity, buoyancy and current drag.
+
+- Gravity ``−m g`` at the whole-robot centre of mass (body + 24 links).
+- Buoyancy ``ρ g V`` at the centre of buoyancy (hull volume at ``body.centre_of_buoyancy``, each
+  link's volume at its centre of mass).
+- Current drag ``½ ρ C_d A |v| v``: a uniform horizontal current of given speed and direction
+  (where the water flows to, rad from +x of G counter-clockwise) with a power-law boundary-layer
+  profile ``v(z) = v_ref (z / z_ref)^p`` above the sea floor. The hull's projected area depends on
+  its attitude (a box: ``Σ_k |n_k · v̂| A_k``) and it acts at the configured centre of pressure; each
+  leg link is a cylinder in cross-flow (``½ ρ C_d D L |v⊥| v⊥``) at its mid-point. Crouching lowers
+  the hull into slower water; pitching changes the area the current sees.
+
+The core works in the body frame B, where the leg points are computed: the mass- and
+volume-weighted sums are moved to G once, only the heights of the link mid-points are taken in G
+(for the profile), and the leg drag is summed in B and rotated once. The NumPy reference
+(``_numpy_ref.loads``) moves every point to G instead; a test holds the two together at any attitude.
+:func:`loads_soa` is the same model in structure-of-arrays form (one array per coordinate, the
+samples as the minor axis) for the sweep's batch-minor kernel; a test holds it to :func:`net_load`.
+
+Shapes: joint angles ``(..., 6, 4)``, body pose ``(..., 6)``; results ``(..., 3)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..model.batching import batched, per_leg
+from ..model.fastmath import sin_cos
+from ..compile.policy import keep
+from ..model.kinematics import leg_points
+from ..model.robot import Robot
+from ..model.spatial import mm, mv, rpy_matrix
+
+__all__ = ["Current", "current", "Loads", "net_load", "loads_soa", "current_at_height", "body_frame"]
+
+_MIN_HEIGHT = 0.02  # m: the profile is evaluated no lower than this above the floor
+
+
+@dataclasses.dataclass(frozen=True)
+class Current:
+    """A uniform current: ``speed (...)`` m/s at the reference height, ``direction (...)`` rad
+    (where the water flows to, from +x of G, counter-clockwise)."""
+
+    speed: jax.Array
+    direction: jax.Array
+
+
+jax.tree_util.register_dataclass(Current, data_fields=["speed", "direction"], meta_fields=[])
+
+
+def current(speed=0.0, direction=0.0, dtype=None) -> Current:
+    dt = dtype or jnp.result_type(float)
+    return Current(jnp.asarray(speed, dt), jnp.asarray(direction, dt))
+
+
+class Loads(NamedTuple):
+    """Net non-contact load in G: ``force (..., 3)`` N, ``moment (..., 3)`` N m about G's origin,
+    ``com (..., 3)`` the centre of mass, the parts (``gravity``, ``buoyancy``, ``drag`` forces),
+    and ``tensor (..., 3, 3)`` N m: ``Σ_k p_k ⊗ F_k`` over every load ``F_k`` and the point
+    ``p_k`` in G where it acts (gravity at the COM, buoyancy at the centre of buoyancy, hull drag
+    at the centre of pressure, each link's drag at its mid-point). The moment is its
+    antisymmetric part; the energy margin under these loads needs the rest
+    (:func:`crabgait_jax.margins.energy_margin`)."""
+
+    force: jax.Array
+    moment: jax.Array
+    com: jax.Array
+    gravity: jax.Array
+    buoyancy: jax.Array
+    drag: jax.Array
+    tensor: jax.Array
+
+
+def body_frame(body_pose):
+    """(R ``(..., 3, 3)``, p ``(..., 3)``) of ``body_pose (..., 6)`` = x, y, z, roll, pitch, yaw."""
+    return rpy_matrix(body_pose[..., 3], body_pose[..., 4], body_pose[..., 5]), body_pose[..., :3]
+
+
+def _profile_speed(robot: Robot, speed, z):
+    """Current speed at heights ``z`` above the floor: ``v_ref (z / z_ref)^p``, with the power
+    written as ``exp(p log ·)`` (several times cheaper than ``pow`` on XLA CPU)."""
+    zc = jnp.maximum(z, _MIN_HEIGHT)
+    return speed * jnp.exp(robot.current_exponent * jnp.log(zc / robot.current_ref_height))
+
+
+def current_at_height(robot: Robot, cur: Current, z):
+    """Current velocity ``(..., 3)`` in G at heights ``z (...)`` above the floor (power-law profile)."""
+    s = _profile_speed(robot, cur.speed, z)
+    return jnp.stack([s * jnp.cos(cur.direction), s * jnp.sin(cur.direction), jnp.zeros_like(s)], -1)
+
+
+def _hull_area(robot: Robot, dx, dy, dz):
+    """Projected area of the hull box seen by a flow along the unit direction (dx, dy, dz) in B:
+    ``Σ_k |n_k · d| A_k`` over the faces normal to body x, y and z."""
+    L, W, H = robot.body_size.astype(dx.dtype)
+    return jnp.abs(dx) * (W * H) + jnp.abs(dy) * (L * H) + jnp.abs(dz) * (L * W)
+
+
+def _drag(rho, cd, area, v):
+    speed = jnp.sqrt(jnp.sum(v * v, -1, keepdims=True) + 1e-24)
+    return 0.5 * rho * cd * area[..., None] * speed * v
+
+
+def net_load(robot: Robot, q, body_pose, cur: Current) -> Loads:
+    """Gravity + buoyancy + drag on the robot at joint angles ``q (..., 6, 4)`` and pose ``(..., 6)``.
+
+    ``cur`` leaves broadcast against the batch dims of ``body_pose``.
+    """
+    return Loads(*_net_load(robot, q, body_pose, cur.speed, cur.direction))
+
+
+@batched("(6,4),(6),(),()->(3),(3),(3),(3),(3),(3),(3,3)")
+def _net_load(robot: Robot, q, body_pose, speed, direction):
+    """Per-sample core, evaluated in the body frame B (the leg points never leave it): weighted
+    sums of link COMs are moved to G once, and the leg drag is summed in B and rotated once.
+    The same model as :func:`loads_soa` (the batch-minor kernel's), written for leading batch
+    dims (2.6 x faster under ``vmap`` than :func:`loads_soa` on ``(6,)`` arrays: measured)."""
+    dt = q.dtype
+    R, p = body_frame(body_pose)
+    origins, com_links_b = leg_points(robot, q)  # (6, 5, 3), (6, 4, 3) in B
+    m_links = robot.link_mass.astype(dt)
+    v_links = robot.link_volume.astype(dt)
+    m_tot = robot.body_mass + jnp.sum(m_links)
+    v_tot = robot.body_volume + jnp.sum(v_links)
+    com_b = (robot.body_mass * robot.body_com.astype(dt)
+             + jnp.sum(m_links[..., None] * com_links_b, (0, 1))) / m_tot
+    cob_b = (robot.body_volume * robot.body_cob.astype(dt)
+             + jnp.sum(v_links[..., None] * com_links_b, (0, 1))) / jnp.maximum(v_tot, 1e-12)
+    com, cob = mv(R, com_b) + p, mv(R, cob_b) + p
+    cop = mv(R, robot.body_cop.astype(dt)) + p
+    g, rho = robot.gravity, robot.water_density
+    zero = jnp.zeros((), dt)
+    f_grav = jnp.stack([zero, zero, -m_tot * g])
+    f_buoy = jnp.stack([zero, zero, rho * g * v_tot])
+    # the flow direction in B: d = Rᵀ (cos ψ, sin ψ, 0)
+    sd, cd = sin_cos(direction)
+    dx, dy, dz = (R[0, i] * cd + R[1, i] * sd for i in range(3))
+    # hull drag: projected box area along the flow, at the centre of pressure
+    v_body = _profile_speed(robot, speed, cop[2]) * jnp.stack([cd, sd, zero])
+    f_body = _drag(rho, robot.body_cd, _hull_area(robot, dx, dy, dz), v_body)
+    # leg drag, cylinders in cross-flow at link mid-points, in B: segment s, mid-point m (one
+    # (6, 4) array per coordinate), flow speed v(z_G(m)):
+    # v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
+    # f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)
+    ex, ey, ez = origins[..., 0], origins[..., 1], origins[..., 2]  # (6, 5)
+    sx, sy, sz = (c[:, 1:] - c[:, :-1] for c in (ex, ey, ez))
+    mx, my, mz = (0.5 * (c[:, 1:] + c[:, :-1]) for c in (ex, ey, ez))
+    z_g = R[2, 0] * mx + R[2, 1] * my + R[2, 2] * mz + p[2]
+    ss = sx * sx + sy * sy + sz * sz + 1e-24
+    ds = dx * sx + dy * sy + dz * sz
+    v_leg = _profile_speed(robot, speed, z_g)
+    c_leg = (0.5 * rho * robot.leg_cd * robot.leg_diameter) * v_leg * v_leg \
+        * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24)
+    k = ds / ss
+    fx, fy, fz = c_leg * (dx - k * sx), c_leg * (dy - k * sy), c_leg * (dz - k * sz)
+    f_leg = mv(R, jnp.stack([jnp.sum(fx), jnp.sum(fy), jnp.sum(fz)]))
+    m_leg_b = jnp.stack([jnp.sum(my * fz - mz * fy), jnp.sum(mz * fx - mx * fz), jnp.sum(mx * fy - my * fx)])
+    m_leg = mv(R, m_leg_b) + jnp.cross(p, f_leg)  # about G's origin
+    force = f_grav + f_buoy + f_body + f_leg
+    moment = jnp.cross(com, f_grav) + jnp.cross(cob, f_buoy) + jnp.cross(cop, f_body) + m_leg
+    # Σ p ⊗ F: the leg terms summed in B, Σ (R m + p) ⊗ (R f) = R (Σ m ⊗ f) Rᵀ + p ⊗ F_leg
+    x_b = jnp.stack([jnp.stack([jnp.sum(mi * fj) for fj in (fx, fy, fz)]) for mi in (mx, my, mz)])
+    tensor = (jnp.outer(com, f_grav) + jnp.outer(cob, f_buoy) + jnp.outer(cop, f_body)
+              + mm(mm(R, x_b), R.T) + jnp.outer(p, f_leg))
+    return force, moment, com, f_grav, f_buoy, f_body + f_leg, tensor
+
+
+def _legsum(x):
+    """Sum over the leading leg axis of ``(6, *batch)``, unrolled (stays element-wise for XLA)."""
+    out = x[0]
+    for i in range(1, x.shape[0]):
+        out = out + x[i]
+    return out
+
+
+def loads_soa(robot: Robot, origins, coms, R, p, speed, direction) -> Loads:
+    """The load model in structure-of-arrays form, evaluated in the body frame B.
+
+    ``origins`` (5) and ``coms`` (4): lists of ``[x, y, z]`` of ``(6, *batch)`` arrays in B, as from
+    :func:`crabgait_jax.kinematics.leg_chain_soa`; ``R`` the body attitude as a 3 × 3 nested list
+    and ``p`` its position as a list of 3, of ``(*batch)`` arrays; ``speed``, ``direction``
+    ``(*batch)``. Returns :class:`Loads` whose fields are lists of 3 ``(*batch)`` arrays (in G;
+    ``tensor`` a 3 × 3 nested list).
+
+    The mass- and volume-weighted sums of the link COMs are moved to G once, only the heights of
+    the link mid-points are taken in G (for the profile), and the leg drag is summed in B and
+    rotated once. The per-link drag terms pass :func:`crabgait_jax.compile.policy.keep`.
+    """
+    dt = origins[0][0].dtype
+
+    def to_g(v):  # R v + p
+        return [R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2] + p[i] for i in range(3)]
+
+    def rot(v):  # R v
+        return [R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2] for i in range(3)]
+
+    def cross(u, v):
+        return [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+
+    def col(x):
+        return per_leg(x, origins[0][0])
+
+    m_links, v_links = robot.link_mass.astype(dt), robot.link_volume.astype(dt)
+    m_tot = robot.body_mass + jnp.sum(m_links)
+    v_tot = robot.body_volume + jnp.sum(v_links)
+    bcom, bcob, bcop = (robot.body_com.astype(dt), robot.body_cob.astype(dt), robot.body_cop.astype(dt))
+    com_b = [(robot.body_mass * bcom[i] + _legsum(sum(col(m_links[:, k]) * coms[k][i] for k in range(4))))
+             / m_tot for i in range(3)]
+    cob_b = [(robot.body_volume * bcob[i] + _legsum(sum(col(v_links[:, k]) * coms[k][i] for k in range(4))))
+             / jnp.maximum(v_tot, 1e-12) for i in range(3)]
+    com_b, cob_b = keep((com_b, cob_b))
+    com, cob, cop = to_g(com_b), to_g(cob_b), to_g([bcop[i] for i in range(3)])
+    g, rho = robot.gravity, robot.water_density
+    zero = jnp.zeros_like(com[0])
+    f_grav = [zero, zero, zero - m_tot * g]
+    f_buoy = [zero, zero, zero + rho * g * v_tot]
+    # the flow direction in B: d = Rᵀ (cos ψ, sin ψ, 0)
+    cd, sd = keep(sin_cos(direction)[::-1])
+    dx, dy, dz = keep([R[0][i] * cd + R[1][i] * sd for i in range(3)])
+    # hull drag ½ ρ C_d A |v| v: projected box area along the flow, at the centre of pressure
+    v_hull = _profile_speed(robot, speed, cop[2])
+    area = _hull_area(robot, dx, dy, dz)
+    c_hull = 0.5 * rho * robot.body_cd * area * jnp.sqrt(v_hull * v_hull + 1e-24) * v_hull
+    f_body = [c_hull * cd, c_hull * sd, zero]
+    # leg drag, cylinders in cross-flow at link mid-points, in B: segment s, mid-point m, flow
+    # speed v(z_G(m)): v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
+    # f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)
+    f_b, m_b = [zero] * 3, [zero] * 3
+    x_b = [[zero] * 3 for _ in range(3)]  # Σ m ⊗ f of the links, in B
+    c0 = 0.5 * rho * robot.leg_cd * robot.leg_diameter
+    # per-sample values meet the per-leg (6, *batch) arrays with an explicit leg axis
+    R2, p2, sp = [R[2][j][None] for j in range(3)], p[2][None], jnp.asarray(speed)[None]
+    dx, dy, dz = dx[None], dy[None], dz[None]
+    for k in range(4):
+        s_ = [origins[k + 1][i] - origins[k][i] for i in range(3)]
+        m_ = [0.5 * (origins[k + 1][i] + origins[k][i]) for i in range(3)]
+        z_g = R2[0] * m_[0] + R2[1] * m_[1] + R2[2] * m_[2] + p2
+        # |s|² is the link's a² + d² (its DH row): a per-leg constant, so d·s / |s|² is a product
+        ss = col(robot.dh_a[:, k] ** 2 + robot.dh_d[:, k] ** 2 + 1e-24)
+        ds = dx * s_[0] + dy * s_[1] + dz * s_[2]
+        kk = ds * (1.0 / ss)
+        v_leg = _profile_speed(robot, sp, z_g)
+        # only the drag factor (log, exp, sqrt) is kept; the force terms are cheaper recomputed in
+        # the sums that use them than stored (measured: 5 % on the whole kernel)
+        c_leg = keep(c0 * v_leg * v_leg * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24))
+        f_ = [c_leg * (dx - kk * s_[0]), c_leg * (dy - kk * s_[1]), c_leg * (dz - kk * s_[2])]
+        mf = cross(m_, f_)
+        f_b = [f_b[i] + _legsum(f_[i]) for i in range(3)]
+        m_b = [m_b[i] + _legsum(mf[i]) for i in range(3)]
+        x_b = [[x_b[i][j] + _legsum(m_[i] * f_[j]) for j in range(3)] for i in range(3)]
+    f_b, m_b, x_b = keep((f_b, m_b, x_b))
+    f_leg = rot(f_b)
+    m_leg = [a + b for a, b in zip(rot(m_b), cross(p, f_leg))]  # about G's origin
+    force = [f_grav[i] + f_buoy[i] + f_body[i] + f_leg[i] for i in range(3)]
+    terms = [cross(com, f_grav), cross(cob, f_buoy), cross(cop, f_body), m_leg]
+    moment = [sum(t[i] for t in terms) for i in range(3)]
+    # Σ p ⊗ F (see Loads): R (Σ m ⊗ f) Rᵀ + p ⊗ F_leg for the links; gravity and buoyancy are vertical
+    rx = [rot([x_b[0][j], x_b[1][j], x_b[2][j]]) for j in range(3)]  # columns of R X
+    rxr = [[sum(rx[k][i] * R[j][k] for k in range(3)) for j in range(3)] for i in range(3)]
+    tensor = [[rxr[i][j] + p[i] * f_leg[j] + cop[i] * f_body[j]
+               + (com[i] * f_grav[2] + cob[i] * f_buoy[2] if j == 2 else 0.0)
+               for j in range(3)] for i in range(3)]
+    return keep(Loads(force, moment, com, f_grav, f_buoy, [f_body[i] + f_leg[i] for i in range(3)],
+                      tensor))

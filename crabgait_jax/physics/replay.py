@@ -1,0 +1,371 @@
+"""Physics replay: does a planned static gait stand and walk under rigid-body dynamics in water?
+
+A planned run (``crabgait simulate``'s arrays: ``t``, ``q``, ``body_pose``, ``contact``,
+``feet_ground``) is replayed on the dynamic model of the same robot TOML
+(:func:`crabgait_jax.model.mjcf.to_mjcf` with its ``[contact]`` and ``[servo]`` tables): the robot is
+placed on its planned start pose with the feet on the floor, settles for ``settle_s`` holding the
+first joint angles, then its position servos track the planned ``q(t)`` (interpolated linearly to
+every physics step) to the end of the run. Gravity is MuJoCo's; buoyancy and current drag
+(:mod:`crabgait_jax.model.hydro`, on the simulated pose and velocity relative to the water) are
+applied as external forces, recomputed every ``hold_steps`` physics steps and held in between
+(10 ms by default: the gait's motions take seconds).
+
+Two backends run the same loop: ``"mujoco"`` (MuJoCo C, ``mujoco.rollout`` over worlds on
+threads, the loads computed between chunks) and ``"mjx"`` (MuJoCo MJX: one ``jit`` program, a
+``lax.scan`` over chunks of ``vmap``-ed ``mjx.step``, the loads inside it). ``"auto"`` picks MJX
+when JAX's default backend is a GPU and MuJoCo C otherwise.
+
+Verdicts per world (each over its own run, the settling included for tipping):
+
+- ``tipped``: |roll| or |pitch| beyond ``tip_angle`` (30°) or the hull touching the floor;
+- ``slip_max`` [m]: the largest horizontal drift of a foot from where it stood at the start of
+  each interval in which it is planned to stand;
+- ``body_error_max`` [m], ``attitude_error_max`` [rad]: the largest distance of the simulated
+  body origin from the plan, and the largest rotation angle between the attitudes.
+
+Shapes: ``K`` plan samples, ``W`` worlds, ``N`` load updates (records) per world.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model.batching import pad_index
+from ..model.dynamics import Dynamics
+from ..model.hydro import body_wrenches
+from ..model.loads import Current
+from ..model.robot import NUM_JOINTS, NUM_LEGS, Robot
+from ..model.spatial import matrix_rpy
+
+__all__ = ["Plan", "plan_from_run", "ReplayModel", "replay", "BACKENDS", "auto_backend",
+           "TIP_ANGLE", "SLIP_LIMIT"]
+
+BACKENDS = ("auto", "mujoco", "mjx")
+TIP_ANGLE = math.radians(30.0)  # rad: roll or pitch beyond this is an upset
+SLIP_LIMIT = 0.05  # m: a standing foot drifting further does not hold (validate's verdict)
+HULL_CONTACT = 2e-3  # m: the hull's lowest corner this close to the floor counts as touching
+HOLD_STEPS = 5  # physics steps between load updates (10 ms at the 2 ms step)
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """One world's planned motion: ``t (K,)`` s from 0, ``q (K, 6, 4)``, ``body_pose (K, 6)``,
+    ``contact (K, 6)`` bool, ``feet_ground (K, 6, 3)``; the current it meets."""
+
+    t: np.ndarray
+    q: np.ndarray
+    body_pose: np.ndarray
+    contact: np.ndarray
+    feet_ground: np.ndarray
+    current_speed: float = 0.0
+    current_direction: float = 0.0
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+
+def plan_from_run(arrays: dict, current: tuple | None = None) -> Plan:
+    """A :class:`Plan` from a run's arrays (:func:`crabgait_jax.engine.run.load_run_npz` or
+    ``RunResult.arrays``). ``current`` = (speed m/s, direction rad) overrides the run's own
+    (from its ``meta``; still water if it has none)."""
+    if current is None:
+        cur = ((arrays.get("meta") or {}).get("config") or {}).get("current") \
+            if isinstance(arrays.get("meta"), dict) else None
+        current = (cur["speed"], cur["direction_rad"]) if cur else (0.0, 0.0)
+    t = np.asarray(arrays["t"], np.float64)
+    return Plan(t - t[0], np.asarray(arrays["q"], np.float64),
+                np.asarray(arrays["body_pose"], np.float64), np.asarray(arrays["contact"], bool),
+                np.asarray(arrays["feet_ground"], np.float64), float(current[0]), float(current[1]))
+
+
+def auto_backend() -> str:
+    return "mjx" if jax.default_backend() == "gpu" else "mujoco"
+
+
+def _quat_matrix(qw, xp=jnp):
+    """Rotation matrices ``(..., 3, 3)`` of quaternions ``(..., 4)`` = (w, x, y, z) (``xp``:
+    ``jax.numpy`` or ``numpy``)."""
+    w, x, y, z = (qw[..., i] for i in range(4))
+    n = w * w + x * x + y * y + z * z
+    s = 2.0 / n
+    return xp.stack([
+        xp.stack([1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)], -1),
+        xp.stack([s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)], -1),
+        xp.stack([s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)], -1),
+    ], -2)
+
+
+def _rpy_quat(rpy):
+    """(w, x, y, z) of ``Rz(yaw) Ry(pitch) Rx(roll)`` for ``rpy (..., 3)`` (NumPy)."""
+    r, p, y = (np.asarray(rpy)[..., i] / 2 for i in range(3))
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], -1)
+
+
+class ReplayModel:
+    """The dynamic model of a robot, built once: ``mj`` (``mujoco.MjModel``), the body ids the
+    25 load wrenches go to, and the jitted load function (joints at qpos 7..30, checked)."""
+
+    def __init__(self, robot: Robot, dyn: Dynamics):
+        import mujoco
+
+        from ..model.mjcf import joint_names, to_mjcf
+
+        self.robot = robot.astype(jnp.float64) if jax.config.jax_enable_x64 else robot
+        self.dyn = dyn
+        self.mj = mujoco.MjModel.from_xml_string(to_mjcf(robot, dyn))
+        m = self.mj
+        names = ["body"] + [f"leg{i}_link{k}" for i in range(1, NUM_LEGS + 1)
+                            for k in range(1, NUM_JOINTS + 1)]
+        self.body_ids = np.array([m.body(n).id for n in names])
+        qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in joint_names()])
+        assert m.nu == NUM_LEGS * NUM_JOINTS and np.all(qadr == np.arange(7, 31))
+        self.nbody = m.nbody
+        self.dt = float(m.opt.timestep)
+        self._mjx = None
+        self._mjx_run = None
+        self.xfrc_jit = jax.jit(self.xfrc)  # one compile per world count
+
+    # the loads: xfrc_applied (W, nbody, 6) from qpos (W, 31), qvel (W, 30), current (W,)
+    def xfrc(self, qpos, qvel, speed, direction):
+        robot = self.robot
+        dt = qpos.dtype
+        R = _quat_matrix(qpos[:, 3:7])
+        p = qpos[:, :3]
+        q = qpos[:, 7:31].reshape(-1, NUM_LEGS, NUM_JOINTS)
+        v = qvel[:, :3]
+        w = jnp.einsum("wij,wj->wi", R, qvel[:, 3:6])  # MuJoCo: free-joint angular velocity in B
+        qd = qvel[:, 6:30].reshape(-1, NUM_LEGS, NUM_JOINTS)
+        wr = body_wrenches(robot.astype(dt), R, p, q, v, w, qd, Current(speed, direction))
+        out = jnp.zeros((qpos.shape[0], self.nbody, 6), dt)
+        return out.at[:, self.body_ids, :3].set(wr.force).at[:, self.body_ids, 3:].set(wr.torque)
+
+    def initial_qpos(self, plan: Plan) -> np.ndarray:
+        """The planned start: body pose and joint angles of the first sample, ``(31,)``."""
+        pose = plan.body_pose[0]
+        return np.concatenate([pose[:3], _rpy_quat(pose[3:]), plan.q[0].reshape(-1)])
+
+    def mjx_model(self):
+        if self._mjx is None:
+            from ..model.mjcf import _import_mjx
+
+            self._mjx = _import_mjx().put_model(self.mj)
+        return self._mjx
+
+
+def _ctrl_table(model: ReplayModel, plans: list[Plan], settle_s: float, n_steps: int):
+    """Servo targets ``(W, n_steps, 24)`` at every physics step: the first sample's angles while
+    settling, then the plan interpolated linearly, held at its last sample after its end."""
+    tau = np.arange(n_steps) * model.dt - settle_s
+    out = np.empty((len(plans), n_steps, NUM_LEGS * NUM_JOINTS))
+    for w, pl in enumerate(plans):
+        tt = np.clip(tau, 0.0, pl.duration)
+        qf = pl.q.reshape(len(pl.t), -1)
+        for j in range(qf.shape[1]):
+            out[w, :, j] = np.interp(tt, pl.t, qf[:, j])
+    return out
+
+
+def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log):
+    import mujoco
+    from mujoco import rollout
+
+    m = model.mj
+    W = qpos0.shape[0]
+    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    cspec = int(mujoco.mjtState.mjSTATE_CTRL) | int(mujoco.mjtState.mjSTATE_XFRC_APPLIED)
+    nthread = max(1, min(W, os.cpu_count() or 1))
+    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    d = datas[0]
+    size = mujoco.mj_stateSize(m, spec)
+    state = np.empty((W, size))
+    for w in range(W):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = qpos0[w]
+        d.ctrl[:] = ctrl[w, 0]
+        mujoco.mj_forward(m, d)
+        mujoco.mj_getState(m, d, state[w], spec)
+    # offsets of qpos, qvel in the state vector (fields in bit order)
+    o_qpos = mujoco.mj_stateSize(m, int(mujoco.mjtState.mjSTATE_TIME))
+    o_qvel = o_qpos + m.nq
+    xfrc_fn = model.xfrc_jit
+    recs_qpos = np.empty((n_chunks + 1, W, m.nq))
+    recs_touch = np.zeros((n_chunks + 1, W, NUM_LEGS))
+    recs_qpos[0] = state[:, o_qpos:o_qpos + m.nq]
+    ctl = np.empty((W, hold, m.nu + 6 * m.nbody))
+    models = [m] * W
+    with rollout.Rollout(nthread=nthread) as ro:
+        for c in range(n_chunks):
+            x = np.asarray(xfrc_fn(jnp.asarray(state[:, o_qpos:o_qpos + m.nq]),
+                                   jnp.asarray(state[:, o_qvel:o_qvel + m.nv]), speed, direction))
+            ctl[:, :, :m.nu] = ctrl[:, c * hold:(c + 1) * hold]
+            ctl[:, :, m.nu:] = x.reshape(W, 1, -1)
+            st, sens = ro.rollout(models, datas, state, ctl, control_spec=cspec, nstep=hold)
+            state = st[:, -1]
+            recs_qpos[c + 1] = state[:, o_qpos:o_qpos + m.nq]
+            recs_touch[c + 1] = sens.mean(1)
+            if log and (c + 1) % max(1, n_chunks // 10) == 0:
+                log(c + 1, n_chunks)
+    return recs_qpos, recs_touch
+
+
+def _mjx_program(model: ReplayModel):
+    """The MJX replay as one jitted program (built once per model; compiled once per shape):
+    ``(qpos0 (W, 31), ctrl (n_chunks, hold, W, 24), speed (W,), direction (W,))`` → records
+    ``qpos (n_chunks, W, 31)`` and ``touch (n_chunks, W, 6)`` (mean over each chunk), and the
+    initial ``qpos`` after ``mjx.forward``."""
+    if model._mjx_run is not None:
+        return model._mjx_run
+    from ..model.mjcf import _import_mjx
+
+    mjx_mod = _import_mjx()
+    mx = model.mjx_model()
+    d0 = mjx_mod.make_data(mx)
+    dtype = d0.qpos.dtype
+
+    def init(qp, c0):
+        return mjx_mod.forward(mx, d0.replace(qpos=qp.astype(dtype), ctrl=c0.astype(dtype)))
+
+    def run(qpos0, ctrl_c, sp, dr):
+        data = jax.vmap(init)(qpos0.astype(dtype), ctrl_c[0, 0])
+        first = data.qpos
+
+        def chunk(data, ctrl_h):
+            x = model.xfrc(data.qpos, data.qvel, sp.astype(dtype), dr.astype(dtype)).astype(dtype)
+            data = data.replace(xfrc_applied=x)
+
+            def step(data, u):
+                data = jax.vmap(mjx_mod.step, in_axes=(None, 0))(mx, data.replace(ctrl=u.astype(dtype)))
+                return data, data.sensordata
+
+            data, sens = jax.lax.scan(step, data, ctrl_h)
+            return data, (data.qpos, jnp.mean(sens, 0))
+
+        _, recs = jax.lax.scan(chunk, data, ctrl_c)
+        return first, recs
+
+    model._mjx_run = jax.jit(run)
+    return model._mjx_run
+
+
+MJX_CPU_WORLDS = 16  # worlds per MJX call on CPU (see _mjx_loop)
+
+
+def _mjx_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log):
+    """All worlds through one compiled MJX program. On a GPU in one call; on CPU in groups of
+    :data:`MJX_CPU_WORLDS` (the last padded by repeating a world, so every call has one shape):
+    XLA CPU (jaxlib 0.10.2) stalled — every thread idle, the result never ready — running this
+    program on 64 and on 256 worlds at once (measured twice each; 1, 16 and 32 worlds run), and
+    per world-step a group of 16 costs what a group of 32 does (≈ 0.2 ms, measured)."""
+    W, nu = qpos0.shape[0], model.mj.nu
+    run = _mjx_program(model)
+    group = W if jax.default_backend() != "cpu" else min(W, MJX_CPU_WORLDS)
+    outs = []
+    for lo in range(0, W, group):
+        idx = pad_index(lo, group, W)
+        ctrl_c = np.transpose(ctrl[idx, :n_chunks * hold].reshape(group, n_chunks, hold, nu), (1, 2, 0, 3))
+        with jax.numpy_rank_promotion("allow"):  # MJX's own code broadcasts implicitly
+            q0, (qp, touch) = run(jnp.asarray(qpos0[idx]), jnp.asarray(ctrl_c),
+                                  jnp.asarray(speed[idx]), jnp.asarray(direction[idx]))
+        n = min(group, W - lo)
+        outs.append([np.concatenate([np.asarray(a, np.float64)[None], np.asarray(b, np.float64)])[:, :n]
+                     for a, b in ((q0, qp), (np.zeros_like(touch[0]), touch))])
+        if log:
+            log(lo + n, W)
+    return tuple(np.concatenate([o[i] for o in outs], 1) for i in range(2))
+
+
+def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_angle):
+    """Per-world outputs from its records ``qpos (N+1, 31)``, ``touch (N+1, 6)``."""
+    from ..model.kinematics import foot_positions
+
+    robot = model.robot
+    h = model.dt * hold
+    tau = np.arange(qpos.shape[0]) * h - settle_s  # record times on the plan's clock
+    live = tau <= plan.duration + 1e-9
+    qpos, touch, tau = qpos[live], touch[live], tau[live]
+    R = _quat_matrix(qpos[:, 3:7], np)
+    rpy = matrix_rpy(R, np)
+    p = qpos[:, :3]
+    q = qpos[:, 7:31].reshape(-1, NUM_LEGS, NUM_JOINTS)
+    feet_b = np.asarray(foot_positions(robot, jnp.asarray(q, robot.dh_a.dtype)), np.float64)
+    feet = np.einsum("nij,nkj->nki", R, feet_b) + p[:, None, :]
+    half = np.asarray(robot.body_size, np.float64) / 2
+    hull_low = p[:, 2] - np.abs(R[:, 2, :]) @ half
+    tipped_t = (np.abs(rpy[:, 0]) > tip_angle) | (np.abs(rpy[:, 1]) > tip_angle) | (hull_low < HULL_CONTACT)
+    # the plan's samples: nearest record
+    k_rec = np.clip(np.rint((plan.t + settle_s) / h).astype(int), 0, len(tau) - 1)
+    # slip: per leg, over every interval the plan has it standing (on the record clock)
+    run = tau >= 0
+    k_of = np.clip(np.searchsorted(plan.t, tau, side="right") - 1, 0, len(plan.t) - 1)
+    stand = plan.contact[k_of] & run[:, None]
+    slip = np.zeros(NUM_LEGS)
+    for leg in range(NUM_LEGS):
+        s = stand[:, leg]
+        starts = np.flatnonzero(s & ~np.r_[False, s[:-1]])
+        ends = np.flatnonzero(s & ~np.r_[s[1:], False])
+        for a, b in zip(starts, ends):
+            d = np.linalg.norm(feet[a:b + 1, leg, :2] - feet[a, leg, :2], axis=-1)
+            slip[leg] = max(slip[leg], float(d.max()))
+    # errors at the plan's samples
+    Rp = _quat_matrix(_rpy_quat(plan.body_pose[:, 3:]), np)
+    Rs = R[k_rec]
+    rel = np.einsum("kji,kjl->kil", Rp, Rs)
+    ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+    body_pose = np.concatenate([p[k_rec], rpy[k_rec]], -1)
+    body_pose[:, 5] = plan.body_pose[:, 5] + _wrap(body_pose[:, 5] - plan.body_pose[:, 5])
+    return {
+        "t": plan.t, "body_pose": body_pose, "body_pose_plan": plan.body_pose,
+        "feet_ground": feet[k_rec], "feet_ground_plan": plan.feet_ground,
+        "contact_plan": plan.contact, "contact_force": touch[k_rec],
+        "tipped": np.bool_(tipped_t.any()), "slip_max": np.float64(slip.max()),
+        "slip_per_leg": slip,
+        "body_error_max": np.float64(np.linalg.norm(p[k_rec] - plan.body_pose[:, :3], axis=-1).max()),
+        "attitude_error_max": np.float64(ang.max()),
+        "roll_pitch_max": np.float64(np.abs(rpy[:, :2]).max()),
+        "hull_clearance_min": np.float64(hull_low.min()),
+        "record_t": tau, "record_body_pose": np.concatenate([p, rpy], -1),
+        "record_contact_force": touch,
+    }
+
+
+def _wrap(x):
+    return (x + np.pi) % (2 * np.pi) - np.pi
+
+
+def replay(model: ReplayModel, plans: list[Plan], backend: str = "auto", settle_s: float = 1.0,
+           hold_steps: int = HOLD_STEPS, tip_angle: float = TIP_ANGLE, log=None) -> list[dict]:
+    """Replay ``plans`` (one world each, all in one batch) on ``backend``; a dict of outputs per
+    world (see the module docstring; ``t``, ``body_pose``, ``body_pose_plan``, ``feet_ground``,
+    ``contact_force``, ``tipped``, ``slip_max``, ``body_error_max``, ``attitude_error_max`` …).
+
+    Worlds of different durations run together; each is judged over its own run."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend = {backend!r}: expected one of {list(BACKENDS)}")
+    if backend == "auto":
+        backend = auto_backend()
+    if not plans:
+        raise ValueError("replay needs at least one plan")
+    hold = int(hold_steps)
+    h = model.dt * hold
+    n_chunks = int(math.ceil((settle_s + max(p.duration for p in plans)) / h)) + 1
+    ctrl = _ctrl_table(model, plans, settle_s, n_chunks * hold)
+    qpos0 = np.stack([model.initial_qpos(p) for p in plans])
+    speed = np.array([p.current_speed for p in plans])
+    direction = np.array([p.current_direction for p in plans])
+    loop = _mujoco_loop if backend == "mujoco" else _mjx_loop
+    qpos, touch = loop(model, qpos0, ctrl, speed, direction, hold, n_chunks, log)
+    out = []
+    for w, pl in enumerate(plans):
+        v = _verdicts(model, pl, qpos[:, w], touch[:, w], settle_s, hold, tip_angle)
+        v["backend"] = backend
+        out.append(v)
+    return out

@@ -1,0 +1,169 @@
+"""How often is the static verdict right? Replay sets of a finished sweep under physics.
+
+:func:`validate_sweep` picks ``n`` parameter sets of a sweep, stratified over its gaits and, within
+each gait, half statically feasible and half infeasible (infeasible but reachable: a set whose
+feet the IK cannot place has no motion to replay; the unreachable ones are counted, not
+replayed). Each set is planned as a run of ``cycles`` cycles of its gait (the first starts from
+standstill on the planned start pose, the rest are steady), its static verdict is the sweep
+kernel's own (recomputed under the current the replay uses), and all runs are replayed in
+batches (:func:`crabgait_jax.replay.replay`). A set is **upset** when it tipped or a standing foot
+slipped more than ``slip_limit``; **stable** otherwise.
+
+The result: the confusion counts of {static feasible, infeasible} × {dynamically stable, upset},
+per gait as well, and per set the static margins beside the dynamic outcome, to see at what
+margin the static verdict starts to be wrong.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..physics.replay import SLIP_LIMIT, ReplayModel, plan_from_run, replay
+
+__all__ = ["pick_sets", "validate_sweep", "CONFUSION_KEYS"]
+
+CONFUSION_KEYS = ("feasible_stable", "feasible_upset", "infeasible_stable", "infeasible_upset")
+
+
+def pick_sets(cfg, store, n: int, seed: int = 0):
+    """``[(gait index, set index, stored feasible)]``: ``n`` sets spread evenly over the gaits,
+    half feasible and half reachable-infeasible within each (the other pool fills a short one),
+    drawn with a fixed seed; plus the count of unreachable sets per gait (never picked)."""
+    rng = np.random.default_rng(seed)
+    G = len(cfg.gaits)
+    per = [n // G + (1 if g < n % G else 0) for g in range(G)]
+    picks, unreachable = [], {}
+    for gi, k in enumerate(per):
+        m = store.read_gait(gi, ("feasible", "reachable"))
+        feas = np.asarray(m["feasible"], bool)
+        reach = np.asarray(m["reachable"], bool)
+        unreachable[cfg.gaits[gi]] = int((~reach).sum())
+        pools = [np.flatnonzero(feas), np.flatnonzero(~feas & reach)]
+        want = [k - k // 2, k // 2]
+        for a, b in ((0, 1), (1, 0)):
+            if want[a] > pools[a].size:
+                want[b] += want[a] - pools[a].size
+                want[a] = pools[a].size
+        want = [min(w, p.size) for w, p in zip(want, pools)]
+        for pool, w, f in zip(pools, want, (True, False)):
+            for i in np.sort(rng.choice(pool, size=w, replace=False)) if w else ():
+                picks.append((gi, int(i), f))
+    return picks, unreachable
+
+
+def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycles: int = 2,
+                   seed: int = 0, slip_limit: float = SLIP_LIMIT, batch: int = 64,
+                   settle_s: float = 1.0, log=None) -> tuple[dict, dict]:
+    """Validate ``n`` sets of the finished sweep in ``sweep_dir``; ``current`` = (speed m/s,
+    direction rad) replaces the sweep's own current (static verdicts recomputed under it).
+    Returns (the ``validation.json`` dict, the ``validation.npz`` arrays)."""
+
+    from ..model.dynamics import load_dynamics
+    from ..engine.params import to_model
+    from ..model.robot import load_robot
+    from ..engine.run import Segment, simulate_run
+    from ..sweep import evaluate_sets, open_finished, set_values
+
+    log = log or (lambda s: None)
+    t0 = time.perf_counter()
+    cfg, store, _ = open_finished(sweep_dir)
+    picks, unreachable = pick_sets(cfg, store, n, seed)
+    if not picks:
+        raise ValueError("no set to validate: the sweep has no reachable set")
+    robot = load_robot(cfg.robot)
+    robot_plan = robot.astype(cfg.dtype)  # planned in the sweep's precision
+    rows = []  # per pick: gait, index, values, static metrics, plan
+    for gi in range(len(cfg.gaits)):
+        mine = [p for p in picks if p[0] == gi]
+        if not mine:
+            continue
+        idx = np.array([p[1] for p in mine])
+        full = set_values(cfg, idx)
+        if current is not None:
+            full["current_speed"][:] = current[0]
+            full["current_direction"][:] = current[1]
+        static = evaluate_sets(cfg, gi, full)
+        for j, (g, i, stored) in enumerate(mine):
+            one = {k: np.asarray(v[j], cfg.dtype) for k, v in full.items()}
+            gp, cur = to_model(one, np.dtype(cfg.dtype))
+            res = simulate_run(robot_plan, [Segment("walk", gp, cfg.gaits[gi], cfg.motion, cycles)],
+                               cfg.samples_per_phase, cur)
+            plan = plan_from_run(res.arrays, (float(full["current_speed"][j]),
+                                              float(full["current_direction"][j])))
+            rows.append(dict(gait=gi, index=i, stored_feasible=stored,
+                             values={k: float(v[j]) for k, v in full.items()},
+                             static={k: np.asarray(v[j]) for k, v in static.items()},
+                             plan=plan))
+        log(f"planned {len(mine)} sets of gait {cfg.gaits[gi]}")
+    t_plan = time.perf_counter() - t0
+    model = ReplayModel(robot, load_dynamics(cfg.robot))
+    dyn = []
+    t1 = time.perf_counter()
+    for lo in range(0, len(rows), batch):
+        part = rows[lo:lo + batch]
+        dyn += replay(model, [r["plan"] for r in part], backend, settle_s=settle_s)
+        log(f"replayed {min(lo + batch, len(rows))} of {len(rows)} sets")
+    t_replay = time.perf_counter() - t1
+    sim_s = sum(settle_s + r["plan"].duration for r in rows)
+    feas = np.array([bool(r["static"]["feasible"]) for r in rows])
+    tipped = np.array([bool(d["tipped"]) for d in dyn])
+    slip = np.array([float(d["slip_max"]) for d in dyn])
+    upset = tipped | (slip > slip_limit)
+    gidx = np.array([r["gait"] for r in rows])
+
+    def confusion(sel):
+        return {"feasible_stable": int((sel & feas & ~upset).sum()),
+                "feasible_upset": int((sel & feas & upset).sum()),
+                "infeasible_stable": int((sel & ~feas & ~upset).sum()),
+                "infeasible_upset": int((sel & ~feas & upset).sum())}
+
+    conf = confusion(np.ones(len(rows), bool))
+    margins = {k: np.array([float(r["static"][k]) for r in rows])
+               for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "nesm_min", "speed",
+                         "joint_speed_ratio")}
+    within = np.array([bool(r["static"]["within_limits"]) for r in rows])
+    # why a set is statically infeasible (a set may fail several criteria); the replay's servos
+    # have no speed limit, so a set infeasible for joint speed alone says nothing about stability
+    margin_fail = (margins["ssm_min"] <= 0) | (margins["ssm_fluid_min"] <= 0)
+    speed_fail = margins["joint_speed_ratio"] > 1.0
+    because = {"margin": int((~feas & margin_fail).sum()), "joint_speed": int((~feas & speed_fail).sum()),
+               "joint_speed_only": int((~feas & speed_fail & ~margin_fail & within).sum()),
+               "joint_limits": int((~feas & ~within).sum())}
+    wrong_feasible = feas & upset
+    summary = {
+        "n": len(rows), "requested": int(n), "confusion": conf,
+        "agreement": float(((feas & ~upset) | (~feas & upset)).mean()),
+        "static_feasible_upset_rate": float(wrong_feasible.sum() / max(feas.sum(), 1)),
+        "per_gait": {g: {**confusion(gidx == gi), "n": int((gidx == gi).sum())}
+                     for gi, g in enumerate(cfg.gaits)},
+        "upset_reasons": {"tipped": int(tipped.sum()), "slipped_only": int((~tipped & (slip > slip_limit)).sum())},
+        "infeasible_because": because,
+        "margin_infeasible": {"stable": int((margin_fail & ~upset).sum()),
+                              "upset": int((margin_fail & upset).sum())},
+        "largest_margin_upset": {k: (float(margins[k][wrong_feasible].max()) if wrong_feasible.any() else None)
+                                 for k in ("ssm_fluid_min", "nesm_fluid_min")},
+        "unreachable_not_replayed": unreachable,
+        "backend": dyn[0]["backend"], "slip_limit_m": slip_limit, "cycles": cycles, "seed": seed,
+        "settle_s": settle_s,
+        "current": None if current is None else {"speed": current[0], "direction_rad": current[1]},
+        "sweep": str(sweep_dir), "sweep_file": cfg.file,
+        "timing": {"plan_s": t_plan, "replay_s": t_replay, "simulated_s": sim_s,
+                   "sim_s_per_wall_s": sim_s / max(t_replay, 1e-9)},
+    }
+    arrays = {
+        "gait": gidx, "gait_names": np.array(cfg.gaits), "index": np.array([r["index"] for r in rows]),
+        "static_feasible": feas, "stored_feasible": np.array([r["stored_feasible"] for r in rows]),
+        "within_limits": within, "margin_infeasible": margin_fail,
+        **margins,
+        "slip_max": slip, "tipped": tipped, "upset": upset,
+        "body_error_max": np.array([float(d["body_error_max"]) for d in dyn]),
+        "attitude_error_max": np.array([float(d["attitude_error_max"]) for d in dyn]),
+        "roll_pitch_max": np.array([float(d["roll_pitch_max"]) for d in dyn]),
+        "current_speed": np.array([r["values"]["current_speed"] for r in rows]),
+        "current_direction": np.array([r["values"]["current_direction"] for r in rows]),
+    }
+    for a in cfg.axes:
+        arrays[a.canonical] = np.array([r["values"][a.canonical] for r in rows])
+    return summary, arrays

@@ -1,0 +1,108 @@
+"""What a finished sweep reports: the best feasible set per gait, the table the CLI prints, and
+the maps it draws (heatmaps, Pareto front)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .config import SweepConfig
+
+
+def _best_of(cfg: SweepConfig, gi: int, m: dict) -> dict | None:
+    """The fastest feasible set of gait ``gi``'s metrics ``m`` (flat ``(M,)``; ties: the larger
+    ssm_fluid_min, then the later set); ``index`` counts over all gaits, as in results.npz."""
+    from .store import sets_for
+
+    sel = np.flatnonzero(np.asarray(m["feasible"], bool))
+    if sel.size == 0:
+        return None
+    key = np.lexsort((np.asarray(m["ssm_fluid_min"])[sel], np.asarray(m["speed"])[sel]))
+    j = int(sel[key[-1]])
+    entry = {a.name: float(sets_for(cfg, j, j + 1)[a.name][0]) for a in cfg.axes}
+    entry.update({k: float(m[k][j]) for k in ("speed", "ssm_min", "ssm_fluid_min", "nesm_min",
+                                              "force_angle_min", "joint_speed_max", "nesm_fluid_min")})
+    entry["index"] = gi * cfg.per_gait + j
+    return entry
+
+
+_FRONT_IN_MAPS = 4.5  # the Pareto front's drawing in heatmaps (measured on the default sweep)
+
+
+def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict | None = None):
+    """Heatmaps of every margin over each pair of grid axes per gait (the best over the other
+    axes, infeasible cells grey) and the Pareto fronts, read from the results store one gait at
+    a time (``metrics``: ``{gait: {metric: (M,)}}`` already read from it, as the sweep has them
+    for results.npz). ``workers``: a :class:`crabgait_jax.viz.plot_worker.PlotWorkers` to draw them
+    on (the maps split between its processes, the front with the first share), else drawn here."""
+    hm = out / "heatmaps"
+    jobs = []
+    hm.mkdir(exist_ok=True)
+    grid_axes = [a for a in cfg.axes if a.values is not None and len(a.values) > 1] \
+        if cfg.sampling == "grid" else []
+    margins = ("ssm_fluid_min", "ssm_min", "nesm_min", "nesm_fluid_min", "force_angle_min")
+    groups = {}
+    for gi, g in enumerate(cfg.gaits):
+        m = metrics[g] if metrics is not None else store.read_gait(gi, ("feasible", "speed") + margins)
+        feas_flat = np.asarray(m["feasible"], bool)
+        groups[g] = (np.asarray(m["speed"])[feas_flat], np.asarray(m["ssm_fluid_min"])[feas_flat])
+        if not grid_axes:
+            continue
+        shape = tuple(len(a.values) for a in cfg.axes)
+        feas = feas_flat.reshape(shape)
+        for i in range(len(grid_axes)):
+            for j in range(i + 1, len(grid_axes)):
+                ax_i = cfg.axes.index(grid_axes[i])
+                ax_j = cfg.axes.index(grid_axes[j])
+                other = tuple(k for k in range(len(shape)) if k not in (ax_i, ax_j))
+                for mname in margins:
+                    v = np.asarray(m[mname]).reshape(shape)
+                    vm = np.where(feas, v, -np.inf)
+                    best = np.max(vm, axis=other) if other else vm
+                    ok = np.isfinite(best)
+                    z = np.where(ok, best, np.max(v, axis=other) if other else v)
+                    z = np.moveaxis(z, 0, 1) if ax_i < ax_j else z  # rows: axis j, cols: axis i
+                    okz = np.moveaxis(ok, 0, 1) if ax_i < ax_j else ok
+                    unit = "rad" if mname == "force_angle_min" else "m"
+                    jobs.append(dict(
+                        path=hm / f"{g}_{mname}_{grid_axes[i].name}_vs_{grid_axes[j].name}.png",
+                        x=np.asarray(grid_axes[i].values), y=np.asarray(grid_axes[j].values), z=z,
+                        xlabel=grid_axes[i].name, ylabel=grid_axes[j].name,
+                        title=f"{g}: {mname}" + (" (best over other axes)" if other else "")
+                        + ", infeasible grey", mask=okz, zlabel=f"{mname} [{unit}]", cmap="RdYlGn"))
+    front = ("pareto", (out / "pareto.png", groups), {"title": "Feasible sets: speed vs fluid stability margin"})
+    if workers is not None and workers.procs:
+        # contiguous shares, one per worker (each renders a grid's shared frame once); the front
+        # goes to the first, which draws that many maps fewer (the default sweep's front: 0.17 s,
+        # its maps ≈ 0.038 s each)
+        n_w, n = len(workers.procs), len(jobs)
+        cuts = np.clip(np.arange(n_w + 1) * (n + _FRONT_IN_MAPS) / n_w - _FRONT_IN_MAPS, 0, n)
+        cuts = cuts.round().astype(int)
+        shares = [jobs[a:b] for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+        workers.run([("heatmaps", (sh,), {}) for sh in shares] + [front])
+        return
+    from ..viz.plots import heatmaps, pareto
+
+    heatmaps(jobs)
+    pareto(*front[1], **front[2])
+
+
+def format_best_table(summary: dict) -> str:
+    rows = ["gait  feasible  best speed [m/s]  ssm_min [m]  ssm_fluid_min [m]  nesm_min [m]  "
+            "nesm_fluid_min [m]  parameters"]
+    for g, b in summary["best_feasible"].items():
+        n = summary["feasible_count"][g]
+        if b is None:
+            rows.append(f"{g:<5} {n:>8}  (no feasible set)")
+            continue
+        extras = ", ".join(f"{k}={v:.4g}" for k, v in b.items()
+                           if k not in ("speed", "ssm_min", "ssm_fluid_min", "nesm_min",
+                                        "force_angle_min", "joint_speed_max", "index",
+                                        "nesm_fluid_min"))
+        rows.append(f"{g:<5} {n:>8}  {b['speed']:>16.4f}  {b['ssm_min']:>11.3f}  "
+                    f"{b['ssm_fluid_min']:>17.3f}  {b['nesm_min']:>12.3f}  "
+                    f"{b.get('nesm_fluid_min', float('nan')):>18.3f}  {extras}")
+    return "\n".join(rows)

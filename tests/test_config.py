@@ -190,3 +190,16 @@ def test_property_every_in_range_robot_is_finite_everywhere():
         assert not bad, (bad, float(robot.body_mass), float(robot.water_density))
 
     check()
+
+
+def test_axis_labels_name_their_units():
+    """Heatmap axes and store coordinates say what they are in: the config's units."""
+    from crabgait_jax.engine.params import PARAMS, axis_label, config_unit, long_name
+
+    assert axis_label("stride") == "stride [m]" and axis_label("body_height") == "body height [m]"
+    assert axis_label("current_direction_deg") == "current direction [deg]"
+    assert axis_label("turn") == "turn [rad]" and axis_label("period") == "period [s]"
+    assert config_unit("pitch_deg") == "deg" and config_unit("current_speed") == "m/s"
+    assert config_unit("no_such") == "" and axis_label("no_such") == "no such"
+    for name, spec in PARAMS.items():
+        assert axis_label(name).endswith(f"[{spec.unit}]") and long_name(name) == spec.doc

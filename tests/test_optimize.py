@@ -295,3 +295,25 @@ def test_cli_outputs(tmp_path):
     p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "optimize", str(bad), "--out",
                         str(tmp_path / "b")], capture_output=True, text=True)
     assert p.returncode == 2 and "starts = 0" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_without_matplotlib_the_results_are_written_and_the_plot_is_skipped(tmp_path, monkeypatch, capsys):
+    """As ``crabgait sweep`` does: a missing plots extra costs the picture, not the results (the
+    optimiser's exit code is its verdict's, the skip one line on stderr)."""
+    from crabgait_jax import cli
+    from crabgait_jax.sweep import driver
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+    monkeypatch.delitem(sys.modules, "crabgait_jax.viz.plots", raising=False)
+    monkeypatch.setattr(driver, "default_plot_workers", lambda: 0)
+    import crabgait_jax.sweep as sweep_pkg
+    monkeypatch.setattr(sweep_pkg, "default_plot_workers", lambda: 0)
+    cfg = tmp_path / "o.toml"
+    cfg.write_text((config_dir() / "optimize" / "smoke.toml").read_text().replace("steps = 60", "steps = 3"))
+    rc = cli.main(["optimize", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
+    out, err = capsys.readouterr()
+    assert rc in (0, 1)
+    assert "convergence plot skipped: plotting needs matplotlib" in err and "crabgait_jax[plots]" in err
+    assert (tmp_path / "o" / "best.json").is_file() and (tmp_path / "o" / "history.npz").is_file()
+    assert (tmp_path / "o" / "best_3c.npz").is_file() and not (tmp_path / "o" / "convergence.png").exists()
+    assert "convergence.png" not in out

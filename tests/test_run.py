@@ -206,7 +206,8 @@ def test_stored_run_programs_give_the_plain_jit_bits(robot, monkeypatch):
     import jax
     import jax.numpy as jnp
 
-    from crabgait_jax import kernel_store, run
+    from crabgait_jax.compile import kernel_store
+    from crabgait_jax.engine import run
 
     segs = [Segment("posture", gait_params(posture=(0.02, -0.03, 0.05, 0.01, 0.0, -0.02))),
             Segment("walk", gait_params(stride=(0.25, 0.05)), "4c"),

@@ -373,6 +373,16 @@ def test_store_is_a_labelled_dataset(tmp_path):
     assert dict(dr.sizes) == {"gait": 2, "sample": 9}
     assert "stride" in dr.coords and dr.stride.dims == ("sample",)
     np.testing.assert_array_equal(dr.stride.values, _results(tmp_path / "r")["stride"][:9])
+    # CF attributes, so that xarray labels its plots: every variable and coordinate
+    for d in (ds, dr):
+        for k in METRICS:
+            assert d[k].attrs["long_name"] and d[k].attrs["units"], k
+        assert d.ssm_fluid_min.attrs["units"] == "m" and d.speed.attrs["units"] == "m/s"
+        assert d.force_angle_min.attrs["units"] == "rad" and d.feasible.attrs["units"] == "1"
+        assert d.stride.attrs == {"units": "m", "long_name": "stride length per cycle"}
+        assert d.gait.attrs["long_name"].startswith("gait")
+    assert dr.pitch_deg.attrs["units"] == "deg" and "pitch" in dr.pitch_deg.attrs["long_name"]
+    assert ds.body_height.attrs["units"] == "m"
 
 
 def _flip_one_byte(path):

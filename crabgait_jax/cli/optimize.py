@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import os
+import sys
+
 from ..io.atomic import savez, write_text
+from ..io.optional import MissingExtra
 from .common import _common, _out_dir, _setup_jax
 
 
 def cmd_optimize(args) -> int:
     from ..viz.plot_worker import PlotWorkers
-    from ..optimize.loop import load_optimize_config
+    from ..optimize import load_optimize_config
     from ..sweep import default_plot_workers
 
     cfg = load_optimize_config(args.config)
@@ -24,14 +27,18 @@ def cmd_optimize(args) -> int:
         print(f"optimize {cfg.file}: {cfg.objective} on {cfg.margin}, {len(cfg.gaits)} gait(s), "
               f"{cfg.starts} starts x {cfg.steps} steps ({cfg.optimizer}, {cfg.schedule} lr "
               f"{cfg.learning_rate}) -> {out}", flush=True)
-        code = _optimize_gaits(cfg, out, log, workers)
-    print(f"wrote {out / 'best.json'}, history.npz, convergence.png, best_<gait>.npz")
+        code, skipped = _optimize_gaits(cfg, out, log, workers)
+    if skipped:
+        print(f"crabgait optimize: {skipped}", file=sys.stderr)
+    print(f"wrote {out / 'best.json'}, history.npz, " + ("" if skipped else "convergence.png, ")
+          + "best_<gait>.npz")
     return code
 
 
 def _optimize_gaits(cfg, out, log, workers) -> int:
     """:func:`cmd_optimize`'s work: each gait's optimisation and run file, then ``best.json``,
-    ``history.npz`` and the convergence plot (by ``workers``, beside the files); the exit code."""
+    ``history.npz`` and the convergence plot (by ``workers``, beside the files); the exit code and
+    ``None``, or why the plot was skipped (a missing extra: the results stand without it)."""
     from ..compile.threads import in_thread
     from ..optimize.loop import optimize_gait
     from ..io.provenance import provenance, to_json
@@ -66,8 +73,12 @@ def _optimize_gaits(cfg, out, log, workers) -> int:
     best = {"results": results, **provenance(cfg.canonical())}
     write_text(out / "best.json", to_json(best))
     savez(out / "history.npz", **hist)
-    drawn.result()
-    return 0 if all(r["feasible"] for r in results.values()) else 1
+    try:
+        drawn.result()
+        skipped = None
+    except MissingExtra as e:
+        skipped = f"convergence plot skipped: {e}"
+    return (0 if all(r["feasible"] for r in results.values()) else 1), skipped
 
 
 def register(sub):

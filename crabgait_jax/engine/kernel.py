@@ -25,6 +25,22 @@ RESULT_METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_
                   "longitudinal_min", "reachable", "within_limits", "joint_speed_max",
                   "joint_speed_ratio", "ik_residual_max", "feasible", "nesm_fluid_min")
 _BOOL_METRICS = ("reachable", "within_limits", "feasible")
+# every result metric's unit and meaning (the store's CF attributes, the plots' labels)
+METRIC_INFO = {
+    "speed": ("m/s", "mean walking speed over the cycle"),
+    "ssm_min": ("m", "static stability margin (McGhee-Frank), cycle minimum"),
+    "ssm_fluid_min": ("m", "fluid static stability margin (gravity, buoyancy and drag), cycle minimum"),
+    "nesm_min": ("m", "normalised energy stability margin of the weight (dry), cycle minimum"),
+    "force_angle_min": ("rad", "force-angle stability margin, cycle minimum"),
+    "longitudinal_min": ("m", "longitudinal stability margin along the motion, cycle minimum"),
+    "reachable": ("1", "the IK reaches every sample of the cycle"),
+    "within_limits": ("1", "every joint within its limits at every sample"),
+    "joint_speed_max": ("rad/s", "largest joint speed over the cycle"),
+    "joint_speed_ratio": ("1", "largest joint speed relative to its limit"),
+    "ik_residual_max": ("m", "largest IK position residual over the cycle"),
+    "feasible": ("1", "feasible: reachable, within the joint and speed limits, ssm_min and ssm_fluid_min > 0"),
+    "nesm_fluid_min": ("m", "energy stability margin under water (gravity, buoyancy, drag), cycle minimum"),
+}
 PROGRAMS = ("auto", "shared", "per_gait")  # the ``kernel`` key of sweep and optimiser configs
 
 

@@ -19,7 +19,8 @@ from ..model.loads import Current
 from ..gait.trajectory import GaitParams
 
 __all__ = ["ParamSpec", "PARAMS", "canonical_name", "to_model", "defaults", "check_value",
-           "read_values", "known_names", "resolve_name", "from_model"]
+           "read_values", "known_names", "resolve_name", "from_model", "config_unit", "axis_label",
+           "long_name"]
 
 
 class ParamSpec(NamedTuple):
@@ -62,6 +63,29 @@ def canonical_name(name: str) -> tuple[str, float] | None:
     if name.endswith("_deg") and name[:-4] in PARAMS and PARAMS[name[:-4]].angle:
         return name[:-4], math.pi / 180.0
     return None
+
+
+def config_unit(name: str) -> str:
+    """The unit of a parameter as a config writes it: ``"deg"`` for a ``_deg`` alias, else its SI
+    unit (``""`` for an unknown name)."""
+    if name.endswith("_deg") and name[:-4] in PARAMS:
+        return "deg"
+    spec = PARAMS.get(name)
+    return spec.unit if spec is not None else ""
+
+
+def axis_label(name: str) -> str:
+    """``"stride [m]"``, ``"body height [m]"``, ``"current direction [deg]"``: a parameter in words
+    with its config unit."""
+    base = (name[:-4] if name.endswith("_deg") and name[:-4] in PARAMS else name).replace("_", " ")
+    unit = config_unit(name)
+    return f"{base} [{unit}]" if unit else base
+
+
+def long_name(name: str) -> str:
+    """What a parameter (or its ``_deg`` alias) is, in words."""
+    cn = canonical_name(name)
+    return PARAMS[cn[0]].doc if cn else name
 
 
 def known_names() -> list[str]:

@@ -97,88 +97,97 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     if not segments:
         raise ValueError("a run needs at least one segment")
     names = gait_names(gaits_path)
-    n = samples_per_phase
     dtype = segments[0].params.period.dtype
-    # (host arrays and NumPy arithmetic between the stored programs: an eager jnp operation
-    # compiles a small program of its own in every process, ≈ 15 ms each)
-    zeros = lambda *shape: np.zeros(shape, dtype)  # noqa: E731
-    cur = cur or Current(zeros(), zeros())
-    first = segments[0]
-    p0 = first.params
-    state = dict(xy=zeros(2), yaw=zeros(), h=p0.body_height,
-                 posture=p0.posture if first.kind == "walk" else zeros(6),
-                 centre=p0.centre)
-    if first.kind == "walk":
-        kin0 = _walk_cycle(robot, get_schedule(first.gait, first.motion, gaits_path), p0, n,
-                           state["xy"], state["yaw"], zeros(6, 3), np.True_)
-        feet0 = np.array(kin0["feet_ground"])[0]
-        feet0[:, 2] = 0.0
-        state["feet"] = feet0
-    else:
-        state["feet"] = nominal_footprint(robot).astype(dtype)
-
-    chunks, t0 = [], 0.0
-    dirs = []
-
-    def emit(kin, gait_idx, seg_idx, phase, contact, direction):
-        nonlocal t0
-        k = kin["t"].shape[0]
-        chunks.append(dict(t=np.asarray(kin["t"]) + t0, gait=np.full(k, gait_idx),
-                           segment=np.full(k, seg_idx), phase=phase, contact=contact,
-                           feet_ground=np.asarray(kin["feet_ground"]),
-                           feet_body=np.asarray(kin["feet_body"]),
-                           body_pose=np.asarray(kin["body_pose"])))
-        dirs.append(np.broadcast_to(np.asarray(direction), (k, 2)))
-
-    def posture_to(seg_idx, prm):
-        nonlocal t0
-        kin = _posture_phase(n, prm.period, state["xy"], state["yaw"], state["h"], prm.body_height,
-                             state["posture"], prm.posture,
-                             state["centre"], prm.centre, state["feet"])
-        heading = np.array([np.cos(float(state["yaw"])), np.sin(float(state["yaw"]))])
-        emit(kin, -1, seg_idx, np.full(n, -1), np.ones((n, 6), bool), heading)
-        t0 += float(prm.period)
-        state.update(h=prm.body_height, posture=prm.posture, centre=prm.centre)
-
+    cur = cur or Current(np.zeros((), dtype), np.zeros((), dtype))
+    b = _RunBuilder(robot, segments[0], samples_per_phase, gaits_path)
     for si, seg in enumerate(segments):
         prm = seg.params
         if seg.kind == "posture":
-            posture_to(si, prm)
+            b.posture_to(si, prm)
             continue
         if seg.kind != "walk":
             raise ValueError(f"segments[{si + 1}].kind = {seg.kind!r}: expected 'walk' or 'posture'")
-        changed = any(not np.allclose(np.asarray(state[k]), np.asarray(v), atol=1e-12)
-                      for k, v in (("h", prm.body_height), ("posture", prm.posture),
-                                   ("centre", prm.centre)))
-        if changed:
-            posture_to(si, prm)
-        sched = get_schedule(seg.gait, seg.motion, gaits_path)
-        tabs = cycle_tables(sched, n)
-        gi = names.index(seg.gait)
-        for _ in range(seg.cycles):
-            kin = _walk_cycle(robot, sched, prm, n, state["xy"], state["yaw"], state["feet"], np.False_)
-            direction = np.asarray(_direction(prm, np.asarray(kin["body_pose"])[:, 5]
-                                              - np.asarray(prm.posture)[2]))
-            emit(kin, gi, si, tabs.phase.copy(), tabs.contact.copy(), direction)
-            t0 += float(prm.period) * sched.num_phases
-            state.update(xy=kin["walk_xy"], yaw=kin["walk_yaw"], feet=kin["feet"])
-
-    # the final sample: every foot down, the state reached
-    end = _posture_phase(1, np.ones((), dtype), state["xy"], state["yaw"], state["h"], state["h"],
-                         state["posture"], state["posture"], state["centre"], state["centre"],
-                         state["feet"])
-    emit(end, chunks[-1]["gait"][-1], len(segments) - 1, np.full(1, chunks[-1]["phase"][-1]),
-         np.ones((1, 6), bool), dirs[-1][-1])
-
-    arr = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+        b.walk(si, seg, names.index(seg.gait))
+    b.end(len(segments) - 1)
+    arr = {k: np.concatenate([c[k] for c in b.chunks]) for k in b.chunks[0]}
     res = _trajectory_ik(robot, arr["feet_body"], ik)
     arr["q"] = np.asarray(res.q)
     arr["reachable"] = np.asarray(res.reachable)
     arr["ik_residual"] = np.asarray(res.residual)
     m = _margins(robot, arr["q"], arr["body_pose"], arr["feet_ground"], arr["contact"], cur,
-                 np.concatenate(dirs))
+                 np.concatenate(b.dirs))
     arr.update({k: np.asarray(v) for k, v in m.items()})
     return RunResult(arr, names, segments)
+
+
+class _RunBuilder:
+    """The samples of a run, segment after segment, and the state the segments share (walking
+    frame, body height, posture, rotation centre, the feet on the ground): host arrays and NumPy
+    arithmetic between the stored programs (an eager jnp operation compiles a small program of
+    its own in every process, ≈ 15 ms each)."""
+
+    def __init__(self, robot: Robot, first: Segment, n: int, gaits_path):
+        self.robot, self.n, self.gaits_path = robot, n, gaits_path
+        self.dtype = first.params.period.dtype
+        zeros = lambda *shape: np.zeros(shape, self.dtype)  # noqa: E731
+        p0 = first.params
+        self.state = dict(xy=zeros(2), yaw=zeros(), h=p0.body_height,
+                          posture=p0.posture if first.kind == "walk" else zeros(6), centre=p0.centre)
+        if first.kind == "walk":
+            kin0 = _walk_cycle(robot, get_schedule(first.gait, first.motion, gaits_path), p0, n,
+                               self.state["xy"], self.state["yaw"], zeros(6, 3), np.True_)
+            feet0 = np.array(kin0["feet_ground"])[0]
+            feet0[:, 2] = 0.0
+            self.state["feet"] = feet0
+        else:
+            self.state["feet"] = nominal_footprint(robot).astype(self.dtype)
+        self.chunks, self.dirs, self.t0 = [], [], 0.0
+
+    def emit(self, kin, gait_idx, seg_idx, phase, contact, direction):
+        k = kin["t"].shape[0]
+        self.chunks.append(dict(t=np.asarray(kin["t"]) + self.t0, gait=np.full(k, gait_idx),
+                                segment=np.full(k, seg_idx), phase=phase, contact=contact,
+                                feet_ground=np.asarray(kin["feet_ground"]),
+                                feet_body=np.asarray(kin["feet_body"]),
+                                body_pose=np.asarray(kin["body_pose"])))
+        self.dirs.append(np.broadcast_to(np.asarray(direction), (k, 2)))
+
+    def posture_to(self, seg_idx, prm):
+        """A one-period posture phase from the state's posture, height and centre to ``prm``'s."""
+        st, n = self.state, self.n
+        kin = _posture_phase(n, prm.period, st["xy"], st["yaw"], st["h"], prm.body_height,
+                             st["posture"], prm.posture, st["centre"], prm.centre, st["feet"])
+        heading = np.array([np.cos(float(st["yaw"])), np.sin(float(st["yaw"]))])
+        self.emit(kin, -1, seg_idx, np.full(n, -1), np.ones((n, 6), bool), heading)
+        self.t0 += float(prm.period)
+        st.update(h=prm.body_height, posture=prm.posture, centre=prm.centre)
+
+    def walk(self, seg_idx, seg: Segment, gait_idx: int):
+        """A walking segment's cycles, after a posture phase where its height, posture or centre
+        differ from the state's (the transition through the shared control variables)."""
+        st, prm, n = self.state, seg.params, self.n
+        changed = any(not np.allclose(np.asarray(st[k]), np.asarray(v), atol=1e-12)
+                      for k, v in (("h", prm.body_height), ("posture", prm.posture),
+                                   ("centre", prm.centre)))
+        if changed:
+            self.posture_to(seg_idx, prm)
+        sched = get_schedule(seg.gait, seg.motion, self.gaits_path)
+        tabs = cycle_tables(sched, n)
+        for _ in range(seg.cycles):
+            kin = _walk_cycle(self.robot, sched, prm, n, st["xy"], st["yaw"], st["feet"], np.False_)
+            direction = np.asarray(_direction(prm, np.asarray(kin["body_pose"])[:, 5]
+                                              - np.asarray(prm.posture)[2]))
+            self.emit(kin, gait_idx, seg_idx, tabs.phase.copy(), tabs.contact.copy(), direction)
+            self.t0 += float(prm.period) * sched.num_phases
+            st.update(xy=kin["walk_xy"], yaw=kin["walk_yaw"], feet=kin["feet"])
+
+    def end(self, seg_idx):
+        """The final sample: every foot down, the state reached."""
+        st = self.state
+        end = _posture_phase(1, np.ones((), self.dtype), st["xy"], st["yaw"], st["h"], st["h"],
+                             st["posture"], st["posture"], st["centre"], st["centre"], st["feet"])
+        self.emit(end, self.chunks[-1]["gait"][-1], seg_idx, np.full(1, self.chunks[-1]["phase"][-1]),
+                  np.ones((1, 6), bool), self.dirs[-1][-1])
 
 
 # one compiled program each instead of dozens of op-by-op dispatches (each compiled on its first

@@ -10,12 +10,13 @@
   leg link is a cylinder in cross-flow (``½ ρ C_d D L |v⊥| v⊥``) at its mid-point. Crouching lowers
   the hull into slower water; pitching changes the area the current sees.
 
-The core works in the body frame B, where the leg points are computed: the mass- and
-volume-weighted sums are moved to G once, only the heights of the link mid-points are taken in G
-(for the profile), and the leg drag is summed in B and rotated once. The NumPy reference
-(``_numpy_ref.loads``) moves every point to G instead; a test holds the two together at any attitude.
-:func:`loads_soa` is the same model in structure-of-arrays form (one array per coordinate, the
-samples as the minor axis) for the sweep's batch-minor kernel; a test holds it to :func:`net_load`.
+One implementation, :func:`loads_soa`, in structure-of-arrays form (one array per coordinate,
+the samples as the minor axis), evaluated in the body frame B where the leg points are computed:
+the mass- and volume-weighted sums are moved to G once, only the heights of the link mid-points
+are taken in G (for the profile), and the leg drag is summed in B and rotated once.
+:func:`net_load` is its array-of-structures face, any batch shape. The NumPy reference
+(``crabgait_jax.bench.numpy_ref.loads``) moves every point to G instead; a test holds the two
+together at any attitude.
 
 Shapes: joint angles ``(..., 6, 4)``, body pose ``(..., 6)``; results ``(..., 3)``.
 """
@@ -23,17 +24,18 @@ Shapes: joint angles ``(..., 6, 4)``, body pose ``(..., 6)``; results ``(..., 3)
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from ..model.batching import batched, per_leg
+from ..compile.policy import keep, plain
+from ..model.batching import per_leg
 from ..model.fastmath import sin_cos
-from ..compile.policy import keep
-from ..model.kinematics import leg_points
+from ..model.kinematics import leg_points_soa
 from ..model.robot import Robot
-from ..model.spatial import mm, mv, rpy_matrix
+from ..model.spatial import rpy_matrix
 
 __all__ = ["Current", "current", "Loads", "net_load", "loads_soa", "current_at_height", "body_frame"]
 
@@ -101,72 +103,35 @@ def _hull_area(robot: Robot, dx, dy, dz):
 
 
 def _drag(rho, cd, area, v):
+    """Quadratic drag ``½ ρ C_d A |v| v`` of velocities ``v (..., 3)`` on areas ``(...)``."""
     speed = jnp.sqrt(jnp.sum(v * v, -1, keepdims=True) + 1e-24)
     return 0.5 * rho * cd * area[..., None] * speed * v
 
 
+@plain
 def net_load(robot: Robot, q, body_pose, cur: Current) -> Loads:
-    """Gravity + buoyancy + drag on the robot at joint angles ``q (..., 6, 4)`` and pose ``(..., 6)``.
+    """Gravity + buoyancy + drag on the robot at joint angles ``q (..., 6, 4)`` and pose ``(..., 6)``:
+    :class:`Loads` of ``(..., 3)`` fields (``tensor (..., 3, 3)``).
 
-    ``cur`` leaves broadcast against the batch dims of ``body_pose``.
+    ``cur`` leaves broadcast against the batch dims of ``body_pose``. The batch is flattened to
+    the samples axis of :func:`loads_soa` (one model for a sample and for the sweep's kernel).
     """
-    return Loads(*_net_load(robot, q, body_pose, cur.speed, cur.direction))
-
-
-@batched("(6,4),(6),(),()->(3),(3),(3),(3),(3),(3),(3,3)")
-def _net_load(robot: Robot, q, body_pose, speed, direction):
-    """Per-sample core, evaluated in the body frame B (the leg points never leave it): weighted
-    sums of link COMs are moved to G once, and the leg drag is summed in B and rotated once.
-    The same model as :func:`loads_soa` (the batch-minor kernel's), written for leading batch
-    dims (2.6 x faster under ``vmap`` than :func:`loads_soa` on ``(6,)`` arrays: measured)."""
+    q, body_pose = jnp.asarray(q), jnp.asarray(body_pose)
     dt = q.dtype
-    R, p = body_frame(body_pose)
-    origins, com_links_b = leg_points(robot, q)  # (6, 5, 3), (6, 4, 3) in B
-    m_links = robot.link_mass.astype(dt)
-    v_links = robot.link_volume.astype(dt)
-    m_tot = robot.body_mass + jnp.sum(m_links)
-    v_tot = robot.body_volume + jnp.sum(v_links)
-    com_b = (robot.body_mass * robot.body_com.astype(dt)
-             + jnp.sum(m_links[..., None] * com_links_b, (0, 1))) / m_tot
-    cob_b = (robot.body_volume * robot.body_cob.astype(dt)
-             + jnp.sum(v_links[..., None] * com_links_b, (0, 1))) / jnp.maximum(v_tot, 1e-12)
-    com, cob = mv(R, com_b) + p, mv(R, cob_b) + p
-    cop = mv(R, robot.body_cop.astype(dt)) + p
-    g, rho = robot.gravity, robot.water_density
-    zero = jnp.zeros((), dt)
-    f_grav = jnp.stack([zero, zero, -m_tot * g])
-    f_buoy = jnp.stack([zero, zero, rho * g * v_tot])
-    # the flow direction in B: d = Rᵀ (cos ψ, sin ψ, 0)
-    sd, cd = sin_cos(direction)
-    dx, dy, dz = (R[0, i] * cd + R[1, i] * sd for i in range(3))
-    # hull drag: projected box area along the flow, at the centre of pressure
-    v_body = _profile_speed(robot, speed, cop[2]) * jnp.stack([cd, sd, zero])
-    f_body = _drag(rho, robot.body_cd, _hull_area(robot, dx, dy, dz), v_body)
-    # leg drag, cylinders in cross-flow at link mid-points, in B: segment s, mid-point m (one
-    # (6, 4) array per coordinate), flow speed v(z_G(m)):
-    # v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
-    # f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)
-    ex, ey, ez = origins[..., 0], origins[..., 1], origins[..., 2]  # (6, 5)
-    sx, sy, sz = (c[:, 1:] - c[:, :-1] for c in (ex, ey, ez))
-    mx, my, mz = (0.5 * (c[:, 1:] + c[:, :-1]) for c in (ex, ey, ez))
-    z_g = R[2, 0] * mx + R[2, 1] * my + R[2, 2] * mz + p[2]
-    ss = sx * sx + sy * sy + sz * sz + 1e-24
-    ds = dx * sx + dy * sy + dz * sz
-    v_leg = _profile_speed(robot, speed, z_g)
-    c_leg = (0.5 * rho * robot.leg_cd * robot.leg_diameter) * v_leg * v_leg \
-        * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24)
-    k = ds / ss
-    fx, fy, fz = c_leg * (dx - k * sx), c_leg * (dy - k * sy), c_leg * (dz - k * sz)
-    f_leg = mv(R, jnp.stack([jnp.sum(fx), jnp.sum(fy), jnp.sum(fz)]))
-    m_leg_b = jnp.stack([jnp.sum(my * fz - mz * fy), jnp.sum(mz * fx - mx * fz), jnp.sum(mx * fy - my * fx)])
-    m_leg = mv(R, m_leg_b) + jnp.cross(p, f_leg)  # about G's origin
-    force = f_grav + f_buoy + f_body + f_leg
-    moment = jnp.cross(com, f_grav) + jnp.cross(cob, f_buoy) + jnp.cross(cop, f_body) + m_leg
-    # Σ p ⊗ F: the leg terms summed in B, Σ (R m + p) ⊗ (R f) = R (Σ m ⊗ f) Rᵀ + p ⊗ F_leg
-    x_b = jnp.stack([jnp.stack([jnp.sum(mi * fj) for fj in (fx, fy, fz)]) for mi in (mx, my, mz)])
-    tensor = (jnp.outer(com, f_grav) + jnp.outer(cob, f_buoy) + jnp.outer(cop, f_body)
-              + mm(mm(R, x_b), R.T) + jnp.outer(p, f_leg))
-    return force, moment, com, f_grav, f_buoy, f_body + f_leg, tensor
+    batch = jnp.broadcast_shapes(q.shape[:-2], body_pose.shape[:-1], jnp.shape(cur.speed),
+                                 jnp.shape(cur.direction))
+    n = math.prod(batch)
+    qf = jnp.broadcast_to(q, batch + (6, 4)).reshape(n, 6, 4)
+    pose = jnp.broadcast_to(body_pose, batch + (6,)).reshape(n, 6).astype(dt)
+    flat = lambda v: jnp.broadcast_to(jnp.asarray(v, dt), batch).reshape(n)  # noqa: E731
+    origins, coms = leg_points_soa(robot, qf)
+    R, p = body_frame(pose)
+    ld = loads_soa(robot, origins, coms, [[R[:, i, j] for j in range(3)] for i in range(3)],
+                   [p[:, i] for i in range(3)], flat(cur.speed), flat(cur.direction))
+    vec = lambda v: jnp.stack(v, -1).reshape(batch + (3,))  # noqa: E731
+    tensor = jnp.stack([jnp.stack(row, -1) for row in ld.tensor], -2).reshape(batch + (3, 3))
+    return Loads(vec(ld.force), vec(ld.moment), vec(ld.com), vec(ld.gravity), vec(ld.buoyancy),
+                 vec(ld.drag), tensor)
 
 
 def _legsum(x):

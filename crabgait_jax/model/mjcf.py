@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..model.robot import NUM_JOINTS, NUM_LEGS, Robot
+from ..model.spatial import quat_multiply, quat_x, quat_z
 
 from typing import TYPE_CHECKING
 
@@ -37,25 +38,6 @@ def site_names() -> list[str]:
 
 def _f(x) -> str:
     return " ".join(repr(float(v)) for v in np.atleast_1d(np.asarray(x, np.float64)))
-
-
-def _qmul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
-
-
-def _qz(t):
-    return np.array([math.cos(t / 2), 0.0, 0.0, math.sin(t / 2)])
-
-
-def _qx(a):
-    return np.array([math.cos(a / 2), math.sin(a / 2), 0.0, 0.0])
 
 
 def _rx(a):
@@ -111,62 +93,78 @@ def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None) -> str:
         f'      <geom name="hull" type="box" size="{_f([bx, by, bz])}" rgba="0.9 0.7 0.2 1"{hull_contact}/>',
     ]
     for i in range(NUM_LEGS):
-        ind = "      "
-        out.append(f'{ind}<body name="leg{i + 1}_base" pos="{_f(r.base_pos[i])}">')
-        depth = 1
-        for k in range(NUM_JOINTS):
-            th0 = r.dh_theta[i, k] + (r.base_yaw[i] if k == 0 else 0.0)
-            if k == 0:
-                pos, quat = np.zeros(3), _qz(th0)
-            else:
-                pos = np.array([r.dh_a[i, k - 1], 0.0, r.dh_d[i, k - 1]])
-                quat = _qmul(_qx(r.dh_alpha[i, k - 1]), _qz(th0))
-            a, d, al = r.dh_a[i, k], r.dh_d[i, k], r.dh_alpha[i, k]
-            end = np.array([a, 0.0, d])
-            com = end + _rx(al) @ r.link_com[i, k]
-            mass = max(float(r.link_mass[i, k]), _MIN_MASS)
-            inertia = np.maximum(r.link_inertia[i, k], _MIN_MASS)
-            pad = ind + "  " * depth
-            joint_dyn = ("" if dyn is None else
-                         f' armature="{dyn.armature[k]!r}" damping="{dyn.damping[k]!r}"')
-            out += [
-                f'{pad}<body name="leg{i + 1}_link{k + 1}" pos="{_f(pos)}" quat="{_f(quat)}">',
-                f'{pad}  <joint name="leg{i + 1}_j{k + 1}" type="hinge" axis="0 0 1" '
-                f'range="{_f([r.q_min[i, k], r.q_max[i, k]])}"{joint_dyn}/>',
-                f'{pad}  <inertial pos="{_f(com)}" quat="{_f(_qx(al))}" mass="{mass!r}" '
-                f'diaginertia="{_f(inertia)}"/>',
-                f'{pad}  <geom type="capsule" fromto="0 0 0 {_f(end)}" size="{_f(rad)}"/>',
-            ]
-            if k == NUM_JOINTS - 1:
-                out.append(f'{pad}  <site name="foot_{i + 1}" pos="{_f(end)}" size="0.03"/>')
-                if dyn is not None:
-                    # the sphere's centre one radius back along the link from the tip, so its
-                    # lowest point is the tip while the foot link points down
-                    fr_ = dyn.foot_radius
-                    back = end - fr_ * end / max(float(np.linalg.norm(end)), 1e-9)
-                    out += [
-                        f'{pad}  <geom name="foot{i + 1}" type="sphere" pos="{_f(back)}" size="{fr_!r}" '
-                        f'rgba="0.2 0.2 0.2 1"{hull_contact}/>',
-                        f'{pad}  <site name="touch_site_{i + 1}" pos="{_f(back)}" size="{1.5 * fr_!r}" '
-                        'rgba="0 0 0 0"/>',
-                    ]
-            depth += 1
-        for k in reversed(range(NUM_JOINTS)):
-            out.append(ind + "  " * (k + 1) + "</body>")
-        out.append(f"{ind}</body>")
+        out += _leg_xml(r, i, dyn, rad, hull_contact)
     out += ["    </body>", "  </worldbody>"]
     if dyn is not None:
-        out.append("  <actuator>")
-        for i in range(NUM_LEGS):
-            for k in range(NUM_JOINTS):
-                out.append(f'    <position name="leg{i + 1}_j{k + 1}" joint="leg{i + 1}_j{k + 1}" '
-                           f'kp="{dyn.kp[k]!r}" kv="{dyn.kv[k]!r}" '
-                           f'ctrlrange="{_f([r.q_min[i, k], r.q_max[i, k]])}"/>')
-        out += ["  </actuator>", "  <sensor>"]
-        out += [f'    <touch name="touch_{i + 1}" site="touch_site_{i + 1}"/>' for i in range(NUM_LEGS)]
-        out.append("  </sensor>")
+        out += _servos_and_sensors_xml(r, dyn)
     out += ["</mujoco>", ""]
     return "\n".join(out)
+
+
+def _leg_xml(r, i: int, dyn, rad: float, hull_contact: str) -> list:
+    """The MJCF lines of leg ``i``'s chain (NumPy robot ``r``): bodies, hinges with the joint
+    limits as ranges, inertias, capsules, the foot site, and with ``dyn`` the foot's contact sphere
+    and touch site."""
+    out = []
+    ind = "      "
+    out.append(f'{ind}<body name="leg{i + 1}_base" pos="{_f(r.base_pos[i])}">')
+    depth = 1
+    for k in range(NUM_JOINTS):
+        th0 = r.dh_theta[i, k] + (r.base_yaw[i] if k == 0 else 0.0)
+        if k == 0:
+            pos, quat = np.zeros(3), quat_z(th0)
+        else:
+            pos = np.array([r.dh_a[i, k - 1], 0.0, r.dh_d[i, k - 1]])
+            quat = quat_multiply(quat_x(r.dh_alpha[i, k - 1]), quat_z(th0))
+        a, d, al = r.dh_a[i, k], r.dh_d[i, k], r.dh_alpha[i, k]
+        end = np.array([a, 0.0, d])
+        com = end + _rx(al) @ r.link_com[i, k]
+        mass = max(float(r.link_mass[i, k]), _MIN_MASS)
+        inertia = np.maximum(r.link_inertia[i, k], _MIN_MASS)
+        pad = ind + "  " * depth
+        joint_dyn = ("" if dyn is None else
+                     f' armature="{dyn.armature[k]!r}" damping="{dyn.damping[k]!r}"')
+        out += [
+            f'{pad}<body name="leg{i + 1}_link{k + 1}" pos="{_f(pos)}" quat="{_f(quat)}">',
+            f'{pad}  <joint name="leg{i + 1}_j{k + 1}" type="hinge" axis="0 0 1" '
+            f'range="{_f([r.q_min[i, k], r.q_max[i, k]])}"{joint_dyn}/>',
+            f'{pad}  <inertial pos="{_f(com)}" quat="{_f(quat_x(al))}" mass="{mass!r}" '
+            f'diaginertia="{_f(inertia)}"/>',
+            f'{pad}  <geom type="capsule" fromto="0 0 0 {_f(end)}" size="{_f(rad)}"/>',
+        ]
+        if k == NUM_JOINTS - 1:
+            out.append(f'{pad}  <site name="foot_{i + 1}" pos="{_f(end)}" size="0.03"/>')
+            if dyn is not None:
+                # the sphere's centre one radius back along the link from the tip, so its
+                # lowest point is the tip while the foot link points down
+                fr_ = dyn.foot_radius
+                back = end - fr_ * end / max(float(np.linalg.norm(end)), 1e-9)
+                out += [
+                    f'{pad}  <geom name="foot{i + 1}" type="sphere" pos="{_f(back)}" size="{fr_!r}" '
+                    f'rgba="0.2 0.2 0.2 1"{hull_contact}/>',
+                    f'{pad}  <site name="touch_site_{i + 1}" pos="{_f(back)}" size="{1.5 * fr_!r}" '
+                    'rgba="0 0 0 0"/>',
+                ]
+        depth += 1
+    for k in reversed(range(NUM_JOINTS)):
+        out.append(ind + "  " * (k + 1) + "</body>")
+    out.append(f"{ind}</body>")
+    return out
+
+
+def _servos_and_sensors_xml(r, dyn) -> list:
+    """The dynamic model's position servos ``leg{i}_j{k}`` and touch sensors ``touch_{i}``."""
+    out = []
+    out.append("  <actuator>")
+    for i in range(NUM_LEGS):
+        for k in range(NUM_JOINTS):
+            out.append(f'    <position name="leg{i + 1}_j{k + 1}" joint="leg{i + 1}_j{k + 1}" '
+                       f'kp="{dyn.kp[k]!r}" kv="{dyn.kv[k]!r}" '
+                       f'ctrlrange="{_f([r.q_min[i, k], r.q_max[i, k]])}"/>')
+    out += ["  </actuator>", "  <sensor>"]
+    out += [f'    <touch name="touch_{i + 1}" site="touch_site_{i + 1}"/>' for i in range(NUM_LEGS)]
+    out.append("  </sensor>")
+    return out
 
 
 _MJX_CACHE: dict = {}

@@ -171,6 +171,36 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
     dynamics_from_dict(raw, file)  # the dynamic tables are validated with everything else
     name = top.sub("name").string(raw["name"])
 
+    phys = _physical_tables(top, raw)
+    ik = _ik_table(top, raw)
+    names, per_leg = _legs(top, raw)
+    dh = np.asarray(per_leg["dh"], np.float64)  # (6,4,4)
+    lim = np.asarray(per_leg["joint_limits"], np.float64)
+    a = lambda x: np.asarray(x, np.float64)  # noqa: E731
+    fields = dict(
+        base_pos=a(per_leg["base_pos"]), base_yaw=a(per_leg["base_yaw"]),
+        dh_theta=dh[..., 0], dh_d=dh[..., 1], dh_a=dh[..., 2], dh_alpha=dh[..., 3],
+        q_min=lim[..., 0], q_max=lim[..., 1], qd_max=a(per_leg["joint_speed_limits"]),
+        q_nominal=a(per_leg["nominal_q"]),
+                link_mass=a(per_leg["link_masses"]), link_com=a(per_leg["link_coms"]),
+        link_inertia=a(per_leg["link_inertias"]), link_volume=a(per_leg["link_volumes"]),
+        foot_angle=a(np.full(NUM_LEGS, ik["foot_angle"])), ik_tolerance=a(ik["tolerance"]),
+        ik_damping=a(ik["damping"]), ik_nominal_weight=a(ik["nominal_weight"]),
+        **{k: a(v) for k, v in phys.items()},
+    )
+    alpha = dh[..., 3]
+    closed = bool(ik["rule"] == "foot_angle" and np.allclose(np.abs(alpha[:, 0]), math.pi / 2, atol=1e-12)
+                  and np.allclose(alpha[:, 1:], 0.0, atol=1e-12))
+    # (cast on the host to JAX's float and placed with device_put: jnp.asarray of a NumPy array
+    # runs a small compiled program per shape, ≈ 15 ms each at start-up; the same values)
+    fdt = jax.dtypes.canonicalize_dtype(np.float64)
+    return Robot(**{k: jax.device_put(np.asarray(v, fdt)) for k, v in fields.items()}, name=name,
+                 leg_names=tuple(names), ik_rule=ik["rule"], ik_iterations=ik["iterations"], closed_form=closed,
+                 source=source)
+
+
+def _physical_tables(top: Ctx, raw: dict) -> dict:
+    """``[body]``, ``[water]`` and ``[drag]`` validated: the Robot fields they give."""
     body_c = top.sub("body")
     body = body_c.table(raw["body"], required=("mass", "com", "inertia", "size", "volume",
                                                "centre_of_buoyancy"))
@@ -197,6 +227,14 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
     ref_h = drag_c.sub("reference_height").number(drag["reference_height"], **_r("ref_height", positive=True))
     expo = drag_c.sub("profile_exponent").number(drag["profile_exponent"], nonneg=True, hi=1.0)
 
+    return dict(body_mass=body_mass, body_com=body_com, body_inertia=body_inertia, body_size=body_size,
+                body_volume=body_volume, body_cob=body_cob, water_density=density, gravity=gravity,
+                body_cd=body_cd, body_cop=body_cop, leg_cd=leg_cd, leg_diameter=leg_diameter,
+                current_ref_height=ref_h, current_exponent=expo)
+
+
+def _ik_table(top: Ctx, raw: dict) -> dict:
+    """``[ik]`` validated, its defaults filled in."""
     ik_c = top.sub("ik")
     ik = ik_c.table(raw["ik"], required=("rule",),
                     optional=("foot_angle", "tolerance", "max_iterations", "damping",
@@ -211,6 +249,13 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
     damping = ik_c.sub("damping").number(ik.get("damping", 1e-3), positive=True)
     nweight = ik_c.sub("nominal_weight").number(ik.get("nominal_weight", 0.05), nonneg=True)
 
+    return dict(rule=rule, foot_angle=foot_angle, tolerance=tol, iterations=iters, damping=damping,
+                nominal_weight=nweight)
+
+
+def _legs(top: Ctx, raw: dict):
+    """``[leg_defaults]`` and the six ``[[legs]]`` validated: the legs' names and every per-leg
+    field as a list over the legs (each leg's own value, else the default)."""
     defaults_c = top.sub("leg_defaults")
     defaults = defaults_c.table(raw["leg_defaults"], optional=_LEG_FIELDS)
 
@@ -253,32 +298,7 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
                 qc.sub(j + 1).fail(q0[j], f"nominal stance outside joint limits "
                                           f"[{lims[j, 0]!r}, {lims[j, 1]!r}]")
 
-    dh = np.asarray(per_leg["dh"], np.float64)  # (6,4,4)
-    lim = np.asarray(per_leg["joint_limits"], np.float64)
-    a = lambda x: np.asarray(x, np.float64)  # noqa: E731
-    fields = dict(
-        base_pos=a(per_leg["base_pos"]), base_yaw=a(per_leg["base_yaw"]),
-        dh_theta=dh[..., 0], dh_d=dh[..., 1], dh_a=dh[..., 2], dh_alpha=dh[..., 3],
-        q_min=lim[..., 0], q_max=lim[..., 1], qd_max=a(per_leg["joint_speed_limits"]),
-        q_nominal=a(per_leg["nominal_q"]),
-        body_mass=a(body_mass), body_com=a(body_com), body_inertia=a(body_inertia),
-        body_size=a(body_size), body_volume=a(body_volume), body_cob=a(body_cob),
-        link_mass=a(per_leg["link_masses"]), link_com=a(per_leg["link_coms"]),
-        link_inertia=a(per_leg["link_inertias"]), link_volume=a(per_leg["link_volumes"]),
-        water_density=a(density), gravity=a(gravity), body_cd=a(body_cd), body_cop=a(body_cop),
-        leg_cd=a(leg_cd), leg_diameter=a(leg_diameter), current_ref_height=a(ref_h),
-        current_exponent=a(expo), foot_angle=a(np.full(NUM_LEGS, foot_angle)),
-        ik_tolerance=a(tol), ik_damping=a(damping), ik_nominal_weight=a(nweight),
-    )
-    alpha = dh[..., 3]
-    closed = bool(rule == "foot_angle" and np.allclose(np.abs(alpha[:, 0]), math.pi / 2, atol=1e-12)
-                  and np.allclose(alpha[:, 1:], 0.0, atol=1e-12))
-    # (cast on the host to JAX's float and placed with device_put: jnp.asarray of a NumPy array
-    # runs a small compiled program per shape, ≈ 15 ms each at start-up; the same values)
-    fdt = jax.dtypes.canonicalize_dtype(np.float64)
-    return Robot(**{k: jax.device_put(np.asarray(v, fdt)) for k, v in fields.items()}, name=name,
-                 leg_names=tuple(names), ik_rule=rule, ik_iterations=iters, closed_form=closed,
-                 source=source)
+    return names, per_leg
 
 
 def _leg_field(c: Ctx, f: str, v: Any):

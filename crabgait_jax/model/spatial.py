@@ -5,12 +5,15 @@ All functions broadcast over leading batch dimensions: angles ``(...)``, matrice
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
+import numpy as np
 
 from ..model.fastmath import sin_cos
 
 __all__ = ["rot_x", "rot_y", "rot_z", "rpy_matrix", "matrix_rpy", "apply", "apply_inverse", "mm",
-           "mv", "mtv", "wrap_angle"]
+           "mv", "mtv", "wrap_angle", "quat_multiply", "quat_x", "quat_z", "quat_matrix", "rpy_quat"]
 
 
 # Small fixed-size products as broadcast-multiply-and-sum: XLA fuses these into the surrounding
@@ -96,3 +99,48 @@ def apply(R, p, x):
 def apply_inverse(R, p, x):
     """``Rᵀ (x − p)``: points in G → the frame (R, p)."""
     return mtv(R[..., None, :, :], x - p[..., None, :])
+
+
+# Quaternions are (w, x, y, z), MuJoCo's order.
+
+def quat_multiply(a, b):
+    """The Hamilton product ``a b`` of two quaternions ``(4,)`` (NumPy)."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])
+
+
+def quat_x(a: float):
+    """The quaternion of a turn by the scalar angle ``a`` about x."""
+    return np.array([math.cos(a / 2), math.sin(a / 2), 0.0, 0.0])
+
+
+def quat_z(a: float):
+    """The quaternion of a turn by the scalar angle ``a`` about z."""
+    return np.array([math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)])
+
+
+def quat_matrix(qw, xp=jnp):
+    """Rotation matrices ``(..., 3, 3)`` of quaternions ``(..., 4)`` (any norm; ``xp``:
+    ``jax.numpy`` or ``numpy``)."""
+    w, x, y, z = (qw[..., i] for i in range(4))
+    n = w * w + x * x + y * y + z * z
+    s = 2.0 / n
+    return xp.stack([
+        xp.stack([1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)], -1),
+        xp.stack([s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)], -1),
+        xp.stack([s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)], -1),
+    ], -2)
+
+
+def rpy_quat(rpy):
+    """The quaternions of ``Rz(yaw) Ry(pitch) Rx(roll)`` for ``rpy (..., 3)`` (NumPy)."""
+    r, p, y = (np.asarray(rpy)[..., i] / 2 for i in range(3))
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], -1)

@@ -128,6 +128,82 @@ _STEPS: "collections.OrderedDict" = collections.OrderedDict()
 _STEPS_KEPT = 6
 
 
+def _compiled_steps(cfg: OptimizeConfig, prob, opt, key, z0, state, mu0) -> _Steps:
+    """The compiled step, re-check and polish functions of a problem: this process's, kept per
+    problem and device (the last :data:`_STEPS_KEPT`), or compiled now for the inputs' device."""
+    if key in _STEPS:
+        _STEPS.move_to_end(key)
+        return _STEPS[key]
+    if cfg.gradient == "central_difference":
+        fns = _make_fd_step(prob, opt, cfg.starts)
+        jax.block_until_ready(fns.step(z0, state, mu0))  # compiles the one pipeline program
+    else:
+        step, metrics_fn, params_fn = _make_step(prob, opt, lambda z, mu: prob.loss(z, mu))
+        # compile the gradient step and the hard re-check side by side: XLA compiles on one core
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(2) as ex:
+            fs = ex.submit(lambda: step.lower(z0, state, mu0).compile())
+            fm = ex.submit(lambda: metrics_fn.lower(z0).compile())
+            step, metrics_fn = fs.result(), fm.result()
+        fns = _Steps(step, metrics_fn, metrics_fn, cfg.starts, params_fn)
+    _STEPS[key] = fns
+    while len(_STEPS) > _STEPS_KEPT:
+        _STEPS.popitem(last=False)
+    return fns
+
+
+def _run_steps(step, z, state, mus: list, gait: str, log):
+    """The optimiser's steps from ``z``: the final points and each step's history (on the device
+    until the end: the steps queue up without waiting for the host)."""
+    names = ("loss", "objective", "violation", "speed", "margin", "nonfinite_grad")
+    rows, n = [], len(mus)
+    for s in range(n):
+        z, state, val, aux = step(z, state, mus[s])
+        rows.append((val, *aux))
+        if s % max(n // 10, 1) == 0 or s == n - 1:
+            log(f"  {gait} step {s + 1}/{n}: best objective {np.min(np.asarray(aux[0])):.4f}, "
+                f"min violation {np.min(np.asarray(aux[1])):.2e}")
+    rows = jax.device_get(rows)
+    return z, {k: np.stack([r[i] for r in rows]).astype(np.float64) for i, k in enumerate(names)}
+
+
+def _polish_feasible(prob, fns: _Steps, z, final_m: dict, hard_obj, verdicts: list, feas) -> int:
+    """A pattern search on the hard metrics from the best few feasible starts, which pushes each
+    onto the active constraints that the smooth penalties approach from inside; ``z`` (NumPy),
+    ``final_m``, ``hard_obj`` and ``verdicts`` updated in place where it improved. Returns the
+    polish's evaluations."""
+    order = np.flatnonzero(feas)[np.argsort(hard_obj[feas])][:POLISH_STARTS]
+    polished, n_polish = _polish(prob, fns.evaluate, [{k: v[i] for k, v in z.items()} for i in order],
+                                 hard_obj[order], fns.batch)
+    for i, (zb, mb, ob, vb) in zip(order, polished):
+        if mb is not None and ob < hard_obj[i]:
+            for k in z:
+                z[k][i] = zb[k]
+            for k in final_m:
+                final_m[k][i] = mb[k]
+            hard_obj[i] = ob
+            verdicts[i] = vb
+    return n_polish
+
+
+def _verdicts(prob, fns: _Steps, z, dev):
+    """Every start re-checked on the hard metrics, the best feasible ones polished: ``(metrics,
+    params, verdicts, hard objectives, feasible, the best start, polish evaluations)`` — the best
+    start the feasible one of least hard objective, else the least-violating one."""
+    final_m = {k: np.array(v) for k, v in fns.metrics(z).items()}
+    params = {k: np.asarray(v) for k, v in fns.params(z).items()}
+    verdicts = [prob.verdict({k: v[i] for k, v in final_m.items()}) for i in range(prob.cfg.starts)]
+    hard_obj = prob.hard_objective(final_m)
+    feas = np.array([v["feasible"] for v in verdicts])
+    if not feas.any():
+        return final_m, params, verdicts, hard_obj, feas, int(np.argmin([v["violation"] for v in verdicts])), 0
+    z = {k: np.array(v) for k, v in z.items()}
+    n_polish = _polish_feasible(prob, fns, z, final_m, hard_obj, verdicts, feas)
+    params = {k: np.asarray(v) for k, v in fns.params(jax.device_put(z, dev)).items()}
+    return final_m, params, verdicts, hard_obj, feas, int(np.flatnonzero(feas)[np.argmin(hard_obj[feas])]), n_polish
+
+
 def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     """Run the multi-start optimisation of one gait. Returns the best start (its values, verdict
     and every margin's cycle minimum), the history, and ``run``: the best start's run
@@ -153,84 +229,28 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     def mu_at(step):
         return cfg.penalty * cfg.penalty_growth ** (step / max(n - 1, 1))
 
-    loss1 = lambda z, mu: prob.loss(z, mu)  # noqa: E731
     # (the device too: the forward-mode step is compiled ahead of time for its inputs' device)
     key = (json.dumps(cfg.canonical(), sort_keys=True), gait, str(dev))
     t_start = time.perf_counter()
     # the best start's run (below) compiles programs that depend on the gait and shapes only:
     # a thread readies them at the bounds' mid-points while the optimiser compiles and steps
-    cached = key in _STEPS  # the same problem earlier in this process: its compiled functions
-    warm = None if cached else in_thread_on_device(
+    warm = None if key in _STEPS else in_thread_on_device(
         best_run, cfg, gait, {**cfg.fixed, **{k: 0.5 * (lo + hi) for k, (lo, hi) in cfg.bounds.items()}},
         name="crabgait-best-run")
     mus = [jax.device_put(np.asarray(mu_at(s), cfg.dtype), dev) for s in range(n)]
     mu0 = mus[0]
-    if cached:
-        _STEPS.move_to_end(key)
-        fns = _STEPS[key]
-    elif cfg.gradient == "central_difference":
-        fns = _make_fd_step(prob, opt, cfg.starts)
-        jax.block_until_ready(fns.step(z0, state, mu0))  # compiles the one pipeline program
-        _STEPS[key] = fns
-    else:
-        step, metrics_fn, params_fn = _make_step(prob, opt, loss1)
-        # compile the gradient step and the hard re-check side by side: XLA compiles on one core
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(2) as ex:
-            fs = ex.submit(lambda: step.lower(z0, state, mu0).compile())
-            fm = ex.submit(lambda: metrics_fn.lower(z0).compile())
-            step, metrics_fn = fs.result(), fm.result()
-        fns = _Steps(step, metrics_fn, metrics_fn, cfg.starts, params_fn)
-        _STEPS[key] = fns
-    while len(_STEPS) > _STEPS_KEPT:
-        _STEPS.popitem(last=False)
-    step, metrics_fn, params_fn = fns.step, fns.metrics, fns.params
+    fns = _compiled_steps(cfg, prob, opt, key, z0, state, mu0)
     t_compile = time.perf_counter() - t_start
     log(f"  {gait}: compiled in {t_compile:.1f} s")
 
     t0 = time.perf_counter()
-    names = ("loss", "objective", "violation", "speed", "margin", "nonfinite_grad")
-    rows = []  # each step's history on the device: the steps queue up without waiting for the host
-    z = z0
-    for s in range(n):
-        z, state, val, aux = step(z, state, mus[s])
-        rows.append((val, *aux))
-        if s % max(n // 10, 1) == 0 or s == n - 1:
-            log(f"  {gait} step {s + 1}/{n}: best objective {np.min(np.asarray(aux[0])):.4f}, "
-                f"min violation {np.min(np.asarray(aux[1])):.2e}")
-    rows = jax.device_get(rows)
-    hist = {k: np.stack([r[i] for r in rows]).astype(np.float64) for i, k in enumerate(names)}
+    z, hist = _run_steps(fns.step, z0, state, mus, gait, log)
     t_steps = time.perf_counter() - t0
     n_bad = int(hist["nonfinite_grad"].sum())
     if n_bad:
         log(f"  {gait}: warning: {n_bad} non-finite gradient entries were replaced by 0")
-    final_m = {k: np.array(v) for k, v in metrics_fn(z).items()}
-    params = {k: np.asarray(v) for k, v in params_fn(z).items()}
-    verdicts = [prob.verdict({k: v[i] for k, v in final_m.items()}) for i in range(cfg.starts)]
-    hard_obj = prob.hard_objective(final_m)
-    feas = np.array([v["feasible"] for v in verdicts])
     t0 = time.perf_counter()
-    if feas.any():
-        # polish: a pattern search on the hard metrics from the best few feasible starts pushes
-        # each onto the active constraints that the smooth penalties approach from inside
-        order = np.flatnonzero(feas)[np.argsort(hard_obj[feas])][:POLISH_STARTS]
-        z = {k: np.array(v) for k, v in z.items()}
-        polished, n_polish = _polish(prob, fns.evaluate, [{k: v[i] for k, v in z.items()} for i in order],
-                                     hard_obj[order], fns.batch)
-        for i, (zb, mb, ob, vb) in zip(order, polished):
-            if mb is not None and ob < hard_obj[i]:
-                for k in z:
-                    z[k][i] = zb[k]
-                for k in final_m:
-                    final_m[k][i] = mb[k]
-                hard_obj[i] = ob
-                verdicts[i] = vb
-        params = {k: np.asarray(v) for k, v in params_fn(jax.device_put(z, dev)).items()}
-        best = int(np.flatnonzero(feas)[np.argmin(hard_obj[feas])])
-    else:
-        best = int(np.argmin([v["violation"] for v in verdicts]))
-        n_polish = 0
+    final_m, params, verdicts, hard_obj, feas, best, n_polish = _verdicts(prob, fns, z, dev)
     t_polish = time.perf_counter() - t0
     m = {k: v[best] for k, v in final_m.items()}
     full = {**cfg.fixed, **{k: float(params[k][best]) for k in prob.names}}

@@ -41,7 +41,7 @@ from ..model.dynamics import Dynamics
 from ..model.hydro import body_wrenches
 from ..model.loads import Current
 from ..model.robot import NUM_JOINTS, NUM_LEGS, Robot
-from ..model.spatial import matrix_rpy
+from ..model.spatial import matrix_rpy, quat_matrix, rpy_quat
 
 __all__ = ["Plan", "plan_from_run", "ReplayModel", "replay", "BACKENDS", "auto_backend",
            "TIP_ANGLE", "SLIP_LIMIT"]
@@ -89,27 +89,6 @@ def auto_backend() -> str:
     return "mjx" if jax.default_backend() == "gpu" else "mujoco"
 
 
-def _quat_matrix(qw, xp=jnp):
-    """Rotation matrices ``(..., 3, 3)`` of quaternions ``(..., 4)`` = (w, x, y, z) (``xp``:
-    ``jax.numpy`` or ``numpy``)."""
-    w, x, y, z = (qw[..., i] for i in range(4))
-    n = w * w + x * x + y * y + z * z
-    s = 2.0 / n
-    return xp.stack([
-        xp.stack([1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)], -1),
-        xp.stack([s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)], -1),
-        xp.stack([s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)], -1),
-    ], -2)
-
-
-def _rpy_quat(rpy):
-    """(w, x, y, z) of ``Rz(yaw) Ry(pitch) Rx(roll)`` for ``rpy (..., 3)`` (NumPy)."""
-    r, p, y = (np.asarray(rpy)[..., i] / 2 for i in range(3))
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], -1)
-
-
 class ReplayModel:
     """The dynamic model of a robot, built once: ``mj`` (``mujoco.MjModel``), the body ids the
     25 load wrenches go to, and the jitted load function (joints at qpos 7..30, checked)."""
@@ -138,7 +117,7 @@ class ReplayModel:
     def xfrc(self, qpos, qvel, speed, direction):
         robot = self.robot
         dt = qpos.dtype
-        R = _quat_matrix(qpos[:, 3:7])
+        R = quat_matrix(qpos[:, 3:7])
         p = qpos[:, :3]
         q = qpos[:, 7:31].reshape(-1, NUM_LEGS, NUM_JOINTS)
         v = qvel[:, :3]
@@ -151,7 +130,7 @@ class ReplayModel:
     def initial_qpos(self, plan: Plan) -> np.ndarray:
         """The planned start: body pose and joint angles of the first sample, ``(31,)``."""
         pose = plan.body_pose[0]
-        return np.concatenate([pose[:3], _rpy_quat(pose[3:]), plan.q[0].reshape(-1)])
+        return np.concatenate([pose[:3], rpy_quat(pose[3:]), plan.q[0].reshape(-1)])
 
     def mjx_model(self):
         if self._mjx is None:
@@ -292,7 +271,7 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     tau = np.arange(qpos.shape[0]) * h - settle_s  # record times on the plan's clock
     live = tau <= plan.duration + 1e-9
     qpos, touch, tau = qpos[live], touch[live], tau[live]
-    R = _quat_matrix(qpos[:, 3:7], np)
+    R = quat_matrix(qpos[:, 3:7], np)
     rpy = matrix_rpy(R, np)
     p = qpos[:, :3]
     q = qpos[:, 7:31].reshape(-1, NUM_LEGS, NUM_JOINTS)
@@ -316,7 +295,7 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
             d = np.linalg.norm(feet[a:b + 1, leg, :2] - feet[a, leg, :2], axis=-1)
             slip[leg] = max(slip[leg], float(d.max()))
     # errors at the plan's samples
-    Rp = _quat_matrix(_rpy_quat(plan.body_pose[:, 3:]), np)
+    Rp = quat_matrix(rpy_quat(plan.body_pose[:, 3:]), np)
     Rs = R[k_rec]
     rel = np.einsum("kji,kjl->kil", Rp, Rs)
     ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))

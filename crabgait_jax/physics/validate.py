@@ -61,10 +61,8 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     Returns (the ``validation.json`` dict, the ``validation.npz`` arrays)."""
 
     from ..model.dynamics import load_dynamics
-    from ..engine.params import to_model
     from ..model.robot import load_robot
-    from ..engine.run import Segment, simulate_run
-    from ..sweep import evaluate_sets, open_finished, set_values
+    from ..sweep import open_finished
 
     log = log or (lambda s: None)
     t0 = time.perf_counter()
@@ -73,6 +71,64 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     if not picks:
         raise ValueError("no set to validate: the sweep has no reachable set")
     robot = load_robot(cfg.robot)
+    rows = _plan_picks(cfg, robot, picks, current, cycles, log)
+    t_plan = time.perf_counter() - t0
+    model = ReplayModel(robot, load_dynamics(cfg.robot))
+    dyn = []
+    t1 = time.perf_counter()
+    for lo in range(0, len(rows), batch):
+        part = rows[lo:lo + batch]
+        dyn += replay(model, [r["plan"] for r in part], backend, settle_s=settle_s)
+        log(f"replayed {min(lo + batch, len(rows))} of {len(rows)} sets")
+    t_replay = time.perf_counter() - t1
+    sim_s = sum(settle_s + r["plan"].duration for r in rows)
+    feas = np.array([bool(r["static"]["feasible"]) for r in rows])
+    tipped = np.array([bool(d["tipped"]) for d in dyn])
+    slip = np.array([float(d["slip_max"]) for d in dyn])
+    upset = tipped | (slip > slip_limit)
+    gidx = np.array([r["gait"] for r in rows])
+    margins = {k: np.array([float(r["static"][k]) for r in rows])
+               for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "nesm_min", "speed",
+                         "joint_speed_ratio")}
+    within = np.array([bool(r["static"]["within_limits"]) for r in rows])
+    # why a set is statically infeasible (a set may fail several criteria); the replay's servos
+    # have no speed limit, so a set infeasible for joint speed alone says nothing about stability
+    margin_fail = (margins["ssm_min"] <= 0) | (margins["ssm_fluid_min"] <= 0)
+    summary = {
+        "n": len(rows), "requested": int(n),
+        **_confusion_summary(cfg, feas, upset, tipped, slip > slip_limit, gidx, margins, within, margin_fail),
+        "unreachable_not_replayed": unreachable,
+        "backend": dyn[0]["backend"], "slip_limit_m": slip_limit, "cycles": cycles, "seed": seed,
+        "settle_s": settle_s,
+        "current": None if current is None else {"speed": current[0], "direction_rad": current[1]},
+        "sweep": str(sweep_dir), "sweep_file": cfg.file,
+        "timing": {"plan_s": t_plan, "replay_s": t_replay, "simulated_s": sim_s,
+                   "sim_s_per_wall_s": sim_s / max(t_replay, 1e-9)},
+    }
+    arrays = {
+        "gait": gidx, "gait_names": np.array(cfg.gaits), "index": np.array([r["index"] for r in rows]),
+        "static_feasible": feas, "stored_feasible": np.array([r["stored_feasible"] for r in rows]),
+        "within_limits": within, "margin_infeasible": margin_fail,
+        **margins,
+        "slip_max": slip, "tipped": tipped, "upset": upset,
+        "body_error_max": np.array([float(d["body_error_max"]) for d in dyn]),
+        "attitude_error_max": np.array([float(d["attitude_error_max"]) for d in dyn]),
+        "roll_pitch_max": np.array([float(d["roll_pitch_max"]) for d in dyn]),
+        "current_speed": np.array([r["values"]["current_speed"] for r in rows]),
+        "current_direction": np.array([r["values"]["current_direction"] for r in rows]),
+    }
+    for a in cfg.axes:
+        arrays[a.canonical] = np.array([r["values"][a.canonical] for r in rows])
+    return summary, arrays
+
+
+def _plan_picks(cfg, robot, picks: list, current, cycles: int, log) -> list:
+    """Each picked set's values, static metrics (the sweep's kernel, under ``current`` where given)
+    and replay plan (two cycles from standstill, planned in the sweep's precision)."""
+    from ..engine.params import to_model
+    from ..engine.run import Segment, simulate_run
+    from ..sweep import evaluate_sets, set_values
+
     robot_plan = robot.astype(cfg.dtype)  # planned in the sweep's precision
     rows = []  # per pick: gait, index, values, static metrics, plan
     for gi in range(len(cfg.gaits)):
@@ -97,21 +153,12 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
                              static={k: np.asarray(v[j]) for k, v in static.items()},
                              plan=plan))
         log(f"planned {len(mine)} sets of gait {cfg.gaits[gi]}")
-    t_plan = time.perf_counter() - t0
-    model = ReplayModel(robot, load_dynamics(cfg.robot))
-    dyn = []
-    t1 = time.perf_counter()
-    for lo in range(0, len(rows), batch):
-        part = rows[lo:lo + batch]
-        dyn += replay(model, [r["plan"] for r in part], backend, settle_s=settle_s)
-        log(f"replayed {min(lo + batch, len(rows))} of {len(rows)} sets")
-    t_replay = time.perf_counter() - t1
-    sim_s = sum(settle_s + r["plan"].duration for r in rows)
-    feas = np.array([bool(r["static"]["feasible"]) for r in rows])
-    tipped = np.array([bool(d["tipped"]) for d in dyn])
-    slip = np.array([float(d["slip_max"]) for d in dyn])
-    upset = tipped | (slip > slip_limit)
-    gidx = np.array([r["gait"] for r in rows])
+    return rows
+
+
+def _confusion_summary(cfg, feas, upset, tipped, slipped, gidx, margins: dict, within, margin_fail) -> dict:
+    """The static verdict against the physics: the confusion (all sets and per gait), the
+    agreement, why the infeasible sets are infeasible, and the largest margins that still upset."""
 
     def confusion(sel):
         return {"feasible_stable": int((sel & feas & ~upset).sum()),
@@ -119,51 +166,21 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
                 "infeasible_stable": int((sel & ~feas & ~upset).sum()),
                 "infeasible_upset": int((sel & ~feas & upset).sum())}
 
-    conf = confusion(np.ones(len(rows), bool))
-    margins = {k: np.array([float(r["static"][k]) for r in rows])
-               for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "nesm_min", "speed",
-                         "joint_speed_ratio")}
-    within = np.array([bool(r["static"]["within_limits"]) for r in rows])
-    # why a set is statically infeasible (a set may fail several criteria); the replay's servos
-    # have no speed limit, so a set infeasible for joint speed alone says nothing about stability
-    margin_fail = (margins["ssm_min"] <= 0) | (margins["ssm_fluid_min"] <= 0)
     speed_fail = margins["joint_speed_ratio"] > 1.0
-    because = {"margin": int((~feas & margin_fail).sum()), "joint_speed": int((~feas & speed_fail).sum()),
-               "joint_speed_only": int((~feas & speed_fail & ~margin_fail & within).sum()),
-               "joint_limits": int((~feas & ~within).sum())}
     wrong_feasible = feas & upset
-    summary = {
-        "n": len(rows), "requested": int(n), "confusion": conf,
+    return {
+        "confusion": confusion(np.ones(len(feas), bool)),
         "agreement": float(((feas & ~upset) | (~feas & upset)).mean()),
         "static_feasible_upset_rate": float(wrong_feasible.sum() / max(feas.sum(), 1)),
         "per_gait": {g: {**confusion(gidx == gi), "n": int((gidx == gi).sum())}
                      for gi, g in enumerate(cfg.gaits)},
-        "upset_reasons": {"tipped": int(tipped.sum()), "slipped_only": int((~tipped & (slip > slip_limit)).sum())},
-        "infeasible_because": because,
+        "upset_reasons": {"tipped": int(tipped.sum()), "slipped_only": int((~tipped & slipped).sum())},
+        "infeasible_because": {
+            "margin": int((~feas & margin_fail).sum()), "joint_speed": int((~feas & speed_fail).sum()),
+            "joint_speed_only": int((~feas & speed_fail & ~margin_fail & within).sum()),
+            "joint_limits": int((~feas & ~within).sum())},
         "margin_infeasible": {"stable": int((margin_fail & ~upset).sum()),
                               "upset": int((margin_fail & upset).sum())},
         "largest_margin_upset": {k: (float(margins[k][wrong_feasible].max()) if wrong_feasible.any() else None)
                                  for k in ("ssm_fluid_min", "nesm_fluid_min")},
-        "unreachable_not_replayed": unreachable,
-        "backend": dyn[0]["backend"], "slip_limit_m": slip_limit, "cycles": cycles, "seed": seed,
-        "settle_s": settle_s,
-        "current": None if current is None else {"speed": current[0], "direction_rad": current[1]},
-        "sweep": str(sweep_dir), "sweep_file": cfg.file,
-        "timing": {"plan_s": t_plan, "replay_s": t_replay, "simulated_s": sim_s,
-                   "sim_s_per_wall_s": sim_s / max(t_replay, 1e-9)},
     }
-    arrays = {
-        "gait": gidx, "gait_names": np.array(cfg.gaits), "index": np.array([r["index"] for r in rows]),
-        "static_feasible": feas, "stored_feasible": np.array([r["stored_feasible"] for r in rows]),
-        "within_limits": within, "margin_infeasible": margin_fail,
-        **margins,
-        "slip_max": slip, "tipped": tipped, "upset": upset,
-        "body_error_max": np.array([float(d["body_error_max"]) for d in dyn]),
-        "attitude_error_max": np.array([float(d["attitude_error_max"]) for d in dyn]),
-        "roll_pitch_max": np.array([float(d["roll_pitch_max"]) for d in dyn]),
-        "current_speed": np.array([r["values"]["current_speed"] for r in rows]),
-        "current_direction": np.array([r["values"]["current_direction"] for r in rows]),
-    }
-    for a in cfg.axes:
-        arrays[a.canonical] = np.array([r["values"][a.canonical] for r in rows])
-    return summary, arrays

@@ -193,9 +193,9 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     import jax
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    from ..io.provenance import provenance, to_json
+    from ..io.provenance import provenance
     from ..model.robot import load_robot
-    from .store import STORE_NAME, ResultsStore, sets_for
+    from .store import STORE_NAME, ResultsStore
 
     log = log or (lambda s: None)
     out = Path(out_dir)
@@ -206,54 +206,10 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     is_main = pid == 0
     prov = provenance(cfg.canonical())
     store = ResultsStore(out / STORE_NAME, cfg, h, RESULT_METRICS, _metric_dtypes(cfg))
-    prepared = None  # the shared program being readied (_prepare_shared)
-    if is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        meta_path = out / "sweep.json"
-        fresh = False
-        if meta_path.exists():
-            try:
-                old = json.loads(meta_path.read_text()).get("hash")
-            except (OSError, ValueError):
-                old = None
-            if old != h:
-                if not overwrite:
-                    per = dataclasses.replace(cfg, kernel="per_gait")
-                    if cfg.program == "shared" and old == config_hash(per, robot.fingerprint(), schedules):
-                        raise ConfigError(
-                            f"{out}: holds this sweep computed with one program per gait (before "
-                            f"kernel = \"auto\" chose the shared one); add kernel = \"per_gait\" to "
-                            f"the config to resume it, or use another --out or --overwrite")
-                    raise ConfigError(f"{out}: holds a sweep of another config (hash {old}, "
-                                      f"this one {h}); use another --out or --overwrite")
-                fresh = True
-                for name in ("results.npz", "summary.json"):
-                    (out / name).unlink(missing_ok=True)
-        # a sweep of another config or none here: every chunk is to compute, so the program is
-        # readied now, beside the store's opening (a resumed sweep readies it once it knows)
-        if (fresh or not meta_path.exists()) and cfg.program == "shared" and nproc == 1:
-            prepared = _prepare_shared(robot, schedules, cfg.kernel_spec())
-        shutil.rmtree(out / "chunks", ignore_errors=True)  # the layout before results.zarr
-        for p in out.glob(".*.tmp"):  # torn temporaries of a killed run
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-        store.clean_temporaries()
-        store.open({"config": to_json(cfg.canonical()), "file": cfg.file, **{
-            k: to_json(v) if not isinstance(v, str) else v for k, v in prov.items() if k != "config"}},
-            fresh=fresh)
-        _atomic.write_text(meta_path, to_json({"hash": h, "config": cfg.canonical(), "file": cfg.file}))
+    # the shared program being readied (_prepare_shared) beside the store's opening, or None
+    prepared = _open_folder(cfg, out, overwrite, robot, schedules, h, store, prov, nproc) if is_main else None
     plan = store.plan
-    n_chunks = len(plan.ranges)
-    chunks = [(gi, ci) for gi in range(len(cfg.gaits)) for ci in range(n_chunks)]
-    # process 0 decides which chunks remain and every process follows its list: the collective
-    # calls then match whatever each process's file system shows
-    todo = np.zeros(len(chunks), np.int32)
-    if is_main:
-        todo[:] = [store.read_chunk(gi, ci) is None for gi, ci in chunks]
-    if nproc > 1:
-        from jax.experimental import multihost_utils
-
-        todo = np.asarray(multihost_utils.broadcast_one_to_all(todo))
-
+    chunks, todo = _chunks_to_compute(cfg, store, is_main, nproc)
     devices = jax.devices()
     ndev = len(devices)
     # Every kernel call sees the same static shape, CALL_SETS sets per device, whatever the chunk
@@ -284,15 +240,84 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     bar.close()
     if stopped:
         return {"stopped": True, "computed_chunks": computed}
-    wall = time.perf_counter() - t_all
     summary = {
         "N": int(cfg.total), "per_gait": int(cfg.per_gait), "chunks": len(chunks),
         "chunk_size": cfg.chunk_size, "devices": ndev, "processes": nproc, "computed_chunks": computed,
-        "compile_s": compile_s, "run_s": run_s, "wall_s": wall, "hash": h,
+        "compile_s": compile_s, "run_s": run_s, "wall_s": time.perf_counter() - t_all, "hash": h,
         "store": str(out / STORE_NAME), **prov,
     }
-    if not is_main:
-        return summary
+    if is_main:
+        _finish(cfg, out, store, summary, prov, workers, log)
+    return summary
+
+
+def _open_folder(cfg, out: Path, overwrite: bool, robot, schedules, h: str, store, prov: dict, nproc: int):
+    """Process 0's opening of the sweep folder: refuse one of another config (unless
+    ``overwrite``), clear what a killed run or an older layout left, open the store, write
+    ``sweep.json``. Returns the shared program being readied beside the store's opening when every
+    chunk is to compute (a ``Future``), else ``None``."""
+    from ..io.provenance import to_json
+
+    prepared = None
+    out.mkdir(parents=True, exist_ok=True)
+    meta_path = out / "sweep.json"
+    fresh = False
+    if meta_path.exists():
+        try:
+            old = json.loads(meta_path.read_text()).get("hash")
+        except (OSError, ValueError):
+            old = None
+        if old != h:
+            if not overwrite:
+                per = dataclasses.replace(cfg, kernel="per_gait")
+                if cfg.program == "shared" and old == config_hash(per, robot.fingerprint(), schedules):
+                    raise ConfigError(
+                        f"{out}: holds this sweep computed with one program per gait (before "
+                        f"kernel = \"auto\" chose the shared one); add kernel = \"per_gait\" to "
+                        f"the config to resume it, or use another --out or --overwrite")
+                raise ConfigError(f"{out}: holds a sweep of another config (hash {old}, "
+                                  f"this one {h}); use another --out or --overwrite")
+            fresh = True
+            for name in ("results.npz", "summary.json"):
+                (out / name).unlink(missing_ok=True)
+    # a sweep of another config or none here: every chunk is to compute, so the program is
+    # readied now, beside the store's opening (a resumed sweep readies it once it knows)
+    if (fresh or not meta_path.exists()) and cfg.program == "shared" and nproc == 1:
+        prepared = _prepare_shared(robot, schedules, cfg.kernel_spec())
+    shutil.rmtree(out / "chunks", ignore_errors=True)  # the layout before results.zarr
+    for p in out.glob(".*.tmp"):  # torn temporaries of a killed run
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    store.clean_temporaries()
+    store.open({"config": to_json(cfg.canonical()), "file": cfg.file, **{
+        k: to_json(v) if not isinstance(v, str) else v for k, v in prov.items() if k != "config"}},
+        fresh=fresh)
+    _atomic.write_text(meta_path, to_json({"hash": h, "config": cfg.canonical(), "file": cfg.file}))
+    return prepared
+
+
+def _chunks_to_compute(cfg, store, is_main: bool, nproc: int):
+    """Every ``(gait, chunk)`` and whether it is to compute: process 0 decides which chunks remain
+    and every process follows its list, so the collective calls match whatever each process's
+    file system shows."""
+    chunks = [(gi, ci) for gi in range(len(cfg.gaits)) for ci in range(len(store.plan.ranges))]
+    todo = np.zeros(len(chunks), np.int32)
+    if is_main:
+        todo[:] = [store.read_chunk(gi, ci) is None for gi, ci in chunks]
+    if nproc > 1:
+        from jax.experimental import multihost_utils
+
+        todo = np.asarray(multihost_utils.broadcast_one_to_all(todo))
+    return chunks, todo
+
+
+def _finish(cfg, out: Path, store, summary: dict, prov: dict, workers, log):
+    """Process 0's end of a sweep: the feasible counts and best sets into ``summary``,
+    ``results.npz`` (up to :data:`NPZ_MAX_SETS` sets), the maps, the store's summary and
+    ``summary.json``."""
+    from ..io.optional import MissingExtra
+    from ..io.provenance import to_json
+    from .store import STORE_NAME, sets_for
+
     per_gait = {}
     feas_count, best = {}, {}
     small = cfg.total <= NPZ_MAX_SETS
@@ -302,11 +327,11 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
         m = store.read_gait(gi, None if small else best_keys)  # bounded memory for big sweeps
         feas_count[g] = int(np.sum(m["feasible"]))
         best[g] = _best_of(cfg, gi, m)
-        if cfg.total <= NPZ_MAX_SETS:
+        if small:
             per_gait[g] = m
     summary["feasible_count"], summary["best_feasible"] = feas_count, best
     arrays = None
-    if cfg.total <= NPZ_MAX_SETS:
+    if small:
         sets = sets_for(cfg, 0, cfg.per_gait)
         arrays = {a.name: np.tile(np.asarray(sets[a.name]), len(cfg.gaits)) for a in cfg.axes}
         arrays.update({k: np.concatenate([per_gait[g][k] for g in cfg.gaits]) for k in RESULT_METRICS})
@@ -317,8 +342,6 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
         summary["results_npz"] = (f"skipped: {cfg.total} sets > {NPZ_MAX_SETS}; read "
                                   f"{out / STORE_NAME} with xarray.open_zarr")
         log(f"results.npz {summary['results_npz']}")
-    from ..io.optional import MissingExtra
-
     try:
         write_plots(cfg, store, out, workers, per_gait or None)
         summary["plots"] = "written"
@@ -329,7 +352,6 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
         _atomic.savez(out / "results.npz", **arrays)
     store.finish({"summary": to_json({k: v for k, v in summary.items() if k not in prov})})
     _atomic.write_text(out / "summary.json", to_json(summary))
-    return summary
 
 
 def _run_per_gait(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid, is_main, bar, pause):
@@ -400,8 +422,6 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
     counts the wait for the program and its first call's excess over a steady call."""
     import jax
 
-    from ..model.batching import pad_index
-    from .store import sets_for
 
     if not jobs:
         return {}, 0.0, 0
@@ -411,22 +431,6 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
     tables = {}
     n_blocks = C // BLOCK  # sub-batches per call, all devices
     per, per_blocks = C // nproc, n_blocks // nproc
-
-    def blocks():  # (chunk state, sub-batch index, {name: (BLOCK,)}, gait index)
-        for gi, ci in jobs:
-            lo, hi = plan.ranges[ci]
-            n = hi - lo
-            sets = sets_for(cfg, lo, hi)
-            full = _flat_values(cfg, sets, n)
-            nb = -(-n // BLOCK)
-            idx = pad_index(0, nb * BLOCK, n)
-            full = {k: np.asarray(v)[idx].astype(cfg.dtype) for k, v in full.items()}
-            job = {"gi": gi, "ci": ci, "n": n, "sets": sets, "nb": nb, "left": nb,
-                   "out": {k: [None] * nb for k in RESULT_METRICS}}
-            if gi not in tables:
-                tables[gi] = _tables(schedules[gi], cfg, K)
-            for b in range(nb):
-                yield job, b, {k: v[b * BLOCK:(b + 1) * BLOCK] for k, v in full.items()}, gi
 
     def dispatch(call):
         filled = call + [call[-1]] * (n_blocks - len(call))  # the last call: its last sub-batch again
@@ -442,22 +446,10 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
 
     def collect(outs, call):
         nonlocal computed
-        res = _results_of(outs, nproc)
-        for i, (job, b, _, _) in enumerate(call):
-            for k in RESULT_METRICS:
-                job["out"][k][b] = res[k][i * BLOCK:(i + 1) * BLOCK]
-            job["left"] -= 1
-            if job["left"] == 0:
-                got = {k: np.concatenate(v)[:job["n"]] for k, v in job["out"].items()}
-                if is_main:
-                    store.write_chunk(job["gi"], job["ci"], got, job["sets"])
-                computed += 1
-                if pause:
-                    time.sleep(pause)
-                bar.update(job["n"], cfg.gaits[job["gi"]])
+        computed += _collect(_results_of(outs, nproc), call, cfg, store if is_main else None, bar, pause)
 
     first_s, calls, pending, call = None, 0, [], []
-    for item in blocks():
+    for item in _sub_batches(cfg, plan, jobs, schedules, tables, K):
         call.append(item)
         # (CRABGAIT_CHUNK_PAUSE, the kill tests' hook: every chunk its own calls, so that chunks
         # are written one at a time with the pause between them)
@@ -487,3 +479,44 @@ def _run_mixed(cfg, robot, schedules, store, plan, jobs, C, sharding, nproc, pid
     return per_gait, max(total - compile_s, 0.0), computed
 
 
+def _sub_batches(cfg, plan, jobs, schedules, tables: dict, K: int):
+    """The sub-batches of the chunks ``jobs`` in order: ``(chunk state, sub-batch index,
+    {name: (BLOCK,)}, gait index)``, each chunk's last one padded with its last set; the gaits'
+    schedule tables are added to ``tables`` as they first appear."""
+    from ..model.batching import pad_index
+    from .store import sets_for
+
+    for gi, ci in jobs:
+        lo, hi = plan.ranges[ci]
+        n = hi - lo
+        sets = sets_for(cfg, lo, hi)
+        full = _flat_values(cfg, sets, n)
+        nb = -(-n // BLOCK)
+        idx = pad_index(0, nb * BLOCK, n)
+        full = {k: np.asarray(v)[idx].astype(cfg.dtype) for k, v in full.items()}
+        job = {"gi": gi, "ci": ci, "n": n, "sets": sets, "nb": nb, "left": nb,
+               "out": {k: [None] * nb for k in RESULT_METRICS}}
+        if gi not in tables:
+            tables[gi] = _tables(schedules[gi], cfg, K)
+        for b in range(nb):
+            yield job, b, {k: v[b * BLOCK:(b + 1) * BLOCK] for k, v in full.items()}, gi
+
+
+def _collect(res: dict, call: list, cfg, store, bar, pause: float) -> int:
+    """A call's results ``res`` back into its sub-batches' chunks; every chunk whose last sub-batch
+    this was is written to ``store`` (``None``: not this process's to write). Returns the number of
+    chunks completed."""
+    done = 0
+    for i, (job, b, _, _) in enumerate(call):
+        for k in RESULT_METRICS:
+            job["out"][k][b] = res[k][i * BLOCK:(i + 1) * BLOCK]
+        job["left"] -= 1
+        if job["left"] == 0:
+            got = {k: np.concatenate(v)[:job["n"]] for k, v in job["out"].items()}
+            if store is not None:
+                store.write_chunk(job["gi"], job["ci"], got, job["sets"])
+            done += 1
+            if pause:
+                time.sleep(pause)
+            bar.update(job["n"], cfg.gaits[job["gi"]])
+    return done

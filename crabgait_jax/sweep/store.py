@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..engine.kernel import METRIC_INFO
+
 __all__ = ["ChunkPlan", "chunk_plan", "sets_for", "ResultsStore", "STORE_NAME"]
 
 STORE_NAME = "results.zarr"
@@ -149,27 +151,32 @@ class ResultsStore:
         g = zarr.open_group(str(tmp), mode="w")
         g.attrs.update({**attrs, "config_hash": self.h, "crabgait_store": 1})
         codecs = self._codecs()
-        gaits = g.create_array("gait", shape=(len(self.cfg.gaits),), dtype=str, dimension_names=["gait"])
+        gaits = g.create_array("gait", shape=(len(self.cfg.gaits),), dtype=str, dimension_names=["gait"],
+                               attributes={"long_name": "gait (paper's name: feet on the ground, "
+                                                        "c continuous / d discontinuous)"})
         gaits[:] = np.array(self.cfg.gaits)
         if self.cfg.sampling == "random":
             n = self.cfg.num_samples
             g.create_array("sample", shape=(n,), chunks=self.plan.block, dtype="i8",
-                           dimension_names=["sample"], compressors=codecs)
+                           dimension_names=["sample"], compressors=codecs,
+                           attributes={"long_name": "random sample index"})
             for a in self.cfg.axes:  # the sampled values, a coordinate along `sample`
                 g.create_array(a.name, shape=(n,), chunks=self.plan.block, dtype="f8",
                                fill_value=np.nan, dimension_names=["sample"], compressors=codecs,
-                               attributes={"units": _units(a.name)})
+                               attributes=_axis_attrs(a.name))
         else:
             for a in self.cfg.axes:
                 arr = g.create_array(a.name, shape=(len(a.values),), dtype="f8",
-                                     dimension_names=[a.name], attributes={"units": _units(a.name)})
+                                     dimension_names=[a.name], attributes=_axis_attrs(a.name))
                 arr[:] = np.asarray(a.values, np.float64)
         chunks = (1,) + self.plan.block
         for k in self.metrics:
             dt = np.dtype(self.dtypes[k])
             fill = False if dt == bool else np.nan
-            attrs_k = {"coordinates": " ".join(a.name for a in self.cfg.axes)} \
-                if self.cfg.sampling == "random" else {}
+            units, long = METRIC_INFO.get(k, ("", k))
+            attrs_k = {"units": units, "long_name": long}
+            if self.cfg.sampling == "random":
+                attrs_k["coordinates"] = " ".join(a.name for a in self.cfg.axes)
             g.create_array(k, shape=self.shape, chunks=chunks, dtype=dt, fill_value=fill,
                            dimension_names=list(self.dims), compressors=codecs, attributes=attrs_k)
         os.replace(tmp, self.path)
@@ -273,10 +280,8 @@ class ResultsStore:
             zarr.consolidate_metadata(str(self.path))
 
 
-def _units(name: str) -> str:
-    if name.endswith("_deg"):
-        return "deg"
-    from ..engine.params import PARAMS
+def _axis_attrs(name: str) -> dict:
+    """An axis coordinate's CF attributes: ``units`` as the config writes them, ``long_name``."""
+    from ..engine.params import config_unit, long_name
 
-    base = PARAMS.get(name)
-    return getattr(base, "unit", "") if base is not None else ""
+    return {"units": config_unit(name), "long_name": long_name(name)}

@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..engine.params import axis_label
+
 if TYPE_CHECKING:
     from .config import SweepConfig
 
@@ -70,7 +72,7 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
                     jobs.append(dict(
                         path=hm / f"{g}_{mname}_{grid_axes[i].name}_vs_{grid_axes[j].name}.png",
                         x=np.asarray(grid_axes[i].values), y=np.asarray(grid_axes[j].values), z=z,
-                        xlabel=grid_axes[i].name, ylabel=grid_axes[j].name,
+                        xlabel=axis_label(grid_axes[i].name), ylabel=axis_label(grid_axes[j].name),
                         title=f"{g}: {mname}" + (" (best over other axes)" if other else "")
                         + ", infeasible grey", mask=okz, zlabel=f"{mname} [{unit}]", cmap="RdYlGn"))
     front = ("pareto", (out / "pareto.png", groups), {"title": "Feasible sets: speed vs fluid stability margin"})

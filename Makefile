@@ -1,12 +1,12 @@
 # Two commands do all the set-up on a fresh machine:
 #   make run    create .venv if missing, then run the main job (the default sweep)
-#   make test   create .venv if missing, then run the test suite
+#   make test   create .venv if missing, then run the test suite (the fast tier; make test-slow: the rest)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test demo bench clean-results
+.PHONY: run test test-slow demo bench clean-results
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,8 +21,14 @@ $(STAMP): requirements.lock pyproject.toml
 run: $(STAMP)
 	$(BIN)/crabgait sweep default --out results/default
 
+# the fast tier: unit tests and in-process integration tests (the README's test command)
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=25
+	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=15 -m "not slow"
+
+# the slow tier: end-to-end runs in fresh interpreters (the CLI, whole sweeps, replays, several
+# processes); .ci/run runs it after `make test`
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=15 -m slow
 
 demo: $(STAMP)
 	$(BIN)/crabgait demo --out results/demo

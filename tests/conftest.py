@@ -1,22 +1,22 @@
-"""Strict JAX for every test: float64, no implicit rank promotion, CPU only.
+"""Strict JAX for every test: float64, no implicit rank promotion, CPU only, one persistent
+compilation cache for the session (shared with the CLI subprocesses the tests start).
 
-The suite compiles XLA's CPU code with LLVM at -O0 (``--xla_backend_optimization_level=0``) and
-with XLA's legacy loop emitters instead of its newer fusion emitters
-(``--xla_cpu_use_fusion_emitters=false``), both inherited by the CLI subprocesses the tests
-start: the tests are compile-bound. -O0 cut the suite's wall time by 15-20 % (pytest 998 s at
--O3, 801 s and 847 s at -O0, this project's 2-core machine, the same day); the legacy emitters
-compile the per-gait sweep kernel in 4.3 s instead of 7.5 s at -O0 and cut the suite from
-834 s to 591 s (the same day). Neither ships: at -O3 the legacy emitters save little compile
-time and run the shared sweep program 1.6 x slower (measured, 4c, 16 samples per phase).
-The same XLA operations run; only the code generated for them differs, which moved float32
-results in the last bit (≤ 2e-7 on the smoke sweep's metrics, measured) and float64 ones by
-≤ 1.4e-14, far below every tolerance here, and the bit-for-bit comparisons compare runs compiled
-alike. ``CRABGAIT_TEST_FULL_OPT=1 make test`` runs the suite as shipped (passes too).
+The suite's process compiles XLA's CPU code at LLVM -O0 with XLA's loop emitters
+(``--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false``), inherited by the
+subprocesses: the tests are compile-bound, and these settings compile the sweep kernels in about
+half the time. The same XLA operations run; only the machine code differs, which can move float
+results in the last place, far below every tolerance here (the bit-for-bit comparisons compare
+runs compiled alike). The end-to-end tests of the main job and the benchmark strip these flags
+and run the shipped settings; ``CRABGAIT_TEST_FULL_OPT=1`` runs the whole suite at them.
 """
 
 import os
-
+import sys
 import tempfile
+from pathlib import Path
+
+# the tests mirror the packages in folders; their shared helpers (tests/helpers.py) sit here
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if not os.environ.get("CRABGAIT_TEST_FULL_OPT"):

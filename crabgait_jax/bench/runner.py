@@ -95,22 +95,28 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
     res["transcendentals"] = bench_transcendentals(sizes["trans_n"], sizes["rep"])
     res["versions"] = versions()
     res["machine"] = {**machine(), "python": platform.python_version()}
-    res["ratios"] = {
+    res["ratios"] = _ratios(res)
+    (out / "bench.json").write_text(json.dumps(res, indent=2))
+    _scaling_plot(out / "scaling.png", res["scaling"])
+    return res
+
+
+def _ratios(res: dict) -> dict:
+    """Every side-by-side ratio of a bench result (crabgait_jax's rate over the other's, or the
+    other's time over crabgait_jax's)."""
+    return {
         "fk_vs_mjx": res["fk"]["crabgait_per_s"] / res["fk"]["mjx_per_s"],
         "fk_vs_mujoco_c": res["fk"]["crabgait_per_s"] / res["fk"]["mujoco_c_per_s"],
         "fk_vs_numpy": res["fk"]["crabgait_per_s"] / res["fk"]["numpy_per_s"],
         "ik_vs_generic_lm": res["ik"]["crabgait_per_s"] / res["ik"]["generic_lm_per_s"],
         "pipeline_vs_numpy": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["numpy_per_s"],
         "pipeline_vs_loop": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["loop_per_s"],
-        "two_vs_one_device": res["devices"]["speedup"],
+        "two_vs_one_device": res["devices"]["one_device_s"] / max(res["devices"]["two_devices_s"], 1e-9),
         "two_vs_one_device_one_core_each": (res["devices"]["per_core"] or {}).get("speedup", float("nan")),
         "atan2_jnp_vs_fast": res["transcendentals"]["jnp_arctan2_ns"] / res["transcendentals"]["fast_atan2_ns"],
         "arccos_jnp_vs_fast": res["transcendentals"]["jnp_arccos_ns"] / res["transcendentals"]["fast_arccos_ns"],
         "sin_cos_jnp_vs_fast": res["transcendentals"]["jnp_sin_cos_ns"] / res["transcendentals"]["fast_sin_cos_ns"],
     }
-    (out / "bench.json").write_text(json.dumps(res, indent=2))
-    _scaling_plot(out / "scaling.png", res["scaling"])
-    return res
 
 
 def _scaling_plot(path, rows):

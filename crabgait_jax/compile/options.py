@@ -6,23 +6,19 @@ fusion emitters). Two kinds of program are compile-bound and take cheaper settin
 ``jax.jit(..., compiler_options=...)`` on the CPU backend:
 
 - :data:`FEW_CALLS` — the optimiser's kernel (a few hundred calls of ``CALL_SETS`` sets): LLVM
-  ``-O1`` and XLA's loop emitters. Measured (the speed config's kernel for 3c, 8 samples per
-  phase, float32, this project's 2-core CPU, each compiled fresh in its own process, interleaved):
-  compile 8.4 / 8.6 s against 18.0 / 17.5 s at the defaults, a call of 512 sets 15.4 / 14.6 ms
-  against 12.5 / 14.7 ms (docs/performance.md, seventh pass). A program made by
-  :func:`crabgait_jax.sweep.make_kernel` with it also takes the IK search as a loop
-  (``search_loop`` of :func:`crabgait_jax.ik.closed_form_soa`: compiled ≈ 12 % faster under
-  the loop emitters; eleventh pass).
+  ``-O1`` and XLA's loop emitters, about half the compile at about the same speed per call. A
+  program made by :func:`crabgait_jax.engine.kernel.make_kernel` with it also takes the IK search
+  as a loop (the compile policy's ``ik_search_loop``: less code for the loop emitters).
 - :data:`ONE_CALL` — the run simulation's programs (``crabgait simulate``, the optimiser's best
   run: each called once or a few times per command on one run's samples): LLVM ``-O0`` and the
   loop emitters.
 
 The same XLA operations run; only the machine code generated for them differs, which can move
-float results in the last place (as between any two programs; a cached executable is the one a
-fresh compile with the same options builds, the same bits: the options are in the compile
-cache's key). Where the caller's ``XLA_FLAGS`` already set an option (the test suite compiles
-everything at ``-O0``), the caller's value holds. Off the CPU backend every program keeps the
-defaults (nothing here was measured on a GPU).
+float results in the last place (a cached executable is the one a fresh compile with the same
+options builds: the options are in the compile cache's key). Where the caller's ``XLA_FLAGS``
+already set an option (the test suite compiles everything at ``-O0``), the caller's value holds.
+Off the CPU backend every program keeps the defaults. The measurements behind these choices are
+in ``docs/performance.md``.
 """
 
 from __future__ import annotations
@@ -54,8 +50,8 @@ def loop_emitters(preset: dict | None) -> bool:
     """Whether ``preset`` compiles with XLA CPU's loop emitters here (the CPU backend: elsewhere
     no preset applies, as in :func:`for_program`) — the preset's own choice, whatever the
     caller's ``XLA_FLAGS`` say, so that the traced program does not depend on them. Programs
-    traced differently for them: the IK search as a loop (``search_loop`` of
-    :func:`crabgait_jax.ik.closed_form_soa`)."""
+    traced differently for them: the IK search as a loop (the compile policy's
+    ``ik_search_loop``, :mod:`crabgait_jax.compile.policy`)."""
     import jax
 
     return jax.default_backend() == "cpu" and (preset or {}).get("xla_cpu_use_fusion_emitters", True) is False

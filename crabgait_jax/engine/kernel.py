@@ -80,8 +80,8 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
     traced here, for timing the trace). ``metrics``: the metrics it returns (the optimiser asks for
     the soft companions too). ``compiler_options``: a preset of :mod:`crabgait_jax.compile.options`
     (the sweep's keep XLA's defaults; the optimiser's kernel compiles with ``FEW_CALLS``, and a
-    preset with XLA's loop emitters takes the IK search as a loop: ``search_loop`` of
-    :func:`crabgait_jax.ik.closed_form_soa`).
+    preset with XLA's loop emitters is traced with the compile policy's ``ik_search_loop``:
+    :mod:`crabgait_jax.compile.policy`).
     """
     import jax
 

@@ -15,7 +15,7 @@ from ..model.fastmath import sin_cos
 from ..compile import policy
 from ..compile.policy import keep
 from ..gait.gaits import Schedule
-from ..model.ik import _limit_tol, closed_form_soa, ik_verdict
+from ..model.ik import closed_form_soa, ik_verdict, within_joint_limits
 from ..model.kinematics import joint_thetas, leg_chain_soa
 from ..model.loads import Current, loads_soa, net_load
 from ..stability.margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_masked_soa, all_margins_soa, hard_min,
@@ -140,10 +140,7 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
         qd = [periodic_rate(qk, dt, -1) for qk in q]  # joint speeds, as joint_speeds_periodic
     rate = [jnp.abs(v) / col(robot.qd_max[:, k]) for k, v in enumerate(qd)]
     ratio = jnp.max(jnp.stack([jnp.max(r, red) for r in rate]), 0)
-    tol = _limit_tol(q[0].dtype)  # the IK's own: a solution on a limit is within it
-    within = jnp.all(jnp.stack([jnp.all((qk >= col(robot.q_min[:, k] - tol))
-                                        & (qk <= col(robot.q_max[:, k] + tol)), red)
-                                for k, qk in enumerate(q)]), 0)
+    within = jnp.all(within_joint_limits(robot, q, legs_first=True), red)
     reachable = jnp.all(reachable, red)
     out = dict(
         speed=mean_speed(schedule, params),

@@ -9,8 +9,7 @@ without them gets the defaults below (CR200's, all ``[assumed]``: the paper give
 contact sphere whose lowest point is the foot tip), ``solref`` (MuJoCo's contact time constant
 [s] and damping ratio), ``impratio`` (MuJoCo's ratio of frictional to normal constraint
 impedance on its elliptic friction cones: MuJoCo's contacts are soft, and a foot under a steady
-sideways load creeps; at 10 a CR200 standing in a 1 m/s current creeps 0.4 mm/s instead of 5 mm/s
-at the default 1 — measured, see the README).
+sideways load creeps, much less at 10 than at MuJoCo's default 1).
 ``[servo]``: per-joint position-servo gains ``kp`` (N m/rad) and ``kv`` (N m s/rad), rotor
 ``armature`` (kg m²) and joint ``damping`` (N m s/rad), each 4 values for joints 1..4 of every
 leg; the physics ``timestep`` (s).

@@ -1,10 +1,9 @@
 """Vectorisable float32 ``sin``/``cos``, ``atan2`` and ``arccos`` for the batch-minor hot path.
 
 XLA CPU (jaxlib 0.10) emits ``exp``, ``log``, ``sqrt`` and division as vector code, but ``atan2``
-and ``acos`` as scalar library calls and ``sin``/``cos`` with a slow general range reduction:
-measured on 10^6 float32 elements (2 cores, wall time per element), ``atan2`` 22.7 ns, ``acos``
-17.6 ns, ``sin`` 3.6 ns, against ``exp`` 0.87 ns and a multiply 0.23 ns (``crabgait bench``
-times them beside these versions). The kernel takes a dozen of these per leg and sample.
+and ``acos`` as scalar library calls and ``sin``/``cos`` with a slow general range reduction
+(``crabgait bench`` times jnp's beside these; ``docs/performance.md``). The kernel takes a dozen
+of these per leg and sample.
 
 Here they are written from multiplies, adds, selects, one division and one square root, which XLA
 vectorises and fuses: Cody–Waite range reduction by π/2 and minimax polynomials on [−π/4, π/4]

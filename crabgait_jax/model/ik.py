@@ -52,6 +52,20 @@ def _angle_diff(y1, x1, y2, x2):
     return atan2(y1 * x2 - x1 * y2, x1 * x2 + y1 * y2)
 
 
+def within_joint_limits(robot: Robot, qs, legs_first: bool = False):
+    """Whether every joint is within its limits, to the IK's tolerance (a solution on a limit is
+    within it), per sample: ``qs`` 4 joint-angle arrays of one shape, the leg axis last
+    (``(..., 6)``) or, with ``legs_first``, first (``(6, *batch)``) → bool of that shape."""
+    ref = qs[0]
+    col = (lambda c: per_leg(c, ref)) if legs_first else (lambda c: jnp.asarray(c, ref.dtype))  # noqa: E731
+    lim_tol = _limit_tol(ref.dtype)
+    ok = None
+    for k, qk in enumerate(qs):
+        inside = (qk >= col(robot.q_min[:, k] - lim_tol)) & (qk <= col(robot.q_max[:, k] + lim_tol))
+        ok = inside if ok is None else ok & inside
+    return ok
+
+
 def ik_verdict(robot: Robot, qs, ds, extra_ok=True, legs_first: bool = False):
     """Residual and reachable flag from joint angles and foot errors, per coordinate.
 
@@ -60,37 +74,21 @@ def ik_verdict(robot: Robot, qs, ds, extra_ok=True, legs_first: bool = False):
     of arrays). Returns ``residual`` (m; ``inf`` where not finite) and
     ``reachable`` = residual ≤ tolerance ∧ within the joint limits ∧ ``extra_ok``.
     """
-    ref = qs[0]
-    col = (lambda c: per_leg(c, ref)) if legs_first else (lambda c: jnp.asarray(c, ref.dtype))  # noqa: E731
     ss = ds[0] * ds[0] + ds[1] * ds[1] + ds[2] * ds[2]
     pos = ss > 0
     res = jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)  # |d| with a finite gradient at 0
-    lim_tol = _limit_tol(ref.dtype)
-    ok = (res <= robot.ik_tolerance) & extra_ok & jnp.isfinite(res)
-    for k, qk in enumerate(qs):
-        ok = ok & (qk >= col(robot.q_min[:, k] - lim_tol)) & (qk <= col(robot.q_max[:, k] + lim_tol))
+    ok = (res <= robot.ik_tolerance) & extra_ok & jnp.isfinite(res) & within_joint_limits(robot, qs, legs_first)
     return jnp.where(jnp.isfinite(res), res, jnp.inf), ok
 
 
-def _within_limits(robot: Robot, q, tol):
-    lo, hi = (jnp.broadcast_to((b + s * tol).astype(q.dtype), q.shape)
-              for b, s in ((robot.q_min, -1), (robot.q_max, 1)))
-    return jnp.all((q >= lo) & (q <= hi), axis=-1)
-
-
 def _finish(robot: Robot, q, target, extra_ok=True):
-    """Residual, reachable flag, and NaN-free output for a candidate solution ``q (..., 6, 4)``.
-    (:func:`ik_verdict` is the same test per coordinate, for the batch-minor kernel; written
-    with whole ``(..., 6, 4)`` arrays here, it is 1.3 x faster under ``vmap``: measured.)"""
+    """:class:`IKResult` of a candidate solution ``q (..., 6, 4)`` for targets ``(..., 6, 3)``: the
+    residual and reachable flag of :func:`ik_verdict`, non-finite angles replaced by the nominal
+    stance's."""
     q = jnp.where(jnp.isfinite(q), q, robot.q_nominal.astype(q.dtype))
     d = foot_positions(robot, q) - target
-    ss = jnp.sum(d * d, axis=-1)
-    pos = ss > 0
-    res = jnp.where(pos, jnp.sqrt(jnp.where(pos, ss, 1.0)), 0.0)  # |d| with a finite gradient at 0
-    tol = robot.ik_tolerance
-    lim_tol = jnp.asarray(_limit_tol(q.dtype), q.dtype)
-    ok = (res <= tol) & _within_limits(robot, q, lim_tol) & extra_ok & jnp.isfinite(res)
-    return IKResult(q, jnp.where(jnp.isfinite(res), res, jnp.inf), ok)
+    res, ok = ik_verdict(robot, [q[..., k] for k in range(4)], [d[..., i] for i in range(3)], extra_ok)
+    return IKResult(q, res, ok)
 
 
 @jax.jit
@@ -167,33 +165,30 @@ def _planar_candidates(X, Y, a1, a2, a3, phi0, knee, bounds, full=True):
         if not full:  # the rule's own solution only
             return out
     t = bounds[1]  # (b), every bound at once along a leading axis
-    if True:
-        ct, st = jnp.cos(t), jnp.sin(t)
-        c = (rho2 + a3 * a3 - (a1 * a1 + a2 * a2 + 2 * a1 * a2 * ct)) / (2 * a3 * rho)
-        for cf, sf in _circle_cut(X, Y, rho, c):
-            th2 = _angle_diff(Y - a3 * sf, X - a3 * cf, a2 * st, a1 + a2 * ct)
-            phi = atan2(sf, cf)
-            out.append((th2, t + zero, phi - th2 - t, phi, jnp.abs(c) <= 1.0))
+    ct, st = jnp.cos(t), jnp.sin(t)
+    c = (rho2 + a3 * a3 - (a1 * a1 + a2 * a2 + 2 * a1 * a2 * ct)) / (2 * a3 * rho)
+    for cf, sf in _circle_cut(X, Y, rho, c):
+        th2 = _angle_diff(Y - a3 * sf, X - a3 * cf, a2 * st, a1 + a2 * ct)
+        phi = atan2(sf, cf)
+        out.append((th2, t + zero, phi - th2 - t, phi, jnp.abs(c) <= 1.0))
     t = bounds[0]  # (c)
-    if True:
-        ct, st = jnp.cos(t), jnp.sin(t)
-        Dx, Dy = X - a1 * ct, Y - a1 * st
-        dd = Dx * Dx + Dy * Dy
-        dist = jnp.sqrt(dd + tiny)
-        c = (dd + a3 * a3 - a2 * a2) / (2 * a3 * dist)
-        for cf, sf in _circle_cut(Dx, Dy, dist, c):
-            th3 = _angle_diff(Dy - a3 * sf, Dx - a3 * cf, st + zero, ct + zero)
-            phi = atan2(sf, cf)
-            out.append((t + zero, th3, phi - t - th3, phi, jnp.abs(c) <= 1.0))
+    ct, st = jnp.cos(t), jnp.sin(t)
+    Dx, Dy = X - a1 * ct, Y - a1 * st
+    dd = Dx * Dx + Dy * Dy
+    dist = jnp.sqrt(dd + tiny)
+    c = (dd + a3 * a3 - a2 * a2) / (2 * a3 * dist)
+    for cf, sf in _circle_cut(Dx, Dy, dist, c):
+        th3 = _angle_diff(Dy - a3 * sf, Dx - a3 * cf, st + zero, ct + zero)
+        phi = atan2(sf, cf)
+        out.append((t + zero, th3, phi - t - th3, phi, jnp.abs(c) <= 1.0))
     t = bounds[2]  # (d)
-    if True:
-        ct, st = jnp.cos(t), jnp.sin(t)
-        c = (rho2 + a1 * a1 - (a2 * a2 + a3 * a3 + 2 * a2 * a3 * ct)) / (2 * a1 * rho)
-        for c2, s2 in _circle_cut(X, Y, rho, c):
-            th2 = atan2(s2, c2)
-            # the tibia's direction: knee → foot, turned back by the rigid link's bend
-            th23 = _angle_diff(Y - a1 * s2, X - a1 * c2, a3 * st + zero, a2 + a3 * ct + zero)
-            out.append((th2, th23 - th2, t + zero, th23 + t, jnp.abs(c) <= 1.0))
+    ct, st = jnp.cos(t), jnp.sin(t)
+    c = (rho2 + a1 * a1 - (a2 * a2 + a3 * a3 + 2 * a2 * a3 * ct)) / (2 * a1 * rho)
+    for c2, s2 in _circle_cut(X, Y, rho, c):
+        th2 = atan2(s2, c2)
+        # the tibia's direction: knee → foot, turned back by the rigid link's bend
+        th23 = _angle_diff(Y - a1 * s2, X - a1 * c2, a3 * st + zero, a2 + a3 * ct + zero)
+        out.append((th2, th23 - th2, t + zero, th23 + t, jnp.abs(c) <= 1.0))
     return out
 
 

@@ -210,7 +210,7 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction) -> Loads:
         kk = ds * (1.0 / ss)
         v_leg = _profile_speed(robot, sp, z_g)
         # only the drag factor (log, exp, sqrt) is kept; the force terms are cheaper recomputed in
-        # the sums that use them than stored (measured: 5 % on the whole kernel)
+        # the sums that use them than stored
         c_leg = keep(c0 * v_leg * v_leg * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24))
         f_ = [c_leg * (dx - kk * s_[0]), c_leg * (dy - kk * s_[1]), c_leg * (dz - kk * s_[2])]
         mf = cross(m_, f_)

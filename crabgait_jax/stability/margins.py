@@ -123,10 +123,8 @@ def _edges(feet, contact, per_foot: bool = False) -> _Edges:
 def _per_foot(fx, fy, fz, valid, left, right) -> _Edges:
     """The pair edges of :func:`_edges` (``valid``, ``left``, ``right``, each ``(P, ...)``; feet
     ``fx, fy, fz (n, ...)``) in one slot per foot: the valid pair oriented to start at that foot
-    — the last in pair order where several do (its other foot the highest-indexed it can be).
-    Measured on the sweep's shared program (six feet with contact masks, float32): a call of 512
-    sets median 124 ms against 225 ms with the 15 pair slots, four interleaved pairs; it compiles
-    in about the same time (12.8 / 14.5 s against 12.9 / 13.6 s).
+    — the last in pair order where several do (its other foot the highest-indexed it can be):
+    six edges evaluated instead of 15 pairs.
 
     With the feet in contact on one plane the margins are those of the pair slots. Every margin
     is a minimum (or an "all") over the edges of terms that depend on an edge's *line* only —

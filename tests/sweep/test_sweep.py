@@ -53,6 +53,7 @@ def _same(a, b):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_chunk_sizes_give_identical_results(tmp_path):
     a = run_sweep(parse_sweep_config(_cfg(chunk_size=7)), tmp_path / "a", progress=False)
     b = run_sweep(parse_sweep_config(_cfg(chunk_size=64)), tmp_path / "b", progress=False)
@@ -93,6 +94,7 @@ def _assert_each_gait_alone(cfg, r):
             assert np.asarray(alone[k]).tobytes() == r[k][n * gi:n * (gi + 1)].tobytes(), (gi, k)
 
 
+@pytest.mark.slow
 def test_mixed_calls_across_the_whole_domain_give_each_gait_its_own_bits(tmp_path):
     """Random sets over every swept range, strides past the workspace included: the shared
     program's calls hold sub-batches of two gaits of different cycle lengths and chunks that span
@@ -115,6 +117,7 @@ def test_mixed_calls_across_the_whole_domain_give_each_gait_its_own_bits(tmp_pat
         assert 0 < ra[k].sum() < ra[k].size, k
 
 
+@pytest.mark.slow
 def test_plot_workers_draw_the_files_this_process_would(tmp_path):
     """A sweep's maps drawn by its plot worker processes (the default) are byte for byte the files
     drawn here, also when the workers died before they were used (everything is then drawn here),
@@ -176,6 +179,7 @@ def test_blitted_heatmaps_are_the_pixels_of_full_draws(tmp_path):
         assert a.shape == b.shape == (495, 660, 4) and np.array_equal(a, b), n
 
 
+@pytest.mark.slow
 def test_shared_and_per_gait_programs_give_the_same_sweep(tmp_path):
     """kernel = "shared" (one compiled program for every gait, the default for small sweeps) and
     kernel = "per_gait" (a program per gait) write the same results — float32, measured bit for
@@ -209,6 +213,7 @@ def test_shared_and_per_gait_programs_give_the_same_sweep(tmp_path):
     assert config_hash(per, "robot", _schedules(per)) == "bed98d2f9e0378621fd8"
 
 
+@pytest.mark.slow
 def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):
     cfg = parse_sweep_config(_cfg())
     part = run_sweep(cfg, tmp_path / "s", progress=False, stop_after_chunks=2)
@@ -234,6 +239,7 @@ def _sweep_cmd(cfg_path, out):
     return [sys.executable, "-m", "crabgait_jax.cli", "sweep", str(cfg_path), "--out", str(out), "--quiet"]
 
 
+@pytest.mark.slow
 def test_kill_9_and_resume_is_bit_identical(tmp_path):
     raw = _cfg(gaits=["3c"], chunk_size=3, axes={"stride": {"start": 0.1, "stop": 0.7, "num": 6},
                                                  "body_height": {"values": [0.5, 0.6, 0.7]}})
@@ -262,6 +268,7 @@ def test_kill_9_and_resume_is_bit_identical(tmp_path):
     _same(_results(ref), _results(out))
 
 
+@pytest.mark.slow
 def test_two_forced_host_devices_identical(tmp_path):
     raw = _cfg(gaits=["4c"], chunk_size=8)
     cfg = tmp_path / "d.toml"
@@ -419,6 +426,7 @@ def test_damaged_or_foreign_chunks_are_recomputed_never_used(tmp_path):
     assert not list(out.rglob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_old_results_never_pass_for_a_new_config(tmp_path):
     """With sweep.json deleted and the stride range changed, nothing old is reused."""
     out = tmp_path / "s"

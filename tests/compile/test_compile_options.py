@@ -95,6 +95,7 @@ print(counts)
     assert p.stdout.strip().splitlines()[-1] == "[1, 2, 3, 3]"  # the second FEW_CALLS: a hit
 
 
+@pytest.mark.slow
 def test_the_optimisers_kernel_under_its_options_is_the_per_set_model_across_the_domain(monkeypatch):
     """The optimiser's kernel compiled as shipped (``FEW_CALLS``: the suite's flags cleared) gives
     the per-set pipeline's metrics (float64, to 1e-12 relative; every verdict the same) at 256

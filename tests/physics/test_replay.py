@@ -191,6 +191,7 @@ def test_worlds_in_one_batch_match_worlds_alone(model, walk_3c, robot):
         np.testing.assert_allclose(alone["body_pose"], b["body_pose"], atol=1e-9)
 
 
+@pytest.mark.slow
 def test_mjx_and_mujoco_c_agree(robot, model):
     """The same one-cycle 3c run in a 0.5 m/s current: body path within 1 cm, foot forces close."""
     gp = gait_params(stride=[0.3, 0.0], period=2.0, lift=0.2, body_height=0.6)
@@ -252,6 +253,7 @@ def test_unknown_backend_is_one_line(tmp_path, capsys):
     assert len(err) == 1 and "bullet" in err[0]
 
 
+@pytest.mark.slow
 def test_validate_cli(tmp_path, capsys):
     """A tiny finished sweep: the stratified pick, the static verdict equal to the sweep's own,
     the confusion counts summing to n, the files of the contract; bad folders are one line.

@@ -26,7 +26,7 @@ def _random_flat(n, seed):
     return flat
 
 
-@pytest.mark.parametrize("gait", ["3c", "5d"])
+@pytest.mark.parametrize("gait", ["3c", pytest.param("5d", marks=pytest.mark.slow)])
 def test_batch_kernel_equals_per_set_pipeline(robot, gait):
     """The sweep's batch-minor kernel (structure-of-arrays IK, leg chain, loads and margins) gives
     vmap(cycle_metrics)'s metrics: float64 to 1e-12, on postures, turns and currents of any
@@ -92,6 +92,7 @@ def test_cycle_kinematics_soa_equals_per_set(robot, gait):
     np.testing.assert_allclose(np.stack(soa["p"], -1), pose[..., :3], **tol)
 
 
+@pytest.mark.slow
 def test_float32_kernel_agrees_with_float64(robot, robot32):
     """A float32 sweep gives the float64 verdicts: on a varied random sample (postures, turns,
     currents, crouched bodies where the complete IK's limit search runs) the margins agree to
@@ -123,6 +124,7 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
         assert not np.any(diff & ~near), (k, np.nonzero(diff & ~near))
 
 
+@pytest.mark.slow
 def test_shared_program_equals_per_gait_program(robot):
     """One program for every gait (the schedule as data, every cycle padded cyclically to the
     longest, margins on six feet with contact masks) gives the per-gait programs' metrics: float64

@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from helpers import tiny_sweep
 
 def _env(**kw):
@@ -24,6 +25,7 @@ def _entries(d):
     return sorted(p.name for p in d.glob("*") if p.is_file())
 
 
+@pytest.mark.slow
 def test_cached_executable_gives_the_bits_of_a_fresh_compile(tmp_path):
     cache = tmp_path / "cache"
     env = _env(CRABGAIT_CACHE_DIR=str(cache))

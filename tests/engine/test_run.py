@@ -132,6 +132,7 @@ def test_simulate_cli_crouched_pitched_run_walks(tmp_path):
     assert z["ik_residual"].max() < 1e-5
 
 
+@pytest.mark.slow
 def test_simulate_cli_posture_and_config(tmp_path):
     out = tmp_path / "p.npz"
     p = _cli("simulate", "--posture", "10,0,0,0,0,0.05", "--posture", "0,-8,0,0,0,0", "--centre",

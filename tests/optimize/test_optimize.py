@@ -164,6 +164,7 @@ def test_same_seed_same_result(smoke):
     np.testing.assert_array_equal(again["history"]["objective"], r["history"]["objective"])
 
 
+@pytest.mark.slow
 def test_check_grads_on_objective():
     cfg = parse_optimize_config(copy.deepcopy(RAW), "smoke.toml")
     prob = Problem(cfg, load_robot("cr200"), get_schedule("3c"))
@@ -174,7 +175,7 @@ def test_check_grads_on_objective():
     check_grads(f, (jnp.array([0.3, -0.4]),), order=1, modes=("fwd",), atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("kernel", ["per_gait", "shared"])
+@pytest.mark.parametrize("kernel", [pytest.param("per_gait", marks=pytest.mark.slow), pytest.param("shared", marks=pytest.mark.slow)])
 def test_batch_metrics_and_central_differences_match_the_per_set_model(kernel):
     """The optimiser's step evaluates the batch kernel — the per-gait program (``kernel =
     "auto"`` for one gait) or the shared one (the schedule as data) — at the starts and their
@@ -271,6 +272,7 @@ def test_cli_compiles_only_its_own_programs(tmp_path):
     assert len(names) <= len(_OPTIMIZE_PROGRAMS) + 1, names  # each once (two lambdas)
 
 
+@pytest.mark.slow
 def test_cli_outputs(tmp_path):
     cfg = tmp_path / "o.toml"
     # the forward-mode AD step (gradient = "forward"; the smoke fixture runs the default one)

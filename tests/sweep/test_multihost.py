@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+import pytest
 
 from helpers import assert_same_bits as _same
 from helpers import results as _results
@@ -43,6 +44,7 @@ def _pair(tmp_path, out, **kw):
     return procs
 
 
+@pytest.mark.slow
 def test_two_processes_match_one_and_a_killed_peer_never_hangs(tmp_path):
     (tmp_path / "t.toml").write_text(tiny_sweep())
     one = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", str(tmp_path / "t.toml"),

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 
+@pytest.mark.slow
 def test_main_job_default_sweep(tmp_path):
     """`make run` runs `crabgait sweep default --out results/default`; the same command here."""
     out = tmp_path / "default"

@@ -206,6 +206,7 @@ def test_all_margins_equals_individual_functions(robot):
     assert float(jnp.min(allm["ssm_fluid"])) < float(jnp.min(allm["ssm"]))  # the current costs margin
 
 
+@pytest.mark.slow
 def test_static_support_patterns_equal_traced_contact(robot):
     """The per-pattern fast path (NumPy contact schedule) and contact-as-data give the same
     values, for supports of 3 (3c), 5 and 6 feet (5d) (float64, 1e-9); 4 feet are covered by the
@@ -216,11 +217,14 @@ def test_static_support_patterns_equal_traced_contact(robot):
     from crabgait_jax.trajectory import gait_params
 
     for g in ("5d", "3c"):
-        for stride, h, v in ((0.3, 0.6, 0.0), (0.55, 0.7, 1.2)):  # same shapes: one compile per gait
+        s = get_schedule(g)
+        # one compiled program per gait and form (the same shapes for both sets)
+        static, traced = (jax.jit(lambda p, c, st=st: cycle_metrics(robot, s, p, c, 4, static_support=st))
+                          for st in (True, False))
+        for stride, h, v in ((0.3, 0.6, 0.0), (0.55, 0.7, 1.2)):
             p = gait_params(stride=(stride, 0.08), body_height=h, posture=(0.03, -0.04, 0, 0.02, 0, 0))
             cur = current(v, 2.5)
-            a = cycle_metrics(robot, get_schedule(g), p, cur, 4, static_support=True)
-            b = cycle_metrics(robot, get_schedule(g), p, cur, 4, static_support=False)
+            a, b = static(p, cur), traced(p, cur)
             for k in a:
                 np.testing.assert_allclose(np.asarray(a[k], float), np.asarray(b[k], float), atol=1e-9,
                                            err_msg=f"{g} {k}")

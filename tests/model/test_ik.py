@@ -60,7 +60,7 @@ def test_warm_start(robot):
     assert float(jnp.max(warm.residual)) <= float(jnp.max(cold.residual)) + 1e-12
 
 
-@pytest.mark.parametrize("method", ["numerical", "closed_form"])
+@pytest.mark.parametrize("method", [pytest.param("numerical", marks=pytest.mark.slow), "closed_form"])
 def test_unreachable_flagged_finite(robot, method):
     nominal = cg.forward_kinematics(robot, robot.q_nominal)
     far = nominal.at[0].set(jnp.array([5.0, 5.0, -0.6]))  # leg 1 far out of reach

@@ -57,7 +57,10 @@ def within_joint_limits(robot: Robot, qs, legs_first: bool = False):
     within it), per sample: ``qs`` 4 joint-angle arrays of one shape, the leg axis last
     (``(..., 6)``) or, with ``legs_first``, first (``(6, *batch)``) → bool of that shape."""
     ref = qs[0]
-    col = (lambda c: per_leg(c, ref)) if legs_first else (lambda c: jnp.asarray(c, ref.dtype))  # noqa: E731
+    if legs_first:
+        col = lambda c: per_leg(c, ref)  # noqa: E731
+    else:
+        col = lambda c: jnp.broadcast_to(jnp.asarray(c, ref.dtype), ref.shape)  # noqa: E731
     lim_tol = _limit_tol(ref.dtype)
     ok = None
     for k, qk in enumerate(qs):

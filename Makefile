@@ -21,14 +21,19 @@ $(STAMP): requirements.lock pyproject.toml
 run: $(STAMP)
 	$(BIN)/crabgait sweep default --out results/default
 
-# the fast tier: unit tests and in-process integration tests (the README's test command)
+# `make test` runs the fast tier: unit tests and in-process integration tests (the README's test
+# command); `make test-slow` the slow tier: end-to-end runs in fresh interpreters (the CLI, whole
+# sweeps, replays, several processes); `make test TIER=all` both in one session (what .ci/run
+# runs: the tiers then share their compiled programs)
+TIER ?= fast
+MARK_fast := -m "not slow"
+MARK_slow := -m slow
+MARK_all :=
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=15 -m "not slow"
+	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=15 $(MARK_$(TIER))
 
-# the slow tier: end-to-end runs in fresh interpreters (the CLI, whole sweeps, replays, several
-# processes); .ci/run runs it after `make test`
-test-slow: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=15 -m slow
+test-slow:
+	$(MAKE) test TIER=slow
 
 demo: $(STAMP)
 	$(BIN)/crabgait demo --out results/demo

@@ -242,24 +242,8 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
     o_np = np_run()
     agree = max(float(np.max(np.abs(np.asarray(out[k], np.float64) - o_np[k]))) for k in
                 ("ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "nesm_fluid_min"))
-    # the per-sample loop a MATLAB-style user writes: one parameter set, one time instant at a time
     k_loop = min(loop_sets, n_sets)
-
-    def loop():
-        r = ref._np(robot)
-        for i in range(k_loop):
-            sl = slice(i, i + 1)
-            feet, body, _, contact = ref.trajectory(r, schedule, spp, x["stride"][sl], x["period"][sl],
-                                                    x["lift"][sl], x["body_height"][sl])
-            for k in range(K):
-                fb = feet[:, k:k + 1] - body[:, k:k + 1, None, :]
-                q, _ = ref.ik(r, fb)
-                F, M, com, forces, points = ref.loads(r, q, body[:, k:k + 1], x["current_speed"][sl, None],
-                                                      x["current_direction"][sl, None], parts=True)
-                c = contact[k:k + 1][None]
-                ref.margins(feet[:, k:k + 1], c, com, F, M, forces, points)
-
-    t_loop = _median_time(loop, 3)
+    t_loop = _median_time(lambda: _per_sample_loop(robot, schedule, spp, x, k_loop), 3)
     shared = _bench_shared(robot, schedule, spp, blocks, repeats, out)
     return {"crabgait_per_s": n_sets * K / t_cg, "numpy_per_s": n_sets * K / t_np, "shared": shared,
             "shared_per_s": n_sets * K / shared.pop("seconds"),
@@ -271,6 +255,26 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
             "xla_cost_per_sample": per_sample, "cpu_per_wall": cpu_per_wall}
 
 
+def _per_sample_loop(robot, schedule, spp: int, x: dict, sets: int):
+    """The per-sample loop a MATLAB-style user writes, on the NumPy reference: one parameter set,
+    one time instant at a time (the first ``sets`` of ``x``)."""
+    from . import numpy_ref as ref
+
+    r = ref._np(robot)
+    K = schedule.num_phases * spp
+    for i in range(sets):
+        sl = slice(i, i + 1)
+        feet, body, _, contact = ref.trajectory(r, schedule, spp, x["stride"][sl], x["period"][sl],
+                                                x["lift"][sl], x["body_height"][sl])
+        for k in range(K):
+            fb = feet[:, k:k + 1] - body[:, k:k + 1, None, :]
+            q, _ = ref.ik(r, fb)
+            F, M, com, forces, points = ref.loads(r, q, body[:, k:k + 1], x["current_speed"][sl, None],
+                                                  x["current_direction"][sl, None], parts=True)
+            c = contact[k:k + 1][None]
+            ref.margins(feet[:, k:k + 1], c, com, F, M, forces, points)
+
+
 def _bench_shared(robot, schedule, spp, blocks, repeats, per_gait_out) -> dict:
     """The same sets through the shared program of the default sweep's six gaits (what sweeps up
     to ``SHARED_MAX_SETS`` sets per gait run): ``schedule``'s cycle padded to the longest gait's,
@@ -278,7 +282,7 @@ def _bench_shared(robot, schedule, spp, blocks, repeats, per_gait_out) -> dict:
     and the largest difference from the per-gait program's results ``per_gait_out``."""
     import jax
 
-    from ..engine.kernel import _KERNELS, KernelSpec, make_kernel
+    from ..engine.kernel import _KERNELS, make_kernel
     from ..sweep.config import SweepConfig, load_sweep_config, shared_samples
 
     gaits = load_sweep_config("default").gaits

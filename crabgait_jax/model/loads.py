@@ -142,6 +142,45 @@ def _legsum(x):
     return out
 
 
+def _leg_drag_soa(robot: Robot, origins, R, p, speed, d, zero):
+    """The links' drag summed over the legs, in B: force, moment about B's origin and
+    ``Σ m ⊗ f`` (3 × 3), lists of ``(*batch)`` arrays, for the flow direction ``d`` in B.
+
+    Cylinders in cross-flow at the link mid-points: segment s, mid-point m, flow speed
+    v(z_G(m)): v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
+    f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)."""
+    def cross(u, v):
+        return [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+
+    def col(x):
+        return per_leg(x, origins[0][0])
+
+    f_b, m_b = [zero] * 3, [zero] * 3
+    x_b = [[zero] * 3 for _ in range(3)]  # Σ m ⊗ f of the links, in B
+    c0 = 0.5 * robot.water_density * robot.leg_cd * robot.leg_diameter
+    # per-sample values meet the per-leg (6, *batch) arrays with an explicit leg axis
+    R2, p2, sp = [R[2][j][None] for j in range(3)], p[2][None], jnp.asarray(speed)[None]
+    dx, dy, dz = (c[None] for c in d)
+    for k in range(4):
+        s_ = [origins[k + 1][i] - origins[k][i] for i in range(3)]
+        m_ = [0.5 * (origins[k + 1][i] + origins[k][i]) for i in range(3)]
+        z_g = R2[0] * m_[0] + R2[1] * m_[1] + R2[2] * m_[2] + p2
+        # |s|² is the link's a² + d² (its DH row): a per-leg constant, so d·s / |s|² is a product
+        ss = col(robot.dh_a[:, k] ** 2 + robot.dh_d[:, k] ** 2 + 1e-24)
+        ds = dx * s_[0] + dy * s_[1] + dz * s_[2]
+        kk = ds * (1.0 / ss)
+        v_leg = _profile_speed(robot, sp, z_g)
+        # only the drag factor (log, exp, sqrt) is kept; the force terms are cheaper recomputed in
+        # the sums that use them than stored
+        c_leg = keep(c0 * v_leg * v_leg * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24))
+        f_ = [c_leg * (dx - kk * s_[0]), c_leg * (dy - kk * s_[1]), c_leg * (dz - kk * s_[2])]
+        mf = cross(m_, f_)
+        f_b = [f_b[i] + _legsum(f_[i]) for i in range(3)]
+        m_b = [m_b[i] + _legsum(mf[i]) for i in range(3)]
+        x_b = [[x_b[i][j] + _legsum(m_[i] * f_[j]) for j in range(3)] for i in range(3)]
+    return keep((f_b, m_b, x_b))
+
+
 def loads_soa(robot: Robot, origins, coms, R, p, speed, direction) -> Loads:
     """The load model in structure-of-arrays form, evaluated in the body frame B.
 
@@ -191,33 +230,8 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction) -> Loads:
     area = _hull_area(robot, dx, dy, dz)
     c_hull = 0.5 * rho * robot.body_cd * area * jnp.sqrt(v_hull * v_hull + 1e-24) * v_hull
     f_body = [c_hull * cd, c_hull * sd, zero]
-    # leg drag, cylinders in cross-flow at link mid-points, in B: segment s, mid-point m, flow
-    # speed v(z_G(m)): v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
-    # f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)
-    f_b, m_b = [zero] * 3, [zero] * 3
-    x_b = [[zero] * 3 for _ in range(3)]  # Σ m ⊗ f of the links, in B
-    c0 = 0.5 * rho * robot.leg_cd * robot.leg_diameter
-    # per-sample values meet the per-leg (6, *batch) arrays with an explicit leg axis
-    R2, p2, sp = [R[2][j][None] for j in range(3)], p[2][None], jnp.asarray(speed)[None]
-    dx, dy, dz = dx[None], dy[None], dz[None]
-    for k in range(4):
-        s_ = [origins[k + 1][i] - origins[k][i] for i in range(3)]
-        m_ = [0.5 * (origins[k + 1][i] + origins[k][i]) for i in range(3)]
-        z_g = R2[0] * m_[0] + R2[1] * m_[1] + R2[2] * m_[2] + p2
-        # |s|² is the link's a² + d² (its DH row): a per-leg constant, so d·s / |s|² is a product
-        ss = col(robot.dh_a[:, k] ** 2 + robot.dh_d[:, k] ** 2 + 1e-24)
-        ds = dx * s_[0] + dy * s_[1] + dz * s_[2]
-        kk = ds * (1.0 / ss)
-        v_leg = _profile_speed(robot, sp, z_g)
-        # only the drag factor (log, exp, sqrt) is kept; the force terms are cheaper recomputed in
-        # the sums that use them than stored
-        c_leg = keep(c0 * v_leg * v_leg * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24))
-        f_ = [c_leg * (dx - kk * s_[0]), c_leg * (dy - kk * s_[1]), c_leg * (dz - kk * s_[2])]
-        mf = cross(m_, f_)
-        f_b = [f_b[i] + _legsum(f_[i]) for i in range(3)]
-        m_b = [m_b[i] + _legsum(mf[i]) for i in range(3)]
-        x_b = [[x_b[i][j] + _legsum(m_[i] * f_[j]) for j in range(3)] for i in range(3)]
-    f_b, m_b, x_b = keep((f_b, m_b, x_b))
+    # leg drag: cylinders in cross-flow at the link mid-points, summed in B and rotated once
+    f_b, m_b, x_b = _leg_drag_soa(robot, origins, R, p, speed, (dx, dy, dz), zero)
     f_leg = rot(f_b)
     m_leg = [a + b for a, b in zip(rot(m_b), cross(p, f_leg))]  # about G's origin
     force = [f_grav[i] + f_buoy[i] + f_body[i] + f_leg[i] for i in range(3)]

@@ -140,51 +140,56 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
     araw = ac.table(raw.get("axes", {}), optional=list(raw.get("axes", {})))
     seen = set(fixed)
     for name, spec in araw.items():
-        sc = ac.sub(name)
-        canon, factor = resolve_name(sc, name, spec, seen, "axis",
-                                     "is given twice (in [fixed] or as another axis)")
-        seen.add(canon)
-        if not isinstance(spec, dict):
-            sc.fail(spec, "expected a table with start/stop/num or values")
-        if "values" in spec:
-            sc.table(spec, required=("values",))
-            vals = sc.sub("values").vector(spec["values"])
-            if not vals:
-                sc.sub("values").fail(spec["values"], "empty list of values")
-            for i, v in enumerate(vals):
-                check_value(sc.sub("values").sub(i + 1), canon, v * factor)
-            axes.append(Axis(name, canon, factor, tuple(vals)))
-            continue
-        if sampling == "random":
-            sc.table(spec, required=("start", "stop"))
-            lo = sc.sub("start").number(spec["start"])
-            hi = sc.sub("stop").number(spec["stop"])
-            if not hi > lo:
-                sc.fail(spec, "empty range: stop must be above start")
-            check_value(sc.sub("start"), canon, lo * factor)
-            check_value(sc.sub("stop"), canon, hi * factor)
-            axes.append(Axis(name, canon, factor, None, lo, hi))
-            continue
-        sc.table(spec, required=("start", "stop", "num"))
-        lo = sc.sub("start").number(spec["start"])
-        hi = sc.sub("stop").number(spec["stop"])
-        num = spec["num"]
-        if isinstance(num, bool) or not isinstance(num, int) or num <= 0:
-            sc.sub("num").fail(num, "expected a positive integer")
-        # one rule for grids and random sampling: start < stop (a descending grid is written
-        # as values = [...]); start = stop only for a single point
-        if num > 1 and not hi > lo:
-            sc.fail(spec, "empty range: stop must be above start (num > 1; list descending "
-                          "values with values = [...])")
-        if num == 1 and hi < lo:
-            sc.fail(spec, "stop below start")
-        check_value(sc.sub("start"), canon, lo * factor)
-        check_value(sc.sub("stop"), canon, hi * factor)
-        axes.append(Axis(name, canon, factor, tuple(np.linspace(lo, hi, num).tolist())))
+        axis = _axis(ac.sub(name), name, spec, sampling, seen)
+        seen.add(axis.canonical)
+        axes.append(axis)
     if sampling == "random" and not axes:
         ac.fail(MISSING, "random sampling needs at least one axis")
     return SweepConfig(robot, tuple(gl), motion, spp, chunk, fixed, tuple(axes), sampling,
                        num_samples, seed, dtype, temperature, raw, file, kernel)
+
+
+def _axis(sc: Ctx, name: str, spec, sampling: str, seen: set) -> Axis:
+    """One ``[axes.NAME]`` table validated at ``sc``: listed ``values``, a random range
+    (``start``, ``stop``) or a grid (``start``, ``stop``, ``num``); ``seen``: the names already
+    fixed or swept."""
+    canon, factor = resolve_name(sc, name, spec, seen, "axis",
+                                 "is given twice (in [fixed] or as another axis)")
+    if not isinstance(spec, dict):
+        sc.fail(spec, "expected a table with start/stop/num or values")
+    if "values" in spec:
+        sc.table(spec, required=("values",))
+        vals = sc.sub("values").vector(spec["values"])
+        if not vals:
+            sc.sub("values").fail(spec["values"], "empty list of values")
+        for i, v in enumerate(vals):
+            check_value(sc.sub("values").sub(i + 1), canon, v * factor)
+        return Axis(name, canon, factor, tuple(vals))
+    if sampling == "random":
+        sc.table(spec, required=("start", "stop"))
+        lo = sc.sub("start").number(spec["start"])
+        hi = sc.sub("stop").number(spec["stop"])
+        if not hi > lo:
+            sc.fail(spec, "empty range: stop must be above start")
+        check_value(sc.sub("start"), canon, lo * factor)
+        check_value(sc.sub("stop"), canon, hi * factor)
+        return Axis(name, canon, factor, None, lo, hi)
+    sc.table(spec, required=("start", "stop", "num"))
+    lo = sc.sub("start").number(spec["start"])
+    hi = sc.sub("stop").number(spec["stop"])
+    num = spec["num"]
+    if isinstance(num, bool) or not isinstance(num, int) or num <= 0:
+        sc.sub("num").fail(num, "expected a positive integer")
+    # one rule for grids and random sampling: start < stop (a descending grid is written
+    # as values = [...]); start = stop only for a single point
+    if num > 1 and not hi > lo:
+        sc.fail(spec, "empty range: stop must be above start (num > 1; list descending "
+                      "values with values = [...])")
+    if num == 1 and hi < lo:
+        sc.fail(spec, "stop below start")
+    check_value(sc.sub("start"), canon, lo * factor)
+    check_value(sc.sub("stop"), canon, hi * factor)
+    return Axis(name, canon, factor, tuple(np.linspace(lo, hi, num).tolist()))
 
 
 def expand(cfg: SweepConfig) -> dict[str, np.ndarray]:

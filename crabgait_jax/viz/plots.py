@@ -236,14 +236,10 @@ def heatmaps(jobs: list, blit: bool = True) -> list:
     axis labels, about two thirds of the drawing — is rendered once and restored for each map;
     then the mesh, the tick marks, the zero contour, the spines, the title and the colour bar are
     drawn over it in a full draw's order and the pixels written as PNG. ``blit=False`` draws each
-    map in full (``savefig``): the same pixels (tested), about 1.8 x slower (the default sweep's 30
-    maps: 2.09 s against 1.15 s, this 2-core CPU)."""
-    from PIL import Image
-
+    map in full (``savefig``): the same pixels (tested), slower."""
     fig = plt.figure(figsize=(6, 4.5), dpi=_HEATMAP_DPI)
     ax = fig.add_axes((0.12, 0.11, 0.66, 0.8))
     cax = fig.add_axes((0.82, 0.11, 0.035, 0.8))
-    canvas = fig.canvas
     paths, cmaps, writes = [], {}, []
     mesh, grid, contour, cbar, background = None, None, None, None, None
     # PNG encoding releases the GIL: each map's pixels are encoded while the next is drawn
@@ -286,27 +282,9 @@ def heatmaps(jobs: list, blit: bool = True) -> list:
             fig.savefig(j["path"], dpi=_HEATMAP_DPI, pil_kwargs={"compress_level": 1})
             paths.append(j["path"])
             continue
-        over = [mesh] + ([contour] if contour is not None else []) + list(ax.spines.values())
         if background is None:  # everything but what each map draws, once per grid
-            hidden = over + [ax.title, cax] + _tick_marks(ax)
-            for a in hidden:
-                a.set_visible(False)
-            canvas.draw()
-            background = canvas.copy_from_bbox(fig.bbox)
-            for a in hidden + _tick_marks(ax):  # (and marks the draw made from a hidden one)
-                a.set_visible(True)
-            marks = [(axis.get_zorder(), t.tick1line) for axis in (ax.xaxis, ax.yaxis)
-                     for t in axis._update_ticks()]  # the ticks the full draw draws, placed
-        canvas.restore_region(background)
-        renderer = canvas.get_renderer()
-        # in the order a full draw takes: the mesh, the tick marks (whose inner ends it covers),
-        # the contour, the frame
-        for _, a in sorted([(a.get_zorder(), a) for a in over] + marks, key=lambda p: p[0]):
-            a.draw(renderer)
-        ax.title.draw(renderer)
-        cax.draw(renderer)
-        w, h = canvas.get_width_height()
-        img = Image.frombuffer("RGBA", (w, h), canvas.buffer_rgba(), "raw", "RGBA", 0, 1).copy()
+            background = _background(fig, ax, cax, mesh, contour)
+        img = _blitted(fig, ax, cax, mesh, contour, background)
         writes.append(pool.submit(img.save, j["path"], format="png", compress_level=1,
                                   dpi=(_HEATMAP_DPI, _HEATMAP_DPI)))
         paths.append(j["path"])
@@ -316,6 +294,45 @@ def heatmaps(jobs: list, blit: bool = True) -> list:
         for f in writes:  # a failed write raises here
             f.result()
     return paths
+
+
+def _over(ax, mesh, contour) -> list:
+    """What each map draws over the shared background: the mesh, the zero contour, the frame."""
+    return [mesh] + ([contour] if contour is not None else []) + list(ax.spines.values())
+
+
+def _background(fig, ax, cax, mesh, contour):
+    """``(pixels, tick marks)`` of everything but what each map draws, rendered once per grid: the
+    frame hidden, the ticks' labels and axis labels drawn; the tick marks the full draw places."""
+    canvas = fig.canvas
+    hidden = _over(ax, mesh, contour) + [ax.title, cax] + _tick_marks(ax)
+    for a in hidden:
+        a.set_visible(False)
+    canvas.draw()
+    pixels = canvas.copy_from_bbox(fig.bbox)
+    for a in hidden + _tick_marks(ax):  # (and marks the draw made from a hidden one)
+        a.set_visible(True)
+    marks = [(axis.get_zorder(), t.tick1line) for axis in (ax.xaxis, ax.yaxis)
+             for t in axis._update_ticks()]  # the ticks the full draw draws, placed
+    return pixels, marks
+
+
+def _blitted(fig, ax, cax, mesh, contour, background):
+    """The map's image: the background restored, then in the order a full draw takes the mesh,
+    the tick marks (whose inner ends it covers), the contour and the frame, the title and the
+    colour bar."""
+    from PIL import Image
+
+    canvas = fig.canvas
+    pixels, marks = background
+    canvas.restore_region(pixels)
+    renderer = canvas.get_renderer()
+    for _, a in sorted([(a.get_zorder(), a) for a in _over(ax, mesh, contour)] + marks, key=lambda p: p[0]):
+        a.draw(renderer)
+    ax.title.draw(renderer)
+    cax.draw(renderer)
+    w, h = canvas.get_width_height()
+    return Image.frombuffer("RGBA", (w, h), canvas.buffer_rgba(), "raw", "RGBA", 0, 1).copy()
 
 
 def pareto_front(speed, margin):

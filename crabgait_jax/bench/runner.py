@@ -209,7 +209,7 @@ def format_table(res: dict) -> str:
     t = res["transcendentals"]
     for name, a, b in (("sin + cos", "jnp_sin_cos_ns", "fast_sin_cos_ns"), ("atan2", "jnp_arctan2_ns", "fast_atan2_ns"),
                        ("arccos", "jnp_arccos_ns", "fast_arccos_ns")):
-        lines.append(f"| float32 {name} (ns/element) | {t[b]:.2f} (_fastmath) | jnp {t[a]:.2f} | {t[a] / t[b]:.1f} x |")
+        lines.append(f"| float32 {name} (ns/element) | {t[b]:.2f} (fastmath) | jnp {t[a]:.2f} | {t[a] / t[b]:.1f} x |")
     for s in res["scaling"]:
         lines.append(f"| sweep N = {s['n']} | {s['run_s']:.2f} s run | peak RSS {s['peak_rss_mb']:.0f} MB | |")
     return "\n".join(lines)

@@ -31,7 +31,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Policy", "applied", "plain", "keep", "search_loop", "runtime_one", "active"]
+__all__ = ["Policy", "applied", "plain", "keep", "search_loop", "runtime_one"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,11 +48,6 @@ def runtime_one(anchor):
     non-finite values are masked, so it is 1.0 whatever the data)."""
     a = jnp.ravel(anchor)[0]
     return 1.0 + 0.0 * jnp.where(jnp.isfinite(a), a, 0.0)
-
-
-def active() -> Policy:
-    """The policy in force where this is called (while tracing: the one the engine set)."""
-    return _ACTIVE.get()[0]
 
 
 @contextlib.contextmanager

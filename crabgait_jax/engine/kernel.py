@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import numpy as np
-from ..engine.params import PARAMS
+from .params import PARAMS
 
 
 BLOCK = 256  # parameter sets per vmapped sub-batch: the unit every set runs through
@@ -90,17 +90,16 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
     from ..compile.options import loop_emitters
     from ..engine.pipeline import cycle_metrics_batch
 
-    cfg = spec
     shared = spec.shared_samples is not None
     # the IK search as a loop where the preset compiles with XLA CPU's loop emitters (the
     # optimiser's FEW_CALLS): compiled faster at the same speed; the fusion emitters run it slower
     search_loop = loop_emitters(compiler_options)
     K = spec.shared_samples
-    tabs = _tables(schedule, cfg, K) if shared else None  # this gait's tables: the shared program's data
+    tabs = _tables(schedule, spec.samples_per_phase, spec.dtype, K) if shared else None  # this gait's tables: the shared program's data
     metrics = tuple(metrics)
-    key = (robot.fingerprint(), None if shared else schedule, K, cfg.samples_per_phase,
-           cfg.temperature, cfg.dtype, use_store, metrics, repr(sorted((compiler_options or {}).items())))
-    dtype = np.dtype(cfg.dtype)
+    key = (robot.fingerprint(), None if shared else schedule, K, spec.samples_per_phase,
+           spec.temperature, spec.dtype, use_store, metrics, repr(sorted((compiler_options or {}).items())))
+    dtype = np.dtype(spec.dtype)
     fn = _KERNELS.get(key)
     if fn is None:  # one compiled program per process for the same gait (or K) and settings
         from ..gait.trajectory import ScheduleTables
@@ -109,7 +108,7 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
             gp, cur = to_model(flat, dtype)
             with policy.applied(ik_search_loop=search_loop):
                 m = cycle_metrics_batch(robot, schedule if tables is None else ScheduleTables(**tables), gp,
-                                        cur, cfg.samples_per_phase, cfg.temperature)
+                                        cur, spec.samples_per_phase, spec.temperature)
             return {k: m[k] for k in metrics}
 
         def kernel(flat, tables=None):  # {name: (CALL_SETS,)}; the shared program's tables as a
@@ -125,8 +124,8 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
 
         example = ({k: jax.ShapeDtypeStruct((CALL_SETS,), dtype) for k in PARAMS},)
         desc = {"kind": "sweep_kernel", "robot": robot.fingerprint(),
-                "samples_per_phase": cfg.samples_per_phase, "temperature": cfg.temperature,
-                "dtype": cfg.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": metrics,
+                "samples_per_phase": spec.samples_per_phase, "temperature": spec.temperature,
+                "dtype": spec.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": metrics,
                 "ik_search_loop": search_loop}
         if shared:
             example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct((CALL_BLOCKS,) + v.shape, v.dtype), tabs),)
@@ -173,13 +172,14 @@ class _WithTables:
         return self.fn.lower(flat, self._tables_for(flat))
 
 
-def _tables(schedule, cfg: KernelSpec, K: int):
+def _tables(schedule, samples_per_phase: int, dtype: str, K: int) -> dict:
+    """One gait's schedule tables padded to ``K`` samples, as the shared program's data."""
     from ..gait.trajectory import schedule_tables
 
-    return dataclasses.asdict(schedule_tables(schedule, cfg.samples_per_phase, K, np.dtype(cfg.dtype)))
+    return dataclasses.asdict(schedule_tables(schedule, samples_per_phase, K, np.dtype(dtype)))
 
 
-def _prepare_shared(robot, schedules, cfg: KernelSpec):
+def _prepare_shared(robot, schedules, spec: KernelSpec):
     """Ready the shared program for the sweep's per-device call on its first device: made
     (:func:`make_kernel`) and lowered here, then compiled in a thread — warm, loaded from the
     compile cache: ≈ 0.8 s deserialising, which releases the GIL, so what this thread does next
@@ -190,9 +190,9 @@ def _prepare_shared(robot, schedules, cfg: KernelSpec):
 
     from ..compile.threads import in_thread
 
-    kern = make_kernel(robot, schedules[0], cfg)
+    kern = make_kernel(robot, schedules[0], spec)
     on = SingleDeviceSharding(jax.local_devices()[0])  # the first shard's (_dispatch_sharded)
-    flat = {k: jax.ShapeDtypeStruct((CALL_SETS,), np.dtype(cfg.dtype), sharding=on) for k in PARAMS}
+    flat = {k: jax.ShapeDtypeStruct((CALL_SETS,), np.dtype(spec.dtype), sharding=on) for k in PARAMS}
     tabs = {k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=on) for k, v in kern.stacked.items()}
     lowered = kern.fn.lower(flat, tabs)  # (Python: here, not contending with the opening)
 

@@ -497,7 +497,7 @@ def _sub_batches(cfg, plan, jobs, schedules, tables: dict, K: int):
         job = {"gi": gi, "ci": ci, "n": n, "sets": sets, "nb": nb, "left": nb,
                "out": {k: [None] * nb for k in RESULT_METRICS}}
         if gi not in tables:
-            tables[gi] = _tables(schedules[gi], cfg, K)
+            tables[gi] = _tables(schedules[gi], cfg.samples_per_phase, cfg.dtype, K)
         for b in range(nb):
             yield job, b, {k: v[b * BLOCK:(b + 1) * BLOCK] for k, v in full.items()}, gi
 

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..engine.kernel import METRIC_INFO
 from ..engine.params import axis_label
 
 if TYPE_CHECKING:
@@ -68,13 +69,12 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
                     z = np.where(ok, best, np.max(v, axis=other) if other else v)
                     z = np.moveaxis(z, 0, 1) if ax_i < ax_j else z  # rows: axis j, cols: axis i
                     okz = np.moveaxis(ok, 0, 1) if ax_i < ax_j else ok
-                    unit = "rad" if mname == "force_angle_min" else "m"
                     jobs.append(dict(
                         path=hm / f"{g}_{mname}_{grid_axes[i].name}_vs_{grid_axes[j].name}.png",
                         x=np.asarray(grid_axes[i].values), y=np.asarray(grid_axes[j].values), z=z,
                         xlabel=axis_label(grid_axes[i].name), ylabel=axis_label(grid_axes[j].name),
                         title=f"{g}: {mname}" + (" (best over other axes)" if other else "")
-                        + ", infeasible grey", mask=okz, zlabel=f"{mname} [{unit}]", cmap="RdYlGn"))
+                        + ", infeasible grey", mask=okz, zlabel=f"{mname} [{METRIC_INFO[mname][0]}]", cmap="RdYlGn"))
     front = ("pareto", (out / "pareto.png", groups), {"title": "Feasible sets: speed vs fluid stability margin"})
     if workers is not None and workers.procs:
         # contiguous shares, one per worker (each renders a grid's shared frame once); the front

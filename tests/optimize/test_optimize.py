@@ -306,7 +306,12 @@ def test_without_matplotlib_the_results_are_written_and_the_plot_is_skipped(tmp_
     from crabgait_jax.sweep import driver
 
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+    import crabgait_jax.viz as viz
+
+    # the plots module forgotten wherever an earlier test imported it: the module table and the
+    # package's attribute (``from . import plots`` finds either)
     monkeypatch.delitem(sys.modules, "crabgait_jax.viz.plots", raising=False)
+    monkeypatch.delattr(viz, "plots", raising=False)
     monkeypatch.setattr(driver, "default_plot_workers", lambda: 0)
     import crabgait_jax.sweep as sweep_pkg
     monkeypatch.setattr(sweep_pkg, "default_plot_workers", lambda: 0)

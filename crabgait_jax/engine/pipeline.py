@@ -21,8 +21,8 @@ from ..model.loads import Current, loads_soa, net_load
 from ..stability.margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_masked_soa, all_margins_soa, hard_min,
                       soft_min)
 from ..model.robot import Robot
-from ..gait.trajectory import (GaitParams, ScheduleTables, cycle_kinematics_soa, cycle_tables, gait_trajectory,
-                         mean_speed, padded_periodic_rate, periodic_rate)
+from ..gait.trajectory import (GaitParams, ScheduleTables, cycle_kinematics_soa, cycle_tables, mean_speed,
+                               padded_periodic_rate, periodic_rate, schedule_tables, solve_trajectory_ik)
 
 __all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "METRIC_NAMES", "MARGIN_NAMES"]
 
@@ -62,37 +62,23 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
                   samples_per_phase: int = 16, temperature: float = SOFT_MIN_TEMPERATURE,
                   ik: str = "auto", static_support: bool = True) -> dict:
     """Scalar verdicts of one steady-state cycle (one parameter set; ``vmap`` for batches, or
-    :func:`cycle_metrics_batch` for the same values, faster).
+    :func:`cycle_metrics_batch`): :func:`cycle_metrics_batch` on a batch of one.
 
     ``*_min`` hard cycle minima, ``*_soft`` soft minima (temperature ``temperature``),
     ``reachable`` IK reachable at every sample, ``within_limits``, ``joint_speed_max`` rad/s,
     ``joint_speed_ratio`` max |q̇| / limit, ``feasible`` = reachable ∧ within speed limits ∧
     ``ssm_min > 0`` ∧ ``ssm_fluid_min > 0``.
 
-    ``static_support``: evaluate the margins per support pattern of the schedule (fewer
-    operations, larger program: the fastest for sweeps) or with the contact flags as data (the
-    same values; a smaller program, which compiles faster under forward-mode differentiation).
+    ``ik``: ``"auto"`` (the closed form where the robot admits it), ``"closed_form"`` or
+    ``"numerical"`` (see :func:`crabgait_jax.ik.solve_ik`). ``static_support``: evaluate the
+    margins per support pattern of the schedule (fewer operations, larger program) or with the
+    contact flags as data (:class:`ScheduleTables`: the same values; a smaller program, which
+    compiles faster under forward-mode differentiation).
     """
-    tr = gait_trajectory(robot, schedule, params, samples_per_phase, ik)
-    yaw = tr.body_pose[..., 0, 5] - params.posture[2]
-    direction = jnp.broadcast_to(motion_direction(params, yaw), tr.body_pose.shape[:-1] + (2,))
-    contact = cycle_tables(schedule, samples_per_phase).contact  # NumPy: margins per support pattern
-    if not static_support:
-        contact = jnp.asarray(contact)
-    m = sample_margins(robot, tr.q, tr.body_pose, tr.feet_ground, contact, cur, direction)
-    return _cycle_verdicts(robot, schedule, params, m, tr.q, tr.reachable, tr.residual,
-                           samples_per_phase, temperature)
-
-
-def _cycle_verdicts(robot: Robot, schedule: Schedule, params: GaitParams, m: dict, q, reachable,
-                    residual, samples_per_phase: int, temperature: float) -> dict:
-    """Cycle reductions of one parameter set: margins ``m`` of ``(K,)``, ``q (K, 6, 4)``,
-    ``reachable`` and ``residual (K, 6)`` → the scalar metrics of :func:`cycle_metrics` (by
-    :func:`_cycle_verdicts_soa` on a batch of one)."""
-    legs = lambda v: jnp.swapaxes(v, 0, 1)[:, None, :]  # noqa: E731  (K, 6) -> (6, 1, K)
-    out = _cycle_verdicts_soa(robot, schedule, jax.tree.map(lambda v: v[None], params),
-                              {k: v[None] for k, v in m.items()}, [legs(q[..., k]) for k in range(4)],
-                              legs(reachable), legs(residual), samples_per_phase, temperature)
+    one = lambda t: jax.tree.map(lambda v: jnp.asarray(v)[None], t)  # noqa: E731
+    tabs = schedule if static_support else schedule_tables(schedule, samples_per_phase,
+                                                           dtype=params.period.dtype)
+    out = cycle_metrics_batch(robot, tabs, one(params), one(cur), samples_per_phase, temperature, ik)
     return {k: v[0] for k, v in out.items()}
 
 
@@ -172,7 +158,7 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
 
 def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
                         samples_per_phase: int = 16,
-                        temperature: float = SOFT_MIN_TEMPERATURE) -> dict:
+                        temperature: float = SOFT_MIN_TEMPERATURE, ik: str = "auto") -> dict:
     """:func:`cycle_metrics` of a batch of parameter sets (every leaf of ``params`` and ``cur``
     with one leading batch axis ``B``) → a dict of ``(B,)`` arrays: the same metrics, computed
     batch-minor (what the sweep kernel runs).
@@ -180,38 +166,50 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     Every stage runs in structure-of-arrays form, legs and coordinates first and the samples as
     the minor axis, so XLA CPU emits it as wide element-wise loops without transposes: the cosine
     trajectories (:func:`crabgait_jax.trajectory.cycle_kinematics_soa`, ``(6, B, K)`` per
-    coordinate), the closed-form IK, the leg chain (evaluated once for the IK residual check and
-    the loads; the per-set path evaluates it twice) and the loads on ``(6, B·K)`` rows, the
-    margins per support pattern on ``(..., B, K)`` arrays
-    (:func:`crabgait_jax.margins.all_margins_soa`) and the cycle reductions over the leg and
-    sample axes (:func:`_cycle_verdicts_soa`, which the per-set path shares). In float32 the
-    sines, cosines, ``atan2`` and ``arccos`` are :mod:`crabgait_jax.model.fastmath`'s vectorisable
-    forms. Robots without the closed-form IK take ``vmap(cycle_metrics)``.
-    Agrees with ``vmap(cycle_metrics)`` to float rounding (tested, float64). Traced with the
+    coordinate), the IK (``ik``: the closed form of :func:`crabgait_jax.ik.closed_form_soa`, or
+    the numerical solver warm-started along each cycle), the leg chain (evaluated once for the IK
+    residual check and the loads) and the loads on ``(6, B·K)`` rows, the margins per support
+    pattern on ``(..., B, K)`` arrays (:func:`crabgait_jax.margins.all_margins_soa`; for
+    :class:`ScheduleTables`, with the contact flags as data) and the cycle reductions over the
+    leg and sample axes (:func:`_cycle_verdicts_soa`). In float32 the sines, cosines, ``atan2``
+    and ``arccos`` are :mod:`crabgait_jax.model.fastmath`'s vectorisable forms. Traced with the
     fusion policy's barriers on (:mod:`crabgait_jax.compile.policy`: the values each stage shares
     are kept in memory, not recomputed per consumer), inside whatever else the caller's policy
     sets (the IK search's loop form: :func:`crabgait_jax.engine.kernel.make_kernel`).
     """
     padded = isinstance(schedule, ScheduleTables)
-    if not robot.closed_form:
-        if padded:
-            raise ValueError("ScheduleTables (one program for all gaits) need a robot with the "
-                             "closed-form IK")
-        return jax.vmap(lambda p, c: cycle_metrics(robot, schedule, p, c, samples_per_phase,
-                                                   temperature))(params, cur)
+    if ik == "auto":
+        ik = "closed_form" if robot.closed_form else "numerical"
+    if ik == "closed_form" and not robot.closed_form:
+        raise ValueError(f"robot {robot.name!r}: closed-form IK needs rule 'foot_angle' and "
+                         "DH alpha = [±pi/2, 0, 0, 0]; use ik='numerical'")
+    if ik not in ("closed_form", "numerical"):
+        raise ValueError(f"ik = {ik!r}: expected 'numerical', 'closed_form' or 'auto'")
     n = samples_per_phase
     B = params.period.shape[0]
     K = schedule.beta.shape[-1] if padded else schedule.num_phases * n
     with policy.applied(params.period, materialise=True):
-        return _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded)
+        return _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik)
 
 
-def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded):
+def _numerical_ik_soa(robot: Robot, x, y, z, B: int, K: int):
+    """The numerical IK of :func:`crabgait_jax.trajectory.solve_trajectory_ik` (warm-started along
+    each cycle) on targets ``[x, y, z]`` of ``(6, B·K)``: 4 joint arrays ``(6, B·K)``."""
+    feet = jnp.stack([c.reshape(6, B, K) for c in (x, y, z)], -1)  # (6, B, K, 3)
+    q = jax.vmap(lambda fb: solve_trajectory_ik(robot, fb, "numerical").q)(jnp.moveaxis(feet, 0, 2))
+    q = jnp.moveaxis(q, 2, 0).reshape(6, B * K, 4)  # (B, K, 6, 4) -> (6, B·K, 4)
+    return [q[..., k] for k in range(4)], True
+
+
+def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik):
     N = B * K
     kin = cycle_kinematics_soa(robot, schedule, params, n)
     # IK targets: one contiguous (6, N) row per coordinate, samples (set-major) as the minor axis
     x, y, z = keep([c.reshape(6, N) for c in kin["feet_body"]])
-    q, geom_ok = closed_form_soa(robot, x, y, z)
+    if ik == "closed_form":
+        q, geom_ok = closed_form_soa(robot, x, y, z)
+    else:
+        q, geom_ok = _numerical_ik_soa(robot, x, y, z, B, K)
     qn = robot.q_nominal.astype(x.dtype)
     q = keep([jnp.where(jnp.isfinite(qk), qk, qn[:, k, None]) for k, qk in enumerate(q)])
     off = joint_thetas(robot, jnp.zeros_like(qn))

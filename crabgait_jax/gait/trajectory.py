@@ -30,7 +30,7 @@ from ..compile.policy import keep
 from ..gait.gaits import Schedule
 from ..model.ik import solve_ik
 from ..model.kinematics import foot_positions
-from ..gait.posture import body_pose_vector, feet_in_body, posture_transform
+from ..gait.posture import posture_transform
 from ..model.robot import Robot
 from ..model.spatial import wrap_angle
 
@@ -231,7 +231,8 @@ def steady_state_start(robot: Robot, schedule: Schedule, params: GaitParams, n: 
 
 def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: int,
                      walk_xy=None, walk_yaw=None, feet_start=None, from_steady=None):
-    """One cycle of feet and body, before IK (single parameter set; ``vmap`` for batches).
+    """One cycle of feet and body, before IK (single parameter set; ``vmap`` for batches):
+    :func:`cycle_kinematics_soa` on a batch of one, laid out per sample.
 
     Starts from the walking pose (``walk_xy (2,)``, ``walk_yaw ()``, default the origin) with the
     feet at ``feet_start (6, 3)`` in G (default: the steady state; ``from_steady``, a traced bool:
@@ -241,47 +242,72 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
     """
     dt = params.period.dtype
     tabs = cycle_tables(schedule, n)
+    one = lambda v: None if v is None else jnp.asarray(v)[None]  # noqa: E731
+    kin = cycle_kinematics_soa(robot, schedule, jax.tree.map(one, params), n, one(walk_xy),
+                               one(walk_yaw), one(feet_start), one(from_steady))
+    per_sample = lambda c: jnp.swapaxes(jnp.stack([v[:, 0] for v in c], -1), 0, 1)  # noqa: E731
+    p = [v[0] for v in kin["p"]]  # (K,) each
+    posture = params.posture
+    pose = jnp.stack(p + [jnp.broadcast_to(posture[0], p[0].shape), jnp.broadcast_to(posture[1], p[0].shape),
+                          kin["yaw"][0] + posture[2]], -1)
     walk_xy = jnp.zeros(2, dt) if walk_xy is None else walk_xy
     walk_yaw = jnp.zeros((), dt) if walk_yaw is None else walk_yaw
-    start_h = steady_state_start(robot, schedule, params, n)  # at the walking frame's origin
-    post = _to_ground(walk_xy, walk_yaw, _displace(jnp.ones((), dt), params.stride, params.turn, start_h))
-    if feet_start is None or from_steady is not None:
-        steady = _to_ground(walk_xy, walk_yaw, start_h)
-        feet_start = steady if feet_start is None else jnp.where(from_steady, steady, feet_start)
-    sigma = jnp.asarray(tabs.sigma, dt)[..., None]  # (K, 6, 1)
-    feet = feet_start[None] + sigma * (post - feet_start)[None]  # eq 6, n = 1 in x, y (chord for rotation)
-    feet = feet.at[..., 2].set(params.lift * jnp.asarray(tabs.lift, dt))  # eq 6, n = 2 in z
-    beta = jnp.asarray(tabs.beta, dt)
-    # body: eq 6 with n = 1 in x, y and yaw (eq 10 about its own z axis), n = 0 in z
     s, c = sin_cos(walk_yaw)
-    bx = beta * params.stride[0]
-    by = beta * params.stride[1]
-    wxy = jnp.stack([walk_xy[0] + c * bx - s * by, walk_xy[1] + s * bx + c * by], -1)
-    wyaw = walk_yaw + beta * params.turn
-    K = beta.shape[0]
-    h = jnp.broadcast_to(params.body_height, (K,))
-    post_k = jnp.broadcast_to(params.posture, (K, 6))
-    cen_k = jnp.broadcast_to(params.centre, (K, 3))
-    feet_b = feet_in_body(feet, wxy, wyaw, h, post_k, cen_k)
-    pose = body_pose_vector(wxy, wyaw, h, post_k, cen_k)
-    t = jnp.asarray(tabs.u + tabs.phase, dt) * params.period
     end_xy = jnp.stack([walk_xy[0] + c * params.stride[0] - s * params.stride[1],
                         walk_xy[1] + s * params.stride[0] + c * params.stride[1]])
-    return dict(feet_ground=feet, feet_body=feet_b, body_pose=pose, t=t, walk_xy=end_xy,
-                walk_yaw=walk_yaw + params.turn, feet=post)
+    return dict(feet_ground=per_sample(kin["feet_ground"]), feet_body=per_sample(kin["feet_body"]),
+                body_pose=pose, t=jnp.asarray(tabs.u + tabs.phase, dt) * params.period, walk_xy=end_xy,
+                walk_yaw=walk_yaw + params.turn, feet=kin["feet"][0])
 
 
-def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int):
-    """:func:`cycle_kinematics` (steady state, walking frame at the origin) of a batch of
-    parameter sets (every leaf with one leading axis ``B``; ``schedule`` a static
-    :class:`Schedule`, or :class:`ScheduleTables` as data), laid out legs- and coordinates-first
-    with the samples as the minor axis: what the batch-minor kernel consumes without transposes.
+def _feet_start(start, post, walk_xy, walk_yaw, feet_start, from_steady):
+    """The feet at the cycle's start and end ``(B, 6, 3)`` in G: the steady state's ``start``
+    and ``post`` (walking frame at the origin) moved to the walking pose ``walk_xy (B, 2)``,
+    ``walk_yaw (B,)`` (``None``: the origin); the start ``feet_start`` where given (and
+    ``from_steady (B,)`` is false)."""
+    if walk_xy is not None or walk_yaw is not None:
+        dt = start.dtype
+        B = start.shape[0]
+        walk_xy = jnp.zeros((B, 2), dt) if walk_xy is None else walk_xy
+        walk_yaw = jnp.zeros((B,), dt) if walk_yaw is None else walk_yaw
+        start = _to_ground(walk_xy[:, None], walk_yaw[:, None], start)
+        post = _to_ground(walk_xy[:, None], walk_yaw[:, None], post)
+    if feet_start is not None:
+        start = feet_start if from_steady is None else jnp.where(from_steady[:, None, None], start, feet_start)
+    return start, post
+
+
+def _walking_frame(params: GaitParams, beta, walk_xy, walk_yaw):
+    """The walking frame along the cycle: position ``wx, wy`` and heading ``wyaw`` ``(B, K)``
+    at body progress ``beta (1, K)`` from the walking pose (``None``: the origin)."""
+    wx, wy = beta * params.stride[:, 0, None], beta * params.stride[:, 1, None]  # (B, K)
+    wyaw = beta * params.turn[:, None]
+    if walk_xy is None and walk_yaw is None:
+        return wx, wy, wyaw
+    dt = beta.dtype
+    B = params.period.shape[0]
+    walk_xy = jnp.zeros((B, 2), dt) if walk_xy is None else walk_xy
+    walk_yaw = jnp.zeros((B,), dt) if walk_yaw is None else walk_yaw
+    s, c = sin_cos(walk_yaw[:, None])
+    return (walk_xy[:, 0, None] + c * wx - s * wy, walk_xy[:, 1, None] + s * wx + c * wy,
+            walk_yaw[:, None] + wyaw)
+
+
+def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int,
+                         walk_xy=None, walk_yaw=None, feet_start=None, from_steady=None):
+    """One cycle of feet and body, before IK, for a batch of parameter sets (every leaf with one
+    leading axis ``B``; ``schedule`` a static :class:`Schedule`, or :class:`ScheduleTables` as
+    data), laid out legs- and coordinates-first with the samples as the minor axis: what the
+    batch-minor kernel consumes without transposes. (:func:`cycle_kinematics`: one set.)
+
+    Starts from the walking pose ``walk_xy (B, 2)``, ``walk_yaw (B,)`` (default the origin) with
+    the feet at ``feet_start (B, 6, 3)`` in G (default: the steady state; where ``from_steady
+    (B,)`` is true, the steady state too).
 
     Returns ``dict`` with ``feet_body`` and ``feet_ground``: lists ``[x, y, z]`` of ``(6, B, K)``;
     ``R``: the body attitude's entries ``R[i][j] (B, K)``; ``p``: ``[x, y, z]`` of the body
-    position ``(B, K)`` in G; ``yaw (B, K)``: the walking frame's heading. The attitude entries
-    pass :func:`crabgait_jax.compile.policy.keep`.
-    The same values as ``vmap(cycle_kinematics)`` to rounding (tested, float64).
+    position ``(B, K)`` in G; ``yaw (B, K)``: the walking frame's heading; ``feet (B, 6, 3)``: the
+    feet after the cycle. The attitude entries pass :func:`crabgait_jax.compile.policy.keep`.
     """
     dt = params.period.dtype
     tabs = _tables(schedule, n)
@@ -291,6 +317,7 @@ def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int):
     nom = jnp.broadcast_to(nom, (params.period.shape[0],) + nom.shape)
     start = _displace(beta_mid[None], stride, turn, nom)  # (B, 6, 3): feet at the cycle start
     post = _displace(jnp.ones((), dt), stride, turn, start)  # ... and after it
+    start, post = _feet_start(start, post, walk_xy, walk_yaw, feet_start, from_steady)
     sigma = jnp.asarray(tabs.sigma.T, dt)[:, None, :]  # (6, 1, K)
     # per set and leg (6, B), kept: XLA would otherwise recompute their cosines at every sample
     a0, da = keep(([start[:, :, i].T for i in range(2)],
@@ -299,8 +326,7 @@ def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int):
     fg = [a0[i][:, :, None] + sigma * da[i][:, :, None] for i in range(2)]
     fg.append(params.lift[None, :, None] * jnp.asarray(tabs.lift.T, dt)[:, None, :])  # n = 2 in z
     beta = jnp.asarray(tabs.beta, dt)[None]  # (1, K)
-    wx, wy = beta * params.stride[:, 0, None], beta * params.stride[:, 1, None]  # (B, K)
-    wyaw = beta * params.turn[:, None]
+    wx, wy, wyaw = _walking_frame(params, beta, walk_xy, walk_yaw)
     c, s = keep(list(sin_cos(wyaw)[::-1]))
     # (B, 3, 3), (B, 3): constant over the cycle
     Rp, pp = keep(posture_transform(params.posture, params.centre))
@@ -314,7 +340,7 @@ def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int):
     d = [fg[i] - p[i][None] for i in range(3)]
     fb = [d[0] * R[0][i][None] + d[1] * R[1][i][None] + d[2] * R[2][i][None]
           for i in range(3)]  # Rᵀ (f − p)
-    return dict(feet_body=fb, feet_ground=fg, R=R, p=p, yaw=wyaw)
+    return dict(feet_body=fb, feet_ground=fg, R=R, p=p, yaw=wyaw, feet=post)
 
 
 def solve_trajectory_ik(robot: Robot, feet_body, method: str = "auto", q_init=None):

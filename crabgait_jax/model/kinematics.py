@@ -14,7 +14,6 @@ from ..model.batching import batched, per_leg
 from ..model.fastmath import sin_cos
 from ..compile.policy import keep, plain
 from ..model.robot import Robot
-from ..model.spatial import mm
 
 __all__ = [
     "dh_transform",
@@ -68,17 +67,19 @@ def joint_thetas(robot: Robot, q):
 def leg_frames(robot: Robot, q):
     """Eq 1, every frame of every leg in B: ``(..., 6, 5, 4, 4)`` = base i0, then after joints 1-4.
 
-    Frame 4 is the foot tip i4: ``B_T_i4 = B_T_i0 · A_i1 · A_i2 · A_i3 · A_i4``.
+    Frame 4 is the foot tip i4: ``B_T_i4 = B_T_i0 · A_i1 · A_i2 · A_i3 · A_i4``, by the
+    rotation/position chain of :func:`leg_chain_soa` (the DH products of eq 3 without the 4x4
+    rows that stay ``[0, 0, 0, 1]``), assembled into homogeneous transforms.
     """
-    theta = joint_thetas(robot, q)
-    A = dh_transform(theta, robot.dh_d.astype(q.dtype), robot.dh_a.astype(q.dtype),
-                     robot.dh_alpha.astype(q.dtype))  # (6, 4, 4, 4)
-    T = base_transform(robot.base_pos).astype(A.dtype)
-    frames = [T]
-    for k in range(4):
-        T = mm(T, A[:, k])
-        frames.append(T)
-    return jnp.stack(frames, -3)
+    q = jnp.asarray(q)
+    theta = jnp.moveaxis(joint_thetas(robot, q), (-2, -1), (0, 1))  # (6, 4, ...)
+    zero, one = jnp.zeros_like(theta[:, 0]), jnp.ones_like(theta[:, 0])
+    eye = [[one if i == j else zero for j in range(3)] for i in range(3)]
+    frames = [(eye, _base(robot, theta[:, 0]))]
+    frames += list(_chain(robot, [sin_cos(theta[:, k])[::-1] for k in range(4)]))
+    rows = lambda R, p: [R[i] + [p[i]] for i in range(3)] + [[zero, zero, zero, one]]  # noqa: E731
+    T = jnp.stack([jnp.stack([jnp.stack(r, 0) for r in rows(R, p)], 0) for R, p in frames], 0)
+    return jnp.moveaxis(T, (0, 1, 2, 3), (-3, -2, -1, -4))  # (5, 4, 4, 6, ...) -> (..., 6, 5, 4, 4)
 
 
 def foot_positions(robot: Robot, q):
@@ -148,6 +149,23 @@ def leg_chain_soa(robot: Robot, theta):
     else:  # one (6, 4, *batch) array: its sines and cosines in one pass
         st, ct = sin_cos(theta)
         cos_sin = [(ct[:, k], st[:, k]) for k in range(4)]
+    origins, coms = [_base(robot, cos_sin[0][0])], []
+    for k, (R, p) in enumerate(_chain(robot, cos_sin)):
+        origins.append(p)
+        cm = [per_leg(robot.link_com[:, k, i], p[0]) for i in range(3)]
+        coms.append([p[i] + R[i][0] * cm[0] + R[i][1] * cm[1] + R[i][2] * cm[2] for i in range(3)])
+    return origins, coms
+
+
+def _base(robot: Robot, like):
+    """The legs' base positions (eq 2): ``[x, y, z]`` of ``(6, *batch)`` shaped as ``like``."""
+    return [jnp.broadcast_to(per_leg(robot.base_pos[:, i], like), like.shape) for i in range(3)]
+
+
+def _chain(robot: Robot, cos_sin):
+    """The frames after joints 1-4 of eq 1-3 from each joint's ``(cos θ, sin θ)`` of
+    ``(6, *batch)``: yields ``(R, p)``, the rotation's entries ``R[i][j]`` and the origin
+    ``[x, y, z]`` in B (the origins pass :func:`crabgait_jax.compile.policy.keep`)."""
     t0 = cos_sin[0][0]
     shape = t0.shape
 
@@ -155,9 +173,8 @@ def leg_chain_soa(robot: Robot, theta):
         return per_leg(x, t0)
 
     ca, sa = jnp.cos(robot.dh_alpha), jnp.sin(robot.dh_alpha)
-    d, a, com = robot.dh_d, robot.dh_a, robot.link_com
-    p = [jnp.broadcast_to(col(robot.base_pos[:, i]), shape) for i in range(3)]
-    origins, coms, R = [p], [], None
+    d, a = robot.dh_d, robot.dh_a
+    p, R = _base(robot, t0), None
     for k in range(4):
         c, s = cos_sin[k]
         cak, sak = col(ca[:, k]), col(sa[:, k])
@@ -173,10 +190,7 @@ def leg_chain_soa(robot: Robot, theta):
             R = [[R[i][0] * Rk[0][j] + R[i][1] * Rk[1][j] + (0.0 if Rk[2][j] is None else R[i][2] * Rk[2][j])
                   for j in range(3)] for i in range(3)]
         p = keep(p)
-        origins.append(p)
-        cm = [col(com[:, k, i]) for i in range(3)]
-        coms.append([p[i] + R[i][0] * cm[0] + R[i][1] * cm[1] + R[i][2] * cm[2] for i in range(3)])
-    return origins, coms
+        yield R, p
 
 
 @plain

@@ -407,22 +407,35 @@ def _all_core(feet, contact, com, gpt, down, direction, force, moment_com, tenso
 _ORDER = ("ssm", "longitudinal", "ssm_fluid", "nesm", "force_angle", "nesm_fluid")
 
 
+def _soa_loads(com, loads: Loads, direction):
+    """The per-sample arrays ``com (..., 3)``, ``loads`` and ``direction (..., 2)`` as the
+    structure-of-arrays drivers take them: one ``(...)`` array per coordinate and tensor entry."""
+    vec = lambda v, n: [v[..., i] for i in range(n)]  # noqa: E731
+    return (vec(com, 3), vec(loads.force, 3), vec(loads.moment, 3), vec(direction, 2),
+            [vec(loads.tensor[..., i, :], 3) for i in range(3)])
+
+
 def all_margins(feet, contact, com, loads: Loads, direction) -> dict:
     """Every margin of one support state at once, sharing the hull-edge search: a dict of
-    ``ssm``, ``longitudinal``, ``ssm_fluid``, ``nesm``, ``force_angle`` ``(...)``.
+    ``ssm``, ``longitudinal``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``nesm_fluid`` ``(...)``
+    for ``feet (..., 6, 3)`` in G (any heights), ``contact (..., 6)``, ``com (..., 3)``,
+    ``direction (..., 2)``.
 
-    ``contact (..., 6)`` may be traced. When it is a NumPy array of shape ``(K, 6)`` matching the
-    sample axis of ``feet (..., K, 6, 3)`` (a gait's static support schedule),
-    :func:`all_margins_static` is used: same values, a fraction of the work.
+    ``contact`` may be traced: :func:`_masked` on the arrays moved coordinates-first. When it is
+    a NumPy array of shape ``(K, 6)`` matching the sample axis of ``feet (..., K, 6, 3)`` (a
+    gait's static support schedule), :func:`all_margins_static`: same values, a fraction of the
+    work. Both keep every foot pair as a candidate edge (feet at any heights).
     """
     if isinstance(contact, np.ndarray) and contact.ndim == 2 and feet.ndim >= 3 \
             and contact.shape == feet.shape[-3:-1]:
         return all_margins_static(feet, contact, com, loads, direction)
-    gpt, down = ground_point(loads)
-    moment_com = loads.moment - jnp.cross(com, loads.force)
-    f = jnp.vectorize(_all_core, signature="(6,3),(6),(3),(2),(),(2),(3),(3),(3,3)->(),(),(),(),(),()")
-    out = f(feet, contact, com, gpt, down, direction[..., :2], loads.force, moment_com, loads.tensor)
-    return dict(zip(_ORDER, out))
+    shape = jnp.broadcast_shapes(feet.shape[:-2], jnp.shape(contact)[:-1], com.shape[:-1],
+                                 loads.force.shape[:-1], direction.shape[:-1])
+    feet = jnp.broadcast_to(feet, shape + (6, 3))
+    mask = jnp.moveaxis(jnp.broadcast_to(contact, shape + (6,)), -1, 0)  # (6, ...)
+    C, F, M, D, T = _soa_loads(com, loads, direction)
+    out = _masked(jnp.moveaxis(feet, (-2, -1), (0, 1)), mask, C, F, M, D, T, per_foot=False)
+    return {k: jnp.broadcast_to(v, shape) for k, v in out.items()}
 
 
 def _support_groups(contact: np.ndarray):
@@ -455,45 +468,24 @@ def _reassemble(groups, results) -> dict:
 
 
 def all_margins_static(feet, contact: np.ndarray, com, loads: Loads, direction) -> dict:
-    """:func:`all_margins` for a static support schedule ``contact (K, 6)`` (NumPy bool).
-
-    Samples are grouped by support pattern; each group is evaluated on its contact feet only
-    (``c (c − 1) / 2`` candidate edges instead of 15 with masks). Shapes: ``feet (..., K, 6, 3)``,
-    ``com (..., K, 3)``, ``direction (..., K, 2)``; results ``(..., K)``. (For coordinates-first
-    arrays with the samples as the minor axis, :func:`all_margins_soa`: the same values.)
+    """:func:`all_margins` for a static support schedule ``contact (K, 6)`` (NumPy bool):
+    :func:`_grouped` on the arrays moved coordinates-first (every foot pair a candidate edge).
+    Shapes: ``feet (..., K, 6, 3)``, ``com (..., K, 3)``, ``direction (..., K, 2)``; results
+    ``(..., K)``.
     """
-    gpt, down = ground_point(loads)
-    moment_com = loads.moment - jnp.cross(com, loads.force)
-    per_k = [com, gpt, down, direction[..., :2], loads.force, moment_com, loads.tensor]
-    groups = _support_groups(contact)
-    results = []
-    for legs, runs in groups:
-        take = lambda x, nd, runs=runs: jnp.concatenate(  # noqa: E731
-            [jax.lax.slice_in_dim(x, a, b, axis=x.ndim - nd - 1) for a, b in runs], axis=x.ndim - nd - 1)
-        if len(legs) < 2:
-            n = sum(b - a for a, b in runs)
-            results.append([jnp.full(feet.shape[:-3] + (n,), NO_SUPPORT, feet.dtype)] * len(_ORDER))
-            continue
-        f_g = take(feet, 2)
-        f_g = jnp.stack([f_g[..., i, :] for i in legs], -2)
-        args = [take(x, nd) for x, nd in zip(per_k, (1, 1, 0, 1, 1, 1, 2))]
-        c = len(legs)
-        core = jnp.vectorize(lambda f, *a: _all_core(f, None, *a),
-                             signature=f"({c},3),(3),(2),(),(2),(3),(3),(3,3)->(),(),(),(),(),()")
-        results.append(core(f_g, *args))
-    return _reassemble(groups, results)
+    shape = jnp.broadcast_shapes(feet.shape[:-2], com.shape[:-1], loads.force.shape[:-1],
+                                 direction.shape[:-1])
+    feet = jnp.moveaxis(jnp.broadcast_to(feet, shape + (6, 3)), (-2, -1), (0, 1))  # (6, 3, ..., K)
+    C, F, M, D, T = (jax.tree.map(lambda v: jnp.broadcast_to(v, shape), x) for x in _soa_loads(com, loads, direction))
+    return _grouped(feet, contact, C, F, M, D, T, per_foot=False)
 
 
-def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, tensor) -> dict:
-    """Every margin of a static support schedule ``contact (K, 6)`` (NumPy bool), coordinates
-    first and the samples as the minor axis (structure of arrays): ``feet (6, 3, ..., K)`` in G,
-    ``com``, ``force``, ``moment`` (about G's origin) ``(3, ..., K)``, ``direction (2, ..., K)``
-    and the loads' ``tensor`` (3 × 3 of ``(..., K)``; see :class:`crabgait_jax.loads.Loads`)
-    — arrays or lists of ``(..., K)`` arrays. Returns the dict of :func:`all_margins`, ``(..., K)``:
-    the values of :func:`all_margins_static`, by the same per-sample cores on wide arrays, with
-    the hull edges in one slot per foot (``_per_foot``): the feet in contact must lie on one
-    plane, as the pipeline's do (z = 0 by construction).
-    """
+def _grouped(feet, contact: np.ndarray, com, force, moment, direction, tensor, per_foot: bool) -> dict:
+    """The margins of a static support schedule ``contact (K, 6)`` (NumPy bool), each support
+    pattern's samples evaluated on its contact feet only (``c (c − 1) / 2`` candidate edges, or
+    ``c`` slots with ``per_foot``: :func:`_edges`). Structure of arrays, the samples as the minor
+    axis: ``feet (6, 3, ..., K)``; ``com``, ``force``, ``moment`` (about G's origin): 3 arrays
+    ``(..., K)``; ``direction``: 2; ``tensor``: 3 × 3."""
     F, C = force, com
     down, gpt, moment_com = _soa_load_terms(force, moment, com)
     groups = _support_groups(contact)
@@ -510,8 +502,20 @@ def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, te
         vec = lambda v, n: [take(v[c]) for c in range(n)]  # noqa: E731
         results.append(_all_core(f_g, None, vec(C, 3), vec(gpt, 2), take(down), vec(direction, 2),
                                  vec(F, 3), vec(moment_com, 3), [vec(row, 3) for row in tensor],
-                                 per_foot=True))
+                                 per_foot=per_foot))
     return _reassemble(groups, results)
+
+
+def all_margins_soa(feet, contact: np.ndarray, com, force, moment, direction, tensor) -> dict:
+    """Every margin of a static support schedule ``contact (K, 6)`` (NumPy bool), coordinates
+    first and the samples as the minor axis (structure of arrays): ``feet (6, 3, ..., K)`` in G,
+    ``com``, ``force``, ``moment`` (about G's origin) ``(3, ..., K)``, ``direction (2, ..., K)``
+    and the loads' ``tensor`` (3 × 3 of ``(..., K)``; see :class:`crabgait_jax.loads.Loads`)
+    — arrays or lists of ``(..., K)`` arrays. Returns the dict of :func:`all_margins`, ``(..., K)``,
+    by :func:`_grouped` with the hull edges in one slot per foot (``_per_foot``): the feet in
+    contact must lie on one plane, as the pipeline's do (z = 0 by construction).
+    """
+    return _grouped(feet, contact, com, force, moment, direction, tensor, per_foot=True)
 
 
 def _soa_load_terms(F, M, C):
@@ -525,20 +529,28 @@ def _soa_load_terms(F, M, C):
     return down, gpt, moment_com
 
 
+def _masked(feet, mask, com, force, moment, direction, tensor, per_foot: bool) -> dict:
+    """The margins with the contact flags as data: every sample evaluated on all six feet with
+    the masks ``mask (6, ...)`` (broadcasting against the samples), 15 candidate pairs or six
+    slots with ``per_foot``. Arguments as :func:`_grouped`'s."""
+    F, C = force, com
+    down, gpt, moment_com = _soa_load_terms(force, moment, com)
+    f_g = jnp.stack([jnp.stack([feet[i][c] for c in range(3)]) for i in range(6)])
+    res = _all_core(f_g, mask, list(C), gpt, down, list(direction), list(F), moment_com,
+                    [list(row) for row in tensor], per_foot=per_foot)
+    return dict(zip(_ORDER, res))
+
+
 def all_margins_masked_soa(feet, contact, com, force, moment, direction, tensor) -> dict:
     """:func:`all_margins_soa` with the support schedule as *data*: ``contact (K, 6)`` bool (an
-    array, traced or not), every sample evaluated on all six feet with the contact masks (15
-    candidate edges). One program then serves any schedule of ``K`` samples (the sweep's shared
+    array, traced or not), every sample evaluated on all six feet with the contact masks
+    (:func:`_masked`). One program then serves any schedule of ``K`` samples (the sweep's shared
     kernel); the values are those of the per-pattern evaluation (tested). The hull edges in one
     slot per foot, six instead of 15 pairs: the feet in contact on one plane (see
     :func:`all_margins_soa`)."""
-    F, C = force, com
-    down, gpt, moment_com = _soa_load_terms(force, moment, com)
+    down = force[2] < -1e-9
     mask = jnp.swapaxes(jnp.asarray(contact), 0, 1).reshape((6,) + (1,) * (down.ndim - 1) + (-1,))
-    f_g = jnp.stack([jnp.stack([feet[i][c] for c in range(3)]) for i in range(6)])
-    res = _all_core(f_g, mask, list(C), gpt, down, list(direction), list(F), moment_com,
-                    [list(row) for row in tensor], per_foot=True)
-    return dict(zip(_ORDER, res))
+    return _masked(feet, mask, com, force, moment, direction, tensor, per_foot=True)
 
 
 def hard_min(x, axis: int = -1):

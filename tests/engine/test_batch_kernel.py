@@ -1,5 +1,5 @@
-"""The sweep's batch-minor kernel against the per-set pipeline it replaces in sweeps: the same
-metrics (float64, to rounding), and the structure-of-arrays load model against the per-sample one."""
+"""The batch-minor pipeline: its IK stages against each other, its trajectory against the posture
+module's eq 13 / 16, its loads against the per-sample call, float32 against float64."""
 
 import jax
 import jax.numpy as jnp
@@ -27,24 +27,31 @@ def _random_flat(n, seed):
 
 
 @pytest.mark.parametrize("gait", ["3c", pytest.param("5d", marks=pytest.mark.slow)])
-def test_batch_kernel_equals_per_set_pipeline(robot, gait):
-    """The sweep's batch-minor kernel (structure-of-arrays IK, leg chain, loads and margins) gives
-    vmap(cycle_metrics)'s metrics: float64 to 1e-12, on postures, turns and currents of any
-    direction, with infeasible and unreachable sets among them."""
+def test_pipeline_numerical_ik_equals_closed_form(robot, gait):
+    """The pipeline with the numerical IK (Levenberg-Marquardt warm-started along each cycle)
+    gives the closed form's metrics wherever both reach every sample: float64 to 1e-12 (measured
+    ≈ 5e-15), on postures, turns and currents of any direction; the per-set call is the batch's
+    set for set; the closed form reaches more sets (its limit search), and some sets are
+    infeasible."""
     from crabgait_jax.engine.params import to_model
     from crabgait_jax.engine.pipeline import cycle_metrics, cycle_metrics_batch
 
     s = get_schedule(gait)
     gp, cur = to_model(_random_flat(48, 3), jnp.float64)
-    a = jax.jit(jax.vmap(lambda p, c: cycle_metrics(robot, s, p, c, 4)))(gp, cur)
-    b = jax.jit(lambda p, c: cycle_metrics_batch(robot, s, p, c, 4))(gp, cur)
-    assert set(a) == set(b)
+    a = jax.jit(lambda p, c: cycle_metrics_batch(robot, s, p, c, 4))(gp, cur)
+    b = jax.jit(lambda p, c: cycle_metrics_batch(robot, s, p, c, 4, ik="numerical"))(gp, cur)
+    one = cycle_metrics(robot, s, jax.tree.map(lambda v: v[5], gp), jax.tree.map(lambda v: v[5], cur), 4)
+    assert set(a) == set(b) == set(one)
+    both = np.asarray(a["reachable"]) & np.asarray(b["reachable"])
+    assert 10 <= both.sum() < np.asarray(a["reachable"]).sum() < 48
     for k in a:
         assert b[k].shape == (48,), k
-        np.testing.assert_allclose(np.asarray(b[k], float), np.asarray(a[k], float), rtol=1e-12,
+        np.testing.assert_allclose(np.asarray(b[k], float)[both], np.asarray(a[k], float)[both],
+                                   rtol=1e-12, atol=1e-12, err_msg=k)
+        np.testing.assert_allclose(np.asarray(one[k], float), np.asarray(a[k][5], float), rtol=1e-12,
                                    atol=1e-12, err_msg=k)
     feas = np.asarray(a["feasible"])
-    assert 0 < feas.sum() < feas.size and not np.asarray(a["reachable"]).all()
+    assert 0 < feas.sum() < feas.size
 
 
 def test_loads_soa_equals_per_sample_loads(robot):
@@ -71,25 +78,51 @@ def test_loads_soa_equals_per_sample_loads(robot):
 
 
 @pytest.mark.parametrize("gait", ["4c", "3d"])
-def test_cycle_kinematics_soa_equals_per_set(robot, gait):
-    """The batch kernel's legs-first trajectories are vmap(cycle_kinematics)'s, transposed:
-    feet in G and in B, the body attitude and position (float64, 1e-12), on turns and postures."""
+def test_cycle_kinematics_body_and_feet(robot, gait):
+    """The trajectory against eq 13 and 16 as :mod:`crabgait_jax.gait.posture` writes them (its
+    own rotation products), from a walking pose and given feet: the feet in B are the feet in G
+    seen from the body, the body pose is the walking pose (eq 6, n = 1, from the cycle tables'
+    body progress) composed with the posture; the feet in contact do not move in G; the cycle
+    ends one stride on (float64, 1e-12). The per-set form is the batch's set for set."""
     from crabgait_jax.engine.params import to_model
-    from crabgait_jax.model.spatial import rpy_matrix
-    from crabgait_jax.trajectory import cycle_kinematics, cycle_kinematics_soa
+    from crabgait_jax.gait.posture import body_pose_vector, feet_in_body
+    from crabgait_jax.trajectory import cycle_kinematics, cycle_kinematics_soa, cycle_tables
 
     s = get_schedule(gait)
     gp, _ = to_model(_random_flat(16, 7), jnp.float64)
-    ref = jax.vmap(lambda p: cycle_kinematics(robot, s, p, 4))(gp)
-    soa = cycle_kinematics_soa(robot, s, gp, 4)
+    rng = np.random.default_rng(8)
+    wxy, wyaw = jnp.asarray(rng.uniform(-1, 1, (16, 2))), jnp.asarray(rng.uniform(-3, 3, 16))
+    feet0 = jnp.asarray(rng.uniform(-1, 1, (16, 6, 3)))
+    soa = cycle_kinematics_soa(robot, s, gp, 4, wxy, wyaw, feet0, jnp.arange(16) % 2 == 0)
     tol = dict(rtol=1e-12, atol=1e-12)
-    for name in ("feet_ground", "feet_body"):  # (B, K, 6, 3) against [x, y, z] of (6, B, K)
-        got = np.moveaxis(np.stack([np.asarray(c) for c in soa[name]], -1), 0, 2)
-        np.testing.assert_allclose(got, np.asarray(ref[name]), err_msg=name, **tol)
-    pose = np.asarray(ref["body_pose"])
-    R = np.asarray(rpy_matrix(pose[..., 3], pose[..., 4], pose[..., 5]))
-    np.testing.assert_allclose(np.stack([np.stack(r, -1) for r in soa["R"]], -2), R, **tol)
+    fg, fb = (np.moveaxis(np.stack([np.asarray(c) for c in soa[k]], -1), 0, 2)
+              for k in ("feet_ground", "feet_body"))  # (B, K, 6, 3)
+    beta = cycle_tables(s, 4).beta[None, :]
+    c, sn = np.cos(np.asarray(wyaw))[:, None], np.sin(np.asarray(wyaw))[:, None]
+    bx, by = beta * np.asarray(gp.stride[:, 0, None]), beta * np.asarray(gp.stride[:, 1, None])
+    walk = np.stack([np.asarray(wxy[:, 0, None]) + c * bx - sn * by,
+                     np.asarray(wxy[:, 1, None]) + sn * bx + c * by], -1)  # (B, K, 2)
+    yaw = np.asarray(wyaw)[:, None] + beta * np.asarray(gp.turn)[:, None]
+    K = beta.shape[1]
+    per_k = lambda v: jnp.broadcast_to(v[:, None], (16, K) + v.shape[1:])  # noqa: E731
+    args = (walk, yaw, per_k(gp.body_height), per_k(gp.posture), per_k(gp.centre))
+    np.testing.assert_allclose(fb, feet_in_body(jnp.asarray(fg), *args), **tol)
+    pose = np.asarray(body_pose_vector(*args))
     np.testing.assert_allclose(np.stack(soa["p"], -1), pose[..., :3], **tol)
+    contact = cycle_tables(s, 4).contact  # (K, 6)
+    stays = contact[1:] & contact[:-1]  # (K − 1, 6): on the ground at samples k and k + 1
+    assert stays.any()
+    step = (fg[:, 1:] - fg[:, :-1])[:, stays]  # (B, n, 3)
+    np.testing.assert_allclose(step, 0.0, atol=1e-12)
+    np.testing.assert_allclose(fg[:, contact, 2], 0.0, atol=1e-12)
+    steady = np.asarray(jnp.arange(16) % 2 == 0)
+    np.testing.assert_allclose(fg[~steady, 0, :, :2][:, contact[0]], np.asarray(feet0)[~steady][:, contact[0], :2], **tol)
+    one = cycle_kinematics(robot, s, jax.tree.map(lambda v: v[3], gp), 4, wxy[3], wyaw[3], feet0[3], False)
+    np.testing.assert_allclose(np.asarray(one["feet_body"]), fb[3], **tol)
+    np.testing.assert_allclose(np.asarray(one["body_pose"]), pose[3], **tol)
+    np.testing.assert_allclose(np.asarray(one["feet"]), np.asarray(soa["feet"][3]), **tol)
+    end = np.asarray(one["walk_xy"]) - np.asarray(wxy[3])
+    np.testing.assert_allclose(np.hypot(*end), np.hypot(*np.asarray(gp.stride[3])), **tol)
 
 
 @pytest.mark.slow

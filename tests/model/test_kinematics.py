@@ -90,6 +90,17 @@ def test_leg_frames_shape_and_foot(robot):
     # every frame is a rigid transform
     R = np.asarray(F[..., :3, :3])
     np.testing.assert_allclose(np.einsum("...ji,...jk->...ik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    # eq 1 as written: B_T_i0 · A_i1 · … · A_ik, the 4x4 products of eq 2 and 3
+    from crabgait_jax.kinematics import base_transform, joint_thetas
+
+    th = np.asarray(Q) + np.asarray(joint_thetas(robot, jnp.zeros((6, 4))))
+    T = np.broadcast_to(np.asarray(base_transform(robot.base_pos)), Q.shape[:-1] + (4, 4))
+    for k in range(5):
+        np.testing.assert_allclose(np.asarray(F[..., k, :, :]), T, atol=1e-13, err_msg=f"frame {k}")
+        if k < 4:
+            A = np.asarray(dh_transform(*(jnp.asarray(np.broadcast_to(v, th.shape[:-1])) for v in (
+                th[..., k], robot.dh_d[:, k], robot.dh_a[:, k], robot.dh_alpha[:, k]))))
+            T = T @ A
 
 
 @pytest.mark.parametrize("shape", [(), (5,), (2, 3)])

@@ -198,11 +198,14 @@ def test_all_margins_equals_individual_functions(robot):
     d = jnp.broadcast_to(_f([0.9, 0.1]), (K, 2))
     feet = tr.feet_ground.at[..., 2].set(jnp.where(tr.contact, 0.0, tr.feet_ground[..., 2]))
     allm = all_margins(feet, tr.contact, loads.com, loads, d)
-    np.testing.assert_array_equal(allm["ssm"], ssm(feet, tr.contact, loads.com))
-    np.testing.assert_array_equal(allm["longitudinal"], longitudinal_margin(feet, tr.contact, loads.com, d))
-    np.testing.assert_array_equal(allm["ssm_fluid"], ssm_fluid(feet, tr.contact, loads))
-    np.testing.assert_array_equal(allm["nesm"], nesm(feet, tr.contact, loads.com))
-    np.testing.assert_array_equal(allm["force_angle"], force_angle(feet, tr.contact, loads.com, loads))
+    # the same arithmetic on coordinates-first arrays: equal to rounding (at XLA's full
+    # optimisation the two layouts contract to fused multiply-adds differently: 1 ulp seen)
+    same = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-15)  # noqa: E731
+    same(allm["ssm"], ssm(feet, tr.contact, loads.com))
+    same(allm["longitudinal"], longitudinal_margin(feet, tr.contact, loads.com, d))
+    same(allm["ssm_fluid"], ssm_fluid(feet, tr.contact, loads))
+    same(allm["nesm"], nesm(feet, tr.contact, loads.com))
+    same(allm["force_angle"], force_angle(feet, tr.contact, loads.com, loads))
     assert float(jnp.min(allm["ssm_fluid"])) < float(jnp.min(allm["ssm"]))  # the current costs margin
 
 

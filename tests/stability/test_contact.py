@@ -1,0 +1,166 @@
+"""Contact forces: the required friction against an independent linear programme (scipy's HiGHS
+with pyramids in place of the cones), hand-derived supports, the stiffness-weighted distribution
+and the joint torques against finite differences of the kinematics."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from crabgait_jax.margins import (friction_from_wrench, friction_ratio, joint_torques, required_friction,
+                                  stiffness_distribution)
+
+SIDES = 256  # the pyramids' sides: a circumscribed pyramid's μ is within 1/cos(π/256) − 1 = 7.5e-5
+
+
+def _lp_required_friction(feet, contact, F, M, hi=1e3):
+    """Bisection on μ of the feasibility of ``Σ λ_ik g_ik = w``, ``λ ≥ 0``, with the generators of
+    ``SIDES``-sided pyramids circumscribing the cones about +z: a lower bound on the true μ, within
+    7.5e-5 of it. ``inf`` where the normal forces alone (tangential forces free) cannot stand."""
+    from scipy.optimize import linprog
+
+    idx = np.flatnonzero(contact)
+    w = -np.concatenate([F, M])
+    ang = 2 * np.pi * np.arange(SIDES) / SIDES
+    grow = 1.0 / np.cos(np.pi / SIDES)
+
+    def feasible(mu):
+        cols = []
+        for i in idx:
+            g = np.stack([np.cos(ang) * mu * grow, np.sin(ang) * mu * grow, np.ones(SIDES)], 1)
+            cols.append(np.concatenate([g.T, np.cross(feet[i], g).T], 0))
+        A = np.concatenate(cols, 1)
+        return linprog(np.zeros(A.shape[1]), A_eq=A, b_eq=w, bounds=(0, None), method="highs").status == 0
+
+    def stands():  # f_n ≥ 0, f_t free
+        cols = []
+        for i in idx:
+            for e, lo in ((np.eye(3)[0], None), (np.eye(3)[1], None), (np.eye(3)[2], 0)):
+                cols.append((np.concatenate([e, np.cross(feet[i], e)]), lo))
+        A = np.stack([c for c, _ in cols], 1)
+        return linprog(np.zeros(A.shape[1]), A_eq=A, b_eq=w, bounds=[(lo, None) for _, lo in cols],
+                       method="highs").status == 0
+
+    if len(idx) < 3 or not stands():
+        return np.inf
+    lo, up = 0.0, hi
+    if not feasible(up):
+        return np.inf
+    while up - lo > 1e-7 * up:
+        mid = 0.5 * (lo + up)
+        lo, up = (lo, mid) if feasible(mid) else (mid, up)
+    return up
+
+
+def _random_supports(n, seed, heights=0.1):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 6))
+        rad = rng.uniform(0.5, 1.2, 6)
+        feet = np.c_[rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-heights, heights, 6)]
+        contact = np.zeros(6, bool)
+        contact[rng.choice(6, rng.integers(3, 7), replace=False)] = True
+        W = rng.uniform(500, 3000)
+        F = np.array([rng.normal(0, 0.2 * W), rng.normal(0, 0.2 * W), -W])
+        M = np.cross(np.r_[rng.normal(0, 0.5, 2), rng.uniform(0.3, 0.8)], F) + rng.normal(0, 50, 3)
+        out.append((feet, contact, F, M))
+    return [np.stack(x) for x in zip(*out)]
+
+
+@pytest.mark.parametrize("heights", [0.1, 0.0])
+def test_required_friction_equals_linear_programme(heights):
+    """On random supports of 3-6 feet (uneven or level), random loads: the required friction lies
+    between the circumscribed pyramids' μ and the inscribed ones' (7.5e-5 apart), within 1e-4
+    relative where it stands; inf exactly where the programme tips (both occur on level ground)."""
+    feet, contact, F, M = _random_supports(24, 1, heights)
+    got = np.asarray(jax.jit(friction_from_wrench)(*(jnp.asarray(v) for v in (feet, contact, F, M))))
+    ref = np.array([_lp_required_friction(*c) for c in zip(feet, contact, F, M)])
+    assert np.array_equal(np.isinf(got), np.isinf(ref)), (got, ref)
+    fin = np.isfinite(ref)
+    assert fin.sum() >= 5
+    if heights == 0.0:  # on level ground a load line outside the support tips (at other heights
+        assert fin.sum() < len(ref)  # the feet's sideways forces can hold a moment: finite, large)
+    upper = ref[fin] / np.cos(np.pi / SIDES)
+    assert np.all(got[fin] >= ref[fin] * (1 - 1e-4)) and np.all(got[fin] <= upper * (1 + 1e-4)), \
+        np.c_[got[fin], ref[fin]]
+
+
+def test_level_path_equals_general_path():
+    """The one-programme level path and the general path agree to 3e-4 on level supports (the
+    general one returns the feasible end of its bracket: never below)."""
+    feet, contact, F, M = (jnp.asarray(v) for v in _random_supports(32, 2, 0.0))
+    a = np.asarray(friction_from_wrench(feet, contact, F, M, level=True))
+    b = np.asarray(friction_from_wrench(feet, contact, F, M))
+    assert np.array_equal(np.isinf(a), np.isinf(b)) and np.isfinite(b).sum() >= 8
+    fin = np.isfinite(b)
+    np.testing.assert_allclose(a[fin], b[fin], rtol=3e-4)
+    assert np.all(b[fin] >= a[fin] * (1 - 1e-5))
+
+
+def test_hand_derived_supports():
+    """A square of four feet with the load through its centre at ground level: each foot
+    carries W/4 and H/4, so μ = H/W (and no less: Σ|f_t| ≥ H, Σ f_n = W); a vertical load needs
+    none; the load outside the support tips (inf); two feet are no support (inf)."""
+    sq = jnp.asarray([[1.0, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0], [0, 0, 0], [0, 0, 0]])
+    four = jnp.asarray([True] * 4 + [False] * 2)
+    W, H = 2000.0, 300.0
+    pts = jnp.zeros((1, 3))
+    mu = required_friction(sq, four, jnp.asarray([[H, 0.0, -W]]), pts)
+    assert float(mu) == pytest.approx(H / W, rel=1e-6)
+    assert float(required_friction(sq, four, jnp.asarray([[0.0, 0.0, -W]]), pts)) == pytest.approx(0.0, abs=1e-6)
+    out = jnp.asarray([[1.5, 0.0, 0.5]])
+    assert np.isinf(float(required_friction(sq, four, jnp.asarray([[0.0, 0.0, -W]]), out)))
+    two = jnp.asarray([True, True] + [False] * 4)
+    assert np.isinf(float(required_friction(sq, two, jnp.asarray([[0.0, 0.0, -W]]), pts)))
+    # the level path on the same supports
+    assert float(required_friction(sq, four, jnp.asarray([[H, 0.0, -W]]), pts, level=True)) == pytest.approx(
+        H / W, rel=1e-6)
+
+
+def test_stiffness_distribution_balances_and_follows_statics(robot):
+    """The stiffness-weighted forces balance the load (1e-9 relative); on three feet on level
+    ground the normal forces are statics' lever rule whatever the stiffness; equal legs under a
+    centred load share it equally; its friction ratio is never below the required friction."""
+    from crabgait_jax.ik import sample_workspace_q
+    from crabgait_jax.kinematics import foot_positions, leg_jacobian
+
+    q = jnp.asarray(sample_workspace_q(robot, 1, 3)[0])
+    J = leg_jacobian(robot, q)
+    feet = foot_positions(robot, q).at[:, 2].set(0.0)
+    tri = jnp.asarray([True, False, True, False, True, False])
+    com = jnp.asarray([0.05, -0.02, 0.5])
+    F = jnp.asarray([120.0, -40.0, -2500.0])
+    M = jnp.cross(com, F)
+    f, standing = stiffness_distribution(feet, tri, F, M, J, (4e4, 6e4, 4e4, 8e3))
+    assert np.array_equal(np.asarray(standing), np.asarray(tri))
+    np.testing.assert_allclose(np.sum(f, 0), -F, rtol=1e-9)
+    np.testing.assert_allclose(np.sum(jnp.cross(feet, f), 0), -M, rtol=1e-9, atol=1e-6)
+    idx = np.flatnonzero(tri)
+    P = np.asarray(feet)[idx]
+    lever = np.linalg.solve(np.stack([np.ones(3), P[:, 0], P[:, 1]]), -np.asarray([F[2], M[1] * -1, M[0]]))
+    np.testing.assert_allclose(np.asarray(f)[idx, 2], lever, rtol=1e-9)
+    need = float(friction_from_wrench(feet, tri, F, M))
+    assert float(friction_ratio(f, tri)) >= need * (1 - 1e-6)
+    # four equal, isotropic legs on a square, the load through its centre: equal shares
+    sq = jnp.asarray([[1.0, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0], [0, 0, 0], [0, 0, 0]])
+    Jeq = jnp.broadcast_to(jnp.eye(3, 4), (6, 3, 4))
+    f, _ = stiffness_distribution(sq, jnp.asarray([True] * 4 + [False] * 2), jnp.asarray([0.0, 0, -400]),
+                                  jnp.zeros(3), Jeq, (1e4, 1e4, 1e4, 1e4))
+    np.testing.assert_allclose(np.asarray(f)[:4], np.tile([0.0, 0.0, 100.0], (4, 1)), atol=1e-9)
+
+
+def test_joint_torques_by_virtual_work(robot):
+    """τ = −Jᵀ f: each joint's torque is minus the work rate of the foot force along the foot's
+    motion for that joint (central differences of the forward kinematics, 1e-6 relative)."""
+    from crabgait_jax.ik import sample_workspace_q
+    from crabgait_jax.kinematics import foot_positions, leg_jacobian
+
+    q = jnp.asarray(sample_workspace_q(robot, 1, 4)[0])
+    f = jnp.asarray(np.random.default_rng(0).normal(0, 300, (6, 3)))
+    tau = np.asarray(joint_torques(f, leg_jacobian(robot, q)))
+    h = 1e-6
+    for k in range(4):
+        dq = jnp.zeros((6, 4)).at[:, k].set(h)
+        dp = (foot_positions(robot, q + dq) - foot_positions(robot, q - dq)) / (2 * h)
+        np.testing.assert_allclose(tau[:, k], -np.sum(np.asarray(f) * np.asarray(dp), -1), rtol=1e-6, atol=1e-6)

@@ -11,8 +11,9 @@ contact sphere whose lowest point is the foot tip), ``solref`` (MuJoCo's contact
 impedance on its elliptic friction cones: MuJoCo's contacts are soft, and a foot under a steady
 sideways load creeps, much less at 10 than at MuJoCo's default 1).
 ``[servo]``: per-joint position-servo gains ``kp`` (N m/rad) and ``kv`` (N m s/rad), rotor
-``armature`` (kg m²) and joint ``damping`` (N m s/rad), each 4 values for joints 1..4 of every
-leg; the physics ``timestep`` (s).
+``armature`` (kg m²) and joint ``damping`` (N m s/rad), ``torque_limits`` (N m, the most each
+joint's actuator holds: what :func:`crabgait_jax.margins.joint_torques` is judged against), each 4
+values for joints 1..4 of every leg; the physics ``timestep`` (s).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ DEFAULTS = {
     "contact": {"friction": 0.6, "foot_radius": 0.04, "solref": [0.01, 1.0], "impratio": 10.0},
     "servo": {"kp": [40000.0, 60000.0, 40000.0, 8000.0], "kv": [1500.0, 2000.0, 1500.0, 200.0],
               "armature": [2.0, 2.0, 2.0, 0.5], "damping": [50.0, 50.0, 50.0, 10.0],
-              "timestep": 0.002},
+              "torque_limits": [600.0, 900.0, 600.0, 300.0], "timestep": 0.002},
 }
 
 
@@ -44,6 +45,7 @@ class Dynamics:
     kv: tuple = tuple(DEFAULTS["servo"]["kv"])
     armature: tuple = tuple(DEFAULTS["servo"]["armature"])
     damping: tuple = tuple(DEFAULTS["servo"]["damping"])
+    torque_limits: tuple = tuple(DEFAULTS["servo"]["torque_limits"])
     timestep: float = DEFAULTS["servo"]["timestep"]
 
 
@@ -55,8 +57,9 @@ def dynamics_from_dict(raw: dict, file: str = "<robot>") -> Dynamics:
         c = top.sub("contact")
         t = c.table(raw["contact"], optional=tuple(DEFAULTS["contact"]))
         if "friction" in t:
-            out["friction"] = c.sub("friction").number(t["friction"], positive=True, hi=5.0,
-                                                       why="a Coulomb coefficient")
+            out["friction"] = c.sub("friction").number(
+                t["friction"], positive=True, hi=2.0,
+                why="a Coulomb coefficient: sand on rock is 0.4-0.7, no natural pair reaches 2")
         if "foot_radius" in t:
             out["foot_radius"] = c.sub("foot_radius").number(t["foot_radius"], positive=True, hi=1.0)
         if "solref" in t:
@@ -68,7 +71,8 @@ def dynamics_from_dict(raw: dict, file: str = "<robot>") -> Dynamics:
         c = top.sub("servo")
         t = c.table(raw["servo"], optional=tuple(DEFAULTS["servo"]))
         for k, kw in (("kp", dict(positive=True, hi=1e8)), ("kv", dict(nonneg=True, hi=1e7)),
-                      ("armature", dict(nonneg=True, hi=1e4)), ("damping", dict(nonneg=True, hi=1e6))):
+                      ("armature", dict(nonneg=True, hi=1e4)), ("damping", dict(nonneg=True, hi=1e6)),
+                      ("torque_limits", dict(positive=True, hi=1e6, why="N m: up to a large excavator's slew drive"))):
             if k in t:
                 out[k] = tuple(c.sub(k).vector(t[k], 4, **kw))
         if "timestep" in t:

@@ -52,7 +52,7 @@ def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None) -> str:
     With a :class:`~crabgait_jax.model.dynamics.Dynamics`: the dynamic model for replay — the same
     chains and inertias under a free joint ``root``, a ground plane ``floor`` at z = 0, a contact
     sphere ``foot{i}`` at each foot tip and the hull box ``hull`` colliding with the floor only
-    (friction, solref and impratio from ``[contact]``, elliptic friction cones), a position servo ``leg{i}_j{k}`` on every walking
+    (friction, solref and impratio from ``[contact]``, elliptic friction cones), a position servo ``leg{i}_j{k}`` (force limited to ``[servo].torque_limits``) on every walking
     joint (kp, kv from ``[servo]``, control range = the joint limits), joint armature and damping,
     a touch sensor ``touch_{i}`` per foot (its normal force), the ``implicitfast`` integrator at
     ``[servo].timestep``, and no MuJoCo fluid model (buoyancy and drag are applied by
@@ -153,14 +153,16 @@ def _leg_xml(r, i: int, dyn, rad: float, hull_contact: str) -> list:
 
 
 def _servos_and_sensors_xml(r, dyn) -> list:
-    """The dynamic model's position servos ``leg{i}_j{k}`` and touch sensors ``touch_{i}``."""
+    """The dynamic model's position servos ``leg{i}_j{k}`` (their force saturating at
+    ``[servo].torque_limits``: MuJoCo's ``forcerange``) and touch sensors ``touch_{i}``."""
     out = []
     out.append("  <actuator>")
     for i in range(NUM_LEGS):
         for k in range(NUM_JOINTS):
             out.append(f'    <position name="leg{i + 1}_j{k + 1}" joint="leg{i + 1}_j{k + 1}" '
                        f'kp="{dyn.kp[k]!r}" kv="{dyn.kv[k]!r}" '
-                       f'ctrlrange="{_f([r.q_min[i, k], r.q_max[i, k]])}"/>')
+                       f'ctrlrange="{_f([r.q_min[i, k], r.q_max[i, k]])}" forcelimited="true" '
+                       f'forcerange="{_f([-dyn.torque_limits[k], dyn.torque_limits[k]])}"/>')
     out += ["  </actuator>", "  <sensor>"]
     out += [f'    <touch name="touch_{i + 1}" site="touch_site_{i + 1}"/>' for i in range(NUM_LEGS)]
     out.append("  </sensor>")

@@ -58,6 +58,7 @@ def test_dynamic_mjcf_carries_limits_masses_and_servos(robot, model):
         assert m.dof_armature[j.dofadr[0]] == dyn.armature[k]
         a = m.actuator(name)
         assert a.gainprm[0] == dyn.kp[k] and np.allclose(a.ctrlrange, j.range)
+        assert m.actuator_forcelimited[a.id] and np.allclose(a.forcerange, [-dyn.torque_limits[k], dyn.torque_limits[k]])
     assert math.isclose(float(np.sum(m.body_mass)), float(robot.total_mass), rel_tol=1e-9)
     assert m.geom("foot1").friction[0] == dyn.friction
     assert m.opt.timestep == dyn.timestep and m.opt.density == 0.0
@@ -294,6 +295,10 @@ def test_validate_cli(tmp_path, capsys):
     ("contact", "friction", -0.2, "contact.friction = -0.2: expected a positive number"),
     ("servo", "timestep", 0.5, "servo.timestep = 0.5: expected at most 0.02"),
     ("contact", "grip", 1.0, "contact.grip = 1.0: unknown key"),
+    ("contact", "friction", 0.0, "contact.friction = 0.0: expected a positive number"),
+    ("contact", "friction", 2.5, "contact.friction = 2.5: expected at most 2"),
+    ("servo", "torque_limits", [600.0, 0.0, 600.0, 300.0], "servo.torque_limits[2] = 0.0: expected a positive number"),
+    ("servo", "torque_limits", [600.0, 900.0], "servo.torque_limits = [600.0, 900.0]: expected 4 numbers"),
 ])
 def test_bad_dynamics_tables_are_one_line(table, key, value, needle):
     """The [contact] / [servo] tables are validated with the rest of the robot, field and value

@@ -169,7 +169,8 @@ def cmd_simulate(args) -> int:
     print(f"wrote {out}: {len(a['t'])} samples over {a['t'][-1]:.2f} s ({wall:.2f} s wall); "
           f"min ssm {np.min(a['ssm']):.3f} m, min ssm_fluid {np.min(a['ssm_fluid']):.3f} m, "
           f"min nesm {np.min(a['nesm']):.3f} m, min nesm_fluid {np.min(a['nesm_fluid']):.3f} m, "
-          f"min force angle {np.degrees(np.min(a['force_angle'])):.1f} deg")
+          f"min force angle {np.degrees(np.min(a['force_angle'])):.1f} deg, "
+          f"max required friction {np.max(a['mu_required']):.3f}")
     return 0
 
 

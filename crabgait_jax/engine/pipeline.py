@@ -18,6 +18,7 @@ from ..gait.gaits import Schedule
 from ..model.ik import closed_form_soa, ik_verdict, within_joint_limits
 from ..model.kinematics import joint_thetas, leg_chain_soa
 from ..model.loads import Current, loads_soa, net_load
+from ..stability.contact import friction_from_wrench
 from ..stability.margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_masked_soa, all_margins_soa, hard_min,
                       soft_min)
 from ..model.robot import Robot
@@ -35,16 +36,21 @@ METRIC_NAMES = (
 )
 
 
-def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction):
+def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction,
+                   friction: bool = False):
     """Per-sample margins for ``q (..., 6, 4)``, ``body_pose (..., 6)``, ``feet_ground (..., 6, 3)``,
     ``contact (..., 6)`` (a NumPy ``(K, 6)`` schedule takes the static fast path), motion
     ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
     (``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid``) and
-    ``com_ground (..., 3)``.
+    ``com_ground (..., 3)``; with ``friction``, also ``mu_required (...)``
+    (:func:`crabgait_jax.margins.required_friction` of the same loads: ``inf`` where it tips).
     """
     loads = net_load(robot, q, body_pose, cur)
     feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
-    return dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
+    out = dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
+    if friction:  # the feet in contact on z = 0: the level path
+        out["mu_required"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment, level=True)
+    return out
 
 
 def motion_direction(params: GaitParams, body_yaw):

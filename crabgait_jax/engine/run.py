@@ -34,6 +34,8 @@ __all__ = ["Segment", "RunResult", "simulate_run", "unreachable_report", "save_r
 NPZ_FIELDS = ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_ground", "body_pose", "q",
               "reachable", "ik_residual", "com_ground", "ssm", "ssm_fluid", "nesm", "force_angle",
               "longitudinal", "nesm_fluid")
+# written by this version, not required of a run .npz (earlier runs do not have them)
+OPTIONAL_FIELDS = ("mu_required",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,7 +94,8 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     ``gait_names``, −1 for posture phases), ``segment (K,)``, ``phase (K,)`` (−1 posture),
     ``contact (K, 6)``, ``feet_body``/``feet_ground (K, 6, 3)``, ``body_pose (K, 6)``,
     ``q (K, 6, 4)``, ``reachable``/``ik_residual (K, 6)``, ``com_ground (K, 3)`` and the margins
-    ``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid (K,)``.
+    ``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid (K,)``, and
+    ``mu_required (K,)``, the least Coulomb friction the standing feet need (``inf``: it tips).
     """
     if not segments:
         raise ValueError("a run needs at least one segment")
@@ -195,7 +198,7 @@ class _RunBuilder:
 def _margins(robot, q, pose, feet, contact, cur, direction):
     K = q.shape[0]
     c = Current(jnp.broadcast_to(cur.speed, (K,)), jnp.broadcast_to(cur.direction, (K,)))
-    return sample_margins(robot, q, pose, feet, contact, c, direction)
+    return sample_margins(robot, q, pose, feet, contact, c, direction, friction=True)
 
 
 _direction = stored_jit(motion_direction, compiler_options=ONE_CALL)
@@ -230,7 +233,7 @@ def save_run_npz(path, robot: Robot, result: RunResult, config: dict):
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {k: result.arrays[k] for k in NPZ_FIELDS}
+    payload = {k: result.arrays[k] for k in NPZ_FIELDS + OPTIONAL_FIELDS if k in result.arrays}
     payload["gait_names"] = np.array(result.gait_names)
     payload["leg_names"] = np.array(robot.leg_names)
     payload["meta"] = np.array(to_json(provenance(config)))

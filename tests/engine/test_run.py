@@ -108,9 +108,14 @@ def test_simulate_cli_npz(tmp_path):
     shapes = {"t": (K,), "gait": (K,), "phase": (K,), "contact": (K, 6), "feet_body": (K, 6, 3),
               "feet_ground": (K, 6, 3), "body_pose": (K, 6), "q": (K, 6, 4), "reachable": (K, 6),
               "com_ground": (K, 3), "ssm": (K,), "ssm_fluid": (K,), "nesm": (K,), "force_angle": (K,),
-              "nesm_fluid": (K,)}
+              "nesm_fluid": (K,), "mu_required": (K,)}
     for k, s in shapes.items():
         assert z[k].shape == s, k
+    # the required friction: finite wherever the run stands (every margin positive here), and
+    # the current's 0.4 m/s head-on drag needs some
+    mu = z["mu_required"]
+    assert np.all(np.isfinite(mu[z["ssm_fluid"] > 0])) and 0.0 < mu.max() < 1.0
+    assert "max required friction" in p.stdout
     assert z["contact"].dtype == bool
     assert list(z["gait_names"][z["gait"][[0, -1]]]) == ["5d", "3c"]
     assert z["t"][-1] == pytest.approx(16 + 6 + 4)

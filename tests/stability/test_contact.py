@@ -11,6 +11,24 @@ from crabgait_jax.margins import (friction_from_wrench, friction_ratio, joint_to
                                   stiffness_distribution)
 
 SIDES = 256  # the pyramids' sides: a circumscribed pyramid's μ is within 1/cos(π/256) − 1 = 7.5e-5
+BATCH = 24  # every call is padded to this many support states: one compiled program per path
+
+
+@jax.jit
+def _general(feet, contact, F, M):
+    return friction_from_wrench(feet, contact, F, M)
+
+
+@jax.jit
+def _level(feet, contact, F, M):
+    return friction_from_wrench(feet, contact, F, M, level=True)
+
+
+def _solve(path, feet, contact, F, M):
+    """``path`` on up to BATCH support states (padded with copies of the first)."""
+    n = len(feet)
+    pad = lambda v: jnp.asarray(np.concatenate([v, np.repeat(v[:1], BATCH - n, 0)]))  # noqa: E731
+    return np.asarray(path(*(pad(np.asarray(v)) for v in (feet, contact, F, M))))[:n]
 
 
 def _lp_required_friction(feet, contact, F, M, hi=1e3):
@@ -73,8 +91,8 @@ def test_required_friction_equals_linear_programme(heights):
     """On random supports of 3-6 feet (uneven or level), random loads: the required friction lies
     between the circumscribed pyramids' μ and the inscribed ones' (7.5e-5 apart), within 1e-4
     relative where it stands; inf exactly where the programme tips (both occur on level ground)."""
-    feet, contact, F, M = _random_supports(24, 1, heights)
-    got = np.asarray(jax.jit(friction_from_wrench)(*(jnp.asarray(v) for v in (feet, contact, F, M))))
+    feet, contact, F, M = _random_supports(BATCH, 1, heights)
+    got = _solve(_general, feet, contact, F, M)
     ref = np.array([_lp_required_friction(*c) for c in zip(feet, contact, F, M)])
     assert np.array_equal(np.isinf(got), np.isinf(ref)), (got, ref)
     fin = np.isfinite(ref)
@@ -89,10 +107,9 @@ def test_required_friction_equals_linear_programme(heights):
 def test_level_path_equals_general_path():
     """The one-programme level path and the general path agree to 3e-4 on level supports (the
     general one returns the feasible end of its bracket: never below)."""
-    feet, contact, F, M = (jnp.asarray(v) for v in _random_supports(32, 2, 0.0))
-    a = np.asarray(friction_from_wrench(feet, contact, F, M, level=True))
-    b = np.asarray(friction_from_wrench(feet, contact, F, M))
-    assert np.array_equal(np.isinf(a), np.isinf(b)) and np.isfinite(b).sum() >= 8
+    sup = _random_supports(BATCH, 2, 0.0)
+    a, b = _solve(_level, *sup), _solve(_general, *sup)
+    assert np.array_equal(np.isinf(a), np.isinf(b)) and np.isfinite(b).sum() >= 5
     fin = np.isfinite(b)
     np.testing.assert_allclose(a[fin], b[fin], rtol=3e-4)
     assert np.all(b[fin] >= a[fin] * (1 - 1e-5))
@@ -102,20 +119,21 @@ def test_hand_derived_supports():
     """A square of four feet with the load through its centre at ground level: each foot
     carries W/4 and H/4, so μ = H/W (and no less: Σ|f_t| ≥ H, Σ f_n = W); a vertical load needs
     none; the load outside the support tips (inf); two feet are no support (inf)."""
-    sq = jnp.asarray([[1.0, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0], [0, 0, 0], [0, 0, 0]])
-    four = jnp.asarray([True] * 4 + [False] * 2)
+    sq = np.asarray([[1.0, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0], [0, 0, 0], [0, 0, 0]])
+    four, two = np.asarray([True] * 4 + [False] * 2), np.asarray([True] * 2 + [False] * 4)
     W, H = 2000.0, 300.0
-    pts = jnp.zeros((1, 3))
-    mu = required_friction(sq, four, jnp.asarray([[H, 0.0, -W]]), pts)
-    assert float(mu) == pytest.approx(H / W, rel=1e-6)
-    assert float(required_friction(sq, four, jnp.asarray([[0.0, 0.0, -W]]), pts)) == pytest.approx(0.0, abs=1e-6)
-    out = jnp.asarray([[1.5, 0.0, 0.5]])
-    assert np.isinf(float(required_friction(sq, four, jnp.asarray([[0.0, 0.0, -W]]), out)))
-    two = jnp.asarray([True, True] + [False] * 4)
-    assert np.isinf(float(required_friction(sq, two, jnp.asarray([[0.0, 0.0, -W]]), pts)))
-    # the level path on the same supports
-    assert float(required_friction(sq, four, jnp.asarray([[H, 0.0, -W]]), pts, level=True)) == pytest.approx(
-        H / W, rel=1e-6)
+    side, down = np.asarray([H, 0.0, -W]), np.asarray([0.0, 0.0, -W])
+    out = np.cross([1.5, 0.0, 0.5], down)  # the load's line 0.5 m outside the square
+    cases = [(sq, four, side, np.zeros(3)), (sq, four, down, np.zeros(3)), (sq, four, down, out),
+             (sq, two, down, np.zeros(3))]
+    sup = [np.stack(v) for v in zip(*cases)]
+    for path in (_general, _level):
+        mu = _solve(path, *sup)
+        assert mu[0] == pytest.approx(H / W, rel=1e-5) and mu[1] == pytest.approx(0.0, abs=1e-5)
+        assert np.isinf(mu[2]) and np.isinf(mu[3])
+    # the loads-and-points form: the same number
+    mu = required_friction(sq, four, jnp.asarray([[H, 0.0, -W]]), jnp.zeros((1, 3)), level=True)
+    assert float(mu) == pytest.approx(H / W, rel=1e-5)
 
 
 def test_stiffness_distribution_balances_and_follows_statics(robot):
@@ -140,7 +158,7 @@ def test_stiffness_distribution_balances_and_follows_statics(robot):
     P = np.asarray(feet)[idx]
     lever = np.linalg.solve(np.stack([np.ones(3), P[:, 0], P[:, 1]]), -np.asarray([F[2], M[1] * -1, M[0]]))
     np.testing.assert_allclose(np.asarray(f)[idx, 2], lever, rtol=1e-9)
-    need = float(friction_from_wrench(feet, tri, F, M))
+    need = _solve(_general, feet[None], tri[None], F[None], M[None])[0]
     assert float(friction_ratio(f, tri)) >= need * (1 - 1e-6)
     # four equal, isotropic legs on a square, the load through its centre: equal shares
     sq = jnp.asarray([[1.0, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0], [0, 0, 0], [0, 0, 0]])

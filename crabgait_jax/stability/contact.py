@@ -82,7 +82,7 @@ def _balance(feet, contact, force, moment):
 def _newton(obj, t0, damping, iters: int, feasible):
     """``iters`` Levenberg-Marquardt-damped Newton steps on ``obj (n,) → ()`` from ``t0``: the
     Hessian shifted to positive definite plus ``damping`` times its largest eigenvalue (divided
-    by 4 after a full step, multiplied by 16 after a failed one), each step a backtracking
+    by 16 after a full step, multiplied by 16 after a failed one), each step a backtracking
     search over :data:`_STEPS` that keeps ``feasible(t)`` and never increases ``obj``. Returns
     the point and the damping reached."""
     grad, hess = jax.grad(obj), jax.hessian(obj)
@@ -143,7 +143,7 @@ def _barrier_path(x0, P, objective, cones, taus, iters: int):
     return x0 + P @ y
 
 
-def _normal_support(C, wn, contact, scale):
+def _normal_support(C, wn, contact):
     """Normal forces ``(6,)`` with ``C f_n = wn`` and the smallest as large as it can be (a
     barrier path on ``max s : f_n,i ≥ s``), and whether it is positive (the support stands)."""
     dt = C.dtype
@@ -155,7 +155,7 @@ def _normal_support(C, wn, contact, scale):
     def cones(x):  # f_n,i − s > 0 as the cone (f_n,i − s, [])
         return jnp.where(contact, x[:6] - x[6], 1.0), jnp.zeros((6, 1), dt)
 
-    x = _barrier_path(x0, P, lambda x: -x[6], cones, (1.0, 1e-1, 1e-2, 1e-3, 1e-4), 8)
+    x = _barrier_path(x0, P, lambda x: -x[6], cones, _PATH[:5], 8)
     fn = jnp.where(contact, x[:6], 0.0)
     return fn, ok & (jnp.min(jnp.where(contact, fn, jnp.inf)) > 1e-6)
 
@@ -169,15 +169,13 @@ def _flat_core(feet, contact, force, moment):
     dt = feet.dtype
     c = contact.astype(dt)
     scale = jnp.linalg.norm(force) + 1e-30
-    centre = jnp.sum(feet * c[:, None], 0) / jnp.maximum(jnp.sum(c), 1.0)
-    r = feet - centre[None]
-    w = -jnp.concatenate([force, moment - jnp.cross(centre, force)]) / scale
+    _, w, r = _balance(feet, contact, force / scale, moment / scale)  # about the feet's centroid
     C = jnp.stack([c, r[:, 1] * c, -r[:, 0] * c])  # (3, 6): F_z, M_x, M_y of unit normal forces
     z6 = jnp.zeros(6, dt)
     B = jnp.stack([jnp.stack([c, z6], -1).reshape(12), jnp.stack([z6, c], -1).reshape(12),
                    jnp.stack([-r[:, 1] * c, r[:, 0] * c], -1).reshape(12)])  # F_x, F_y, M_z of h
     wn, wt = w[jnp.array([2, 3, 4])], w[jnp.array([0, 1, 5])]
-    fn, stands = _normal_support(C, wn, contact, 1.0)
+    fn, stands = _normal_support(C, wn, contact)
     E = jnp.concatenate([jnp.concatenate([C, jnp.zeros((3, 13), dt)], 1),
                          jnp.concatenate([jnp.zeros((3, 6), dt), B, -wt[:, None]], 1)])
     on = jnp.concatenate([c, jnp.repeat(c, 2), jnp.ones(1, dt)])

@@ -81,7 +81,8 @@ class Problem:
         compiled between runs by the kernel store and the compilation cache; compiled with
         :data:`crabgait_jax.compile.options.FEW_CALLS` (a few hundred calls: LLVM ``-O1`` and
         XLA's loop emitters compile it in half the time at the same speed a call, measured).
-        Robots without the closed-form IK take the per-gait program (``vmap(cycle_metrics)``)."""
+        Robots without the closed-form IK take the per-gait program (the numerical IK as the
+        pipeline's IK stage)."""
         from ..engine.kernel import KernelSpec, make_kernel
 
         if self._kernel is None:

@@ -202,7 +202,10 @@ def _numerical_ik_soa(robot: Robot, x, y, z, B: int, K: int):
     """The numerical IK of :func:`crabgait_jax.trajectory.solve_trajectory_ik` (warm-started along
     each cycle) on targets ``[x, y, z]`` of ``(6, B·K)``: 4 joint arrays ``(6, B·K)``."""
     feet = jnp.stack([c.reshape(6, B, K) for c in (x, y, z)], -1)  # (6, B, K, 3)
-    q = jax.vmap(lambda fb: solve_trajectory_ik(robot, fb, "numerical").q)(jnp.moveaxis(feet, 0, 2))
+    # without the batch's fusion barriers: the solver is a compiled function, and its cached trace
+    # would keep the run-time 1.0 of the first batch it met
+    with policy.applied(materialise=False):
+        q = jax.vmap(lambda fb: solve_trajectory_ik(robot, fb, "numerical").q)(jnp.moveaxis(feet, 0, 2))
     q = jnp.moveaxis(q, 2, 0).reshape(6, B * K, 4)  # (B, K, 6, 4) -> (6, B·K, 4)
     return [q[..., k] for k in range(4)], True
 

@@ -63,13 +63,17 @@ def joint_thetas(robot: Robot, q):
     return q + off.astype(q.dtype)
 
 
+@plain
 @batched("(6,4)->(6,5,4,4)")
 def leg_frames(robot: Robot, q):
     """Eq 1, every frame of every leg in B: ``(..., 6, 5, 4, 4)`` = base i0, then after joints 1-4.
 
     Frame 4 is the foot tip i4: ``B_T_i4 = B_T_i0 · A_i1 · A_i2 · A_i3 · A_i4``, by the
     rotation/position chain of :func:`leg_chain_soa` (the DH products of eq 3 without the 4x4
-    rows that stay ``[0, 0, 0, 1]``), assembled into homogeneous transforms.
+    rows that stay ``[0, 0, 0, 1]``), assembled into homogeneous transforms. Traced without
+    fusion barriers (:func:`crabgait_jax.compile.policy.plain`): it runs inside the numerical IK,
+    a compiled function whose cached trace must not hold a barrier of the batch it was first
+    traced in.
     """
     q = jnp.asarray(q)
     theta = jnp.moveaxis(joint_thetas(robot, q), (-2, -1), (0, 1))  # (6, 4, ...)

@@ -26,7 +26,7 @@ def _random_flat(n, seed):
     return flat
 
 
-@pytest.mark.parametrize("gait", ["3c", pytest.param("5d", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("gait", ["3c"])  # continuous; discontinuous gaits: the trajectory tests
 def test_pipeline_numerical_ik_equals_closed_form(robot, gait):
     """The pipeline with the numerical IK (Levenberg-Marquardt warm-started along each cycle)
     gives the closed form's metrics wherever both reach every sample: float64 to 1e-12 (measured

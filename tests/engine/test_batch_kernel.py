@@ -40,7 +40,10 @@ def test_pipeline_numerical_ik_equals_closed_form(robot, gait):
     gp, cur = to_model(_random_flat(48, 3), jnp.float64)
     a = jax.jit(lambda p, c: cycle_metrics_batch(robot, s, p, c, 4))(gp, cur)
     b = jax.jit(lambda p, c: cycle_metrics_batch(robot, s, p, c, 4, ik="numerical"))(gp, cur)
-    one = cycle_metrics(robot, s, jax.tree.map(lambda v: v[5], gp), jax.tree.map(lambda v: v[5], cur), 4)
+    # a second trace of the numerical stage in this process (a batch of one): its compiled solver
+    # must not carry the first trace's values (an escaped tracer once did)
+    one = cycle_metrics(robot, s, jax.tree.map(lambda v: v[5], gp), jax.tree.map(lambda v: v[5], cur), 4,
+                        ik="numerical")
     assert set(a) == set(b) == set(one)
     both = np.asarray(a["reachable"]) & np.asarray(b["reachable"])
     assert 10 <= both.sum() < np.asarray(a["reachable"]).sum() < 48
@@ -48,7 +51,7 @@ def test_pipeline_numerical_ik_equals_closed_form(robot, gait):
         assert b[k].shape == (48,), k
         np.testing.assert_allclose(np.asarray(b[k], float)[both], np.asarray(a[k], float)[both],
                                    rtol=1e-12, atol=1e-12, err_msg=k)
-        np.testing.assert_allclose(np.asarray(one[k], float), np.asarray(a[k][5], float), rtol=1e-12,
+        np.testing.assert_allclose(np.asarray(one[k], float), np.asarray(b[k][5], float), rtol=1e-12,
                                    atol=1e-12, err_msg=k)
     feas = np.asarray(a["feasible"])
     assert 0 < feas.sum() < feas.size

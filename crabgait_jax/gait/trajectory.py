@@ -250,14 +250,11 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
     posture = params.posture
     pose = jnp.stack(p + [jnp.broadcast_to(posture[0], p[0].shape), jnp.broadcast_to(posture[1], p[0].shape),
                           kin["yaw"][0] + posture[2]], -1)
-    walk_xy = jnp.zeros(2, dt) if walk_xy is None else walk_xy
-    walk_yaw = jnp.zeros((), dt) if walk_yaw is None else walk_yaw
-    s, c = sin_cos(walk_yaw)
-    end_xy = jnp.stack([walk_xy[0] + c * params.stride[0] - s * params.stride[1],
-                        walk_xy[1] + s * params.stride[0] + c * params.stride[1]])
+    # the walking frame one cycle on (body progress 1)
+    ex, ey, eyaw = _walking_frame(jax.tree.map(one, params), jnp.ones((1, 1), dt), one(walk_xy), one(walk_yaw))
     return dict(feet_ground=per_sample(kin["feet_ground"]), feet_body=per_sample(kin["feet_body"]),
-                body_pose=pose, t=jnp.asarray(tabs.u + tabs.phase, dt) * params.period, walk_xy=end_xy,
-                walk_yaw=walk_yaw + params.turn, feet=kin["feet"][0])
+                body_pose=pose, t=jnp.asarray(tabs.u + tabs.phase, dt) * params.period,
+                walk_xy=jnp.stack([ex[0, 0], ey[0, 0]]), walk_yaw=eyaw[0, 0], feet=kin["feet"][0])
 
 
 def _feet_start(start, post, walk_xy, walk_yaw, feet_start, from_steady):

@@ -11,7 +11,7 @@ in its Coulomb cone about the ground normal ``n_i``: ``|f_t,i| ≤ μ f_n,i``.
 - :func:`stiffness_distribution` — the distribution a position-servoed robot has: the body
   settles by a small twist ``δ`` on the legs' joint stiffness (``[servo].kp``), each foot pushing
   back with ``K_i (δ_p + δ_θ × p_i)``, ``K_i = (J_i K_q⁻¹ J_iᵀ)⁻¹``; a foot the twist would pull
-  off the ground is unloaded and the rest re-solved (two passes).
+  off the ground is unloaded and the rest re-solved (twice at most).
 - :func:`friction_ratio`, :func:`joint_torques` — ``max_i |f_t,i| / f_n,i`` of a distribution
   and ``τ = −J_iᵀ f_i`` of each leg.
 
@@ -302,8 +302,9 @@ def _foot_stiffness(J, kp):
 def _stiffness_core(feet, contact, force, moment, K):
     """Per-sample :func:`stiffness_distribution`: ``K (6, 3, 3)`` foot stiffnesses in G."""
     dt = feet.dtype
-    c = contact
-    for _ in range(3):  # solve, unload the feet pulled off, solve again (twice)
+    c = used = contact
+    for _ in range(3):  # solve; unload the feet pulled off and solve again, twice
+        used = c
         A, w, r = _balance(feet, c, force, moment)
         # column block i of A, transposed: maps the body's twist δ to foot i's motion
         G = jnp.stack([A[:, 3 * i:3 * i + 3].T for i in range(6)])  # (6, 3, 6)
@@ -313,7 +314,7 @@ def _stiffness_core(feet, contact, force, moment, K):
         f = jnp.einsum("iab,ibk,k->ia", K, G, delta) * c[:, None].astype(dt)
         c = c & (f[:, 2] > 0.0)
     ok = jnp.linalg.norm(jnp.einsum("iak,ia->k", G, f) - w) <= 1e-6 * (jnp.linalg.norm(w) + 1e-30)
-    return jnp.where(ok, f, jnp.nan), c
+    return jnp.where(ok, f, jnp.nan), used  # the feet the returned forces stand on
 
 
 def stiffness_distribution(feet, contact, force, moment, jacobians, kp, body_rotation=None):

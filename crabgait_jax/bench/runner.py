@@ -70,7 +70,7 @@ def run_bench(quick: bool, out_dir: str | Path, log=print) -> dict:
         two_flags = {"XLA_FLAGS": _xla_flags("--xla_force_host_platform_device_count=2")}
         cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
         kinds = {"one": ({}, None), "two": (two_flags, None)}
-        if len(cpus) >= 2:  # the same pair with one core per device: 1 device on 1 core, 2 on 2
+        if len(cpus) >= 2 and not quick:  # the same pair, one core per device: 1 device on 1 core, 2 on 2
             kinds.update(one_core=({}, cpus[:1]), two_cores=(two_flags, cpus[:2]))
         runs = {k: [] for k in kinds}
         for _ in range(sizes["dev_rep"]):

@@ -5,7 +5,6 @@ JAX rows ahead of NumPy and the per-sample loop, the IK complete, the replay sta
 
 import json
 import math
-import os
 import subprocess
 import sys
 
@@ -62,10 +61,7 @@ def test_bench_quick_smoke(tmp_path):
     assert all(math.isfinite(v) and v > 0 for k, v in t.items() if k.endswith("_ns")), t
     assert t["max_abs_error"]["atan2"] < 1e-6 and t["max_abs_error"]["arccos"] < 1e-6
     assert t["max_abs_error"]["sin_cos"] < 1e-6
-    if len(os.sched_getaffinity(0)) >= 2:  # one device per core: both runs pinned
-        pc = res["devices"]["per_core"]
-        assert all(math.isfinite(pc[k]) and pc[k] > 0 for k in
-                   ("one_device_one_core_s", "two_devices_two_cores_s", "speedup")), pc
+    assert res["devices"]["per_core"] is None  # --quick: the pinned pair is the full bench's
     rp = res["replay"]["rows"]
     assert [r["worlds"] for r in rp] == [1, 16]  # --quick: MuJoCo C only
     assert all(math.isfinite(r["mujoco_sim_s_per_s"]) and r["mujoco_sim_s_per_s"] > 0 for r in rp)

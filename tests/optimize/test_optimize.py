@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -172,7 +173,7 @@ def test_check_grads_on_objective():
     def f(x):
         return prob.loss({"stride": x[0], "period": x[1]}, 100.0)[0]
 
-    check_grads(f, (jnp.array([0.3, -0.4]),), order=1, modes=("fwd",), atol=1e-5, rtol=1e-5)
+    check_grads(jax.jit(f), (jnp.array([0.3, -0.4]),), order=1, modes=("fwd",), atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("kernel", [pytest.param("per_gait", marks=pytest.mark.slow), pytest.param("shared", marks=pytest.mark.slow)])

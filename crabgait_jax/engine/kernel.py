@@ -23,7 +23,8 @@ CALL_SETS = BLOCK * CALL_BLOCKS  # parameter sets per device per kernel call
 
 RESULT_METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min",
                   "longitudinal_min", "reachable", "within_limits", "joint_speed_max",
-                  "joint_speed_ratio", "ik_residual_max", "feasible", "nesm_fluid_min")
+                  "joint_speed_ratio", "ik_residual_max", "feasible", "nesm_fluid_min", "mu_required_max",
+                  "torque_ratio_max")
 _BOOL_METRICS = ("reachable", "within_limits", "feasible")
 # every result metric's unit and meaning (the store's CF attributes, the plots' labels)
 METRIC_INFO = {
@@ -38,8 +39,13 @@ METRIC_INFO = {
     "joint_speed_max": ("rad/s", "largest joint speed over the cycle"),
     "joint_speed_ratio": ("1", "largest joint speed relative to its limit"),
     "ik_residual_max": ("m", "largest IK position residual over the cycle"),
-    "feasible": ("1", "feasible: reachable, within the joint and speed limits, ssm_min and ssm_fluid_min > 0"),
+    "feasible": ("1", "feasible: reachable, within the joint and speed limits, ssm_min and ssm_fluid_min > 0, "
+                      "and (verdict = 'contact') mu_required_max <= friction and torque_ratio_max <= 1"),
     "nesm_fluid_min": ("m", "energy stability margin under water (gravity, buoyancy, drag), cycle minimum"),
+    "mu_required_max": ("1", "largest friction coefficient the standing feet need (stiffness-weighted "
+                             "contact forces; inf: they cannot hold the load), cycle maximum"),
+    "torque_ratio_max": ("1", "largest joint torque relative to its limit under the same contact forces, "
+                              "cycle maximum"),
 }
 PROGRAMS = ("auto", "shared", "per_gait")  # the ``kernel`` key of sweep and optimiser configs
 
@@ -49,12 +55,14 @@ class KernelSpec:
     """What a sweep kernel is compiled for, besides the robot and the gait: samples per phase, the
     soft minimum's temperature, the dtype, and the program — ``shared_samples`` ``None`` for the
     per-gait program (the schedule baked in), else the samples per cycle of the shared program
-    (the schedule as data, every gait padded to this many)."""
+    (the schedule as data, every gait padded to this many) — and what ``feasible`` judges
+    (``verdict``: :data:`crabgait_jax.engine.pipeline.VERDICTS`)."""
 
     samples_per_phase: int
     temperature: float
     dtype: str
     shared_samples: int | None = None
+    verdict: str = "contact"
 
 
 _KERNELS: dict = {}
@@ -98,7 +106,8 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
     tabs = _tables(schedule, spec.samples_per_phase, spec.dtype, K) if shared else None  # this gait's tables: the shared program's data
     metrics = tuple(metrics)
     key = (robot.fingerprint(), None if shared else schedule, K, spec.samples_per_phase,
-           spec.temperature, spec.dtype, use_store, metrics, repr(sorted((compiler_options or {}).items())))
+           spec.temperature, spec.dtype, spec.verdict, use_store, metrics,
+           repr(sorted((compiler_options or {}).items())))
     dtype = np.dtype(spec.dtype)
     fn = _KERNELS.get(key)
     if fn is None:  # one compiled program per process for the same gait (or K) and settings
@@ -108,7 +117,7 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
             gp, cur = to_model(flat, dtype)
             with policy.applied(ik_search_loop=search_loop):
                 m = cycle_metrics_batch(robot, schedule if tables is None else ScheduleTables(**tables), gp,
-                                        cur, spec.samples_per_phase, spec.temperature)
+                                        cur, spec.samples_per_phase, spec.temperature, verdict=spec.verdict)
             return {k: m[k] for k in metrics}
 
         def kernel(flat, tables=None):  # {name: (CALL_SETS,)}; the shared program's tables as a
@@ -125,7 +134,8 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
         example = ({k: jax.ShapeDtypeStruct((CALL_SETS,), dtype) for k in PARAMS},)
         desc = {"kind": "sweep_kernel", "robot": robot.fingerprint(),
                 "samples_per_phase": spec.samples_per_phase, "temperature": spec.temperature,
-                "dtype": spec.dtype, "call_sets": CALL_SETS, "block": BLOCK, "metrics": metrics,
+                "dtype": spec.dtype, "verdict": spec.verdict, "call_sets": CALL_SETS, "block": BLOCK,
+                "metrics": metrics,
                 "ik_search_loop": search_loop}
         if shared:
             example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct((CALL_BLOCKS,) + v.shape, v.dtype), tabs),)

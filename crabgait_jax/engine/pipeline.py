@@ -16,9 +16,9 @@ from ..compile import policy
 from ..compile.policy import keep
 from ..gait.gaits import Schedule
 from ..model.ik import closed_form_soa, ik_verdict, within_joint_limits
-from ..model.kinematics import joint_thetas, leg_chain_soa
-from ..model.loads import Current, loads_soa, net_load
-from ..stability.contact import friction_from_wrench
+from ..model.kinematics import joint_thetas, leg_chain_jacobian_soa
+from ..model.loads import Current, body_frame, loads_soa, net_load
+from ..stability.contact import contact_ratios_soa, friction_from_wrench, stiffness_forces_soa
 from ..stability.margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_masked_soa, all_margins_soa, hard_min,
                       soft_min)
 from ..model.robot import Robot
@@ -32,8 +32,12 @@ METRIC_NAMES = (
     "speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "longitudinal_min",
     "ssm_soft", "ssm_fluid_soft", "nesm_soft", "force_angle_soft", "reachable",
     "within_limits", "joint_speed_max", "joint_speed_ratio", "ik_residual_max", "feasible",
-    "nesm_fluid_min", "nesm_fluid_soft",
+    "nesm_fluid_min", "nesm_fluid_soft", "mu_required_max", "torque_ratio_max",
 )
+# what ``feasible`` judges: "contact" the margins, the friction the feet need (the
+# stiffness-weighted distribution against ``[contact].friction``) and the joint torques against
+# ``[servo].torque_limits``; "margins" the paper's margins alone (for comparison)
+VERDICTS = ("contact", "margins")
 
 
 def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction,
@@ -42,14 +46,24 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     ``contact (..., 6)`` (a NumPy ``(K, 6)`` schedule takes the static fast path), motion
     ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
     (``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid``) and
-    ``com_ground (..., 3)``; with ``friction``, also ``mu_required (...)``
-    (:func:`crabgait_jax.margins.required_friction` of the same loads: ``inf`` where it tips).
+    ``com_ground (..., 3)``; with ``friction``, also ``mu_required (...)`` and ``torque_ratio
+    (...)`` — the friction the standing feet need and the largest |τ| / τ_max under the
+    stiffness-weighted contact forces, as the sweep kernel judges them — and ``mu_optimal (...)``,
+    the least friction any balancing distribution needs
+    (:func:`crabgait_jax.margins.required_friction`; ``inf`` for both where it tips).
     """
     loads = net_load(robot, q, body_pose, cur)
     feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
     out = dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
     if friction:  # the feet in contact on z = 0: the level path
-        out["mu_required"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment, level=True)
+        out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment, level=True)
+        theta = jnp.moveaxis(joint_thetas(robot, jnp.asarray(q)), (-2, -1), (0, 1))  # (6, 4, ...)
+        origins, _, J = leg_chain_jacobian_soa(robot, [theta[:, k] for k in range(4)])
+        R, p = body_frame(body_pose)
+        last = lambda v: [v[..., i] for i in range(3)]  # noqa: E731
+        out.update(_contact_ratios(robot, origins[4], J, jnp.moveaxis(jnp.asarray(contact), -1, 0),
+                                   [last(R[..., i, :]) for i in range(3)], last(p), last(loads.force),
+                                   last(loads.moment)))
     return out
 
 
@@ -63,17 +77,23 @@ def motion_direction(params: GaitParams, body_yaw):
     return jnp.where(n > 1e-9, d / jnp.maximum(n, 1e-9), head)
 
 
-@partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "temperature", "ik", "static_support"))
+@partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "temperature", "ik", "static_support",
+                                   "verdict"))
 def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
                   samples_per_phase: int = 16, temperature: float = SOFT_MIN_TEMPERATURE,
-                  ik: str = "auto", static_support: bool = True) -> dict:
+                  ik: str = "auto", static_support: bool = True, verdict: str = "contact") -> dict:
     """Scalar verdicts of one steady-state cycle (one parameter set; ``vmap`` for batches, or
     :func:`cycle_metrics_batch`): :func:`cycle_metrics_batch` on a batch of one.
 
     ``*_min`` hard cycle minima, ``*_soft`` soft minima (temperature ``temperature``),
     ``reachable`` IK reachable at every sample, ``within_limits``, ``joint_speed_max`` rad/s,
-    ``joint_speed_ratio`` max |q̇| / limit, ``feasible`` = reachable ∧ within speed limits ∧
-    ``ssm_min > 0`` ∧ ``ssm_fluid_min > 0``.
+    ``joint_speed_ratio`` max |q̇| / limit, ``mu_required_max`` the largest friction coefficient
+    the standing feet need and ``torque_ratio_max`` the largest |τ| / τ_max of the 24 joints,
+    both under the stiffness-weighted contact forces
+    (:func:`crabgait_jax.margins.stiffness_forces_soa`; ``inf`` friction where they cannot
+    balance the load), ``feasible`` = reachable ∧ within speed limits ∧ ``ssm_min > 0`` ∧
+    ``ssm_fluid_min > 0``, and with ``verdict="contact"`` (the default; ``"margins"``: the
+    paper's alone) ∧ ``mu_required_max ≤ robot.friction`` ∧ ``torque_ratio_max ≤ 1``.
 
     ``ik``: ``"auto"`` (the closed form where the robot admits it), ``"closed_form"`` or
     ``"numerical"`` (see :func:`crabgait_jax.ik.solve_ik`). ``static_support``: evaluate the
@@ -84,7 +104,7 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
     one = lambda t: jax.tree.map(lambda v: jnp.asarray(v)[None], t)  # noqa: E731
     tabs = schedule if static_support else schedule_tables(schedule, samples_per_phase,
                                                            dtype=params.period.dtype)
-    out = cycle_metrics_batch(robot, tabs, one(params), one(cur), samples_per_phase, temperature, ik)
+    out = cycle_metrics_batch(robot, tabs, one(params), one(cur), samples_per_phase, temperature, ik, verdict)
     return {k: v[0] for k, v in out.items()}
 
 
@@ -113,9 +133,9 @@ def soft_max_excess(x, temperature, axes=None, mask=None):
 
 
 def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, reachable,
-                        residual, samples_per_phase: int, temperature: float) -> dict:
+                        residual, samples_per_phase: int, temperature: float, verdict: str) -> dict:
     """Cycle reductions of a batch of ``B`` parameter sets, legs first and the samples minor:
-    margins ``m`` of ``(B, K)``, ``q`` 4 joint arrays ``(6, B, K)``, ``reachable`` and ``residual
+    margins and contact ratios ``m`` of ``(B, K)``, ``q`` 4 joint arrays ``(6, B, K)``, ``reachable`` and ``residual
     (6, B, K)`` → the metrics of :func:`cycle_metrics`, ``(B,)`` each.
 
     ``schedule`` a :class:`ScheduleTables` (a cycle padded with copies of its samples): the hard
@@ -144,8 +164,13 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
         joint_speed_max=jnp.max(jnp.stack([jnp.max(jnp.abs(v), red) for v in qd]), 0),
         joint_speed_ratio=ratio, ik_residual_max=jnp.max(residual, red),
     )
+    out["mu_required_max"] = jnp.max(m["mu_required"], -1)
+    out["torque_ratio_max"] = jnp.max(m["torque_ratio"], -1)
     out["feasible"] = (reachable & within & (ratio <= 1.0) & (out["ssm_min"] > 0)
                        & (out["ssm_fluid_min"] > 0))
+    if verdict == "contact":
+        out["feasible"] = (out["feasible"] & (out["mu_required_max"] <= robot.friction)
+                           & (out["torque_ratio_max"] <= 1.0))
     valid = schedule.valid if padded else None  # the cycle's own samples (None: all of them)
 
     def own(x, fill):  # x on the cycle's own samples, ``fill`` (dropped by the sums) on the padding
@@ -159,12 +184,18 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
     out["limit_violation_soft"] = soft_max_excess(over, 0.01, red, valid)
     out["joint_speed_ratio_soft"] = 0.005 * _logsumexp([own(r / 0.005, -jnp.inf) for r in rate], red)
     out["ik_residual_soft"] = soft_max_excess([jnp.maximum(residual - 1e-4, 0.0)], 0.01, red, valid)
+    # smooth maxima of the contact ratios (the friction capped at 10: where the feet cannot
+    # balance the load it is inf, and the margins' penalties say so)
+    for name in ("mu_required", "torque_ratio"):
+        x = jnp.minimum(m[name], 10.0)
+        out[f"{name}_soft"] = 0.01 * _logsumexp([own(x / 0.01, -jnp.inf)], (1,))
     return out
 
 
 def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
                         samples_per_phase: int = 16,
-                        temperature: float = SOFT_MIN_TEMPERATURE, ik: str = "auto") -> dict:
+                        temperature: float = SOFT_MIN_TEMPERATURE, ik: str = "auto",
+                        verdict: str = "contact") -> dict:
     """:func:`cycle_metrics` of a batch of parameter sets (every leaf of ``params`` and ``cur``
     with one leading batch axis ``B``) → a dict of ``(B,)`` arrays: the same metrics, computed
     batch-minor (what the sweep kernel runs).
@@ -191,11 +222,13 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
                          "DH alpha = [±pi/2, 0, 0, 0]; use ik='numerical'")
     if ik not in ("closed_form", "numerical"):
         raise ValueError(f"ik = {ik!r}: expected 'numerical', 'closed_form' or 'auto'")
+    if verdict not in VERDICTS:
+        raise ValueError(f"verdict = {verdict!r}: expected one of {VERDICTS}")
     n = samples_per_phase
     B = params.period.shape[0]
     K = schedule.beta.shape[-1] if padded else schedule.num_phases * n
     with policy.applied(params.period, materialise=True):
-        return _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik)
+        return _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik, verdict)
 
 
 def _numerical_ik_soa(robot: Robot, x, y, z, B: int, K: int):
@@ -210,7 +243,7 @@ def _numerical_ik_soa(robot: Robot, x, y, z, B: int, K: int):
     return [q[..., k] for k in range(4)], True
 
 
-def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik):
+def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik, verdict):
     N = B * K
     kin = cycle_kinematics_soa(robot, schedule, params, n)
     # IK targets: one contiguous (6, N) row per coordinate, samples (set-major) as the minor axis
@@ -222,7 +255,7 @@ def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padde
     qn = robot.q_nominal.astype(x.dtype)
     q = keep([jnp.where(jnp.isfinite(qk), qk, qn[:, k, None]) for k, qk in enumerate(q)])
     off = joint_thetas(robot, jnp.zeros_like(qn))
-    origins, coms = leg_chain_soa(robot, [qk + off[:, k, None] for k, qk in enumerate(q)])
+    origins, coms, J = leg_chain_jacobian_soa(robot, [qk + off[:, k, None] for k, qk in enumerate(q)])
     foot = origins[4]
     residual, reachable = ik_verdict(robot, q, [foot[0] - x, foot[1] - y, foot[2] - z], geom_ok,
                                      legs_first=True)
@@ -235,8 +268,30 @@ def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padde
     direction = [jnp.broadcast_to(d[:, i, None], (B, K)) for i in range(2)]
     feet_g = jnp.stack(kin["feet_ground"], 1)  # (6, 3, B, K); z = 0 in contact by construction
     margins = all_margins_masked_soa if padded else all_margins_soa
-    m = margins(feet_g, schedule.contact if padded else cycle_tables(schedule, n).contact, sets(ld.com),
-                sets(ld.force), sets(ld.moment), direction, [sets(row) for row in ld.tensor])
+    contact = schedule.contact if padded else cycle_tables(schedule, n).contact  # (K, 6)
+    m = margins(feet_g, contact, sets(ld.com), sets(ld.force), sets(ld.moment), direction,
+                [sets(row) for row in ld.tensor])
     legs = lambda v: v.reshape(6, B, K)  # noqa: E731  (6, N) -> (6, B, K): no data movement
+    m.update(_contact_ratios(robot, [legs(c) for c in foot], [[legs(e) for e in row] for row in J],
+                             jnp.transpose(jnp.asarray(contact))[:, None, :],  # (6, 1, K)
+                             [sets(row) for row in R_rows], sets(p_rows), sets(ld.force), sets(ld.moment)))
     return _cycle_verdicts_soa(robot, schedule, params, m, [legs(qk) for qk in q], legs(reachable),
-                               legs(residual), n, temperature)
+                               legs(residual), n, temperature, verdict)
+
+
+def _contact_ratios(robot: Robot, foot, J, on, R, p, F, M) -> dict:
+    """``mu_required`` and ``torque_ratio`` ``(*batch)`` of the stiffness-weighted contact forces
+    (:func:`crabgait_jax.margins.stiffness_forces_soa`, in B about the body's origin): ``foot``
+    ``[x, y, z]`` and the Jacobians ``J[a][k]`` in B from the leg chain and the standing feet
+    ``on``, each ``(6, *batch)``; the body attitude ``R`` (3 × 3 rows) and position ``p``, the
+    net load's force ``F`` and moment ``M`` about G's origin (in G), lists of ``(*batch)``."""
+    def to_b(v):  # Rᵀ v
+        return [R[0][a] * v[0] + R[1][a] * v[1] + R[2][a] * v[2] for a in range(3)]
+
+    m_body = [M[0] - (p[1] * F[2] - p[2] * F[1]), M[1] - (p[2] * F[0] - p[0] * F[2]),
+              M[2] - (p[0] * F[1] - p[1] * F[0])]  # about the body's origin
+    wrench = [-v for v in to_b(F) + to_b(m_body)]  # what the feet supply, in B
+    normal = [R[2][a] for a in range(3)]  # G's z in B
+    f, used, ok = stiffness_forces_soa(foot, J, robot.servo_kp, on, wrench, normal)
+    mu, torque = contact_ratios_soa(f, used, ok, J, normal, robot.torque_limits)
+    return {"mu_required": mu, "torque_ratio": torque}

@@ -35,7 +35,7 @@ NPZ_FIELDS = ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_gro
               "reachable", "ik_residual", "com_ground", "ssm", "ssm_fluid", "nesm", "force_angle",
               "longitudinal", "nesm_fluid")
 # written by this version, not required of a run .npz (earlier runs do not have them)
-OPTIONAL_FIELDS = ("mu_required",)
+OPTIONAL_FIELDS = ("mu_required", "torque_ratio", "mu_optimal")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,7 +95,10 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     ``contact (K, 6)``, ``feet_body``/``feet_ground (K, 6, 3)``, ``body_pose (K, 6)``,
     ``q (K, 6, 4)``, ``reachable``/``ik_residual (K, 6)``, ``com_ground (K, 3)`` and the margins
     ``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid (K,)``, and
-    ``mu_required (K,)``, the least Coulomb friction the standing feet need (``inf``: it tips).
+    the contact verdict's ``mu_required (K,)`` (the friction the standing feet need) and
+    ``torque_ratio (K,)`` (the largest |τ| / τ_max) under the stiffness-weighted contact forces,
+    and ``mu_optimal (K,)``, the least friction any balancing distribution needs (``inf``: it
+    tips; :func:`crabgait_jax.engine.pipeline.sample_margins`).
     """
     if not segments:
         raise ValueError("a run needs at least one segment")

@@ -27,6 +27,7 @@ __all__ = [
     "leg_points",
     "leg_points_soa",
     "leg_chain_soa",
+    "leg_chain_jacobian_soa",
     "robot_com",
 ]
 
@@ -148,17 +149,41 @@ def leg_chain_soa(robot: Robot, theta):
     coordinate), so XLA CPU evaluates the chain as wide element-wise loops instead of many tiny
     3x3 blocks.
     """
+    origins, coms, _ = _chain_points(robot, theta)
+    return origins, coms
+
+
+def leg_chain_jacobian_soa(robot: Robot, theta):
+    """:func:`leg_chain_soa` and the feet's geometric Jacobians from the same chain: returns
+    ``(origins, coms, J)``, ``J[a][k]`` the ``(6, *batch)`` entry d foot_a / d q_k in B —
+    column ``k`` is ``z_{k-1} × (p_foot − o_{k-1})`` (joint ``k`` turns about frame ``k-1``'s z
+    through its origin; frame 0 is the base, z up), as :func:`crabgait_jax.ik.analytic_jacobian`."""
+    origins, coms, axes = _chain_points(robot, theta)
+    foot = origins[4]
+    cols = []
+    for k in range(4):
+        z, o = axes[k], origins[k]
+        d = [foot[i] - o[i] for i in range(3)]
+        cols.append([z[1] * d[2] - z[2] * d[1], z[2] * d[0] - z[0] * d[2], z[0] * d[1] - z[1] * d[0]])
+    return origins, coms, [[cols[k][a] for k in range(4)] for a in range(3)]
+
+
+def _chain_points(robot: Robot, theta):
+    """The origins, link COMs and joint axes (z of frames 0-3) of :func:`leg_chain_soa`."""
     if isinstance(theta, (list, tuple)):  # one array per joint
         cos_sin = [keep(sin_cos(t)[::-1]) for t in theta]
     else:  # one (6, 4, *batch) array: its sines and cosines in one pass
         st, ct = sin_cos(theta)
         cos_sin = [(ct[:, k], st[:, k]) for k in range(4)]
-    origins, coms = [_base(robot, cos_sin[0][0])], []
+    c0 = cos_sin[0][0]
+    zero = jnp.zeros_like(c0)
+    origins, coms, axes = [_base(robot, c0)], [], [[zero, zero, jnp.ones_like(c0)]]
     for k, (R, p) in enumerate(_chain(robot, cos_sin)):
         origins.append(p)
+        axes.append([R[i][2] for i in range(3)])
         cm = [per_leg(robot.link_com[:, k, i], p[0]) for i in range(3)]
         coms.append([p[i] + R[i][0] * cm[0] + R[i][1] * cm[1] + R[i][2] * cm[2] for i in range(3)])
-    return origins, coms
+    return origins, coms, axes[:4]
 
 
 def _base(robot: Robot, like):

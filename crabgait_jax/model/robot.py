@@ -60,7 +60,8 @@ _ARRAY_FIELDS = (
     "q_nominal", "body_mass", "body_com", "body_inertia", "body_size", "body_volume", "body_cob",
     "link_mass", "link_com", "link_inertia", "link_volume", "water_density", "gravity",
     "body_cd", "body_cop", "leg_cd", "leg_diameter", "current_ref_height", "current_exponent",
-    "foot_angle", "ik_tolerance", "ik_damping", "ik_nominal_weight",
+    "foot_angle", "ik_tolerance", "ik_damping", "ik_nominal_weight", "friction", "servo_kp",
+    "torque_limits",
 )
 _META_FIELDS = ("name", "leg_names", "ik_rule", "ik_iterations", "closed_form", "source")
 
@@ -74,7 +75,10 @@ class Robot:
     ``q_nominal (6,4)``; ``body_mass ()``, ``body_com (3,)``, ``body_inertia (3,)``,
     ``body_size (3,)``, ``body_volume ()``, ``body_cob (3,)``; ``link_mass (6,4)``,
     ``link_com (6,4,3)`` and ``link_inertia (6,4,3)`` in each link's DH frame,
-    ``link_volume (6,4)``; water and drag constants (scalars / ``(3,)``); IK settings.
+    ``link_volume (6,4)``; water and drag constants (scalars / ``(3,)``); IK settings; the
+    contact verdict's ``friction ()`` (Coulomb, ``[contact].friction``), ``servo_kp (4,)`` (N m/rad,
+    ``[servo].kp``) and ``torque_limits (4,)`` (N m, ``[servo].torque_limits``), per joint —
+    read by :func:`crabgait_jax.model.dynamics.dynamics_from_dict`, the replay's one source.
     """
 
     base_pos: jax.Array
@@ -109,6 +113,9 @@ class Robot:
     ik_tolerance: jax.Array
     ik_damping: jax.Array
     ik_nominal_weight: jax.Array
+    friction: jax.Array
+    servo_kp: jax.Array
+    torque_limits: jax.Array
     # static structure
     name: str = "robot"
     leg_names: tuple = LEG_NAMES
@@ -168,7 +175,9 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
     top.table(raw, required=_TOP, optional=("contact", "servo"))
     from ..model.dynamics import dynamics_from_dict
 
-    dynamics_from_dict(raw, file)  # the dynamic tables are validated with everything else
+    # the dynamic tables, validated with everything else: the replay's settings, and the contact
+    # verdict's friction, servo stiffness and torque limits
+    dyn = dynamics_from_dict(raw, file)
     name = top.sub("name").string(raw["name"])
 
     phys = _physical_tables(top, raw)
@@ -186,6 +195,7 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
         link_inertia=a(per_leg["link_inertias"]), link_volume=a(per_leg["link_volumes"]),
         foot_angle=a(np.full(NUM_LEGS, ik["foot_angle"])), ik_tolerance=a(ik["tolerance"]),
         ik_damping=a(ik["damping"]), ik_nominal_weight=a(ik["nominal_weight"]),
+        friction=a(dyn.friction), servo_kp=a(dyn.kp), torque_limits=a(dyn.torque_limits),
         **{k: a(v) for k, v in phys.items()},
     )
     alpha = dh[..., 3]

@@ -89,7 +89,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     gidx = np.array([r["gait"] for r in rows])
     margins = {k: np.array([float(r["static"][k]) for r in rows])
                for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "nesm_min", "speed",
-                         "joint_speed_ratio")}
+                         "joint_speed_ratio", "mu_required_max", "torque_ratio_max")}
     within = np.array([bool(r["static"]["within_limits"]) for r in rows])
     # why a set is statically infeasible (a set may fail several criteria); the replay's servos
     # have no speed limit, so a set infeasible for joint speed alone says nothing about stability
@@ -100,6 +100,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         "unreachable_not_replayed": unreachable,
         "backend": dyn[0]["backend"], "slip_limit_m": slip_limit, "cycles": cycles, "seed": seed,
         "settle_s": settle_s,
+        "contact_models": _contact_models(rows, tipped | (slip > slip_limit), float(robot.friction)),
         "current": None if current is None else {"speed": current[0], "direction_rad": current[1]},
         "sweep": str(sweep_dir), "sweep_file": cfg.file,
         "timing": {"plan_s": t_plan, "replay_s": t_replay, "simulated_s": sim_s,
@@ -111,6 +112,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         "within_limits": within, "margin_infeasible": margin_fail,
         **margins,
         "slip_max": slip, "tipped": tipped, "upset": upset,
+        **{f"run_{k}_max": np.array([r[f"run_{k}_max"] for r in rows]) for k in _RUN_CONTACT},
         "body_error_max": np.array([float(d["body_error_max"]) for d in dyn]),
         "attitude_error_max": np.array([float(d["attitude_error_max"]) for d in dyn]),
         "roll_pitch_max": np.array([float(d["roll_pitch_max"]) for d in dyn]),
@@ -149,11 +151,30 @@ def _plan_picks(cfg, robot, picks: list, current, cycles: int, log) -> list:
             plan = plan_from_run(res.arrays, (float(full["current_speed"][j]),
                                               float(full["current_direction"][j])))
             rows.append(dict(gait=gi, index=i, stored_feasible=stored,
+                             **{f"run_{k}_max": float(np.max(res.arrays[k])) for k in _RUN_CONTACT},
                              values={k: float(v[j]) for k, v in full.items()},
                              static={k: np.asarray(v[j]) for k, v in static.items()},
                              plan=plan))
         log(f"planned {len(mine)} sets of gait {cfg.gaits[gi]}")
     return rows
+
+
+_RUN_CONTACT = ("mu_required", "mu_optimal", "torque_ratio")  # per sample in a planned run
+
+
+def _contact_models(rows: list, upset, friction: float) -> dict:
+    """Which contact-force model predicts the replay: per model (``stiffness``: the
+    stiffness-weighted forces, ``optimal``: the least friction any distribution needs), over the
+    planned runs, the share of sets where "needs more than ``friction``" equals "upset"."""
+    out = {}
+    for name, key in (("stiffness", "run_mu_required_max"), ("optimal", "run_mu_optimal_max")):
+        slides = np.array([r[key] > friction for r in rows])
+        out[name] = {"agreement": float((slides == upset).mean()),
+                     "predicted_slide_upset": int((slides & upset).sum()),
+                     "predicted_slide_stable": int((slides & ~upset).sum()),
+                     "predicted_hold_upset": int((~slides & upset).sum()),
+                     "predicted_hold_stable": int((~slides & ~upset).sum())}
+    return out
 
 
 def _confusion_summary(cfg, feas, upset, tipped, slipped, gidx, margins: dict, within, margin_fail) -> dict:

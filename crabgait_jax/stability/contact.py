@@ -36,8 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["required_friction", "friction_from_wrench", "stiffness_distribution", "friction_ratio",
-           "joint_torques", "net_wrench"]
+__all__ = ["required_friction", "friction_from_wrench", "stiffness_distribution", "stiffness_forces_soa",
+           "contact_ratios_soa", "friction_ratio", "joint_torques", "net_wrench"]
 
 _STEPS = np.array([1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.0])  # backtracking, 0 = stay
 _FALSI = 28  # regula falsi steps on the friction coefficient (a bisection after each that does not halve)
@@ -291,30 +291,120 @@ def required_friction(feet, contact, forces, points, normals=None, level: bool =
     return friction_from_wrench(feet, contact, F, M, normals, level)
 
 
-def _foot_stiffness(J, kp):
-    """Cartesian stiffness ``(3, 3)`` of a foot held by joint stiffnesses ``kp (4,)`` through its
-    Jacobian ``J (3, 4)``: ``(J K_q⁻¹ Jᵀ)⁻¹``."""
-    C = (J / kp[None, :]) @ J.T
-    eps = 1e-9 * (jnp.trace(C) / 3.0 + 1e-30)
-    return jnp.linalg.inv(C + eps * jnp.eye(3, dtype=J.dtype))
+def _ridge(dt) -> tuple:
+    """Relative ridges added before inverting: to the leg compliances (keeps a near-singular leg's
+    stiffness finite) and to the body's stiffness (keeps a two-foot support finite; it then fails
+    the balance check): (1e-9, 1e-12) in float64, (1e-6, 1e-7) in float32."""
+    return (1e-9, 1e-12) if jnp.dtype(dt) == jnp.float64 else (1e-6, 1e-7)
 
 
-def _stiffness_core(feet, contact, force, moment, K):
-    """Per-sample :func:`stiffness_distribution`: ``K (6, 3, 3)`` foot stiffnesses in G."""
-    dt = feet.dtype
-    c = used = contact
-    for _ in range(3):  # solve; unload the feet pulled off and solve again, twice
+def _mul(a, b):
+    """``a * b`` where ``None`` stands for 0 and the Python float 1.0 for one (no work for either)."""
+    if a is None or b is None:
+        return None
+    if isinstance(a, float) and a == 1.0:
+        return b
+    if isinstance(b, float) and b == 1.0:
+        return a
+    return a * b
+
+
+def _add(*xs):
+    """The sum of ``xs``, ``None`` (zero) terms left out; ``None`` if all are."""
+    xs = [x for x in xs if x is not None]
+    return None if not xs else sum(xs[1:], xs[0])
+
+
+def _spd_solve(M, b, ridge):
+    """Solve ``(M + ridge · tr(M)/n · I) x = b`` for a symmetric positive semi-definite ``M``
+    given as a nested list (``M[i][j]``, ``j ≤ i`` read) of arrays that broadcast, by an unrolled
+    Cholesky factorisation: ``x`` as a list; every array stays element-wise (batch-minor)."""
+    n = len(b)
+    shift = ridge * (sum(M[i][i] for i in range(n)) / n) + jnp.finfo(b[0].dtype).tiny
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = M[j][j] + shift - sum((L[j][k] * L[j][k] for k in range(j)), 0.0)
+        L[j][j] = jnp.sqrt(jnp.maximum(d, shift))
+        for i in range(j + 1, n):
+            L[i][j] = (M[i][j] - sum((L[i][k] * L[j][k] for k in range(j)), 0.0)) / L[j][j]
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum((L[i][k] * y[k] for k in range(i)), 0.0)) / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), 0.0)) / L[i][i]
+    return x
+
+
+def _foot_stiffness_soa(J, kp, ridge):
+    """Each foot's Cartesian stiffness ``K = (J K_q⁻¹ Jᵀ)⁻¹`` from its Jacobian ``J[a][k]`` and
+    the joint stiffnesses ``kp (4,)``: a 3 × 3 nested list of arrays shaped as ``J``'s entries.
+    The stiffnesses are divided by their largest (the distribution does not depend on the scale)."""
+    w = [kp[k] / jnp.max(kp) for k in range(4)]
+    C = [[sum(J[a][k] * J[b][k] / w[k] for k in range(4)) for b in range(3)] for a in range(3)]
+    tr = (C[0][0] + C[1][1] + C[2][2]) / 3.0
+    C = [[C[a][b] + (ridge * tr if a == b else 0.0) for b in range(3)] for a in range(3)]
+    adj = [[C[(b + 1) % 3][(a + 1) % 3] * C[(b + 2) % 3][(a + 2) % 3]
+            - C[(b + 1) % 3][(a + 2) % 3] * C[(b + 2) % 3][(a + 1) % 3] for b in range(3)] for a in range(3)]
+    det = C[0][0] * adj[0][0] + C[0][1] * adj[1][0] + C[0][2] * adj[2][0]
+    return [[adj[a][b] / det for b in range(3)] for a in range(3)]
+
+
+def stiffness_forces_soa(r, J, kp, contact, wrench, normal, passes: int = 3):
+    """The stiffness-weighted contact forces in one frame (structure of arrays, legs first).
+
+    ``r [x, y, z]`` the feet relative to a reference point and ``J[a][k]`` their Jacobians
+    (d foot_a / d q_k), each ``(6, *batch)``; ``kp (4,)`` the joint stiffnesses; ``contact (6,
+    *batch)`` the standing feet; ``wrench`` 6 ``(*batch)`` arrays, the force and the moment about
+    the reference point the feet must supply together (minus the loads'); ``normal [x, y, z]``
+    the ground normal, ``(*batch)`` each. The body settles by the twist ``δ`` that solves
+    ``(Σ_i G_iᵀ K_i G_i) δ = wrench`` (``G_i δ = δ_p + δ_θ × r_i``, ``K_i`` the foot's stiffness), and
+    foot ``i`` pushes back with ``K_i G_i δ``; a foot that would pull (``f · n ≤ 0``) is unloaded
+    and the rest solved again, ``passes`` solves in all.
+
+    Returns ``(f, used, balanced)``: ``f [x, y, z]`` of ``(6, *batch)`` (zero off the ground),
+    ``used (6, *batch)`` the feet those forces stand on, ``balanced (*batch)`` whether they
+    balance the wrench (to 1e-3 relative; False where too few feet are left to hold it)."""
+    dt = r[0].dtype
+    leg_ridge, ridge = _ridge(dt)
+    K = _foot_stiffness_soa(J, kp, leg_ridge)
+    # G_i (3 × 6): δ_p, then δ_θ × r_i (None: 0, 1.0: one)
+    G = [[1.0 if a == j else None for j in range(3)] for a in range(3)]
+    G[0] += [None, r[2], -r[1]]
+    G[1] += [-r[2], None, r[0]]
+    G[2] += [r[1], -r[0], None]
+    KG = [[_add(*(_mul(K[a][b], G[b][j]) for b in range(3))) for j in range(6)] for a in range(3)]
+    GKG = [[_add(*(_mul(G[a][i], KG[a][j]) for a in range(3))) for j in range(i + 1)] for i in range(6)]
+    c = jnp.asarray(contact, bool)
+    scale = jnp.sqrt(sum(w * w for w in wrench)) + jnp.finfo(dt).tiny
+    b = [w / scale for w in wrench]
+    n = [v[None] for v in normal]  # against the legs' axis
+    for _ in range(passes):
         used = c
-        A, w, r = _balance(feet, c, force, moment)
-        # column block i of A, transposed: maps the body's twist δ to foot i's motion
-        G = jnp.stack([A[:, 3 * i:3 * i + 3].T for i in range(6)])  # (6, 3, 6)
-        Mx = jnp.einsum("iak,iab,ibl->kl", G, K, G)
-        eps = 1e-12 * (jnp.trace(Mx) / 6.0 + 1e-30)
-        delta = jnp.linalg.solve(Mx + eps * jnp.eye(6, dtype=dt), w)
-        f = jnp.einsum("iab,ibk,k->ia", K, G, delta) * c[:, None].astype(dt)
-        c = c & (f[:, 2] > 0.0)
-    ok = jnp.linalg.norm(jnp.einsum("iak,ia->k", G, f) - w) <= 1e-6 * (jnp.linalg.norm(w) + 1e-30)
-    return jnp.where(ok, f, jnp.nan), used  # the feet the returned forces stand on
+        on = used.astype(dt)
+        M = [[jnp.sum(on * GKG[i][j], 0) for j in range(i + 1)] for i in range(6)]
+        delta = _spd_solve(M, b, ridge)
+        f = [on * sum(KG[a][j] * delta[j][None] for j in range(6)) for a in range(3)]
+        c = used & (f[0] * n[0] + f[1] * n[1] + f[2] * n[2] > 0.0)
+    Md = [sum((M[max(i, j)][min(i, j)] * delta[j] for j in range(6)), 0.0) for i in range(6)]
+    res = jnp.sqrt(sum((m - bi) ** 2 for m, bi in zip(Md, b)))
+    return [fa * scale[None] for fa in f], used, res <= 1e-3
+
+
+def contact_ratios_soa(f, used, balanced, J, normal, torque_limits):
+    """``(mu, torque)`` of stiffness forces (:func:`stiffness_forces_soa`, in the frame of ``J``):
+    ``mu (*batch)`` the largest ``|f_t| / f_n`` over the feet they stand on (``inf`` where they do
+    not balance the load or a foot pulls), ``torque (*batch)`` the largest ``|τ_k| / τ_max,k``
+    over the 24 joints, ``τ = −Jᵀ f`` (the contact forces' share; a leg in the air carries none)."""
+    fn = f[0] * normal[0][None] + f[1] * normal[1][None] + f[2] * normal[2][None]
+    t2 = jnp.maximum(f[0] * f[0] + f[1] * f[1] + f[2] * f[2] - fn * fn, 0.0)
+    ok = fn > 0.0
+    ratio = jnp.where(ok, jnp.sqrt(t2) / jnp.where(ok, fn, 1.0), jnp.inf)
+    mu = jnp.max(jnp.where(used, ratio, 0.0), 0)
+    mu = jnp.where(balanced, mu, jnp.inf)
+    tau = [jnp.abs(f[0] * J[0][k] + f[1] * J[1][k] + f[2] * J[2][k]) / torque_limits[k] for k in range(4)]
+    torque = jnp.max(jnp.stack([jnp.max(t, 0) for t in tau]), 0)
+    return mu, torque
 
 
 def stiffness_distribution(feet, contact, force, moment, jacobians, kp, body_rotation=None):
@@ -322,15 +412,27 @@ def stiffness_distribution(feet, contact, force, moment, jacobians, kp, body_rot
     robot whose legs are springs: joint stiffness ``kp (4,)`` (N m/rad, ``[servo].kp``) through
     the leg Jacobians ``jacobians (..., 6, 3, 4)`` (in B; ``body_rotation (..., 3, 3)`` B to G,
     default identity). Net load ``force``, ``moment`` (about G's origin) ``(..., 3)``. NaN forces
-    where the standing feet cannot balance the load (see :func:`friction_ratio`: ``inf``)."""
-    J = jnp.asarray(jacobians)
-    kp = jnp.asarray(kp, J.dtype)
-    K = jnp.vectorize(lambda j: _foot_stiffness(j, kp), signature="(3,4)->(3,3)")(J)  # B frame
-    if body_rotation is not None:
-        R = jnp.asarray(body_rotation)[..., None, :, :]
-        K = R @ K @ jnp.swapaxes(R, -1, -2)
-    f = jnp.vectorize(_stiffness_core, signature="(6,3),(6),(3),(3),(6,3,3)->(6,3),(6)")
-    return f(jnp.asarray(feet), jnp.asarray(contact, bool), force, moment, K)
+    where the standing feet cannot balance the load (see :func:`friction_ratio`: ``inf``).
+    :func:`stiffness_forces_soa` on the coordinates, about the standing feet's centroid, in B."""
+    feet = jnp.asarray(feet)
+    dt = feet.dtype
+    J = jnp.asarray(jacobians, dt)
+    c = jnp.asarray(contact, bool)
+    force, moment = jnp.asarray(force, dt), jnp.asarray(moment, dt)
+    R = (jnp.broadcast_to(jnp.eye(3, dtype=dt), feet.shape[:-2] + (3, 3)) if body_rotation is None
+         else jnp.asarray(body_rotation, dt))
+    on = c.astype(dt)[..., None]
+    centre = jnp.sum(feet * on, -2) / jnp.maximum(jnp.sum(on, -2), 1.0)
+    to_b = lambda v: jnp.einsum("...ba,...b->...a", R, v)  # noqa: E731  Rᵀ v
+    r = jnp.einsum("...ba,...ib->...ia", R, feet - centre[..., None, :])  # (..., 6, 3) in B
+    w = jnp.concatenate([-to_b(force), -to_b(moment - jnp.cross(centre, force))], -1)
+    legs = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731  (..., 6) -> (6, ...)
+    f, used, ok = stiffness_forces_soa(
+        [legs(r[..., a]) for a in range(3)], [[legs(J[..., a, k]) for k in range(4)] for a in range(3)],
+        jnp.asarray(kp, dt), legs(c), [w[..., i] for i in range(6)], [R[..., 2, a] for a in range(3)])
+    f_b = jnp.stack([jnp.moveaxis(fa, 0, -1) for fa in f], -1)  # (..., 6, 3)
+    f_g = jnp.einsum("...ab,...ib->...ia", R, f_b)
+    return jnp.where(ok[..., None, None], f_g, jnp.nan), jnp.moveaxis(used, 0, -1)
 
 
 def friction_ratio(forces, contact, normals=None):

@@ -11,6 +11,7 @@ import numpy as np
 from ..io.config import MISSING, ConfigError, Ctx, read_toml, resolve_config
 from ..engine.params import check_value, read_values, resolve_name
 from ..engine.kernel import PROGRAMS, KernelSpec
+from ..engine.pipeline import VERDICTS
 
 
 # kernel = "auto": the shared program (one compilation for every gait) up to this many sets per
@@ -45,6 +46,7 @@ class SweepConfig:
     raw: dict = dataclasses.field(default_factory=dict)
     file: str = ""
     kernel: str = "auto"
+    verdict: str = "contact"
 
     @property
     def per_gait(self) -> int:
@@ -61,7 +63,8 @@ class SweepConfig:
              "samples_per_phase": self.samples_per_phase, "chunk_size": self.chunk_size,
              "fixed": self.fixed, "sampling": self.sampling, "num_samples": self.num_samples,
              "seed": self.seed, "dtype": self.dtype, "temperature": self.temperature,
-             "axes": [dataclasses.asdict(a) for a in self.axes], "kernel": self.kernel}
+             "axes": [dataclasses.asdict(a) for a in self.axes], "kernel": self.kernel,
+             "verdict": self.verdict}
         return json.loads(json.dumps(d))
 
     @classmethod
@@ -73,7 +76,8 @@ class SweepConfig:
         return cls(d["robot"], tuple(d["gaits"]), d["motion"], d["samples_per_phase"], d["chunk_size"],
                    dict(d["fixed"]), axes, d["sampling"], d["num_samples"], d["seed"], d["dtype"],
                    d["temperature"], {}, file,
-                   d.get("kernel", "per_gait"))  # written before the key existed: per-gait programs
+                   d.get("kernel", "per_gait"),  # written before the key existed: per-gait programs
+                   d.get("verdict", "margins"))  # before it existed: the margins alone
 
     @property
     def program(self) -> str:
@@ -88,11 +92,11 @@ class SweepConfig:
     def kernel_spec(self) -> KernelSpec:
         """What the sweep's kernels are compiled for (:func:`crabgait_jax.engine.kernel.make_kernel`)."""
         return KernelSpec(self.samples_per_phase, self.temperature, self.dtype,
-                          shared_samples(self) if self.program == "shared" else None)
+                          shared_samples(self) if self.program == "shared" else None, self.verdict)
 
 
 _TOP = ("robot", "gaits", "motion", "samples_per_phase", "chunk_size", "fixed", "axes",
-        "sampling", "num_samples", "seed", "dtype", "temperature", "gaits_file", "kernel")
+        "sampling", "num_samples", "seed", "dtype", "temperature", "gaits_file", "kernel", "verdict")
 
 
 KERNELS = PROGRAMS
@@ -129,6 +133,7 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
     temperature = c.sub("temperature").number(raw.get("temperature", 0.01), positive=True)
     seed = c.sub("seed").integer(raw.get("seed", 0), lo=0)
     kernel = c.sub("kernel").string(raw.get("kernel", "auto"), KERNELS)
+    verdict = c.sub("verdict").string(raw.get("verdict", "contact"), VERDICTS)
     num_samples = 0
     if sampling == "random":
         if "num_samples" not in raw:
@@ -146,7 +151,7 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
     if sampling == "random" and not axes:
         ac.fail(MISSING, "random sampling needs at least one axis")
     return SweepConfig(robot, tuple(gl), motion, spp, chunk, fixed, tuple(axes), sampling,
-                       num_samples, seed, dtype, temperature, raw, file, kernel)
+                       num_samples, seed, dtype, temperature, raw, file, kernel, verdict)
 
 
 def _axis(sc: Ctx, name: str, spec, sampling: str, seen: set) -> Axis:

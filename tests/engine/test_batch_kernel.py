@@ -132,8 +132,9 @@ def test_cycle_kinematics_body_and_feet(robot, gait):
 def test_float32_kernel_agrees_with_float64(robot, robot32):
     """A float32 sweep gives the float64 verdicts: on a varied random sample (postures, turns,
     currents, crouched bodies where the complete IK's limit search runs) the margins agree to
-    2e-6 m (measured: ≈ 3e-7 m) and reachability, limits and feasibility are the same set for set,
-    except where float64 puts a margin within 1e-5 m of its threshold."""
+    2e-6 m (measured: ≈ 3e-7 m), the contact verdict's friction ratio to 1e-3 relative
+    (measured 9e-5) and its torque ratio to 1e-3 up to 1.2 times the limits, and reachability, limits and feasibility are the same set for set, except where
+    float64 puts a margin within 1e-5 m of its threshold or a ratio within 1e-3 of its limit."""
     from crabgait_jax.engine.params import to_model
     from crabgait_jax.engine.pipeline import cycle_metrics_batch
 
@@ -152,9 +153,23 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
         d = np.abs(np.asarray(a[k], np.float64) - np.asarray(b[k], np.float64))[both]
         worst = max(worst, float(d.max()))
     assert worst < 2e-6, worst
+    # the contact verdict's ratios (an unrolled Cholesky solve of the body's stiffness per
+    # sample): to 1e-3 relative wherever both hold the load, inf at the same sets
+    mu_a, mu_b = (np.asarray(m["mu_required_max"], np.float64)[both] for m in (a, b))
+    np.testing.assert_array_equal(np.isinf(mu_a), np.isinf(mu_b))
+    fin = np.isfinite(mu_a)
+    assert fin.mean() > 0.5
+    np.testing.assert_allclose(mu_b[fin], mu_a[fin], rtol=1e-3)
+    # torques: 1e-3 up to 1.2 times the limits; beyond (legs near a singular pose, where
+    # τ = Jᵀ K G δ cancels) 2e-2 (measured 1.0e-2 at 1.9 times)
+    ta, tb = np.asarray(a["torque_ratio_max"])[both], np.asarray(b["torque_ratio_max"], np.float64)[both]
+    for sel, tol in ((ta <= 1.2, 1e-3), (ta > 1.2, 2e-2)):
+        np.testing.assert_allclose(tb[sel], ta[sel], rtol=tol)
     near = np.zeros(256, bool)
     for k in ("ssm_min", "ssm_fluid_min"):
         near |= np.abs(np.asarray(a[k])) < 1e-5
+    near |= np.abs(np.asarray(a["mu_required_max"]) / float(robot.friction) - 1) < 1e-3
+    near |= np.abs(np.asarray(a["torque_ratio_max"]) - 1) < 1e-3
     for k in ("reachable", "within_limits", "feasible"):
         diff = np.asarray(a[k]) != np.asarray(b[k])
         assert not np.any(diff & ~near), (k, np.nonzero(diff & ~near))
@@ -238,3 +253,31 @@ def test_pad_index_repeats_the_last_item(start, size, n):
     real = min(size, n - start)
     np.testing.assert_array_equal(idx[:real], np.arange(start, start + real))
     assert np.all(idx[real:] == n - 1)
+
+
+def test_contact_verdict_and_the_margins_alone(robot):
+    """``feasible`` under ``verdict="contact"`` (the default) is the paper's verdict (reachable,
+    within the limits, both margins positive) and the contact checks: the friction the
+    stiffness-weighted forces need within ``[contact].friction``, the torques within
+    ``[servo].torque_limits``; ``verdict="margins"`` is the paper's alone, every other metric the
+    same. The sample is varied enough that each check decides some sets."""
+    from crabgait_jax.engine.params import to_model
+    from crabgait_jax.engine.pipeline import cycle_metrics_batch
+
+    s = get_schedule("3c")
+    flat = _random_flat(32, 5)
+    gp, cur = to_model(flat, jnp.float64)
+    run = lambda v: jax.jit(lambda p, c: cycle_metrics_batch(robot, s, p, c, 2, verdict=v))(gp, cur)  # noqa: E731
+    a, b = run("contact"), run("margins")
+    paper = (np.asarray(a["reachable"]) & np.asarray(a["within_limits"]) & (np.asarray(a["joint_speed_ratio"]) <= 1)
+             & (np.asarray(a["ssm_min"]) > 0) & (np.asarray(a["ssm_fluid_min"]) > 0))
+    holds = np.asarray(a["mu_required_max"]) <= float(robot.friction)
+    strong = np.asarray(a["torque_ratio_max"]) <= 1.0
+    np.testing.assert_array_equal(np.asarray(b["feasible"]), paper)
+    np.testing.assert_array_equal(np.asarray(a["feasible"]), paper & holds & strong)
+    assert (paper & ~holds).any() and (paper & holds).any()
+    for k in a:
+        if k != "feasible":
+            np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+    with pytest.raises(ValueError, match="verdict = 'tipping'"):
+        cycle_metrics_batch(robot, s, gp, cur, 2, verdict="tipping")

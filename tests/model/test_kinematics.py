@@ -125,6 +125,13 @@ def test_jacobian_vs_finite_differences(robot):
         fd = (np.asarray(cg.forward_kinematics(robot, q + dq)) - np.asarray(cg.forward_kinematics(robot, q - dq))) / (2 * h)
         np.testing.assert_allclose(J[:, :, k], fd, atol=1e-8)
     np.testing.assert_allclose(np.asarray(analytic_jacobian(robot, q)), J, atol=1e-12)
+    # the batch form's Jacobian (the contact verdict's), from the same chain: legs first
+    from crabgait_jax.kinematics import joint_thetas, leg_chain_jacobian_soa
+
+    theta = joint_thetas(robot, q)
+    origins, _, Js = leg_chain_jacobian_soa(robot, [theta[:, k] for k in range(4)])
+    np.testing.assert_allclose(np.stack([np.stack(row, -1) for row in Js], 1), J, atol=1e-12)
+    np.testing.assert_allclose(np.stack(origins[4], -1), np.asarray(cg.forward_kinematics(robot, q)), atol=1e-14)
 
 
 def test_check_grads_fk(robot):

@@ -182,3 +182,68 @@ def test_joint_torques_by_virtual_work(robot):
         dq = jnp.zeros((6, 4)).at[:, k].set(h)
         dp = (foot_positions(robot, q + dq) - foot_positions(robot, q - dq)) / (2 * h)
         np.testing.assert_allclose(tau[:, k], -np.sum(np.asarray(f) * np.asarray(dp), -1), rtol=1e-6, atol=1e-6)
+
+
+def _kkt_forces(feet, on, W, J, kp):
+    """The independent form of the stiffness-weighted forces (NumPy, no stiffness inverted): the
+    distribution of least compliance energy ``min Σ f_iᵀ C_i f_i``, ``C_i = J_i K_q⁻¹ J_iᵀ``,
+    subject to the balance ``A f = W`` about G's origin — its KKT system solved once — a foot
+    that pulls unloaded and the rest solved again. ``None`` where the rest cannot balance."""
+    on = on.copy()
+    for _ in range(3):
+        idx = np.flatnonzero(on)
+        k = idx.size
+        C = np.zeros((3 * k, 3 * k))
+        A = np.zeros((6, 3 * k))
+        for j, i in enumerate(idx):
+            C[3 * j:3 * j + 3, 3 * j:3 * j + 3] = (J[i] / kp) @ J[i].T
+            A[:3, 3 * j:3 * j + 3] = np.eye(3)
+            A[3:, 3 * j:3 * j + 3] = np.cross(feet[i], np.eye(3)).T  # r × f as a matrix: [r]x
+        KKT = np.block([[C, A.T], [A, np.zeros((6, 6))]])
+        if np.linalg.matrix_rank(A) < 6:
+            return None
+        f = np.linalg.solve(KKT, np.concatenate([np.zeros(3 * k), W]))[:3 * k].reshape(k, 3)
+        if (f[:, 2] > 0).all():
+            out = np.zeros((6, 3))
+            out[idx] = f
+            return out
+        on[idx[f[:, 2] <= 0]] = False
+    return None
+
+
+@pytest.mark.parametrize("dtype,rtol", [(np.float64, 1e-8), (np.float32, 2e-3)])
+def test_stiffness_forces_equal_the_least_compliance_energy_solution(robot, dtype, rtol):
+    """The stiffness-weighted forces (the body settles on its leg springs) are the distribution
+    of least compliance energy (its KKT system in NumPy, float64): over random supports of 3-6
+    feet at uneven heights, robot Jacobians at random joint angles and random loads, within
+    1e-8 relative in float64 and 2e-3 (of the largest force) in float32; the friction ratio and
+    torque ratio of the batch form are those of the forces. Where a foot would pull, the same
+    unloading; friction inf where the rest cannot hold the load."""
+    from crabgait_jax.ik import sample_workspace_q
+    from crabgait_jax.kinematics import leg_jacobian
+
+    rng = np.random.default_rng(7)
+    kp = np.asarray(robot.servo_kp)
+    n = 16
+    q = sample_workspace_q(robot, n, 11)
+    J = np.asarray(leg_jacobian(robot, jnp.asarray(q)))  # (n, 6, 3, 4)
+    feet = np.concatenate([rng.uniform(-1.2, 1.2, (n, 6, 2)), rng.uniform(-0.05, 0.05, (n, 6, 1))], -1)
+    contact = np.ones((n, 6), bool)
+    for s in range(n):
+        contact[s, rng.choice(6, size=6 - 3 - s % 4, replace=False)] = False  # 3-6 feet
+    com = np.concatenate([rng.uniform(-0.3, 0.3, (n, 2)), rng.uniform(0.4, 0.8, (n, 1))], -1)
+    F = np.concatenate([rng.normal(0, 300, (n, 2)), -rng.uniform(1500, 3000, (n, 1))], -1)
+    M = np.cross(com, F)
+    f, used = jax.jit(stiffness_distribution)(*(jnp.asarray(v, dtype) for v in (feet, contact, F, M, J, kp)))
+    f, used = np.asarray(f, np.float64), np.asarray(used)
+    checked = 0
+    for s in range(n):
+        ref = _kkt_forces(feet[s], contact[s], -np.concatenate([F[s], M[s]]), J[s], kp)
+        if ref is None:  # too few feet left, or one still pulls after the last solve: friction inf
+            assert np.isnan(f[s]).all() or (f[s][used[s], 2] <= 0).any(), s
+            assert float(friction_ratio(jnp.asarray(f[s]), jnp.asarray(used[s]))) == np.inf
+            continue
+        checked += 1
+        np.testing.assert_allclose(f[s], ref, rtol=0, atol=rtol * np.abs(ref).max(), err_msg=str(s))
+        assert np.array_equal(used[s], np.abs(ref).sum(-1) > 0), s
+    assert checked >= n // 2

@@ -18,7 +18,7 @@ from ..gait.gaits import Schedule
 from ..model.ik import closed_form_soa, ik_verdict, within_joint_limits
 from ..model.kinematics import joint_thetas, leg_chain_jacobian_soa
 from ..model.loads import Current, body_frame, loads_soa, net_load
-from ..stability.contact import contact_ratios_soa, friction_from_wrench, stiffness_forces_soa
+from ..stability.contact import contact_ratios_soa, friction_from_wrench, sliding_friction_soa, stiffness_forces_soa
 from ..stability.margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_masked_soa, all_margins_soa, hard_min,
                       soft_min)
 from ..model.robot import Robot
@@ -57,13 +57,15 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     out = dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
     if friction:  # the feet in contact on z = 0: the level path
         out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment, level=True)
-        theta = jnp.moveaxis(joint_thetas(robot, jnp.asarray(q)), (-2, -1), (0, 1))  # (6, 4, ...)
+        q_legs = jnp.moveaxis(jnp.asarray(q), (-2, -1), (0, 1))  # (6, 4, ...)
+        off = joint_thetas(robot, jnp.zeros((6, 4), q_legs.dtype))
+        theta = q_legs + off.reshape(off.shape + (1,) * (q_legs.ndim - 2))
         origins, _, J = leg_chain_jacobian_soa(robot, [theta[:, k] for k in range(4)])
         R, p = body_frame(body_pose)
         last = lambda v: [v[..., i] for i in range(3)]  # noqa: E731
         out.update(_contact_ratios(robot, origins[4], J, jnp.moveaxis(jnp.asarray(contact), -1, 0),
                                    [last(R[..., i, :]) for i in range(3)], last(p), last(loads.force),
-                                   last(loads.moment)))
+                                   last(loads.moment), [jnp.moveaxis(feet_g[..., i], -1, 0) for i in range(2)]))
     return out
 
 
@@ -274,17 +276,25 @@ def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padde
     legs = lambda v: v.reshape(6, B, K)  # noqa: E731  (6, N) -> (6, B, K): no data movement
     m.update(_contact_ratios(robot, [legs(c) for c in foot], [[legs(e) for e in row] for row in J],
                              jnp.transpose(jnp.asarray(contact))[:, None, :],  # (6, 1, K)
-                             [sets(row) for row in R_rows], sets(p_rows), sets(ld.force), sets(ld.moment)))
+                             [sets(row) for row in R_rows], sets(p_rows), sets(ld.force), sets(ld.moment),
+                             [feet_g[:, i] for i in range(2)]))
     return _cycle_verdicts_soa(robot, schedule, params, m, [legs(qk) for qk in q], legs(reachable),
                                legs(residual), n, temperature, verdict)
 
 
-def _contact_ratios(robot: Robot, foot, J, on, R, p, F, M) -> dict:
-    """``mu_required`` and ``torque_ratio`` ``(*batch)`` of the stiffness-weighted contact forces
-    (:func:`crabgait_jax.margins.stiffness_forces_soa`, in B about the body's origin): ``foot``
-    ``[x, y, z]`` and the Jacobians ``J[a][k]`` in B from the leg chain and the standing feet
-    ``on``, each ``(6, *batch)``; the body attitude ``R`` (3 × 3 rows) and position ``p``, the
-    net load's force ``F`` and moment ``M`` about G's origin (in G), lists of ``(*batch)``."""
+def _contact_ratios(robot: Robot, foot, J, on, R, p, F, M, feet_g) -> dict:
+    """The contact verdict's ratios ``(*batch)``: ``mu_required``, the friction the standing
+    feet need — the normal forces the legs' stiffness gives them
+    (:func:`crabgait_jax.margins.stiffness_forces_soa`, in B about the body's origin), the
+    tangential ones at the sliding limit (:func:`crabgait_jax.margins.sliding_friction_soa`, in
+    G's ground plane; ``inf`` where the forces cannot balance the load or a foot pulls) — and
+    ``torque_ratio``, the largest |τ| / τ_max under the stiffness forces; ``mu_stiffness``, the
+    friction the stiffness forces' own tangential split needs.
+
+    ``foot`` ``[x, y, z]`` and the Jacobians ``J[a][k]`` in B from the leg chain, the standing
+    feet ``on`` and the feet in G ``feet_g [x, y]``, each ``(6, *batch)``; the body attitude ``R``
+    (3 × 3 rows) and position ``p``, the net load's force ``F`` and moment ``M`` about G's origin
+    (in G), lists of ``(*batch)``."""
     def to_b(v):  # Rᵀ v
         return [R[0][a] * v[0] + R[1][a] * v[1] + R[2][a] * v[2] for a in range(3)]
 
@@ -293,5 +303,7 @@ def _contact_ratios(robot: Robot, foot, J, on, R, p, F, M) -> dict:
     wrench = [-v for v in to_b(F) + to_b(m_body)]  # what the feet supply, in B
     normal = [R[2][a] for a in range(3)]  # G's z in B
     f, used, ok = stiffness_forces_soa(foot, J, robot.servo_kp, on, wrench, normal)
-    mu, torque = contact_ratios_soa(f, used, ok, J, normal, robot.torque_limits)
-    return {"mu_required": mu, "torque_ratio": torque}
+    mu_k, torque, fn = contact_ratios_soa(f, used, ok, J, normal, robot.torque_limits)
+    slide = sliding_friction_soa(feet_g[0], feet_g[1], fn, [-F[0], -F[1]], -M[2])
+    mu = jnp.where(jnp.isfinite(mu_k), slide, jnp.inf)
+    return {"mu_required": mu, "torque_ratio": torque, "mu_stiffness": mu_k}

@@ -35,7 +35,7 @@ NPZ_FIELDS = ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_gro
               "reachable", "ik_residual", "com_ground", "ssm", "ssm_fluid", "nesm", "force_angle",
               "longitudinal", "nesm_fluid")
 # written by this version, not required of a run .npz (earlier runs do not have them)
-OPTIONAL_FIELDS = ("mu_required", "torque_ratio", "mu_optimal")
+OPTIONAL_FIELDS = ("mu_required", "torque_ratio", "mu_optimal", "mu_stiffness")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -63,7 +63,11 @@ _ARRAY_FIELDS = (
     "foot_angle", "ik_tolerance", "ik_damping", "ik_nominal_weight", "friction", "servo_kp",
     "torque_limits",
 )
-_META_FIELDS = ("name", "leg_names", "ik_rule", "ik_iterations", "closed_form", "source")
+_META_FIELDS = ("name", "leg_names", "ik_rule", "ik_iterations", "closed_form", "source", "file",
+                "verdict_missing")
+# the robot-TOML fields the contact verdict reads (their defaults are CR200's assumptions: a
+# verdict on another robot needs its own)
+VERDICT_FIELDS = (("contact", "friction"), ("servo", "kp"), ("servo", "torque_limits"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +127,8 @@ class Robot:
     ik_iterations: int = 40
     closed_form: bool = True  # DH structure admits the closed-form IK (alpha = [+-pi/2, 0, 0, 0])
     source: str = ""
+    file: str = "<robot>"
+    verdict_missing: tuple = ()  # the VERDICT_FIELDS its TOML does not give ("contact.friction", ...)
 
     @property
     def total_mass(self) -> jax.Array:
@@ -206,7 +212,17 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
     fdt = jax.dtypes.canonicalize_dtype(np.float64)
     return Robot(**{k: jax.device_put(np.asarray(v, fdt)) for k, v in fields.items()}, name=name,
                  leg_names=tuple(names), ik_rule=ik["rule"], ik_iterations=ik["iterations"], closed_form=closed,
-                 source=source)
+                 source=source, file=file,
+                 verdict_missing=tuple(f"{t}.{k}" for t, k in VERDICT_FIELDS if k not in raw.get(t, {})))
+
+
+def require_verdict_fields(robot: Robot, verdict: str) -> None:
+    """Refuse a contact verdict (``verdict = "contact"``) on a robot whose TOML does not give the
+    friction, servo stiffness and torque limits it judges by: one line naming the field."""
+    if verdict == "contact" and robot.verdict_missing:
+        field = robot.verdict_missing[0]
+        Ctx(robot.file).sub(field).fail(MISSING, "missing: the contact verdict (verdict = 'contact') judges by "
+                                        "it; give it, or set verdict = 'margins' for the margins alone")
 
 
 def _physical_tables(top: Ctx, raw: dict) -> dict:

@@ -51,6 +51,7 @@ class OptimizeConfig:
     gradient: str = "central_difference"
     fd_step: float = 1e-3
     kernel: str = "auto"
+    verdict: str = "contact"
 
     def canonical(self) -> dict:
         return json_safe(dataclasses.asdict(self) | {"raw": None})
@@ -81,7 +82,7 @@ def load_optimize_config(path) -> OptimizeConfig:
 _TOP = ("robot", "gait", "gaits", "motion", "objective", "margin", "margin_floor", "required_speed",
         "weights", "speed_scale", "bounds", "fixed", "starts", "steps", "optimizer", "seed",
         "samples_per_phase", "dtype", "temperature", "penalty", "penalty_growth", "gradient", "fd_step",
-        "kernel")
+        "kernel", "verdict")
 
 
 GRADIENTS = ("central_difference", "forward")
@@ -148,6 +149,9 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
     from ..engine.kernel import PROGRAMS as KERNELS
 
     kernel = c.sub("kernel").string(raw.get("kernel", "auto"), KERNELS)
+    from ..engine.pipeline import VERDICTS
+
+    verdict = c.sub("verdict").string(raw.get("verdict", "contact"), VERDICTS)
     if fd_step > 0.1:
         c.sub("fd_step").fail(fd_step, "too large: the step is in the unbounded coordinate "
                                        "(sigmoid units); expected <= 0.1")
@@ -162,4 +166,4 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
         samples_per_phase=c.sub("samples_per_phase").integer(raw.get("samples_per_phase", 8), lo=1, hi=1024),
         dtype=dtype,
         temperature=c.sub("temperature").number(raw.get("temperature", 0.002), positive=True),
-        raw=raw, file=file, gradient=gradient, fd_step=fd_step, kernel=kernel)
+        raw=raw, file=file, gradient=gradient, fd_step=fd_step, kernel=kernel, verdict=verdict)

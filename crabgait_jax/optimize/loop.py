@@ -209,10 +209,11 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
     and every margin's cycle minimum), the history, and ``run``: the best start's run
     (:func:`best_run`; ``crabgait optimize`` writes it as ``best_<gait>.npz``)."""
     from ..gait.gaits import get_schedule
-    from ..model.robot import load_robot
+    from ..model.robot import load_robot, require_verdict_fields
 
     log = log or (lambda s: None)
     robot = load_robot(cfg.robot).astype(cfg.dtype)
+    require_verdict_fields(robot, cfg.verdict)
     prob = Problem(cfg, robot, get_schedule(gait, cfg.motion))
     rng = np.random.default_rng(cfg.seed)
     # committed to the device from the start, as every step's outputs are: jit compiles a program

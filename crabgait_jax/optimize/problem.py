@@ -28,6 +28,9 @@ _SMOOTH_METRICS = ("limit_violation_soft", "joint_speed_ratio_soft", "ik_residua
 #: and the reported joint speeds
 _VERDICT_METRICS = ("speed", "reachable", "within_limits", "joint_speed_max", "joint_speed_ratio",
                     "ik_residual_max", "feasible", "ssm_min", "ssm_fluid_min")
+#: and under the contact verdict (``verdict = "contact"``): the friction and torque ratios, hard
+#: for the verdict and smooth for the penalties
+_CONTACT_METRICS = ("mu_required_max", "torque_ratio_max", "mu_required_soft", "torque_ratio_soft")
 
 
 def bounded(z, lo, hi):
@@ -54,8 +57,10 @@ class Problem:
         #: the metrics the problem reads (objective, penalties, verdict), and all the kernel
         #: computes: the other margins of the report come from the best start's run
         #: (:func:`optimize_gait`), which keeps them out of the program the optimiser compiles
+        contact = _CONTACT_METRICS if cfg.verdict == "contact" else ()
         self.metric_names = _VERDICT_METRICS + tuple(dict.fromkeys(
-            k for k in (f"{m}_min", f"{m}_soft") + _SMOOTH_METRICS if k not in _VERDICT_METRICS))
+            k for k in (f"{m}_min", f"{m}_soft") + _SMOOTH_METRICS + contact if k not in _VERDICT_METRICS))
+        self.friction = float(robot.friction)
 
     def params(self, z: dict) -> dict:
         return {k: bounded(z[k], self.lo[k], self.hi[k]) for k in self.names}
@@ -89,7 +94,7 @@ class Problem:
             c = self.cfg
             shared = c.program == "shared" and self.robot.closed_form
             spec = KernelSpec(c.samples_per_phase, c.temperature, c.dtype,
-                              self.schedule.num_phases * c.samples_per_phase if shared else None)
+                              self.schedule.num_phases * c.samples_per_phase if shared else None, c.verdict)
             self._kernel = make_kernel(self.robot, self.schedule, spec, metrics=self.metric_names,
                                        compiler_options=FEW_CALLS)
         return self._kernel
@@ -127,7 +132,7 @@ class Problem:
         gp, cur = to_model(flat, self.dtype)
         # contact flags as data: under jacfwd the per-pattern program compiles ~1.6 x slower
         m = cycle_metrics(self.robot, self.schedule, gp, cur, self.cfg.samples_per_phase,
-                          self.cfg.temperature, static_support=False)
+                          self.cfg.temperature, static_support=False, verdict=self.cfg.verdict)
         return {k: m[k] for k in self.metric_names}
 
     def terms(self, m: dict, soft: bool = True, xp=jnp) -> tuple:
@@ -135,6 +140,7 @@ class Problem:
         ``xp``: the array module (``numpy`` for host arrays: no device program)."""
         cfg = self.cfg
         suf = "_soft" if soft else "_min"
+        suf2 = "_soft" if soft else "_max"
         margin = m[f"{cfg.margin}{suf}"]
         speed = m["speed"]
         viol = [
@@ -142,6 +148,9 @@ class Problem:
             (m["limit_violation_soft"] if soft else 0.0 * speed) / 0.05,
             (m["ik_residual_soft"] if soft else m["ik_residual_max"] * 0.0) / 0.01,
         ]
+        if cfg.verdict == "contact":  # the feet hold (10 % of the friction) and the joints do
+            viol.append(xp.maximum(m[f"mu_required{suf2}"] - self.friction, 0.0) / (0.1 * self.friction))
+            viol.append(xp.maximum(m[f"torque_ratio{suf2}"] - 1.0, 0.0) / 0.1)
         if cfg.objective in ("max_speed", "weighted"):
             viol.append(xp.maximum(cfg.margin_floor - margin, 0.0) / 0.1)
         if cfg.objective in ("max_margin", "weighted"):
@@ -179,6 +188,10 @@ class Problem:
             ok = ok and float(m["speed"]) >= cfg.required_speed
         # the physical floor of every objective: statically stable under the current
         ok = ok and float(m["ssm_min"]) > 0 and float(m["ssm_fluid_min"]) > 0
+        if cfg.verdict == "contact":  # and the feet and joints hold
+            slack["friction"] = self.friction - min(float(m["mu_required_max"]), 10.0)  # inf: it tips
+            slack["torque"] = 1.0 - float(m["torque_ratio_max"])
+            ok = ok and slack["friction"] >= 0 and slack["torque"] >= 0
         violation = sum(max(-v, 0.0) for v in slack.values() if v is not None) + \
             (0.0 if bool(m["reachable"]) else 1.0)
         return {"feasible": ok, "slack": slack, "violation": violation}

@@ -159,15 +159,17 @@ def _plan_picks(cfg, robot, picks: list, current, cycles: int, log) -> list:
     return rows
 
 
-_RUN_CONTACT = ("mu_required", "mu_optimal", "torque_ratio")  # per sample in a planned run
+_RUN_CONTACT = ("mu_required", "mu_optimal", "mu_stiffness", "torque_ratio")  # per sample in a planned run
 
 
 def _contact_models(rows: list, upset, friction: float) -> dict:
-    """Which contact-force model predicts the replay: per model (``stiffness``: the
-    stiffness-weighted forces, ``optimal``: the least friction any distribution needs), over the
-    planned runs, the share of sets where "needs more than ``friction``" equals "upset"."""
+    """Which contact-force model predicts the replay: per model — ``verdict``: the verdict's
+    (normal forces from the legs' stiffness, tangential at the sliding limit), ``stiffness``: the
+    stiffness-weighted forces alone, ``optimal``: the least friction any distribution needs —
+    over the planned runs, the share of sets where "needs more than ``friction``" equals "upset"."""
     out = {}
-    for name, key in (("stiffness", "run_mu_required_max"), ("optimal", "run_mu_optimal_max")):
+    for name, key in (("verdict", "run_mu_required_max"), ("stiffness", "run_mu_stiffness_max"),
+                      ("optimal", "run_mu_optimal_max")):
         slides = np.array([r[key] > friction for r in rows])
         out[name] = {"agreement": float((slides == upset).mean()),
                      "predicted_slide_upset": int((slides & upset).sum()),

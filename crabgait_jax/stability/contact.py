@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["required_friction", "friction_from_wrench", "stiffness_distribution", "stiffness_forces_soa",
-           "contact_ratios_soa", "friction_ratio", "joint_torques", "net_wrench"]
+           "sliding_friction_soa", "contact_ratios_soa", "friction_ratio", "joint_torques", "net_wrench"]
 
 _STEPS = np.array([1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.0])  # backtracking, 0 = stay
 _FALSI = 28  # regula falsi steps on the friction coefficient (a bisection after each that does not halve)
@@ -379,32 +379,127 @@ def stiffness_forces_soa(r, J, kp, contact, wrench, normal, passes: int = 3):
     scale = jnp.sqrt(sum(w * w for w in wrench)) + jnp.finfo(dt).tiny
     b = [w / scale for w in wrench]
     n = [v[None] for v in normal]  # against the legs' axis
-    for _ in range(passes):
-        used = c
+
+    def solve(used):  # the forces on the feet ``used``, the feet of those that push, the residual
         on = used.astype(dt)
         M = [[jnp.sum(on * GKG[i][j], 0) for j in range(i + 1)] for i in range(6)]
         delta = _spd_solve(M, b, ridge)
         f = [on * sum(KG[a][j] * delta[j][None] for j in range(6)) for a in range(3)]
-        c = used & (f[0] * n[0] + f[1] * n[1] + f[2] * n[2] > 0.0)
-    Md = [sum((M[max(i, j)][min(i, j)] * delta[j] for j in range(6)), 0.0) for i in range(6)]
-    res = jnp.sqrt(sum((m - bi) ** 2 for m, bi in zip(Md, b)))
+        Md = [sum((M[max(i, j)][min(i, j)] * delta[j] for j in range(6)), 0.0) for i in range(6)]
+        res = jnp.sqrt(sum((m - bi) ** 2 for m, bi in zip(Md, b)))
+        return f, used & (f[0] * n[0] + f[1] * n[1] + f[2] * n[2] > 0.0), res
+
+    used = jnp.broadcast_to(c, jnp.broadcast_shapes(c.shape, r[0].shape))
+    f, pushing, res = solve(used)
+
+    def again(carry):  # the further passes, run only where some foot of the batch pulls
+        f, used, pushing, res = carry
+        for _ in range(passes - 1):
+            used = pushing
+            f, pushing, res = solve(used)
+        return f, used, pushing, res
+
+    carry = (f, used, pushing, res)
+    f, used, _, res = jax.lax.cond(jnp.any(pushing != used), again, lambda c: c, carry)
     return [fa * scale[None] for fa in f], used, res <= 1e-3
 
 
+_IRLS = 40  # reweighted least-squares steps of :func:`sliding_friction_soa`
+
+
+def sliding_friction_soa(x, y, c, F, T, iters: int = _IRLS):
+    """The least Coulomb coefficient with which feet of given normal forces hold a planar load:
+    ``min μ`` over tangential forces ``h_i`` with ``|h_i| ≤ μ c_i``, ``Σ h_i = F`` and
+    ``Σ (r_i × h_i)_z = T`` (structure of arrays, legs first).
+
+    ``x, y (6, *batch)`` the feet in the ground plane (relative to any point), ``c (6, *batch)``
+    their normal forces (0: off the ground), ``F [x, y]`` and ``T``, ``(*batch)`` each, the force
+    and the yaw moment about that point the feet must supply together. By the limit theorem of
+    Coulomb friction (the feet slide together, with the body's planar twist ``d = (v, ω)``):
+    ``μ = max_d ⟨(F, T), d⟩ / Σ_i c_i |v + ω ẑ × r_i|``; solved as ``min Σ c_i |A_i d|`` subject to
+    ``⟨(F, T), d⟩ = 1`` by iteratively reweighted least squares (each step a 3 × 3 solve; it never
+    increases the sum, and every iterate's ratio is a lower bound on ``μ``; the steps stop when no
+    sample of the batch gains more than 1e-9 relative, 1e-5 in float32, or after ``iters``), started from the
+    rigid-plate distribution (weights ``c_i``: the uniform ratio ``|F| / Σ c`` where the load has
+    no yaw moment about the normal forces' centre), and the twists about each standing foot
+    taken too (an optimum there is where the reweighting converges slowly). Lengths and forces are normalised (float32
+    holds 1e-4). Returns ``(*batch)``: 0 without a tangential load, ``inf`` where no foot stands."""
+    dt = x.dtype
+    tiny = jnp.finfo(dt).tiny
+    cs = jnp.sum(c, 0)
+    on = c > 0.0
+    w_ = jnp.where(on, c, 0.0) / jnp.where(cs > 0.0, cs, 1.0)[None]
+    cx, cy = jnp.sum(w_ * x, 0), jnp.sum(w_ * y, 0)  # the normal forces' centre
+    px, py = x - cx[None], y - cy[None]
+    L = jnp.sqrt(jnp.sum(w_ * (px * px + py * py), 0)) + 1e-6  # their radius of gyration
+    X, Y = px / L[None], py / L[None]
+    scale = jnp.where(cs > 0.0, cs, 1.0)
+    w = [F[0] / scale, F[1] / scale, (T - (cx * F[1] - cy * F[0])) / (L * scale)]  # about the centre
+    load = jnp.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    w = [wi / jnp.where(load > 0.0, load, 1.0) for wi in w]
+
+    def norms(d):  # |A_i d| = |(v_x − ω Y_i, v_y + ω X_i)|, (6, *batch)
+        ux, uy = d[0][None] - d[2][None] * Y, d[1][None] + d[2][None] * X
+        n2 = ux * ux + uy * uy
+        return jnp.where(n2 > 0.0, jnp.sqrt(jnp.where(n2 > 0.0, n2, 1.0)), 0.0)
+
+    def step(alpha):  # d = Q⁻¹ w / (wᵀ Q⁻¹ w), Q = Σ α_i A_iᵀ A_i
+        a0, ax, ay = jnp.sum(alpha, 0), jnp.sum(alpha * X, 0), jnp.sum(alpha * Y, 0)
+        a2 = jnp.sum(alpha * (X * X + Y * Y), 0) + 1e-6 * a0 + tiny
+        q = _spd_solve([[a0], [jnp.zeros_like(a0), a0], [-ay, ax, a2]], w, 1e-7)
+        den = w[0] * q[0] + w[1] * q[1] + w[2] * q[2]
+        den = jnp.where(den > 0.0, den, 1.0)
+        return [qi / den for qi in q]
+
+    def ratio(d):  # ⟨w, d⟩ / σ(d) = 1 / σ(d)
+        sig = jnp.sum(w_ * norms(d), 0)
+        return 1.0 / jnp.maximum(sig, tiny)
+
+    tol = 1e-9 if jnp.dtype(dt) == jnp.float64 else 1e-5
+
+    def body(carry):
+        k, d, best, _ = carry
+        n = norms(d)
+        floor = 1e-4 * jnp.sum(w_ * n, 0)[None] + tiny  # the reweighting's floor (a foot at the slip centre)
+        d = step(w_ / jnp.maximum(n, floor))
+        new = jnp.maximum(best, ratio(d))
+        return k + 1, d, new, jnp.max(new / best - 1.0)
+
+    def more(carry):  # until no sample of the batch gains more than ``tol``, ``iters`` steps at most
+        k, _, _, gain = carry
+        return (k < iters) & (gain > tol)
+
+    d0 = step(w_)
+    start = (jnp.zeros((), jnp.int32), d0, ratio(d0), jnp.asarray(jnp.inf, dt))
+    _, _, best, _ = jax.lax.while_loop(more, body, start)
+    # the twists about each standing foot (where the reweighting converges slowly): the yaw
+    # moment about foot j over Σ_i c_i |r_i − r_j|
+    for j in range(X.shape[0]):
+        dx, dy = X - X[j][None], Y - Y[j][None]
+        d2 = dx * dx + dy * dy
+        dist = jnp.sum(w_ * jnp.where(d2 > 0.0, jnp.sqrt(jnp.where(d2 > 0.0, d2, 1.0)), 0.0), 0)
+        moment = jnp.abs(w[0] * Y[j] - w[1] * X[j] + w[2])
+        best = jnp.where(on[j] & (dist > 0.0), jnp.maximum(best, moment / jnp.where(dist > 0.0, dist, 1.0)), best)
+    mu = best * load
+    return jnp.where(cs > 0.0, jnp.where(load > 0.0, mu, 0.0), jnp.inf)
+
+
 def contact_ratios_soa(f, used, balanced, J, normal, torque_limits):
-    """``(mu, torque)`` of stiffness forces (:func:`stiffness_forces_soa`, in the frame of ``J``):
-    ``mu (*batch)`` the largest ``|f_t| / f_n`` over the feet they stand on (``inf`` where they do
-    not balance the load or a foot pulls), ``torque (*batch)`` the largest ``|τ_k| / τ_max,k``
-    over the 24 joints, ``τ = −Jᵀ f`` (the contact forces' share; a leg in the air carries none)."""
+    """``(mu, torque, fn)`` of stiffness forces (:func:`stiffness_forces_soa`, in the frame of
+    ``J``): ``mu (*batch)`` the largest ``|f_t| / f_n`` over the feet they stand on (``inf`` where
+    they do not balance the load or a foot pulls), ``torque (*batch)`` the largest
+    ``|τ_k| / τ_max,k`` over the 24 joints, ``τ = −Jᵀ f`` (the contact forces' share; a leg in the
+    air carries none), and the normal forces ``fn (6, *batch)`` (0 off the feet they stand on)."""
     fn = f[0] * normal[0][None] + f[1] * normal[1][None] + f[2] * normal[2][None]
     t2 = jnp.maximum(f[0] * f[0] + f[1] * f[1] + f[2] * f[2] - fn * fn, 0.0)
     ok = fn > 0.0
-    ratio = jnp.where(ok, jnp.sqrt(t2) / jnp.where(ok, fn, 1.0), jnp.inf)
+    tang = jnp.where(t2 > 0.0, jnp.sqrt(jnp.where(t2 > 0.0, t2, 1.0)), 0.0)  # (a NaN-free gradient at 0)
+    ratio = jnp.where(ok, tang / jnp.where(ok, fn, 1.0), jnp.inf)
     mu = jnp.max(jnp.where(used, ratio, 0.0), 0)
     mu = jnp.where(balanced, mu, jnp.inf)
     tau = [jnp.abs(f[0] * J[0][k] + f[1] * J[1][k] + f[2] * J[2][k]) / torque_limits[k] for k in range(4)]
     torque = jnp.max(jnp.stack([jnp.max(t, 0) for t in tau]), 0)
-    return mu, torque
+    return mu, torque, jnp.where(used, jnp.maximum(fn, 0.0), 0.0)
 
 
 def stiffness_distribution(feet, contact, force, moment, jacobians, kp, body_rotation=None):

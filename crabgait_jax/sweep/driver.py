@@ -194,12 +194,13 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from ..io.provenance import provenance
-    from ..model.robot import load_robot
+    from ..model.robot import load_robot, require_verdict_fields
     from .store import STORE_NAME, ResultsStore
 
     log = log or (lambda s: None)
     out = Path(out_dir)
     robot = load_robot(cfg.robot).astype(cfg.dtype)
+    require_verdict_fields(robot, cfg.verdict)
     schedules = _schedules(cfg)
     h = config_hash(cfg, robot.fingerprint(), schedules)
     nproc, pid = jax.process_count(), jax.process_index()

@@ -418,8 +418,9 @@ def sliding_friction_soa(x, y, c, F, T, iters: int = _IRLS):
     Coulomb friction (the feet slide together, with the body's planar twist ``d = (v, ω)``):
     ``μ = max_d ⟨(F, T), d⟩ / Σ_i c_i |v + ω ẑ × r_i|``; solved as ``min Σ c_i |A_i d|`` subject to
     ``⟨(F, T), d⟩ = 1`` by iteratively reweighted least squares (each step a 3 × 3 solve; it never
-    increases the sum, and every iterate's ratio is a lower bound on ``μ``; the steps stop when no
-    sample of the batch gains more than 1e-9 relative, 1e-5 in float32, or after ``iters``), started from the
+    increases the sum, and every iterate's ratio is a lower bound on ``μ``; each sample stops when a
+    step gains it no more than 1e-12 relative, 1e-5 in float32, or after ``iters``: its value
+    does not depend on the rest of the batch), started from the
     rigid-plate distribution (weights ``c_i``: the uniform ratio ``|F| / Σ c`` where the load has
     no yaw moment about the normal forces' centre), and the twists about each standing foot
     taken too (an optimum there is where the reweighting converges slowly). Lengths and forces are normalised (float32
@@ -455,22 +456,22 @@ def sliding_friction_soa(x, y, c, F, T, iters: int = _IRLS):
         sig = jnp.sum(w_ * norms(d), 0)
         return 1.0 / jnp.maximum(sig, tiny)
 
-    tol = 1e-9 if jnp.dtype(dt) == jnp.float64 else 1e-5
+    tol = 1e-12 if jnp.dtype(dt) == jnp.float64 else 1e-5
 
-    def body(carry):
-        k, d, best, _ = carry
+    def body(carry):  # one step of every sample still gaining (the others keep their values)
+        k, d, best, active = carry
         n = norms(d)
         floor = 1e-4 * jnp.sum(w_ * n, 0)[None] + tiny  # the reweighting's floor (a foot at the slip centre)
-        d = step(w_ / jnp.maximum(n, floor))
-        new = jnp.maximum(best, ratio(d))
-        return k + 1, d, new, jnp.max(new / best - 1.0)
+        new_d = step(w_ / jnp.maximum(n, floor))
+        new = jnp.maximum(best, ratio(new_d))
+        d = [jnp.where(active, a, b) for a, b in zip(new_d, d)]
+        return k + 1, d, jnp.where(active, new, best), active & (new > best * (1.0 + tol))
 
-    def more(carry):  # until no sample of the batch gains more than ``tol``, ``iters`` steps at most
-        k, _, _, gain = carry
-        return (k < iters) & (gain > tol)
+    def more(carry):  # while a sample gains more than ``tol``, ``iters`` steps at most
+        return (carry[0] < iters) & jnp.any(carry[3])
 
     d0 = step(w_)
-    start = (jnp.zeros((), jnp.int32), d0, ratio(d0), jnp.asarray(jnp.inf, dt))
+    start = (jnp.zeros((), jnp.int32), d0, ratio(d0), jnp.ones(cs.shape, bool))
     _, _, best, _ = jax.lax.while_loop(more, body, start)
     # the twists about each standing foot (where the reweighting converges slowly): the yaw
     # moment about foot j over Σ_i c_i |r_i − r_j|

@@ -317,20 +317,28 @@ def _finish(cfg, out: Path, store, summary: dict, prov: dict, workers, log):
     ``summary.json``."""
     from ..io.optional import MissingExtra
     from ..io.provenance import to_json
+    from ..model.dynamics import load_dynamics
     from .store import STORE_NAME, sets_for
+    from .summary import margins_feasible
 
     per_gait = {}
     feas_count, best = {}, {}
     small = cfg.total <= NPZ_MAX_SETS
     best_keys = ("feasible", "speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min",
-                 "joint_speed_max", "nesm_fluid_min")
+                 "joint_speed_max", "nesm_fluid_min", "mu_required_max", "torque_ratio_max", "reachable",
+                 "within_limits", "joint_speed_ratio")
+    friction = load_dynamics(cfg.robot).friction
+    rejected = {}
     for gi, g in enumerate(cfg.gaits):
         m = store.read_gait(gi, None if small else best_keys)  # bounded memory for big sweeps
         feas_count[g] = int(np.sum(m["feasible"]))
+        # the sets the paper's margins pass and the contact checks do not (verdict = "contact")
+        rejected[g] = int(np.sum(margins_feasible(m) & ~np.asarray(m["feasible"], bool)))
         best[g] = _best_of(cfg, gi, m)
         if small:
             per_gait[g] = m
     summary["feasible_count"], summary["best_feasible"] = feas_count, best
+    summary["verdict"] = {"kind": cfg.verdict, "friction": friction, "rejected_by_contact": rejected}
     arrays = None
     if small:
         sets = sets_for(cfg, 0, cfg.per_gait)
@@ -344,7 +352,7 @@ def _finish(cfg, out: Path, store, summary: dict, prov: dict, workers, log):
                                   f"{out / STORE_NAME} with xarray.open_zarr")
         log(f"results.npz {summary['results_npz']}")
     try:
-        write_plots(cfg, store, out, workers, per_gait or None)
+        write_plots(cfg, store, out, workers, per_gait or None, friction)
         summary["plots"] = "written"
     except MissingExtra as e:  # the results stand without their pictures
         summary["plots"] = f"plots skipped: {e}"

@@ -26,18 +26,36 @@ def _best_of(cfg: SweepConfig, gi: int, m: dict) -> dict | None:
     key = np.lexsort((np.asarray(m["ssm_fluid_min"])[sel], np.asarray(m["speed"])[sel]))
     j = int(sel[key[-1]])
     entry = {a.name: float(sets_for(cfg, j, j + 1)[a.name][0]) for a in cfg.axes}
-    entry.update({k: float(m[k][j]) for k in ("speed", "ssm_min", "ssm_fluid_min", "nesm_min",
-                                              "force_angle_min", "joint_speed_max", "nesm_fluid_min")})
+    entry.update({k: float(m[k][j]) for k in _BEST_METRICS if k in m})
     entry["index"] = gi * cfg.per_gait + j
     return entry
+
+
+# what the best table reports of each gait's best set
+_BEST_METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "joint_speed_max",
+                 "nesm_fluid_min", "mu_required_max", "torque_ratio_max")
+# the contact verdict's maps: lower is better, the least over the other axes among the reachable
+# sets, the contour at the limit (the robot's friction; 1 for the torques)
+_CONTACT_MAPS = ("mu_required_max", "torque_ratio_max")
+
+
+def margins_feasible(m: dict) -> np.ndarray:
+    """The paper's verdict of metrics ``m`` (``verdict = "margins"``): reachable, within the joint
+    and speed limits, ``ssm_min`` and ``ssm_fluid_min`` above 0."""
+    return (np.asarray(m["reachable"], bool) & np.asarray(m["within_limits"], bool)
+            & (np.asarray(m["joint_speed_ratio"]) <= 1.0) & (np.asarray(m["ssm_min"]) > 0)
+            & (np.asarray(m["ssm_fluid_min"]) > 0))
 
 
 _FRONT_IN_MAPS = 4.5  # the Pareto front's drawing in heatmaps (measured on the default sweep)
 
 
-def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict | None = None):
+def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict | None = None,
+                friction: float | None = None):
     """Heatmaps of every margin over each pair of grid axes per gait (the best over the other
-    axes, infeasible cells grey) and the Pareto fronts, read from the results store one gait at
+    axes, infeasible cells grey), of the friction the feet need and the torque ratio (the least
+    over the other axes, unreachable cells grey, the contour at ``friction`` and at 1) and the
+    Pareto fronts, read from the results store one gait at
     a time (``metrics``: ``{gait: {metric: (M,)}}`` already read from it, as the sweep has them
     for results.npz). ``workers``: a :class:`crabgait_jax.viz.plot_worker.PlotWorkers` to draw them
     on (the maps split between its processes, the front with the first share), else drawn here."""
@@ -49,7 +67,8 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
     margins = ("ssm_fluid_min", "ssm_min", "nesm_min", "nesm_fluid_min", "force_angle_min")
     groups = {}
     for gi, g in enumerate(cfg.gaits):
-        m = metrics[g] if metrics is not None else store.read_gait(gi, ("feasible", "speed") + margins)
+        m = metrics[g] if metrics is not None else store.read_gait(
+            gi, ("feasible", "speed", "reachable") + margins + _CONTACT_MAPS)
         feas_flat = np.asarray(m["feasible"], bool)
         groups[g] = (np.asarray(m["speed"])[feas_flat], np.asarray(m["ssm_fluid_min"])[feas_flat])
         if not grid_axes:
@@ -75,6 +94,24 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
                         xlabel=axis_label(grid_axes[i].name), ylabel=axis_label(grid_axes[j].name),
                         title=f"{g}: {mname}" + (" (best over other axes)" if other else "")
                         + ", infeasible grey", mask=okz, zlabel=f"{mname} [{METRIC_INFO[mname][0]}]", cmap="RdYlGn"))
+                reach = np.asarray(m["reachable"], bool).reshape(shape)
+                for mname, level in zip(_CONTACT_MAPS, (friction, 1.0)):
+                    if mname not in m or level is None:
+                        continue
+                    v = np.where(reach, np.asarray(m[mname], np.float64).reshape(shape), np.inf)
+                    best = np.min(v, axis=other) if other else v
+                    ok = np.isfinite(best)
+                    z = np.where(ok, best, np.nan)
+                    z = np.moveaxis(z, 0, 1) if ax_i < ax_j else z
+                    okz = np.moveaxis(ok, 0, 1) if ax_i < ax_j else ok
+                    jobs.append(dict(
+                        path=hm / f"{g}_{mname}_{grid_axes[i].name}_vs_{grid_axes[j].name}.png",
+                        x=np.asarray(grid_axes[i].values), y=np.asarray(grid_axes[j].values), z=z,
+                        xlabel=axis_label(grid_axes[i].name), ylabel=axis_label(grid_axes[j].name),
+                        title=f"{g}: {mname}" + (" (least over other axes)" if other else "")
+                        + f", limit {level:.3g} red, unreachable or tipping grey", mask=okz,
+                        zlabel=f"{mname} [{METRIC_INFO[mname][0]}]", cmap="RdYlGn_r", level=level,
+                        clim=(0.0, 2.0 * level)))  # the limit in the middle of the scale
     front = ("pareto", (out / "pareto.png", groups), {"title": "Feasible sets: speed vs fluid stability margin"})
     if workers is not None and workers.procs:
         # contiguous shares, one per worker (each renders a grid's shared frame once); the front
@@ -94,17 +131,17 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
 
 def format_best_table(summary: dict) -> str:
     rows = ["gait  feasible  best speed [m/s]  ssm_min [m]  ssm_fluid_min [m]  nesm_min [m]  "
-            "nesm_fluid_min [m]  parameters"]
+            "nesm_fluid_min [m]  mu_required  torque_ratio  parameters"]
     for g, b in summary["best_feasible"].items():
         n = summary["feasible_count"][g]
         if b is None:
             rows.append(f"{g:<5} {n:>8}  (no feasible set)")
             continue
         extras = ", ".join(f"{k}={v:.4g}" for k, v in b.items()
-                           if k not in ("speed", "ssm_min", "ssm_fluid_min", "nesm_min",
-                                        "force_angle_min", "joint_speed_max", "index",
-                                        "nesm_fluid_min"))
+                           if k not in _BEST_METRICS + ("index",))
         rows.append(f"{g:<5} {n:>8}  {b['speed']:>16.4f}  {b['ssm_min']:>11.3f}  "
                     f"{b['ssm_fluid_min']:>17.3f}  {b['nesm_min']:>12.3f}  "
-                    f"{b.get('nesm_fluid_min', float('nan')):>18.3f}  {extras}")
+                    f"{b.get('nesm_fluid_min', float('nan')):>18.3f}  "
+                    f"{b.get('mu_required_max', float('nan')):>11.3f}  {b.get('torque_ratio_max', float('nan')):>12.3f}  "
+                    f"{extras}")
     return "\n".join(rows)

@@ -256,6 +256,8 @@ def heatmaps(jobs: list, blit: bool = True) -> list:
             ax.clear()
             cax.clear()
             mesh = ax.pcolormesh(x, y, zz, shading="nearest", cmap=cm)
+            if j.get("clim") is not None:
+                mesh.set_clim(*j["clim"])
             cbar = fig.colorbar(mesh, cax=cax)
             ax.set_xlabel(j["xlabel"])
             ax.set_ylabel(j["ylabel"])
@@ -264,7 +266,9 @@ def heatmaps(jobs: list, blit: bool = True) -> list:
             mesh.set_array(zz)
             if mesh.get_cmap() is not cm:
                 mesh.set_cmap(cm)
-            if np.ma.count(zz):
+            if j.get("clim") is not None:  # a fixed scale (a limit in its middle)
+                mesh.set_clim(*j["clim"])
+            elif np.ma.count(zz):
                 mesh.set_clim(np.ma.min(zz), np.ma.max(zz))
             else:  # every cell masked
                 mesh.set_clim(0, 1)
@@ -274,7 +278,7 @@ def heatmaps(jobs: list, blit: bool = True) -> list:
             contour = None
         try:
             if np.ma.count(zz) > 3 and len(x) > 1 and len(y) > 1:
-                contour = ax.contour(x, y, z, levels=[0.0], colors="r", linewidths=1)
+                contour = ax.contour(x, y, z, levels=[j.get("level", 0.0)], colors="r", linewidths=1)
         except (ValueError, TypeError):
             pass
         ax.set_title(j["title"], fontsize=10)

@@ -30,7 +30,7 @@ def _random_flat(n, seed):
 def test_pipeline_numerical_ik_equals_closed_form(robot, gait):
     """The pipeline with the numerical IK (Levenberg-Marquardt warm-started along each cycle)
     gives the closed form's metrics wherever both reach every sample: float64 to 1e-12 (measured
-    ≈ 5e-15), on postures, turns and currents of any direction; the per-set call is the batch's
+    ≈ 5e-15; the sliding friction to 1e-6), on postures, turns and currents of any direction; the per-set call is the batch's
     set for set; the closed form reaches more sets (its limit search), and some sets are
     infeasible."""
     from crabgait_jax.engine.params import to_model
@@ -49,9 +49,19 @@ def test_pipeline_numerical_ik_equals_closed_form(robot, gait):
     assert 10 <= both.sum() < np.asarray(a["reachable"]).sum() < 48
     for k in a:
         assert b[k].shape == (48,), k
-        np.testing.assert_allclose(np.asarray(b[k], float)[both], np.asarray(a[k], float)[both],
-                                   rtol=1e-12, atol=1e-12, err_msg=k)
-        np.testing.assert_allclose(np.asarray(one[k], float), np.asarray(b[k][5], float), rtol=1e-12,
+        # the sliding friction stops per sample on its own gain (1e-12 a step): inputs 1e-15
+        # apart can cost or save it a step, which where it converges slowly (the slip centre
+        # near a foot) moves it by up to 1e-7 relative (measured 5e-8)
+        tol = 1e-6 if k.startswith("mu_required") else 1e-12
+        x, y = np.asarray(b[k], float)[both], np.asarray(a[k], float)[both]
+        if k.startswith("torque_ratio"):  # beyond the limits, legs near a singular pose, whose
+            # stiffness (J K_q⁻¹ Jᵀ)⁻¹ amplifies the two solvers' 1e-15: 1e-5 there
+            far = y > 1.0
+            np.testing.assert_allclose(x[far], y[far], rtol=1e-5, err_msg=k)
+            x, y, tol = x[~far], y[~far], 1e-10
+        np.testing.assert_allclose(x, y, rtol=tol, atol=1e-12, err_msg=k)
+        tol = 1e-5 if k.startswith("torque_ratio") else tol
+        np.testing.assert_allclose(np.asarray(one[k], float), np.asarray(b[k][5], float), rtol=tol,
                                    atol=1e-12, err_msg=k)
     feas = np.asarray(a["feasible"])
     assert 0 < feas.sum() < feas.size

@@ -65,6 +65,10 @@ CASES = [
     ("negative volume", lambda r: r["leg_defaults"].__setitem__("link_volumes", [0.002, -0.006, 0.008, 0.002]),
      ["leg_defaults.link_volumes[2] = -0.006", "non-negative"]),
     ("bool as number", _set(["water", "gravity"], True), ["water.gravity = True", "expected a number"]),
+    ("no friction", _set(["contact", "friction"], 0.0), ["contact.friction = 0.0", "positive"]),
+    ("too much friction", _set(["contact", "friction"], 2.5), ["contact.friction = 2.5", "at most 2.0"]),
+    ("zero torque limit", _set(["servo", "torque_limits"], [600.0, 0.0, 600.0, 300.0]),
+     ["servo.torque_limits[2] = 0.0", "positive"]),
 ]
 
 
@@ -153,7 +157,8 @@ def _random_robot(draw):
 
 
 def test_property_every_in_range_robot_is_finite_everywhere():
-    """FK, IK, loads, margins and the cycle verdicts of random in-range robots never give NaN."""
+    """FK, IK, loads, margins and the cycle verdicts of random in-range robots never give NaN (and
+    nothing infinite but the friction a robot that cannot stand needs)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -186,7 +191,8 @@ def test_property_every_in_range_robot_is_finite_everywhere():
         for leaf in jax.tree.leaves(ld):
             assert np.all(np.isfinite(leaf))
         m = cycle_metrics(robot, sched, gp, cur, 4)
-        bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
+        # finite, but the friction the feet need, which is inf where they cannot hold the load
+        bad = [k for k, v in m.items() if np.any(np.isnan(v)) or not (k.startswith("mu_required") or np.all(np.isfinite(v)))]
         assert not bad, (bad, float(robot.body_mass), float(robot.water_density))
 
     check()
@@ -203,3 +209,19 @@ def test_axis_labels_name_their_units():
     assert config_unit("no_such") == "" and axis_label("no_such") == "no such"
     for name, spec in PARAMS.items():
         assert axis_label(name).endswith(f"[{spec.unit}]") and long_name(name) == spec.doc
+
+
+def test_contact_verdict_needs_its_fields():
+    """A robot TOML without ``[contact].friction``, ``[servo].kp`` or ``[servo].torque_limits``
+    loads (the replay and the margins have defaults), but a contact verdict on it is refused in
+    one line naming the field; ``verdict = "margins"`` runs."""
+    from crabgait_jax.model.robot import require_verdict_fields
+
+    raw = _mutate(lambda r: r["servo"].pop("torque_limits"))
+    robot = robot_from_dict(raw, file="mine.toml")
+    assert robot.verdict_missing == ("servo.torque_limits",)
+    with pytest.raises(ConfigError) as e:
+        require_verdict_fields(robot, "contact")
+    assert str(e.value).startswith("mine.toml: servo.torque_limits: missing: the contact verdict")
+    require_verdict_fields(robot, "margins")
+    require_verdict_fields(robot_from_dict(_mutate(lambda r: None), file="cr200.toml"), "contact")

@@ -439,40 +439,48 @@ def sliding_friction_soa(x, y, c, F, T, iters: int = _IRLS):
     load = jnp.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
     w = [wi / jnp.where(load > 0.0, load, 1.0) for wi in w]
 
-    def norms(d):  # |A_i d| = |(v_x − ω Y_i, v_y + ω X_i)|, (6, *batch)
+    def norms(d, X, Y):  # |A_i d| = |(v_x − ω Y_i, v_y + ω X_i)|, (6, *batch)
         ux, uy = d[0][None] - d[2][None] * Y, d[1][None] + d[2][None] * X
         n2 = ux * ux + uy * uy
         return jnp.where(n2 > 0.0, jnp.sqrt(jnp.where(n2 > 0.0, n2, 1.0)), 0.0)
 
-    def step(alpha):  # d = Q⁻¹ w / (wᵀ Q⁻¹ w), Q = Σ α_i A_iᵀ A_i
+    def ratio(d, g):  # ⟨w, d⟩ / σ(d) of the geometry g = (X, Y, w_, w)
+        X, Y, wc, wl = g
+        sig = jnp.sum(wc * norms(d, X, Y), 0)
+        return (wl[0] * d[0] + wl[1] * d[1] + wl[2] * d[2]) / jnp.maximum(sig, tiny)
+
+    def step(alpha, g):  # d = Q⁻¹ w / (wᵀ Q⁻¹ w), Q = Σ α_i A_iᵀ A_i
+        X, Y, _, wl = g
         a0, ax, ay = jnp.sum(alpha, 0), jnp.sum(alpha * X, 0), jnp.sum(alpha * Y, 0)
         a2 = jnp.sum(alpha * (X * X + Y * Y), 0) + 1e-6 * a0 + tiny
-        q = _spd_solve([[a0], [jnp.zeros_like(a0), a0], [-ay, ax, a2]], w, 1e-7)
-        den = w[0] * q[0] + w[1] * q[1] + w[2] * q[2]
+        q = _spd_solve([[a0], [jnp.zeros_like(a0), a0], [-ay, ax, a2]], wl, 1e-7)
+        den = wl[0] * q[0] + wl[1] * q[1] + wl[2] * q[2]
         den = jnp.where(den > 0.0, den, 1.0)
         return [qi / den for qi in q]
 
-    def ratio(d):  # ⟨w, d⟩ / σ(d) = 1 / σ(d)
-        sig = jnp.sum(w_ * norms(d), 0)
-        return 1.0 / jnp.maximum(sig, tiny)
-
     tol = 1e-12 if jnp.dtype(dt) == jnp.float64 else 1e-5
+    # the search runs on constants: the derivative of the optimum is that of the ratio at the
+    # optimal twist (the envelope theorem), taken below, forward or reverse, through no loop
+    geo = jax.lax.stop_gradient((X, Y, w_, w))
 
     def body(carry):  # one step of every sample still gaining (the others keep their values)
-        k, d, best, active = carry
-        n = norms(d)
-        floor = 1e-4 * jnp.sum(w_ * n, 0)[None] + tiny  # the reweighting's floor (a foot at the slip centre)
-        new_d = step(w_ / jnp.maximum(n, floor))
-        new = jnp.maximum(best, ratio(new_d))
+        k, d, best, d_best, active = carry
+        n = norms(d, geo[0], geo[1])
+        floor = 1e-4 * jnp.sum(geo[2] * n, 0)[None] + tiny  # the reweighting's floor (a foot at the slip centre)
+        new_d = step(geo[2] / jnp.maximum(n, floor), geo)
+        r = ratio(new_d, geo)
+        gain = active & (r > best)
         d = [jnp.where(active, a, b) for a, b in zip(new_d, d)]
-        return k + 1, d, jnp.where(active, new, best), active & (new > best * (1.0 + tol))
+        d_best = [jnp.where(gain, a, b) for a, b in zip(new_d, d_best)]
+        return k + 1, d, jnp.where(gain, r, best), d_best, active & (r > best * (1.0 + tol))
 
     def more(carry):  # while a sample gains more than ``tol``, ``iters`` steps at most
-        return (carry[0] < iters) & jnp.any(carry[3])
+        return (carry[0] < iters) & jnp.any(carry[4])
 
-    d0 = step(w_)
-    start = (jnp.zeros((), jnp.int32), d0, ratio(d0), jnp.ones(cs.shape, bool))
-    _, _, best, _ = jax.lax.while_loop(more, body, start)
+    d0 = step(geo[2], geo)
+    start = (jnp.zeros((), jnp.int32), d0, ratio(d0, geo), d0, jnp.ones(cs.shape, bool))
+    d_best = jax.lax.stop_gradient(jax.lax.while_loop(more, body, start)[3])
+    best = ratio(d_best, (X, Y, w_, w))
     # the twists about each standing foot (where the reweighting converges slowly): the yaw
     # moment about foot j over Σ_i c_i |r_i − r_j|
     for j in range(X.shape[0]):

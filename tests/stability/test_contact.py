@@ -247,3 +247,96 @@ def test_stiffness_forces_equal_the_least_compliance_energy_solution(robot, dtyp
         np.testing.assert_allclose(f[s], ref, rtol=0, atol=rtol * np.abs(ref).max(), err_msg=str(s))
         assert np.array_equal(used[s], np.abs(ref).sum(-1) > 0), s
     assert checked >= n // 2
+
+
+def _lp_sliding_friction(x, y, c, F, T):
+    """``min t`` with tangential forces in ``SIDES``-gons of radius ``t c_i`` (inscribed in the
+    discs: an upper bound on the true μ, within 7.5e-5) balancing ``F`` and ``T``: one LP."""
+    from scipy.optimize import linprog
+
+    idx = np.flatnonzero(c > 0)
+    k = idx.size
+    ang = 2 * np.pi * np.arange(SIDES) / SIDES
+    e = np.stack([np.cos(ang), np.sin(ang)], -1)
+    A_eq = np.zeros((3, k * SIDES + 1))
+    A_ub = np.zeros((k, k * SIDES + 1))
+    for j, i in enumerate(idx):
+        cols = slice(j * SIDES, (j + 1) * SIDES)
+        A_eq[0, cols], A_eq[1, cols] = e[:, 0], e[:, 1]
+        A_eq[2, cols] = x[i] * e[:, 1] - y[i] * e[:, 0]
+        A_ub[j, cols], A_ub[j, -1] = 1.0, -c[i]
+    cost = np.zeros(k * SIDES + 1)
+    cost[-1] = 1.0
+    r = linprog(cost, A_ub=A_ub, b_ub=np.zeros(k), A_eq=A_eq, b_eq=[F[0], F[1], T], bounds=(0, None),
+                method="highs")
+    assert r.status == 0
+    return r.x[-1]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_sliding_friction_against_a_linear_programme(dtype):
+    """The friction feet of given normal forces need to hold a planar load (the sliding limit, by
+    reweighted least squares on the body's twist) against an independent LP (scipy's HiGHS,
+    256-gons for the discs), over random supports of 2-6 feet, normal forces, forces and yaw
+    moments, in float64 and float32: never above the LP (every iterate is a lower bound) and
+    within 1e-4 below it (measured 8.5e-5: the LP's own polygons are 7.5e-5 high); a pure
+    translation load on equal feet needs exactly |F| / Σ c; no load needs 0; no foot, inf."""
+    from crabgait_jax.margins import sliding_friction_soa
+
+    rng = np.random.default_rng(0)
+    n = 48
+    x, y = rng.uniform(-1.2, 1.2, (6, n)), rng.uniform(-1.0, 1.0, (6, n))
+    c = rng.uniform(50, 800, (6, n)) * (rng.uniform(size=(6, n)) > 0.3)
+    c[:2] += 100.0  # two feet stand at least
+    F = [rng.normal(0, 300, n), rng.normal(0, 300, n)]
+    T = rng.normal(0, 300, n) * (rng.uniform(size=n) > 0.2)
+    f = jax.jit(lambda *a: sliding_friction_soa(a[0], a[1], a[2], [a[3], a[4]], a[5]))
+    mu = np.asarray(f(*(jnp.asarray(v, dtype) for v in (x, y, c, F[0], F[1], T))), np.float64)
+    ref = np.array([_lp_sliding_friction(x[:, s], y[:, s], c[:, s], (F[0][s], F[1][s]), T[s]) for s in range(n)])
+    rel = mu / ref - 1.0
+    assert rel.max() <= 1e-6 and rel.min() >= -1e-4, (rel.min(), rel.max())
+    # hand-derived: a load through the normal forces' centre slides every foot alike
+    sq = [jnp.asarray(v, dtype)[:, None] for v in ([1.0, -1, -1, 1, 0, 0], [1.0, 1, -1, -1, 0, 0])]
+    cc = jnp.asarray([[250.0], [250.0], [250.0], [250.0], [0.0], [0.0]], dtype)
+    one = lambda F, T: float(f(*sq, cc, jnp.asarray([F[0]], dtype), jnp.asarray([F[1]], dtype),  # noqa: E731
+                               jnp.asarray([T], dtype))[0])
+    assert one((300.0, -400.0), 0.0) == pytest.approx(0.5, rel=1e-6)
+    assert one((0.0, 0.0), 0.0) == 0.0
+    # a pure yaw moment on the square: every foot at √2 from the centre, μ = T / (√2 Σ c)
+    assert one((0.0, 0.0), 500.0) == pytest.approx(500.0 / (np.sqrt(2) * 1000.0), rel=1e-5)
+    assert float(f(*sq, jnp.zeros_like(cc), *(jnp.asarray([v], dtype) for v in (1.0, 0.0, 0.0)))[0]) == np.inf
+
+
+def test_contact_verdict_gradients():
+    """The contact verdict is differentiable where its solution is smooth: forward and reverse
+    mode of the sliding friction and of the stiffness forces' torque share against finite
+    differences (``jax.test_util.check_grads``, float64, order 1)."""
+    from jax.test_util import check_grads
+
+    from crabgait_jax.margins import sliding_friction_soa
+
+    x = jnp.asarray([[1.0], [-0.8], [-1.1], [0.9], [0.1], [0.0]])
+    y = jnp.asarray([[0.9], [1.0], [-0.7], [-1.0], [1.2], [0.0]])
+    c = jnp.asarray([[300.0], [200.0], [260.0], [240.0], [120.0], [0.0]])
+
+    def g(load):
+        return sliding_friction_soa(x, y, c, [load[0:1], load[1:2]], load[2:3])[0]
+
+    check_grads(g, (jnp.asarray([120.0, -80.0, 90.0]),), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
+
+    # the stiffness forces and their torque share: smooth in the load where no foot unloads
+    from crabgait_jax.margins import contact_ratios_soa, stiffness_forces_soa
+
+    rng = np.random.default_rng(2)
+    J = [[jnp.asarray(rng.normal(0, 0.5, (6, 1))) for _ in range(4)] for _ in range(3)]
+    r = [x, y, jnp.full((6, 1), -0.6)]
+    on = jnp.asarray([[True]] * 5 + [[False]])
+    up = [jnp.zeros(1), jnp.zeros(1), jnp.ones(1)]
+
+    def h(load):
+        f, used, ok = stiffness_forces_soa(r, J, jnp.asarray([4e4, 6e4, 4e4, 8e3]), on,
+                                           [load[i:i + 1] for i in range(6)], up)
+        return contact_ratios_soa(f, used, ok, J, up, jnp.asarray([600.0, 900.0, 600.0, 300.0]))[1][0]
+
+    check_grads(h, (jnp.asarray([30.0, -20.0, 2500.0, 40.0, -60.0, 10.0]),), order=1, modes=("fwd", "rev"),
+                atol=1e-5, rtol=1e-5)

@@ -245,7 +245,9 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
     k_loop = min(loop_sets, n_sets)
     t_loop = _median_time(lambda: _per_sample_loop(robot, schedule, spp, x, k_loop), 3)
     shared = _bench_shared(robot, schedule, spp, blocks, repeats, out)
+    plain = _bench_without_contact(robot, schedule, spp, blocks, repeats, out)
     return {"crabgait_per_s": n_sets * K / t_cg, "numpy_per_s": n_sets * K / t_np, "shared": shared,
+            "without_contact_per_s": n_sets * K / plain.pop("seconds"), "without_contact": plain,
             "shared_per_s": n_sets * K / shared.pop("seconds"),
             "loop_per_s": k_loop * K / t_loop, "parameter_sets": n_sets, "samples_per_set": K,
             "gait": schedule.gait, "loop_parameter_sets_timed": k_loop,
@@ -273,6 +275,27 @@ def _per_sample_loop(robot, schedule, spp: int, x: dict, sets: int):
                                                   x["current_direction"][sl, None], parts=True)
             c = contact[k:k + 1][None]
             ref.margins(feet[:, k:k + 1], c, com, F, M, forces, points)
+
+
+def _bench_without_contact(robot, schedule, spp, blocks, repeats, out) -> dict:
+    """The same sets through the same per-gait kernel without the contact verdict (``verdict =
+    "margins"``, neither ``mu_required_max`` nor ``torque_ratio_max`` returned: XLA drops their
+    computation): its time of the sets (``seconds``), its compile time, and whether every other
+    metric is the kernel's own."""
+    import jax
+
+    from ..engine.kernel import RESULT_METRICS, KernelSpec, make_kernel
+
+    spec = KernelSpec(spp, 0.01, "float32", verdict="margins")
+    metrics = tuple(k for k in RESULT_METRICS if k not in ("mu_required_max", "torque_ratio_max"))
+    t0 = time.perf_counter()
+    kern = make_kernel(robot, schedule, spec, use_store=False, metrics=metrics).lower(blocks[0]).compile()
+    compile_s = time.perf_counter() - t0
+    t = _median_time(lambda: jax.block_until_ready([kern(blk) for blk in blocks]), repeats)
+    res = [kern(blk) for blk in blocks]
+    same = all(np.array_equal(np.concatenate([np.asarray(r[k]) for r in res]), np.asarray(out[k]))
+               for k in metrics if k != "feasible")
+    return {"seconds": t, "compile_s": compile_s, "other_metrics_identical": bool(same)}
 
 
 def _bench_shared(robot, schedule, spp, blocks, repeats, per_gait_out) -> dict:

@@ -73,6 +73,10 @@ def test_bench_quick_smoke(tmp_path):
     assert sh["max_abs_difference_from_per_gait"] < 1e-5, sh
     assert "optimize" not in res["time_to_answer"]  # --quick: the sweep's only
     assert "the shared program" in p.stdout
+    wo = res["pipeline"]["without_contact"]  # the same kernel without the contact verdict
+    assert res["pipeline"]["without_contact_per_s"] > 0 and wo["other_metrics_identical"], wo
+    assert 0 < res["ratios"]["contact_checks_vs_without"] < 1.5
+    assert "with the contact verdict" in p.stdout
     # figures that can fail: what the table claims, with generous floors that hold even at the
     # suite's -O0 (shipped, on this 2-core machine: 15-50 x, 150-220 x, ≥ 1000 x)
     r = res["ratios"]
@@ -113,6 +117,7 @@ def test_the_table_prints_every_row_with_its_ratio():
                             "far_targets": {"flagged_reachable": 0.0}}},
         "pipeline": {"crabgait_per_s": 1.2e6, "numpy_per_s": 6e3, "loop_per_s": 600.0, "gait": "4c",
                      "shared": {"samples_padded_to": 128, "compile_s": 9.0}, "shared_per_s": 2e5,
+                     "without_contact_per_s": 2e6,
                      "cpu_per_wall": 1.8, "xla_cost_per_sample": {"flops": 2.7e4, "transcendentals": 199,
                                                                   "bytes_accessed": 26700}},
         "compile": {"samples_per_phase": 16}, "compile_s": 7.9,
@@ -129,5 +134,7 @@ def test_the_table_prints_every_row_with_its_ratio():
     assert "| pipeline (robot-samples/s) | 1.2e+06 | NumPy 6e+03 | 200.0 x |" in lines
     assert "| FK (robot-samples/s) | 8e+06 | MJX 4e+05 | 20.0 x |" in lines
     assert "| 2 vs 1 forced host devices | 3.20 s | 4.00 s | 1.25 x |" in lines
+    assert ("| pipeline with the contact verdict (friction, torques) | 1.2e+06 | without 2e+06 | 0.60 x |"
+            in lines)
     assert any(ln.startswith("| float32 atan2 (ns/element) | 0.90") and ln.endswith("14.4 x |") for ln in lines)
     assert any("sweep N = 1000" in ln for ln in lines) and all(ln.count("|") == 5 for ln in lines)

@@ -3,7 +3,10 @@ heights), then N of its sets (stratified: every gait, half feasible, half reacha
 replayed under rigid-body physics in water (MuJoCo C; buoyancy and relative-velocity drag per
 body) in a head-on current of 0, 0.5, 1.0, 1.5 and 2.0 m/s — the static verdicts recomputed under
 each (beyond 1 m/s some sets fail a margin, not only a joint-speed limit).
-A set is upset when it tips or a standing foot slips more than 5 cm.
+A set is upset when it tips, a standing foot slips more than 5 cm, or it cannot follow the plan
+(body 25 cm or 10° off it); a diverged replay is counted apart. Each current also says how well
+"friction needed > [contact].friction" predicts the upsets, per contact model: the verdict's,
+the stiffness-weighted forces' own, and the least any distribution needs.
 
 Prints the confusion table per current, the upset reasons, and the margins where the static
 verdict starts to be wrong; writes ``static_vs_dynamic.json``, one ``validation_<speed>.npz`` per
@@ -24,7 +27,9 @@ from crabgait_jax.io.provenance import provenance, to_json
 from crabgait_jax.sweep import load_sweep_config, run_sweep
 from crabgait_jax.physics.validate import validate_sweep
 
-out = out_dir(__file__, x64=False)
+# float64 available: the runs' least-friction distribution (required_friction) needs it; the sweep
+# itself is float32 (its config), as `make run`'s
+out = out_dir(__file__, x64=True)
 n = int(sys.argv[1]) if len(sys.argv) > 1 else 240
 speeds = [0.0, 0.5, 1.0, 1.5, 2.0]
 t0 = time.perf_counter()
@@ -46,7 +51,9 @@ for speed in speeds:
     print(f"  static feasible     {c['feasible_stable']:>18}   {c['feasible_upset']:>5}")
     print(f"  static infeasible   {c['infeasible_stable']:>18}   {c['infeasible_upset']:>5}")
     print(f"  agreement {100 * summary['agreement']:.0f} %; upset: {summary['upset_reasons']['tipped']} tipped, "
-          f"{summary['upset_reasons']['slipped_only']} slipped only")
+          f"{summary['upset_reasons']['slipped_only']} slipped only; outcomes {summary['outcomes']}")
+    print("  'friction needed > [contact].friction' against 'upset', per contact model: " + ", ".join(
+        f"{k} {100 * v['agreement']:.1f} %" for k, v in summary["contact_models"].items()))
     for gname, g in summary["per_gait"].items():
         print(f"    {gname}: feasible {g['feasible_stable']} stable / {g['feasible_upset']} upset; "
               f"infeasible {g['infeasible_stable']} stable / {g['infeasible_upset']} upset")
@@ -65,7 +72,8 @@ for speed in speeds:
     print(f"  statically infeasible because (a set may fail several): {why}; the sets failing a "
           f"margin: {mi['stable']} stable, {mi['upset']} upset")
     report["by_current"][f"{speed:.1f}"] = {**{k: summary[k] for k in (
-        "n", "confusion", "agreement", "static_feasible_upset_rate", "per_gait", "upset_reasons",
+        "n", "confusion", "agreement", "static_feasible_upset_rate", "per_gait", "upset_reasons", "outcomes",
+        "contact_models",
         "largest_margin_upset", "timing", "infeasible_because", "margin_infeasible")},
         "slip_median_m": {"feasible": float(np.median(slip[feas])) if feas.any() else None,
                           "infeasible": float(np.median(slip[~feas])) if (~feas).any() else None}}

@@ -90,8 +90,13 @@ def _current_flag(text):
     """``--current SPEED,DIR_DEG`` → (speed m/s, direction rad), or None when not given."""
     if text is None:
         return None
+    from ..engine.params import CURRENT_MAX
+
     sp, dr = _floats(text, 2, "--current")
     _positive(sp, "--current speed", strict=False)
+    if sp > CURRENT_MAX:
+        raise ConfigError(f"--current speed = {sp!r}: expected at most {CURRENT_MAX} m/s (the load model's "
+                          "range: quadratic drag on rigid legs, twice the strongest tidal streams)")
     return sp, math.radians(dr)
 
 

@@ -29,9 +29,9 @@ def _replay_setup(backend: str, x64_cpu: bool):
 def cmd_replay(args) -> int:
     from ..engine.run import load_run_npz
 
-    arrays = load_run_npz(args.run)
-    cur = _current_flag(args.current)
+    cur = _current_flag(args.current)  # the flags first: refused before any file is read
     _positive(args.settle, "--settle", strict=False)
+    arrays = load_run_npz(args.run)
     backend = _replay_setup(args.backend, True)
     from ..model.dynamics import load_dynamics
     from ..viz.plots import replay_plot
@@ -54,13 +54,13 @@ def cmd_replay(args) -> int:
     rep = replay(model, [plan], backend, settle_s=args.settle)[0]
     wall = time.perf_counter() - t0
     keys = ("t", "body_pose", "body_pose_plan", "feet_ground", "feet_ground_plan", "contact_plan",
-            "contact_force", "tipped", "slip_max", "slip_per_leg", "body_error_max",
+            "contact_force", "tipped", "diverged", "slip_max", "slip_per_leg", "body_error_max",
             "attitude_error_max", "roll_pitch_max", "hull_clearance_min", "record_t",
             "record_body_pose", "record_contact_force")
-    scalars = {k: (bool(rep[k]) if k == "tipped" else float(rep[k]))
-               for k in ("tipped", "slip_max", "body_error_max", "attitude_error_max",
+    scalars = {k: (bool(rep[k]) if k in ("tipped", "diverged") else float(rep[k]))
+               for k in ("tipped", "diverged", "slip_max", "body_error_max", "attitude_error_max",
                          "roll_pitch_max", "hull_clearance_min")}
-    summary = {**scalars, "backend": backend, "run": str(args.run), "robot": robot_name,
+    summary = {**scalars, "outcome": rep["outcome"], "backend": backend, "run": str(args.run), "robot": robot_name,
                "current": {"speed": plan.current_speed, "direction_rad": plan.current_direction},
                "settle_s": args.settle, "duration_s": plan.duration, "wall_s": wall,
                "contact_force_mean_sum_N": float(np.mean(np.sum(rep["contact_force"], 1))),
@@ -76,6 +76,11 @@ def cmd_replay(args) -> int:
           f"{math.degrees(scalars['attitude_error_max']):.2f} deg, feet carry "
           f"{summary['contact_force_mean_sum_N']:.0f} N")
     print(f"wrote {out / 'replay.npz'}, summary.json, replay.png")
+    if rep["outcome"] == "diverged":
+        print(f"{args.run}: the replay diverged (the integration is not physics: its servo gains, armature "
+              "and timestep, [servo] in the robot TOML, cannot be integrated stably): no verdict", file=sys.stderr)
+        return 1
+    print(f"outcome: {rep['outcome']}")
     return 0
 
 
@@ -111,6 +116,12 @@ def cmd_validate(args) -> int:
     print(f"validated {summary['n']} sets on {backend}: static feasible -> stable {c['feasible_stable']}, "
           f"upset {c['feasible_upset']}; static infeasible -> stable {c['infeasible_stable']}, "
           f"upset {c['infeasible_upset']} (agreement {summary['agreement'] * 100:.0f} %)")
+    o = summary["outcomes"]
+    print("outcomes: " + ", ".join(f"{k} {v}" for k, v in o.items())
+          + (" (diverged: not physics, left out of the agreement)" if o["diverged"] else ""))
+    cm = summary["contact_models"]
+    print("friction needed > [contact].friction against the replay: " + ", ".join(
+        f"{k} {100 * v['agreement']:.1f} %" for k, v in cm.items()))
     print(f"wrote {out / 'validation.json'}, validation.npz, calibration.png")
     return 0
 

@@ -33,6 +33,8 @@ class ParamSpec(NamedTuple):
     doc: str = ""
 
 
+CURRENT_MAX = 5.0  # m/s: the load model's range of current speeds
+
 PARAMS: dict[str, ParamSpec] = {
     "stride": ParamSpec("m", 0.3, 0.0, None, doc="stride length per cycle"),
     "stride_direction": ParamSpec("rad", 0.0, None, None, True,
@@ -50,7 +52,9 @@ PARAMS: dict[str, ParamSpec] = {
     "centre_x": ParamSpec("m", 0.0, doc="rotation centre R in B, x"),
     "centre_y": ParamSpec("m", 0.0, doc="rotation centre R in B, y"),
     "centre_z": ParamSpec("m", 0.0, doc="rotation centre R in B, z"),
-    "current_speed": ParamSpec("m/s", 0.0, 0.0, None, doc="current speed at the reference height"),
+    # up to 5 m/s (10 knots, twice the strongest tidal streams a seabed robot meets): the load
+    # model's quadratic drag and rigid legs are not a model of anything faster
+    "current_speed": ParamSpec("m/s", 0.0, 0.0, CURRENT_MAX, doc="current speed at the reference height"),
     "current_direction": ParamSpec("rad", 0.0, None, None, True,
                                    doc="where the water flows to, from +x of G, counter-clockwise"),
 }

@@ -21,7 +21,14 @@ Verdicts per world (each over its own run, the settling included for tipping):
 - ``slip_max`` [m]: the largest horizontal drift of a foot from where it stood at the start of
   each interval in which it is planned to stand;
 - ``body_error_max`` [m], ``attitude_error_max`` [rad]: the largest distance of the simulated
-  body origin from the plan, and the largest rotation angle between the attitudes.
+  body origin from the plan, and the largest rotation angle between the attitudes;
+- ``diverged``: the integration is not physics — a non-finite state or contact force, feet
+  carrying more than ``DIVERGED_LOAD`` (50) times the robot's weight, or the body more than
+  ``DIVERGED_DISTANCE`` (10 m) off its plan: never stable, never upset;
+- ``outcome``: ``"diverged"``, else ``"tipped"``, else ``"slipped"`` (``slip_max`` beyond
+  ``SLIP_LIMIT``, 5 cm), else ``"lagged"`` (it could not follow the plan: the body beyond
+  ``LAG_DISTANCE``, 25 cm, or ``LAG_ANGLE``, 10°, off it), else ``"stable"``; *upset* is tipped,
+  slipped or lagged.
 
 Shapes: ``K`` plan samples, ``W`` worlds, ``N`` load updates (records) per world.
 """
@@ -44,11 +51,17 @@ from ..model.robot import NUM_JOINTS, NUM_LEGS, Robot
 from ..model.spatial import matrix_rpy, quat_matrix, rpy_quat
 
 __all__ = ["Plan", "plan_from_run", "ReplayModel", "replay", "BACKENDS", "auto_backend",
-           "TIP_ANGLE", "SLIP_LIMIT"]
+           "TIP_ANGLE", "SLIP_LIMIT", "OUTCOMES", "UPSETS", "outcome"]
 
 BACKENDS = ("auto", "mujoco", "mjx")
 TIP_ANGLE = math.radians(30.0)  # rad: roll or pitch beyond this is an upset
 SLIP_LIMIT = 0.05  # m: a standing foot drifting further does not hold (validate's verdict)
+LAG_DISTANCE = 0.25  # m: the body this far off its planned path could not follow the plan
+LAG_ANGLE = math.radians(10.0)  # rad: nor its attitude this far off the planned one
+DIVERGED_LOAD = 50.0  # the feet carrying more than this many times the robot's weight: not physics
+DIVERGED_DISTANCE = 10.0  # m: nor the body this far off its plan
+OUTCOMES = ("stable", "slipped", "tipped", "lagged", "diverged")
+UPSETS = ("slipped", "tipped", "lagged")
 HULL_CONTACT = 2e-3  # m: the hull's lowest corner this close to the floor counts as touching
 HOLD_STEPS = 5  # physics steps between load updates (10 ms at the 2 ms step)
 
@@ -85,6 +98,32 @@ def plan_from_run(arrays: dict, current: tuple | None = None) -> Plan:
                 np.asarray(arrays["feet_ground"], np.float64), float(current[0]), float(current[1]))
 
 
+SERVO_STEP_MAX = 0.5  # the largest servo_step ratio the replay takes (1: the edge of stability)
+
+
+def servo_step(m, robot: Robot) -> np.ndarray:
+    """How close each of the 24 position servos of MuJoCo model ``m`` is to the edge of a stable
+    step, ``(24,)``: 1 at the edge. A joint of inertia ``I`` (its diagonal of the joint-space
+    inertia at the nominal angles: its rotor's armature and the links it moves) under a servo of
+    gains ``kp``, ``kv`` integrated with step ``dt`` (semi-implicit Euler, the damper explicit) is
+    stable when ``c dt < 2`` and ``ω² dt² < 4 − 2 c dt`` (``ω² = kp / I``, ``c = kv / I``): the
+    larger of ``c dt / 2`` and ``ω² dt² / (4 − 2 c dt)``."""
+    import mujoco
+
+    d = mujoco.MjData(m)
+    d.qpos[3] = 1.0
+    d.qpos[7:31] = np.asarray(robot.q_nominal, np.float64).reshape(-1)
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M)
+    inertia = np.diag(M)[6:30]
+    dt = m.opt.timestep
+    w2 = m.actuator_gainprm[:, 0] / inertia * dt * dt
+    c = -m.actuator_biasprm[:, 2] / inertia * dt
+    room = 4.0 - 2.0 * c
+    return np.maximum(c / 2.0, np.where(room > 0, w2 / np.where(room > 0, room, 1.0), c / 2.0))
+
+
 def auto_backend() -> str:
     return "mjx" if jax.default_backend() == "gpu" else "mujoco"
 
@@ -109,6 +148,17 @@ class ReplayModel:
         assert m.nu == NUM_LEGS * NUM_JOINTS and np.all(qadr == np.arange(7, 31))
         self.nbody = m.nbody
         self.dt = float(m.opt.timestep)
+        self.servo_step = servo_step(m, robot)
+        worst = int(np.argmax(self.servo_step))
+        if self.servo_step[worst] > SERVO_STEP_MAX:
+            from ..io.config import ConfigError
+
+            leg, k = divmod(worst, NUM_JOINTS)
+            raise ConfigError(
+                f"{robot.file}: servo.kp, servo.armature, servo.timestep = {dyn.kp[k]:g}, {dyn.armature[k]:g}, "
+                f"{dyn.timestep:g}: joint {k + 1}'s servo (leg {leg + 1}) is at {self.servo_step[worst]:.3g} of the "
+                f"edge of a stable step (the replay takes up to {SERVO_STEP_MAX}): it cannot be integrated; lower "
+                "kp or kv, add armature or shorten the timestep")
         self._mjx = None
         self._mjx_run = None
         self.xfrc_jit = jax.jit(self.xfrc)  # one compile per world count
@@ -181,6 +231,24 @@ def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chun
     recs_qpos[0] = state[:, o_qpos:o_qpos + m.nq]
     ctl = np.empty((W, hold, m.nu + 6 * m.nbody))
     models = [m] * W
+    # MuJoCo's warnings (an unstable step: "Nan, Inf or huge value in QACC", after which it resets
+    # the world) are not printed but counted: a reset shows as the world's clock going back
+    warned = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(warned.append)
+    t0 = state[:, 0].copy()
+    try:
+        return _rollout_chunks(m, rollout, nthread, models, datas, state, ctrl, ctl, cspec, hold, n_chunks,
+                               xfrc_fn, speed, direction, o_qpos, o_qvel, recs_qpos, recs_touch, t0, log)
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def _rollout_chunks(m, rollout, nthread, models, datas, state, ctrl, ctl, cspec, hold, n_chunks, xfrc_fn,
+                    speed, direction, o_qpos, o_qvel, recs_qpos, recs_touch, t0, log):
+    """The chunks of :func:`_mujoco_loop`: records, and per world whether MuJoCo reset it."""
+    W = state.shape[0]
+    reset = np.zeros(W, bool)
     with rollout.Rollout(nthread=nthread) as ro:
         for c in range(n_chunks):
             x = np.asarray(xfrc_fn(jnp.asarray(state[:, o_qpos:o_qpos + m.nq]),
@@ -189,10 +257,12 @@ def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chun
             ctl[:, :, m.nu:] = x.reshape(W, 1, -1)
             st, sens = ro.rollout(models, datas, state, ctl, control_spec=cspec, nstep=hold)
             state = st[:, -1]
+            reset |= np.abs(state[:, 0] - t0 - (c + 1) * hold * m.opt.timestep) > 0.5 * m.opt.timestep
             recs_qpos[c + 1] = state[:, o_qpos:o_qpos + m.nq]
             recs_touch[c + 1] = sens.mean(1)
             if log and (c + 1) % max(1, n_chunks // 10) == 0:
                 log(c + 1, n_chunks)
+    recs_qpos[:, reset] = np.nan  # judged as diverged
     return recs_qpos, recs_touch
 
 
@@ -271,6 +341,11 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     tau = np.arange(qpos.shape[0]) * h - settle_s  # record times on the plan's clock
     live = tau <= plan.duration + 1e-9
     qpos, touch, tau = qpos[live], touch[live], tau[live]
+    finite = bool(np.isfinite(qpos).all() and np.isfinite(touch).all())
+    weight = float(robot.total_mass) * float(robot.gravity)
+    qpos = np.where(np.isfinite(qpos), qpos, 0.0)  # (judged as diverged below)
+    qpos[:, 3:7] = np.where(np.linalg.norm(qpos[:, 3:7], axis=-1, keepdims=True) > 0, qpos[:, 3:7], [1, 0, 0, 0])
+    touch = np.where(np.isfinite(touch), touch, 0.0)
     R = quat_matrix(qpos[:, 3:7], np)
     rpy = matrix_rpy(R, np)
     p = qpos[:, :3]
@@ -301,19 +376,35 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
     body_pose = np.concatenate([p[k_rec], rpy[k_rec]], -1)
     body_pose[:, 5] = plan.body_pose[:, 5] + _wrap(body_pose[:, 5] - plan.body_pose[:, 5])
+    body_err = float(np.linalg.norm(p[k_rec] - plan.body_pose[:, :3], axis=-1).max())
+    diverged = (not finite) or float(np.sum(touch, 1).max()) > DIVERGED_LOAD * weight or body_err > DIVERGED_DISTANCE
     return {
+        "diverged": np.bool_(diverged),
         "t": plan.t, "body_pose": body_pose, "body_pose_plan": plan.body_pose,
         "feet_ground": feet[k_rec], "feet_ground_plan": plan.feet_ground,
         "contact_plan": plan.contact, "contact_force": touch[k_rec],
         "tipped": np.bool_(tipped_t.any()), "slip_max": np.float64(slip.max()),
         "slip_per_leg": slip,
-        "body_error_max": np.float64(np.linalg.norm(p[k_rec] - plan.body_pose[:, :3], axis=-1).max()),
+        "body_error_max": np.float64(body_err),
         "attitude_error_max": np.float64(ang.max()),
         "roll_pitch_max": np.float64(np.abs(rpy[:, :2]).max()),
         "hull_clearance_min": np.float64(hull_low.min()),
         "record_t": tau, "record_body_pose": np.concatenate([p, rpy], -1),
         "record_contact_force": touch,
     }
+
+
+def outcome(v: dict, slip_limit: float = SLIP_LIMIT) -> str:
+    """One replay's outcome (see the module docstring) from its verdicts ``v``."""
+    if v["diverged"]:
+        return "diverged"
+    if v["tipped"]:
+        return "tipped"
+    if v["slip_max"] > slip_limit:
+        return "slipped"
+    if v["body_error_max"] > LAG_DISTANCE or v["attitude_error_max"] > LAG_ANGLE:
+        return "lagged"
+    return "stable"
 
 
 def _wrap(x):
@@ -345,6 +436,7 @@ def replay(model: ReplayModel, plans: list[Plan], backend: str = "auto", settle_
     out = []
     for w, pl in enumerate(plans):
         v = _verdicts(model, pl, qpos[:, w], touch[:, w], settle_s, hold, tip_angle)
+        v["outcome"] = outcome(v)
         v["backend"] = backend
         out.append(v)
     return out

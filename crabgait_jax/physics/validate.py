@@ -6,8 +6,9 @@ feet the IK cannot place has no motion to replay; the unreachable ones are count
 replayed). Each set is planned as a run of ``cycles`` cycles of its gait (the first starts from
 standstill on the planned start pose, the rest are steady), its static verdict is the sweep
 kernel's own (recomputed under the current the replay uses), and all runs are replayed in
-batches (:func:`crabgait_jax.replay.replay`). A set is **upset** when it tipped or a standing foot
-slipped more than ``slip_limit``; **stable** otherwise.
+batches (:func:`crabgait_jax.replay.replay`). Each replay's outcome is stable, slipped (a standing
+foot beyond ``slip_limit``), tipped, lagged or diverged (:func:`crabgait_jax.replay.outcome`);
+**upset** is slipped, tipped or lagged; a diverged replay is no verdict and is counted apart.
 
 The result: the confusion counts of {static feasible, infeasible} × {dynamically stable, upset},
 per gait as well, and per set the static margins beside the dynamic outcome, to see at what
@@ -20,7 +21,8 @@ import time
 
 import numpy as np
 
-from ..physics.replay import SLIP_LIMIT, ReplayModel, plan_from_run, replay
+from ..physics.replay import OUTCOMES, SLIP_LIMIT, UPSETS, ReplayModel, plan_from_run, replay
+from ..physics.replay import outcome as _outcome
 
 __all__ = ["pick_sets", "validate_sweep", "CONFUSION_KEYS"]
 
@@ -83,9 +85,11 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     t_replay = time.perf_counter() - t1
     sim_s = sum(settle_s + r["plan"].duration for r in rows)
     feas = np.array([bool(r["static"]["feasible"]) for r in rows])
-    tipped = np.array([bool(d["tipped"]) for d in dyn])
+    outcome = np.array([_outcome(d, slip_limit) for d in dyn])
+    diverged = outcome == "diverged"
+    tipped = np.array([bool(d["tipped"]) for d in dyn]) & ~diverged
     slip = np.array([float(d["slip_max"]) for d in dyn])
-    upset = tipped | (slip > slip_limit)
+    upset = np.isin(outcome, UPSETS)
     gidx = np.array([r["gait"] for r in rows])
     margins = {k: np.array([float(r["static"][k]) for r in rows])
                for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "nesm_min", "speed",
@@ -96,11 +100,16 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     margin_fail = (margins["ssm_min"] <= 0) | (margins["ssm_fluid_min"] <= 0)
     summary = {
         "n": len(rows), "requested": int(n),
-        **_confusion_summary(cfg, feas, upset, tipped, slip > slip_limit, gidx, margins, within, margin_fail),
+        **_confusion_summary(cfg, feas[~diverged], upset[~diverged], tipped[~diverged], (slip > slip_limit)[~diverged],
+                             gidx[~diverged], {k: v[~diverged] for k, v in margins.items()}, within[~diverged],
+                             margin_fail[~diverged]),
+        "outcomes": {k: int((outcome == k).sum()) for k in OUTCOMES},
+        "diverged_not_judged": int(diverged.sum()),
         "unreachable_not_replayed": unreachable,
         "backend": dyn[0]["backend"], "slip_limit_m": slip_limit, "cycles": cycles, "seed": seed,
         "settle_s": settle_s,
-        "contact_models": _contact_models(rows, tipped | (slip > slip_limit), float(robot.friction)),
+        "contact_models": _contact_models([r for r, dv in zip(rows, diverged) if not dv], upset[~diverged],
+                                          float(robot.friction)),
         "current": None if current is None else {"speed": current[0], "direction_rad": current[1]},
         "sweep": str(sweep_dir), "sweep_file": cfg.file,
         "timing": {"plan_s": t_plan, "replay_s": t_replay, "simulated_s": sim_s,
@@ -111,7 +120,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         "static_feasible": feas, "stored_feasible": np.array([r["stored_feasible"] for r in rows]),
         "within_limits": within, "margin_infeasible": margin_fail,
         **margins,
-        "slip_max": slip, "tipped": tipped, "upset": upset,
+        "slip_max": slip, "tipped": tipped, "upset": upset, "outcome": outcome, "diverged": diverged,
         **{f"run_{k}_max": np.array([r[f"run_{k}_max"] for r in rows]) for k in _RUN_CONTACT},
         "body_error_max": np.array([float(d["body_error_max"]) for d in dyn]),
         "attitude_error_max": np.array([float(d["attitude_error_max"]) for d in dyn]),
@@ -167,9 +176,14 @@ def _contact_models(rows: list, upset, friction: float) -> dict:
     (normal forces from the legs' stiffness, tangential at the sliding limit), ``stiffness``: the
     stiffness-weighted forces alone, ``optimal``: the least friction any distribution needs —
     over the planned runs, the share of sets where "needs more than ``friction``" equals "upset"."""
+    import jax
+
     out = {}
     for name, key in (("verdict", "run_mu_required_max"), ("stiffness", "run_mu_stiffness_max"),
                       ("optimal", "run_mu_optimal_max")):
+        if name == "optimal" and not jax.config.jax_enable_x64:  # its cone programme needs float64
+            out[name] = {"agreement": float("nan"), "skipped": "needs float64 (jax_enable_x64)"}
+            continue
         slides = np.array([r[key] > friction for r in rows])
         out[name] = {"agreement": float((slides == upset).mean()),
                      "predicted_slide_upset": int((slides & upset).sum()),

@@ -228,3 +228,18 @@ def test_no_traceback_escapes_in_a_fresh_process(tmp_path):
                            text=True)
         assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
         assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+@pytest.mark.parametrize("cmd", [["simulate", "--gait", "3c"], ["replay", "run.npz"]])
+def test_currents_beyond_the_load_model_refused(capsys, tmp_path, cmd):
+    """``--current 100,90`` is refused before anything runs, as is a sweep axis beyond 5 m/s."""
+    rc, _, err = _main(capsys, *cmd, "--current", "100,90", "--out", str(tmp_path / "r"))
+    assert rc == 2 and "--current speed = 100.0: expected at most 5.0 m/s" in _one_line(err), err
+
+
+def test_sweep_current_beyond_the_load_model_refused():
+    from crabgait_jax.io.config import ConfigError
+    from crabgait_jax.sweep import parse_sweep_config
+
+    with pytest.raises(ConfigError, match=r"current_speed must be <= 5.0 m/s"):
+        parse_sweep_config({"gaits": ["3c"], "fixed": {"current_speed": 12.0}})

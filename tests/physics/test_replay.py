@@ -275,7 +275,8 @@ def test_validate_cli(tmp_path, capsys):
     # the static verdicts re-evaluated by the sweep's own executable, found in the cache
     assert len(kernels[0]) == 1 and kernels[1] == kernels[0], kernels
     v = json.loads((out / "validation.json").read_text())
-    assert v["n"] == 4 and sum(v["confusion"].values()) == 4
+    assert v["n"] == 4 and sum(v["confusion"].values()) == 4 - v["diverged_not_judged"]
+    assert sum(v["outcomes"].values()) == 4 and set(v["contact_models"]) == {"verdict", "stiffness", "optimal"}
     assert set(v["confusion"]) == {"feasible_stable", "feasible_upset", "infeasible_stable",
                                    "infeasible_upset"}
     assert sum(v["per_gait"]["3c"][k] for k in v["confusion"]) == 4
@@ -319,3 +320,49 @@ def test_bad_dynamics_tables_are_one_line(table, key, value, needle):
     bare = {k: v for k, v in raw.items() if k not in ("contact", "servo")}
     robot_from_dict(bare, "bare.toml")
     assert dynamics_from_dict(bare) == Dynamics() == load_dynamics("cr200")
+
+
+def test_a_replay_that_is_not_physics_is_no_verdict(robot, model, walk_3c, tmp_path, capsys):
+    """The issue's new-user robot — servos of kp 1e8 on rotors of no armature at a 20 ms step,
+    each field within its range — cannot be integrated: refused before it runs, in one line
+    naming the fields (``crabgait replay`` exits 2); the shipped servos are well inside the bound.
+    A replay whose records are not finite, or whose feet carry fifty times the weight, is
+    ``diverged`` — never stable, never upset — and the outcomes follow their thresholds."""
+    import dataclasses as dc
+
+    from crabgait_jax.io.config import ConfigError, config_dir
+    from crabgait_jax.physics.replay import SERVO_STEP_MAX, _verdicts
+    from crabgait_jax.replay import outcome
+
+    assert model.servo_step.max() < SERVO_STEP_MAX
+    wild = dc.replace(load_dynamics("cr200"), kp=(1e8,) * 4, timestep=0.02, armature=(0.0,) * 4)
+    with pytest.raises(ConfigError, match=r"servo.kp, servo.armature, servo.timestep = 1e\+08, 0, 0.02"):
+        ReplayModel(robot, wild)
+    text = (config_dir() / "robot" / "cr200.toml").read_text()
+    text = text.replace("kp = [40000.0, 60000.0, 40000.0, 8000.0]", "kp = [1e8, 1e8, 1e8, 1e8]")
+    text = text.replace("armature = [2.0, 2.0, 2.0, 0.5]", "armature = [0.0, 0.0, 0.0, 0.0]")
+    text = text.replace("timestep = 0.002", "timestep = 0.02")
+    (tmp_path / "wild.toml").write_text(text)
+    save_run_npz(tmp_path / "run.npz", robot, walk_3c, {"robot": "cr200"})
+    capsys.readouterr()
+    rc = main(["replay", str(tmp_path / "run.npz"), "--robot", str(tmp_path / "wild.toml"), "--backend", "mujoco",
+               "--out", str(tmp_path / "rep")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "wild.toml: servo.kp, servo.armature, servo.timestep" in err[0], err
+    # records that are not physics
+    plan = plan_from_run(walk_3c.arrays)
+    n = int(np.ceil((0.5 + plan.duration) / (model.dt * 5))) + 1
+    qpos = np.tile(model.initial_qpos(plan), (n, 1))
+    touch = np.full((n, 6), 1000.0)
+    calm = _verdicts(model, plan, qpos, touch, 0.5, 5, math.radians(30))
+    assert not calm["diverged"] and outcome(calm) in ("stable", "lagged", "slipped")
+    bad = qpos.copy()
+    bad[n // 2:, 0] = np.nan
+    assert _verdicts(model, plan, bad, touch, 0.5, 5, math.radians(30))["diverged"]
+    heavy = touch.copy()
+    heavy[n // 2] = 1e8
+    v = _verdicts(model, plan, qpos, heavy, 0.5, 5, math.radians(30))
+    assert v["diverged"] and outcome(v) == "diverged"
+    base = {"diverged": False, "tipped": False, "slip_max": 0.0, "body_error_max": 0.0, "attitude_error_max": 0.0}
+    assert outcome(base) == "stable" and outcome({**base, "slip_max": 0.06}) == "slipped"
+    assert outcome({**base, "body_error_max": 0.3}) == "lagged" and outcome({**base, "tipped": True}) == "tipped"

@@ -5,7 +5,7 @@ body) in a head-on current of 0, 0.5, 1.0, 1.5 and 2.0 m/s — the static verdic
 each (beyond 1 m/s some sets fail a margin, not only a joint-speed limit).
 A set is upset when it tips, a standing foot slips more than 5 cm, or it cannot follow the plan
 (body 25 cm or 10° off it); a diverged replay is counted apart. Each current also says how well
-"friction needed > [contact].friction" predicts the upsets, per contact model: the verdict's,
+"friction needed > [contact].friction" predicts which sets slid, per contact model: the verdict's,
 the stiffness-weighted forces' own, and the least any distribution needs.
 
 Prints the confusion table per current, the upset reasons, and the margins where the static
@@ -52,7 +52,7 @@ for speed in speeds:
     print(f"  static infeasible   {c['infeasible_stable']:>18}   {c['infeasible_upset']:>5}")
     print(f"  agreement {100 * summary['agreement']:.0f} %; upset: {summary['upset_reasons']['tipped']} tipped, "
           f"{summary['upset_reasons']['slipped_only']} slipped only; outcomes {summary['outcomes']}")
-    print("  'friction needed > [contact].friction' against 'upset', per contact model: " + ", ".join(
+    print("  'friction needed > [contact].friction' against 'a foot slid', per contact model: " + ", ".join(
         f"{k} {100 * v['agreement']:.1f} %" for k, v in summary["contact_models"].items()))
     for gname, g in summary["per_gait"].items():
         print(f"    {gname}: feasible {g['feasible_stable']} stable / {g['feasible_upset']} upset; "

@@ -280,8 +280,8 @@ def _per_sample_loop(robot, schedule, spp: int, x: dict, sets: int):
 def _bench_without_contact(robot, schedule, spp, blocks, repeats, out) -> dict:
     """The same sets through the same per-gait kernel without the contact verdict (``verdict =
     "margins"``, neither ``mu_required_max`` nor ``torque_ratio_max`` returned: XLA drops their
-    computation): its time of the sets (``seconds``), its compile time, and whether every other
-    metric is the kernel's own."""
+    computation): its time of the sets (``seconds``), its compile time, and the largest relative
+    difference of every other metric from the kernel's own."""
     import jax
 
     from ..engine.kernel import RESULT_METRICS, KernelSpec, make_kernel
@@ -293,9 +293,15 @@ def _bench_without_contact(robot, schedule, spp, blocks, repeats, out) -> dict:
     compile_s = time.perf_counter() - t0
     t = _median_time(lambda: jax.block_until_ready([kern(blk) for blk in blocks]), repeats)
     res = [kern(blk) for blk in blocks]
-    same = all(np.array_equal(np.concatenate([np.asarray(r[k]) for r in res]), np.asarray(out[k]))
-               for k in metrics if k != "feasible")
-    return {"seconds": t, "compile_s": compile_s, "other_metrics_identical": bool(same)}
+    diff = 0.0  # the same arithmetic, fused otherwise: float32 rounding apart
+    for k in metrics:
+        if k == "feasible" or np.asarray(out[k]).dtype == bool:
+            continue
+        a = np.concatenate([np.asarray(r[k], np.float64) for r in res])
+        b = np.asarray(out[k], np.float64)
+        fin = np.isfinite(a) & np.isfinite(b)
+        diff = max(diff, float(np.max(np.abs(a[fin] - b[fin]) / np.maximum(np.abs(b[fin]), 1.0), initial=0.0)))
+    return {"seconds": t, "compile_s": compile_s, "other_metrics_max_rel_difference": diff}
 
 
 def _bench_shared(robot, schedule, spp, blocks, repeats, per_gait_out) -> dict:

@@ -5,7 +5,8 @@ A planned run (``crabgait simulate``'s arrays: ``t``, ``q``, ``body_pose``, ``co
 (:func:`crabgait_jax.model.mjcf.to_mjcf` with its ``[contact]`` and ``[servo]`` tables): the robot is
 placed on its planned start pose with the feet on the floor, settles for ``settle_s`` holding the
 first joint angles, then its position servos track the planned ``q(t)`` (interpolated linearly to
-every physics step) to the end of the run. Gravity is MuJoCo's; buoyancy and current drag
+every physics step, the targets moving no faster than the joints' speed limits) to the end of
+the run. Gravity is MuJoCo's; buoyancy and current drag
 (:mod:`crabgait_jax.model.hydro`, on the simulated pose and velocity relative to the water) are
 applied as external forces, recomputed every ``hold_steps`` physics steps and held in between
 (10 ms by default: the gait's motions take seconds).
@@ -25,10 +26,12 @@ Verdicts per world (each over its own run, the settling included for tipping):
 - ``diverged``: the integration is not physics — a non-finite state or contact force, feet
   carrying more than ``DIVERGED_LOAD`` (50) times the robot's weight, or the body more than
   ``DIVERGED_DISTANCE`` (10 m) off its plan: never stable, never upset;
+- ``target_lag_max`` [rad]: how far the servo targets fell behind the plan (they move no faster
+  than the joints' speed limits, ``qd_max``);
 - ``outcome``: ``"diverged"``, else ``"tipped"``, else ``"slipped"`` (``slip_max`` beyond
   ``SLIP_LIMIT``, 5 cm), else ``"lagged"`` (it could not follow the plan: the body beyond
-  ``LAG_DISTANCE``, 25 cm, or ``LAG_ANGLE``, 10°, off it), else ``"stable"``; *upset* is tipped,
-  slipped or lagged.
+  ``LAG_DISTANCE``, 25 cm, or ``LAG_ANGLE``, 10°, off it, or a servo target ``LAG_JOINT``, 5°,
+  behind it), else ``"stable"``; *upset* is tipped, slipped or lagged.
 
 Shapes: ``K`` plan samples, ``W`` worlds, ``N`` load updates (records) per world.
 """
@@ -58,6 +61,7 @@ TIP_ANGLE = math.radians(30.0)  # rad: roll or pitch beyond this is an upset
 SLIP_LIMIT = 0.05  # m: a standing foot drifting further does not hold (validate's verdict)
 LAG_DISTANCE = 0.25  # m: the body this far off its planned path could not follow the plan
 LAG_ANGLE = math.radians(10.0)  # rad: nor its attitude this far off the planned one
+LAG_JOINT = math.radians(5.0)  # rad: nor a servo target this far behind the plan (its speed limit)
 DIVERGED_LOAD = 50.0  # the feet carrying more than this many times the robot's weight: not physics
 DIVERGED_DISTANCE = 10.0  # m: nor the body this far off its plan
 OUTCOMES = ("stable", "slipped", "tipped", "lagged", "diverged")
@@ -192,15 +196,22 @@ class ReplayModel:
 
 def _ctrl_table(model: ReplayModel, plans: list[Plan], settle_s: float, n_steps: int):
     """Servo targets ``(W, n_steps, 24)`` at every physics step: the first sample's angles while
-    settling, then the plan interpolated linearly, held at its last sample after its end."""
+    settling, then the plan interpolated linearly, held at its last sample after its end — each
+    moving no faster than its joint's speed limit (``qd_max``: a plan that needs more arrives
+    late) — and how far each world's targets fall behind the plan, ``(W,)`` rad."""
     tau = np.arange(n_steps) * model.dt - settle_s
-    out = np.empty((len(plans), n_steps, NUM_LEGS * NUM_JOINTS))
+    want = np.empty((len(plans), n_steps, NUM_LEGS * NUM_JOINTS))
     for w, pl in enumerate(plans):
         tt = np.clip(tau, 0.0, pl.duration)
         qf = pl.q.reshape(len(pl.t), -1)
         for j in range(qf.shape[1]):
-            out[w, :, j] = np.interp(tt, pl.t, qf[:, j])
-    return out
+            want[w, :, j] = np.interp(tt, pl.t, qf[:, j])
+    step = np.asarray(model.robot.qd_max, np.float64).reshape(-1) * model.dt
+    out = np.empty_like(want)
+    out[:, 0] = want[:, 0]
+    for k in range(1, n_steps):  # rate-limited tracking of the interpolated plan
+        out[:, k] = out[:, k - 1] + np.clip(want[:, k] - out[:, k - 1], -step, step)
+    return out, np.abs(out - want).max(axis=(1, 2))
 
 
 def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log):
@@ -402,7 +413,8 @@ def outcome(v: dict, slip_limit: float = SLIP_LIMIT) -> str:
         return "tipped"
     if v["slip_max"] > slip_limit:
         return "slipped"
-    if v["body_error_max"] > LAG_DISTANCE or v["attitude_error_max"] > LAG_ANGLE:
+    if (v["body_error_max"] > LAG_DISTANCE or v["attitude_error_max"] > LAG_ANGLE
+            or v.get("target_lag_max", 0.0) > LAG_JOINT):
         return "lagged"
     return "stable"
 
@@ -427,7 +439,7 @@ def replay(model: ReplayModel, plans: list[Plan], backend: str = "auto", settle_
     hold = int(hold_steps)
     h = model.dt * hold
     n_chunks = int(math.ceil((settle_s + max(p.duration for p in plans)) / h)) + 1
-    ctrl = _ctrl_table(model, plans, settle_s, n_chunks * hold)
+    ctrl, lag = _ctrl_table(model, plans, settle_s, n_chunks * hold)
     qpos0 = np.stack([model.initial_qpos(p) for p in plans])
     speed = np.array([p.current_speed for p in plans])
     direction = np.array([p.current_direction for p in plans])
@@ -436,6 +448,7 @@ def replay(model: ReplayModel, plans: list[Plan], backend: str = "auto", settle_
     out = []
     for w, pl in enumerate(plans):
         v = _verdicts(model, pl, qpos[:, w], touch[:, w], settle_s, hold, tip_angle)
+        v["target_lag_max"] = np.float64(lag[w])
         v["outcome"] = outcome(v)
         v["backend"] = backend
         out.append(v)

@@ -108,8 +108,8 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         "unreachable_not_replayed": unreachable,
         "backend": dyn[0]["backend"], "slip_limit_m": slip_limit, "cycles": cycles, "seed": seed,
         "settle_s": settle_s,
-        "contact_models": _contact_models([r for r, dv in zip(rows, diverged) if not dv], upset[~diverged],
-                                          float(robot.friction)),
+        "contact_models": _contact_models([r for r, dv in zip(rows, diverged) if not dv],
+                                          (slip > slip_limit)[~diverged], float(robot.friction)),
         "current": None if current is None else {"speed": current[0], "direction_rad": current[1]},
         "sweep": str(sweep_dir), "sweep_file": cfg.file,
         "timing": {"plan_s": t_plan, "replay_s": t_replay, "simulated_s": sim_s,
@@ -171,11 +171,12 @@ def _plan_picks(cfg, robot, picks: list, current, cycles: int, log) -> list:
 _RUN_CONTACT = ("mu_required", "mu_optimal", "mu_stiffness", "torque_ratio")  # per sample in a planned run
 
 
-def _contact_models(rows: list, upset, friction: float) -> dict:
+def _contact_models(rows: list, slid, friction: float) -> dict:
     """Which contact-force model predicts the replay: per model — ``verdict``: the verdict's
     (normal forces from the legs' stiffness, tangential at the sliding limit), ``stiffness``: the
     stiffness-weighted forces alone, ``optimal``: the least friction any distribution needs —
-    over the planned runs, the share of sets where "needs more than ``friction``" equals "upset"."""
+    over the planned runs, the share of sets where "needs more than ``friction``" equals "a
+    standing foot slid beyond the slip limit" (``slid``; the diverged left out)."""
     import jax
 
     out = {}
@@ -185,11 +186,11 @@ def _contact_models(rows: list, upset, friction: float) -> dict:
             out[name] = {"agreement": float("nan"), "skipped": "needs float64 (jax_enable_x64)"}
             continue
         slides = np.array([r[key] > friction for r in rows])
-        out[name] = {"agreement": float((slides == upset).mean()),
-                     "predicted_slide_upset": int((slides & upset).sum()),
-                     "predicted_slide_stable": int((slides & ~upset).sum()),
-                     "predicted_hold_upset": int((~slides & upset).sum()),
-                     "predicted_hold_stable": int((~slides & ~upset).sum())}
+        out[name] = {"agreement": float((slides == slid).mean()),
+                     "predicted_slide_slid": int((slides & slid).sum()),
+                     "predicted_slide_held": int((slides & ~slid).sum()),
+                     "predicted_hold_slid": int((~slides & slid).sum()),
+                     "predicted_hold_held": int((~slides & ~slid).sum())}
     return out
 
 

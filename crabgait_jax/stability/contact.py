@@ -432,11 +432,12 @@ def sliding_friction_soa(x, y, c, F, T, iters: int = _IRLS):
     w_ = jnp.where(on, c, 0.0) / jnp.where(cs > 0.0, cs, 1.0)[None]
     cx, cy = jnp.sum(w_ * x, 0), jnp.sum(w_ * y, 0)  # the normal forces' centre
     px, py = x - cx[None], y - cy[None]
-    L = jnp.sqrt(jnp.sum(w_ * (px * px + py * py), 0)) + 1e-6  # their radius of gyration
+    L = jnp.sqrt(jnp.sum(w_ * (px * px + py * py), 0) + 1e-12)  # their radius of gyration
     X, Y = px / L[None], py / L[None]
     scale = jnp.where(cs > 0.0, cs, 1.0)
     w = [F[0] / scale, F[1] / scale, (T - (cx * F[1] - cy * F[0])) / (L * scale)]  # about the centre
-    load = jnp.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    load2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+    load = jnp.where(load2 > 0.0, jnp.sqrt(jnp.where(load2 > 0.0, load2, 1.0)), 0.0)  # (a NaN-free gradient at 0)
     w = [wi / jnp.where(load > 0.0, load, 1.0) for wi in w]
 
     def norms(d, X, Y):  # |A_i d| = |(v_x − ω Y_i, v_y + ω X_i)|, (6, *batch)

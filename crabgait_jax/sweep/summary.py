@@ -59,6 +59,10 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
     a time (``metrics``: ``{gait: {metric: (M,)}}`` already read from it, as the sweep has them
     for results.npz). ``workers``: a :class:`crabgait_jax.viz.plot_worker.PlotWorkers` to draw them
     on (the maps split between its processes, the front with the first share), else drawn here."""
+    if friction is None:  # the robot's own
+        from ..model.dynamics import load_dynamics
+
+        friction = load_dynamics(cfg.robot).friction
     hm = out / "heatmaps"
     jobs = []
     hm.mkdir(exist_ok=True)
@@ -96,7 +100,7 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
                         + ", infeasible grey", mask=okz, zlabel=f"{mname} [{METRIC_INFO[mname][0]}]", cmap="RdYlGn"))
                 reach = np.asarray(m["reachable"], bool).reshape(shape)
                 for mname, level in zip(_CONTACT_MAPS, (friction, 1.0)):
-                    if mname not in m or level is None:
+                    if mname not in m:
                         continue
                     v = np.where(reach, np.asarray(m[mname], np.float64).reshape(shape), np.inf)
                     best = np.min(v, axis=other) if other else v

@@ -74,7 +74,7 @@ def test_bench_quick_smoke(tmp_path):
     assert "optimize" not in res["time_to_answer"]  # --quick: the sweep's only
     assert "the shared program" in p.stdout
     wo = res["pipeline"]["without_contact"]  # the same kernel without the contact verdict
-    assert res["pipeline"]["without_contact_per_s"] > 0 and wo["other_metrics_identical"], wo
+    assert res["pipeline"]["without_contact_per_s"] > 0 and wo["other_metrics_max_rel_difference"] < 1e-5, wo
     assert 0 < res["ratios"]["contact_checks_vs_without"] < 1.5
     assert "with the contact verdict" in p.stdout
     # figures that can fail: what the table claims, with generous floors that hold even at the

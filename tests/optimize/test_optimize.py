@@ -167,6 +167,8 @@ def test_same_seed_same_result(smoke):
 
 @pytest.mark.slow
 def test_check_grads_on_objective():
+    """Forward-mode derivatives of the penalised loss (the smoke config: the margins' constraints;
+    the contact verdict's derivatives: tests/stability/test_contact.py)."""
     cfg = parse_optimize_config(copy.deepcopy(RAW), "smoke.toml")
     prob = Problem(cfg, load_robot("cr200"), get_schedule("3c"))
 
@@ -325,3 +327,30 @@ def test_without_matplotlib_the_results_are_written_and_the_plot_is_skipped(tmp_
     assert (tmp_path / "o" / "best.json").is_file() and (tmp_path / "o" / "history.npz").is_file()
     assert (tmp_path / "o" / "best_3c.npz").is_file() and not (tmp_path / "o" / "convergence.png").exists()
     assert "convergence.png" not in out
+
+
+def test_contact_verdict_constraints():
+    """Under ``verdict = "contact"`` the problem reads the friction and torque ratios: their smooth
+    maxima are penalties (0 within the robot's friction and the torque limits, growing past them)
+    and their hard maxima part of the verdict; ``verdict = "margins"`` reads neither."""
+    cfg = parse_optimize_config({**copy.deepcopy(RAW), "verdict": "contact"}, "smoke.toml")
+    prob = Problem(cfg, load_robot("cr200"), get_schedule("3c"))
+    assert {"mu_required_max", "torque_ratio_max", "mu_required_soft", "torque_ratio_soft"} <= set(prob.metric_names)
+    plain = Problem(parse_optimize_config(copy.deepcopy(RAW), "smoke.toml"), load_robot("cr200"), get_schedule("3c"))
+    assert not {"mu_required_max", "torque_ratio_max"} & set(plain.metric_names)
+    m = {"speed": np.array([0.1, 0.1]), "ssm_soft": np.array([0.2, 0.2]), "ssm_min": np.array([0.2, 0.2]),
+         "joint_speed_ratio_soft": np.array([0.5, 0.5]), "limit_violation_soft": np.zeros(2),
+         "ik_residual_soft": np.zeros(2), "mu_required_soft": np.array([0.3, 0.9]),
+         "torque_ratio_soft": np.array([0.5, 1.3])}
+    _, viol = prob.terms(m, xp=np)
+    _, viol0 = plain.terms(m, xp=np)
+    assert viol.shape[0] == viol0.shape[0] + 2
+    extra = viol[3:5]  # after the joint-speed, limit and IK penalties
+    np.testing.assert_allclose(extra[:, 0], 0.0)
+    np.testing.assert_allclose(extra[:, 1], [(0.9 - 0.6) / 0.06, (1.3 - 1.0) / 0.1], rtol=1e-6)
+    hard = {"reachable": True, "within_limits": True, "joint_speed_ratio": 0.5, "ik_residual_max": 0.0,
+            "ssm_min": 0.2, "ssm_fluid_min": 0.2, "speed": 0.1, "torque_ratio_max": 0.5}
+    assert prob.verdict({**hard, "mu_required_max": 0.5})["feasible"]
+    v = prob.verdict({**hard, "mu_required_max": float("inf")})
+    assert not v["feasible"] and v["slack"]["friction"] < 0 and np.isfinite(v["violation"])
+    assert plain.verdict({**hard, "mu_required_max": float("inf")})["feasible"]

@@ -72,7 +72,8 @@ def test_chunk_sizes_give_identical_results(tmp_path):
         assert k in s
     assert (tmp_path / "a" / "pareto.png").stat().st_size > 1000
     heat = sorted(p.name for p in (tmp_path / "a" / "heatmaps").glob("*.png"))
-    assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 10
+    assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 14  # 5 margins + 2 contact maps, x 2 gaits
+    assert "3c_mu_required_max_stride_vs_body_height.png" in heat
     # the shared program fills its calls with the sub-batches of both gaits (chunk_size 7: 5d's
     # and 3c's in the same calls); each gait's sets through the program alone give the same bits
     _assert_each_gait_alone(parse_sweep_config(_cfg(chunk_size=7)), r)
@@ -142,7 +143,7 @@ def test_plot_workers_draw_the_files_this_process_would(tmp_path):
         (tmp_path / "dead" / "heatmaps").mkdir(parents=True)
         write_plots(cfg, store, tmp_path / "dead", dead)
     files = sorted(p.relative_to(tmp_path / "here") for p in (tmp_path / "here").rglob("*.png"))
-    assert len(files) == 5 + 1
+    assert len(files) == 5 + 2 + 1  # the margins, the contact verdict's two maps, the front
     for f in files:
         want = (tmp_path / "here" / f).read_bytes()
         assert (tmp_path / "w" / f).read_bytes() == want and (tmp_path / "dead" / f).read_bytes() == want, f
@@ -208,9 +209,10 @@ def test_shared_and_per_gait_programs_give_the_same_sweep(tmp_path):
     big = parse_sweep_config({**_cfg(), "sampling": "random", "num_samples": SHARED_MAX_SETS + 1,
                               "axes": {"stride": {"start": 0.1, "stop": 0.9}}})
     assert big.program == "per_gait"
-    # the per-gait hash is the one this config had before the shared program existed (the value
-    # computed by that version): older sweeps stay resumable with kernel = "per_gait"
-    assert config_hash(per, "robot", _schedules(per)) == "bed98d2f9e0378621fd8"
+    # the per-gait hash does not depend on the program (it was the one this config had before the
+    # shared program existed, until the contact verdict — its verdict key and its two metrics —
+    # changed what every sweep computes: folders from before are recomputed, never resumed)
+    assert config_hash(per, "robot", _schedules(per)) == "fb123651d020ff25b514"
 
 
 @pytest.mark.slow

@@ -84,20 +84,23 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
                 ax_i = cfg.axes.index(grid_axes[i])
                 ax_j = cfg.axes.index(grid_axes[j])
                 other = tuple(k for k in range(len(shape)) if k not in (ax_i, ax_j))
-                for mname in margins:
-                    v = np.asarray(m[mname]).reshape(shape)
-                    vm = np.where(feas, v, -np.inf)
-                    best = np.max(vm, axis=other) if other else vm
-                    ok = np.isfinite(best)
-                    z = np.where(ok, best, np.max(v, axis=other) if other else v)
-                    z = np.moveaxis(z, 0, 1) if ax_i < ax_j else z  # rows: axis j, cols: axis i
+                def job(mname, best, ok, title, **kw):  # one map: rows axis j, columns axis i
+                    z = np.moveaxis(best, 0, 1) if ax_i < ax_j else best
                     okz = np.moveaxis(ok, 0, 1) if ax_i < ax_j else ok
                     jobs.append(dict(
                         path=hm / f"{g}_{mname}_{grid_axes[i].name}_vs_{grid_axes[j].name}.png",
                         x=np.asarray(grid_axes[i].values), y=np.asarray(grid_axes[j].values), z=z,
                         xlabel=axis_label(grid_axes[i].name), ylabel=axis_label(grid_axes[j].name),
-                        title=f"{g}: {mname}" + (" (best over other axes)" if other else "")
-                        + ", infeasible grey", mask=okz, zlabel=f"{mname} [{METRIC_INFO[mname][0]}]", cmap="RdYlGn"))
+                        title=title, mask=okz, zlabel=f"{mname} [{METRIC_INFO[mname][0]}]", **kw))
+
+                for mname in margins:
+                    v = np.asarray(m[mname]).reshape(shape)
+                    vm = np.where(feas, v, -np.inf)
+                    best = np.max(vm, axis=other) if other else vm
+                    ok = np.isfinite(best)
+                    job(mname, np.where(ok, best, np.max(v, axis=other) if other else v), ok,
+                        f"{g}: {mname}" + (" (best over other axes)" if other else "") + ", infeasible grey",
+                        cmap="RdYlGn")
                 reach = np.asarray(m["reachable"], bool).reshape(shape)
                 for mname, level in zip(_CONTACT_MAPS, (friction, 1.0)):
                     if mname not in m:
@@ -105,17 +108,10 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
                     v = np.where(reach, np.asarray(m[mname], np.float64).reshape(shape), np.inf)
                     best = np.min(v, axis=other) if other else v
                     ok = np.isfinite(best)
-                    z = np.where(ok, best, np.nan)
-                    z = np.moveaxis(z, 0, 1) if ax_i < ax_j else z
-                    okz = np.moveaxis(ok, 0, 1) if ax_i < ax_j else ok
-                    jobs.append(dict(
-                        path=hm / f"{g}_{mname}_{grid_axes[i].name}_vs_{grid_axes[j].name}.png",
-                        x=np.asarray(grid_axes[i].values), y=np.asarray(grid_axes[j].values), z=z,
-                        xlabel=axis_label(grid_axes[i].name), ylabel=axis_label(grid_axes[j].name),
-                        title=f"{g}: {mname}" + (" (least over other axes)" if other else "")
-                        + f", limit {level:.3g} red, unreachable or tipping grey", mask=okz,
-                        zlabel=f"{mname} [{METRIC_INFO[mname][0]}]", cmap="RdYlGn_r", level=level,
-                        clim=(0.0, 2.0 * level)))  # the limit in the middle of the scale
+                    job(mname, np.where(ok, best, np.nan), ok,
+                        f"{g}: {mname}" + (" (least over other axes)" if other else "")
+                        + f", limit {level:.3g} red, unreachable or tipping grey",
+                        cmap="RdYlGn_r", level=level, clim=(0.0, 2.0 * level))  # the limit mid-scale
     front = ("pareto", (out / "pareto.png", groups), {"title": "Feasible sets: speed vs fluid stability margin"})
     if workers is not None and workers.procs:
         # contiguous shares, one per worker (each renders a grid's shared frame once); the front

@@ -482,16 +482,23 @@ def sliding_friction_soa(x, y, c, F, T, iters: int = _IRLS):
     start = (jnp.zeros((), jnp.int32), d0, ratio(d0, geo), d0, jnp.ones(cs.shape, bool))
     d_best = jax.lax.stop_gradient(jax.lax.while_loop(more, body, start)[3])
     best = ratio(d_best, (X, Y, w_, w))
-    # the twists about each standing foot (where the reweighting converges slowly): the yaw
-    # moment about foot j over Σ_i c_i |r_i − r_j|
+    best = jnp.maximum(best, _foot_twists(X, Y, w_, w, on))
+    mu = best * load
+    return jnp.where(cs > 0.0, jnp.where(load > 0.0, mu, 0.0), jnp.inf)
+
+
+def _foot_twists(X, Y, c, w, on):
+    """The best ratio of :func:`sliding_friction_soa`'s twists about each standing foot (where
+    its reweighting converges slowly): the yaw moment about foot ``j`` over ``Σ_i c_i |r_i − r_j|``
+    (normalised units: ``X, Y, c (6, *batch)``, the load ``w`` 3 of ``(*batch)``; 0 where none)."""
+    best = jnp.zeros_like(w[0])
     for j in range(X.shape[0]):
         dx, dy = X - X[j][None], Y - Y[j][None]
         d2 = dx * dx + dy * dy
-        dist = jnp.sum(w_ * jnp.where(d2 > 0.0, jnp.sqrt(jnp.where(d2 > 0.0, d2, 1.0)), 0.0), 0)
+        dist = jnp.sum(c * jnp.where(d2 > 0.0, jnp.sqrt(jnp.where(d2 > 0.0, d2, 1.0)), 0.0), 0)
         moment = jnp.abs(w[0] * Y[j] - w[1] * X[j] + w[2])
         best = jnp.where(on[j] & (dist > 0.0), jnp.maximum(best, moment / jnp.where(dist > 0.0, dist, 1.0)), best)
-    mu = best * load
-    return jnp.where(cs > 0.0, jnp.where(load > 0.0, mu, 0.0), jnp.inf)
+    return best
 
 
 def contact_ratios_soa(f, used, balanced, J, normal, torque_limits):

@@ -109,8 +109,9 @@ def _ratios(res: dict) -> dict:
         "fk_vs_mujoco_c": res["fk"]["crabgait_per_s"] / res["fk"]["mujoco_c_per_s"],
         "fk_vs_numpy": res["fk"]["crabgait_per_s"] / res["fk"]["numpy_per_s"],
         "ik_vs_generic_lm": res["ik"]["crabgait_per_s"] / res["ik"]["generic_lm_per_s"],
-        "pipeline_vs_numpy": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["numpy_per_s"],
-        "pipeline_vs_loop": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["loop_per_s"],
+        # like for like: the NumPy reference and the loop compute the margins, not the contact verdict
+        "pipeline_vs_numpy": res["pipeline"]["without_contact_per_s"] / res["pipeline"]["numpy_per_s"],
+        "pipeline_vs_loop": res["pipeline"]["without_contact_per_s"] / res["pipeline"]["loop_per_s"],
         "contact_checks_vs_without": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["without_contact_per_s"],
         "two_vs_one_device": res["devices"]["one_device_s"] / max(res["devices"]["two_devices_s"], 1e-9),
         "two_vs_one_device_one_core_each": (res["devices"]["per_core"] or {}).get("speedup", float("nan")),
@@ -163,7 +164,7 @@ def format_table(res: dict) -> str:
         f"{100 * ik['verdicts']['reachable_targets']['solved_within_limits']:.3f} % solved within limits, "
         f"{ik['verdicts']['reachable_targets']['false_reachable']} false 'reachable' | "
         f"10 m away: {100 * (1 - ik['verdicts']['far_targets']['flagged_reachable']):.1f} % flagged | |",
-        f"| pipeline (robot-samples/s) | {pl['crabgait_per_s']:.3g} | NumPy {pl['numpy_per_s']:.3g} | "
+        f"| pipeline, margins only as the references (robot-samples/s) | {pl['without_contact_per_s']:.3g} | NumPy {pl['numpy_per_s']:.3g} | "
         f"{r['pipeline_vs_numpy']:.1f} x |",
         f"| pipeline | | per-sample loop {pl['loop_per_s']:.3g} | {r['pipeline_vs_loop']:.0f} x |",
         f"| pipeline, the shared program ({pl['gait']} padded to {pl['shared']['samples_padded_to']} samples; "

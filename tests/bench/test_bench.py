@@ -127,11 +127,11 @@ def test_the_table_prints_every_row_with_its_ratio():
         "scaling": [{"n": 1000, "run_s": 0.02, "peak_rss_mb": 500.0}],
     }
     res["ratios"] = _ratios(res)
-    assert res["ratios"]["pipeline_vs_numpy"] == 200.0 and res["ratios"]["fk_vs_mjx"] == 20.0
+    assert res["ratios"]["pipeline_vs_numpy"] == 2e6 / 6e3 and res["ratios"]["fk_vs_mjx"] == 20.0
     table = format_table(res)
     lines = table.splitlines()
     assert lines[0] == "| what | crabgait_jax | other | ratio |"
-    assert "| pipeline (robot-samples/s) | 1.2e+06 | NumPy 6e+03 | 200.0 x |" in lines
+    assert "| pipeline, margins only as the references (robot-samples/s) | 2e+06 | NumPy 6e+03 | 333.3 x |" in lines
     assert "| FK (robot-samples/s) | 8e+06 | MJX 4e+05 | 20.0 x |" in lines
     assert "| 2 vs 1 forced host devices | 3.20 s | 4.00 s | 1.25 x |" in lines
     assert ("| pipeline with the contact verdict (friction, torques) | 1.2e+06 | without 2e+06 | 0.60 x |"

@@ -23,11 +23,13 @@ run: $(STAMP)
 
 # `make test` runs the fast tier: unit tests and in-process integration tests (the README's test
 # command); `make test-slow` the slow tier: end-to-end runs in fresh interpreters (the CLI, whole
-# sweeps, replays, several processes); `make test TIER=all` both in one session (what .ci/run
-# runs: the tiers then share their compiled programs)
+# sweeps, replays, several processes); `make test TIER=ci` both but the slow tier's heavy runs
+# (the benchmark, several processes and devices, MJX, every program variant: what .ci/run runs,
+# in one session, where the tiers share their compiled programs); `make test TIER=all` everything
 TIER ?= fast
 MARK_fast := -m "not slow"
 MARK_slow := -m slow
+MARK_ci := -m "not heavy"
 MARK_all :=
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist worksteal --durations=15 $(MARK_$(TIER))

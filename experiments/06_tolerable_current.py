@@ -1,8 +1,10 @@
 """The paper's question, quantified: how strong a head-on current can CR200 walk in (4c, 0.3 m
 stride, T = 2 s) before a fluid stability margin reaches 0 — as a function of body height
-(crouching) and pitch (leaning into the current)? Judged twice: by ``ssm_fluid_min`` (the
-support-polygon margin of the net load line) and by ``nesm_fluid_min`` (the energy margin of the
-weight, buoyancy and drags, each acting where it acts), on the complete, limit-aware IK."""
+(crouching) and pitch (leaning into the current)? Judged by tipping — ``ssm_fluid_min`` (the
+support-polygon margin of the net load line) and ``nesm_fluid_min`` (the energy margin of the
+weight, buoyancy and drags, each acting where it acts) — and by the contact verdict's
+``feasible``, which adds sliding (``mu_required_max`` within ``[contact].friction``), the joint
+torques and the servos' lag; on the complete, limit-aware IK."""
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -25,6 +27,8 @@ shape = (len(speeds), len(heights), len(pitches))
 with np.load(out / "sweep" / "results.npz") as z:
     walkable = (z["reachable"] & z["within_limits"]).reshape(shape)
     margins = {k: z[f"{k}_min"].reshape(shape) for k in ("ssm_fluid", "nesm_fluid")}
+    feasible = z["feasible"].reshape(shape)  # the contact verdict (the sweep config's default)
+    holds = (z["mu_required_max"] <= 0.6).reshape(shape)  # cr200's [contact].friction
     reach_share = z["reachable"].mean()
 
 
@@ -35,10 +39,12 @@ def tolerable(ok):
     return np.where(prefix[0], v, np.nan)
 
 
-tol = {k: tolerable(walkable & (m > 0)) for k, m in margins.items()}
+tol = {f"{k}_min > 0": tolerable(walkable & (m > 0)) for k, m in margins.items()}
+tol["mu_required_max <= 0.6"] = tolerable(walkable & holds)
+tol["feasible (contact verdict)"] = tolerable(feasible)
 print(f"reachable within limits (complete IK): {100 * reach_share:.1f} % of {walkable.size} sets")
 for k, t in tol.items():
-    print(f"\ntolerable head-on current [m/s] by {k}_min > 0 "
+    print(f"\ntolerable head-on current [m/s] by {k} "
           "(rows: body height [m], columns: pitch [deg], + = nose down)")
     print("height  " + "  ".join(f"{p:>5.0f}" for p in pitches))
     for i, h in enumerate(heights):
@@ -47,17 +53,18 @@ for k, t in tol.items():
     base = t[heights.index(0.6), pitches.index(0.0)]
     print(f"{k}: upright at 0.6 m: {base:.2f} m/s; best: {np.nanmax(t):.2f} m/s at body height "
           f"{heights[best[0]]} m, pitch {pitches[best[1]]} deg")
-fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+fig, axes = plt.subplots(1, len(tol), figsize=(5.5 * len(tol), 4.5), sharey=True)
 vmax = max(np.nanmax(t) for t in tol.values())
 for ax, (k, t) in zip(axes, tol.items()):
     m = ax.pcolormesh(pitches, heights, np.ma.masked_invalid(t), shading="nearest", cmap="viridis",
                       vmin=0.0, vmax=vmax)
     ax.set_xlabel("pitch [deg] (+ nose down, into the current)")
-    ax.set_title(f"4c, head-on current: speed where {k}_min reaches 0", fontsize=9)
+    ax.set_title(f"4c, head-on current: the most by {k}", fontsize=9)
 axes[0].set_ylabel("body height [m]")
 fig.colorbar(m, ax=axes, label="tolerable current [m/s]")
 fig.savefig(out / "tolerable_current.png", dpi=110)
-np.savez(out / "tolerable_current.npz", tolerable=tol["ssm_fluid"], tolerable_nesm_fluid=tol["nesm_fluid"],
-         body_height=heights, pitch_deg=pitches, margin_still=margins["ssm_fluid"][0],
+np.savez(out / "tolerable_current.npz", tolerable=tol["ssm_fluid_min > 0"],
+         tolerable_nesm_fluid=tol["nesm_fluid_min > 0"], tolerable_friction=tol["mu_required_max <= 0.6"],
+         tolerable_contact=tol["feasible (contact verdict)"], body_height=heights, pitch_deg=pitches, margin_still=margins["ssm_fluid"][0],
          nesm_fluid_still=margins["nesm_fluid"][0])
 print(f"wrote {out / 'tolerable_current.png'}")

@@ -4,10 +4,13 @@ under ssm_fluid_min >= 0.35 m (a floor the current can make binding); we print t
 surge it chose — the paper's crouch-and-lean-into-the-current strategy, found by gradient. Run
 twice: under the ``ssm_fluid`` floor and under the same floor on ``nesm_fluid`` (the energy margin
 of the weight, buoyancy and drags), both on the complete, limit-aware IK; each row prints both
-margins of the optimum."""
+margins of the optimum, and the contact verdict's ratios (the optimiser's default verdict: the
+feet must hold on ``[contact].friction``, the joints within their torque limits, the servo targets
+within 5° of the plan)."""
 
 import copy
 import json
+import math
 import sys
 
 from _common import out_dir
@@ -27,7 +30,7 @@ base = {
 # best margins (3c: ssm_fluid_min 0.384 m, nesm_fluid_min 0.178 m)
 FLOORS = {"ssm_fluid": 0.35, "nesm_fluid": 0.15}
 print("margin      current [m/s]  gait  speed [m/s]  body height [m]  pitch [deg]  surge [m]  "
-      "ssm_fluid_min [m]  nesm_fluid_min [m]")
+      "ssm_fluid_min [m]  nesm_fluid_min [m]  mu_required  torque_ratio  lag [deg]")
 rows = []
 MARGINS = sys.argv[1:] or ["ssm_fluid", "nesm_fluid"]  # e.g. `python 09_current_strategy.py nesm_fluid`
 for margin, v in [(mg, v) for mg in MARGINS for v in (0.0, 0.5, 1.0, 1.5)]:
@@ -40,7 +43,8 @@ for margin, v in [(mg, v) for mg in MARGINS for v in (0.0, 0.5, 1.0, 1.5)]:
     for g in cfg.gaits:
         r = optimize_gait(cfg, g)
         rows.append({"margin": margin, "current_speed": v, "gait": g, "feasible": r["feasible"], "speed": r["speed"],
-                     "params": r["params"], "margins_hard_min": r["margins_hard_min"], "wall_s": r["wall_s"]})
+                     "params": r["params"], "margins_hard_min": r["margins_hard_min"], "contact": r["contact"],
+                     "wall_s": r["wall_s"]})
         if r["feasible"] and (best is None or r["speed"] > best["speed"]):
             best = r
     if best is None:
@@ -49,7 +53,8 @@ for margin, v in [(mg, v) for mg in MARGINS for v in (0.0, 0.5, 1.0, 1.5)]:
     p = best["params"]
     print(f"{margin:<10}  {v:>13.1f}  {best['gait']:>4}  {best['speed']:>11.4f}  {p['body_height']:>15.3f}  "
           f"{p['pitch_deg']:>11.2f}  {p['surge']:>9.3f}  {best['margins_hard_min']['ssm_fluid']:>17.3f}  "
-          f"{best['margins_hard_min']['nesm_fluid']:>18.3f}")
+          f"{best['margins_hard_min']['nesm_fluid']:>18.3f}  {best['contact']['mu_required_max']:>11.3f}  "
+          f"{best['contact']['torque_ratio_max']:>12.3f}  {math.degrees(best['contact']['joint_lag_max']):>9.2f}")
 name = "summary.json" if sys.argv[1:] == [] else f"summary_{'_'.join(MARGINS)}.json"
 (out / name).write_text(json.dumps(rows, indent=2))
 print(f"wrote {out / name} (every gait at every current)")

@@ -279,15 +279,15 @@ def _per_sample_loop(robot, schedule, spp: int, x: dict, sets: int):
 
 def _bench_without_contact(robot, schedule, spp, blocks, repeats, out) -> dict:
     """The same sets through the same per-gait kernel without the contact verdict (``verdict =
-    "margins"``, neither ``mu_required_max`` nor ``torque_ratio_max`` returned: XLA drops their
-    computation): its time of the sets (``seconds``), its compile time, and the largest relative
+    "margins"``, none of ``mu_required_max``, ``torque_ratio_max``, ``joint_lag_max`` returned: XLA
+    drops their computation): its time of the sets (``seconds``), its compile time, and the largest relative
     difference of every other metric from the kernel's own."""
     import jax
 
     from ..engine.kernel import RESULT_METRICS, KernelSpec, make_kernel
 
     spec = KernelSpec(spp, 0.01, "float32", verdict="margins")
-    metrics = tuple(k for k in RESULT_METRICS if k not in ("mu_required_max", "torque_ratio_max"))
+    metrics = tuple(k for k in RESULT_METRICS if k not in ("mu_required_max", "torque_ratio_max", "joint_lag_max"))
     t0 = time.perf_counter()
     kern = make_kernel(robot, schedule, spec, use_store=False, metrics=metrics).lower(blocks[0]).compile()
     compile_s = time.perf_counter() - t0

@@ -122,6 +122,9 @@ def cmd_validate(args) -> int:
     cm = summary["contact_models"]
     print("friction needed > [contact].friction against the replay: " + ", ".join(
         f"{k} {100 * v['agreement']:.1f} %" for k, v in cm.items()))
+    sl = summary["servo_lag"]
+    print(f"servo lag beyond 5 deg, the kernel's against the replay's: {100 * sl['agreement']:.1f} % alike "
+          f"(largest difference {math.degrees(sl['max_abs_difference_rad']):.2f} deg)")
     print(f"wrote {out / 'validation.json'}, validation.npz, calibration.png")
     return 0
 

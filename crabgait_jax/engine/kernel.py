@@ -24,7 +24,7 @@ CALL_SETS = BLOCK * CALL_BLOCKS  # parameter sets per device per kernel call
 RESULT_METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min",
                   "longitudinal_min", "reachable", "within_limits", "joint_speed_max",
                   "joint_speed_ratio", "ik_residual_max", "feasible", "nesm_fluid_min", "mu_required_max",
-                  "torque_ratio_max")
+                  "torque_ratio_max", "joint_lag_max")
 _BOOL_METRICS = ("reachable", "within_limits", "feasible")
 # every result metric's unit and meaning (the store's CF attributes, the plots' labels)
 METRIC_INFO = {
@@ -39,13 +39,16 @@ METRIC_INFO = {
     "joint_speed_max": ("rad/s", "largest joint speed over the cycle"),
     "joint_speed_ratio": ("1", "largest joint speed relative to its limit"),
     "ik_residual_max": ("m", "largest IK position residual over the cycle"),
-    "feasible": ("1", "feasible: reachable, within the joint and speed limits, ssm_min and ssm_fluid_min > 0, "
-                      "and (verdict = 'contact') mu_required_max <= friction and torque_ratio_max <= 1"),
+    "feasible": ("1", "feasible: reachable, within the joint limits, ssm_min and ssm_fluid_min > 0, and "
+                      "(verdict = 'contact') joint_lag_max <= 5 deg, mu_required_max <= friction and "
+                      "torque_ratio_max <= 1, or (verdict = 'margins') joint_speed_ratio <= 1"),
     "nesm_fluid_min": ("m", "energy stability margin under water (gravity, buoyancy, drag), cycle minimum"),
     "mu_required_max": ("1", "largest friction coefficient the standing feet need (stiffness-weighted "
                              "contact forces; inf: they cannot hold the load), cycle maximum"),
     "torque_ratio_max": ("1", "largest joint torque relative to its limit under the same contact forces, "
                               "cycle maximum"),
+    "joint_lag_max": ("rad", "largest lag of a servo target behind the plan (targets move no faster than "
+                             "the joint speed limits), over two cycles"),
 }
 PROGRAMS = ("auto", "shared", "per_gait")  # the ``kernel`` key of sweep and optimiser configs
 

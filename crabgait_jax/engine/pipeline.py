@@ -22,17 +22,20 @@ from ..stability.contact import contact_ratios_soa, friction_from_wrench, slidin
 from ..stability.margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_masked_soa, all_margins_soa, hard_min,
                       soft_min)
 from ..model.robot import Robot
+from ..model.servo import LAG_LIMIT, cycle_lag_max
+from ..model.spatial import wrap_angle
 from ..gait.trajectory import (GaitParams, ScheduleTables, cycle_kinematics_soa, cycle_tables, mean_speed,
                                padded_periodic_rate, periodic_rate, schedule_tables, solve_trajectory_ik)
 
-__all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "METRIC_NAMES", "MARGIN_NAMES"]
+__all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "feasible", "verdict_checks", "METRIC_NAMES",
+           "MARGIN_NAMES"]
 
 MARGIN_NAMES = ("ssm", "ssm_fluid", "nesm", "force_angle", "longitudinal", "nesm_fluid")
 METRIC_NAMES = (
     "speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "longitudinal_min",
     "ssm_soft", "ssm_fluid_soft", "nesm_soft", "force_angle_soft", "reachable",
     "within_limits", "joint_speed_max", "joint_speed_ratio", "ik_residual_max", "feasible",
-    "nesm_fluid_min", "nesm_fluid_soft", "mu_required_max", "torque_ratio_max",
+    "nesm_fluid_min", "nesm_fluid_soft", "mu_required_max", "torque_ratio_max", "joint_lag_max",
 )
 # what ``feasible`` judges: "contact" the margins, the friction the feet need (the
 # stiffness-weighted distribution against ``[contact].friction``) and the joint torques against
@@ -89,13 +92,16 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
 
     ``*_min`` hard cycle minima, ``*_soft`` soft minima (temperature ``temperature``),
     ``reachable`` IK reachable at every sample, ``within_limits``, ``joint_speed_max`` rad/s,
-    ``joint_speed_ratio`` max |q̇| / limit, ``mu_required_max`` the largest friction coefficient
+    ``joint_speed_ratio`` max |q̇| / limit, ``joint_lag_max`` rad the largest lag of the servo
+    targets behind the plan over two cycles (they move no faster than ``qd_max``:
+    :func:`crabgait_jax.model.servo.cycle_lag_max`), ``mu_required_max`` the largest friction coefficient
     the standing feet need and ``torque_ratio_max`` the largest |τ| / τ_max of the 24 joints,
     both under the stiffness-weighted contact forces
     (:func:`crabgait_jax.margins.stiffness_forces_soa`; ``inf`` friction where they cannot
-    balance the load), ``feasible`` = reachable ∧ within speed limits ∧ ``ssm_min > 0`` ∧
-    ``ssm_fluid_min > 0``, and with ``verdict="contact"`` (the default; ``"margins"``: the
-    paper's alone) ∧ ``mu_required_max ≤ robot.friction`` ∧ ``torque_ratio_max ≤ 1``.
+    balance the load), ``feasible`` = reachable ∧ within the joint limits ∧ ``ssm_min > 0`` ∧
+    ``ssm_fluid_min > 0`` ∧, with ``verdict="contact"`` (the default), the actuators as the
+    replay has them — ``joint_lag_max ≤ LAG_LIMIT`` (5°), ``mu_required_max ≤ robot.friction``,
+    ``torque_ratio_max ≤ 1`` — or, with ``"margins"`` (the paper's), ``joint_speed_ratio ≤ 1``.
 
     ``ik``: ``"auto"`` (the closed form where the robot admits it), ``"closed_form"`` or
     ``"numerical"`` (see :func:`crabgait_jax.ik.solve_ik`). ``static_support``: evaluate the
@@ -134,6 +140,32 @@ def soft_max_excess(x, temperature, axes=None, mask=None):
     return temperature * (_logsumexp(xs, axes) - jnp.log(n.astype(xs[0].dtype)))
 
 
+def verdict_checks(m: dict, verdict: str, friction, xp=jnp) -> dict:
+    """What ``feasible`` requires of cycle metrics ``m`` (arrays of any shape; ``xp`` their array
+    module), check by check: ``reachable``, ``within_limits``, ``ssm`` and ``ssm_fluid`` (their
+    cycle minima above 0), and under ``verdict="contact"`` the actuators as the replay has them
+    — ``joint_lag`` (the servo targets within ``LAG_LIMIT`` of the plan), ``friction``
+    (``mu_required_max ≤ friction``), ``torque`` (``torque_ratio_max ≤ 1``) — or under
+    ``"margins"`` the paper's ``joint_speed`` (``joint_speed_ratio ≤ 1``)."""
+    out = {"reachable": xp.asarray(m["reachable"], bool), "within_limits": xp.asarray(m["within_limits"], bool),
+           "ssm": m["ssm_min"] > 0, "ssm_fluid": m["ssm_fluid_min"] > 0}
+    if verdict == "contact":
+        out.update(joint_lag=m["joint_lag_max"] <= LAG_LIMIT, friction=m["mu_required_max"] <= friction,
+                   torque=m["torque_ratio_max"] <= 1.0)
+    else:
+        out["joint_speed"] = m["joint_speed_ratio"] <= 1.0
+    return out
+
+
+def feasible(m: dict, verdict: str, friction, xp=jnp):
+    """``feasible`` of cycle metrics ``m``: every check of :func:`verdict_checks`."""
+    checks = list(verdict_checks(m, verdict, friction, xp).values())
+    ok = checks[0]
+    for c in checks[1:]:
+        ok = ok & c
+    return ok
+
+
 def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, reachable,
                         residual, samples_per_phase: int, temperature: float, verdict: str) -> dict:
     """Cycle reductions of a batch of ``B`` parameter sets, legs first and the samples minor:
@@ -168,11 +200,19 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
     )
     out["mu_required_max"] = jnp.max(m["mu_required"], -1)
     out["torque_ratio_max"] = jnp.max(m["torque_ratio"], -1)
-    out["feasible"] = (reachable & within & (ratio <= 1.0) & (out["ssm_min"] > 0)
-                       & (out["ssm_fluid_min"] > 0))
-    if verdict == "contact":
-        out["feasible"] = (out["feasible"] & (out["mu_required_max"] <= robot.friction)
-                           & (out["torque_ratio_max"] <= 1.0))
+    # the servo targets' lag behind the plan (rate-limited to qd_max), joints x legs -> (4, 6, B)
+    if padded:
+        k = jnp.arange(q[0].shape[-1])
+        nxt = jnp.where(k == schedule.last, 0, k + 1)
+        steps = [jnp.take(qk, nxt, axis=-1) - qk for qk in q]
+    else:
+        steps = [jnp.roll(qk, -1, -1) - qk for qk in q]
+    steps = jnp.moveaxis(wrap_angle(jnp.stack(steps)), -1, 0)  # (K, 4, 6, B)
+    step_max = jnp.transpose(robot.qd_max)[:, :, None] * (params.period / samples_per_phase)[None, None, :]
+    lag = cycle_lag_max(steps, step_max, schedule.valid if padded else None)
+    out["joint_lag_max"] = jnp.max(lag, (0, 1))
+    out["joint_lag_soft"] = 0.002 * _logsumexp([lag / 0.002], (0, 1))
+    out["feasible"] = feasible(out, verdict, robot.friction)
     valid = schedule.valid if padded else None  # the cycle's own samples (None: all of them)
 
     def own(x, fill):  # x on the cycle's own samples, ``fill`` (dropped by the sums) on the padding

@@ -274,6 +274,8 @@ def optimize_gait(cfg: OptimizeConfig, gait: str, log=None) -> dict:
         # the kernel's where it computes them (the verdict's), else the best start's run's
         "margins_hard_min": {k: float(m[f"{k}_min"]) if f"{k}_min" in m else cycle[k] for k in MARGIN_NAMES},
         "joint_speed_max": float(m["joint_speed_max"]), "joint_speed_ratio": float(m["joint_speed_ratio"]),
+        # the contact verdict's ratios (verdict = "contact"; empty under "margins")
+        "contact": {k: float(m[k]) for k in ("mu_required_max", "torque_ratio_max", "joint_lag_max") if k in m},
         "reachable": bool(m["reachable"]),
         "slack": verdicts[best]["slack"], "objective_hard": float(hard_obj[best]),
         "steps": n, "starts": cfg.starts, "wall_s": wall, "compile_s": t_compile,

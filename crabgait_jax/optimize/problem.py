@@ -14,6 +14,7 @@ from ..compile.devices import default_device
 from ..compile.options import FEW_CALLS
 from ..compile.options import preset_jit as _jit
 from ..engine.params import to_model
+from ..model.servo import LAG_LIMIT
 
 if TYPE_CHECKING:
     from .config import OptimizeConfig
@@ -28,9 +29,11 @@ _SMOOTH_METRICS = ("limit_violation_soft", "joint_speed_ratio_soft", "ik_residua
 #: and the reported joint speeds
 _VERDICT_METRICS = ("speed", "reachable", "within_limits", "joint_speed_max", "joint_speed_ratio",
                     "ik_residual_max", "feasible", "ssm_min", "ssm_fluid_min")
-#: and under the contact verdict (``verdict = "contact"``): the friction and torque ratios, hard
-#: for the verdict and smooth for the penalties
-_CONTACT_METRICS = ("mu_required_max", "torque_ratio_max", "mu_required_soft", "torque_ratio_soft")
+#: and under the contact verdict (``verdict = "contact"``): the friction and torque ratios and the
+#: servo targets' lag (in place of the joint speed ratio), hard for the verdict and smooth for the
+#: penalties
+_CONTACT_METRICS = ("mu_required_max", "torque_ratio_max", "joint_lag_max", "mu_required_soft",
+                    "torque_ratio_soft", "joint_lag_soft")
 
 
 def bounded(z, lo, hi):
@@ -143,8 +146,12 @@ class Problem:
         suf2 = "_soft" if soft else "_max"
         margin = m[f"{cfg.margin}{suf}"]
         speed = m["speed"]
+        if cfg.verdict == "contact":  # the servo targets no more than LAG_LIMIT behind the plan
+            speed_viol = xp.maximum(m["joint_lag_soft" if soft else "joint_lag_max"] - LAG_LIMIT, 0.0) / (0.1 * LAG_LIMIT)
+        else:  # no planned joint speed beyond its limit
+            speed_viol = xp.maximum(m["joint_speed_ratio_soft" if soft else "joint_speed_ratio"] - 1.0, 0.0) / 0.1
         viol = [
-            xp.maximum(m["joint_speed_ratio_soft" if soft else "joint_speed_ratio"] - 1.0, 0.0) / 0.1,
+            speed_viol,
             (m["limit_violation_soft"] if soft else 0.0 * speed) / 0.05,
             (m["ik_residual_soft"] if soft else m["ik_residual_max"] * 0.0) / 0.01,
         ]
@@ -177,9 +184,13 @@ class Problem:
         """Hard re-check of one start: feasibility under the non-smooth metrics."""
         cfg = self.cfg
         margin = float(m[f"{cfg.margin}_min"])
-        ok = bool(m["reachable"]) and bool(m["within_limits"]) and float(m["joint_speed_ratio"]) <= 1.0
-        slack = {"joint_speed": 1.0 - float(m["joint_speed_ratio"]),
-                 "ik_residual_m": float(m["ik_residual_max"])}
+        ok = bool(m["reachable"]) and bool(m["within_limits"])
+        if cfg.verdict == "contact":  # the servo targets' lag in place of the planned joint speeds
+            slack = {"joint_lag_rad": LAG_LIMIT - float(m["joint_lag_max"])}
+        else:
+            slack = {"joint_speed": 1.0 - float(m["joint_speed_ratio"])}
+        ok = ok and next(iter(slack.values())) >= 0
+        slack["ik_residual_m"] = float(m["ik_residual_max"])
         if cfg.objective in ("max_speed", "weighted"):
             slack["margin"] = margin - cfg.margin_floor
             ok = ok and margin >= cfg.margin_floor

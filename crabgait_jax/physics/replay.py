@@ -24,8 +24,9 @@ Verdicts per world (each over its own run, the settling included for tipping):
 - ``body_error_max`` [m], ``attitude_error_max`` [rad]: the largest distance of the simulated
   body origin from the plan, and the largest rotation angle between the attitudes;
 - ``diverged``: the integration is not physics — a non-finite state or contact force, feet
-  carrying more than ``DIVERGED_LOAD`` (50) times the robot's weight, or the body more than
-  ``DIVERGED_DISTANCE`` (10 m) off its plan: never stable, never upset;
+  carrying more than ``DIVERGED_LOAD`` (50) times the robot's weight, or the body moving faster
+  than ``DIVERGED_SPEED`` (20 m/s: four times the strongest current the loads accept; a robot
+  swept away by the current drifts at most at the water's speed): never stable, never upset;
 - ``target_lag_max`` [rad]: how far the servo targets fell behind the plan (they move no faster
   than the joints' speed limits, ``qd_max``);
 - ``outcome``: ``"diverged"``, else ``"tipped"``, else ``"slipped"`` (``slip_max`` beyond
@@ -51,6 +52,8 @@ from ..model.dynamics import Dynamics
 from ..model.hydro import body_wrenches
 from ..model.loads import Current
 from ..model.robot import NUM_JOINTS, NUM_LEGS, Robot
+from ..model.servo import LAG_LIMIT, rate_limited
+from ..engine.params import CURRENT_MAX
 from ..model.spatial import matrix_rpy, quat_matrix, rpy_quat
 
 __all__ = ["Plan", "plan_from_run", "ReplayModel", "replay", "BACKENDS", "auto_backend",
@@ -61,9 +64,9 @@ TIP_ANGLE = math.radians(30.0)  # rad: roll or pitch beyond this is an upset
 SLIP_LIMIT = 0.05  # m: a standing foot drifting further does not hold (validate's verdict)
 LAG_DISTANCE = 0.25  # m: the body this far off its planned path could not follow the plan
 LAG_ANGLE = math.radians(10.0)  # rad: nor its attitude this far off the planned one
-LAG_JOINT = math.radians(5.0)  # rad: nor a servo target this far behind the plan (its speed limit)
+LAG_JOINT = LAG_LIMIT  # rad (5°): nor a servo target this far behind the plan (its speed limit)
 DIVERGED_LOAD = 50.0  # the feet carrying more than this many times the robot's weight: not physics
-DIVERGED_DISTANCE = 10.0  # m: nor the body this far off its plan
+DIVERGED_SPEED = 4.0 * CURRENT_MAX  # m/s (20): nor the body this fast (swept away, it drifts with the water)
 OUTCOMES = ("stable", "slipped", "tipped", "lagged", "diverged")
 UPSETS = ("slipped", "tipped", "lagged")
 HULL_CONTACT = 2e-3  # m: the hull's lowest corner this close to the floor counts as touching
@@ -206,12 +209,7 @@ def _ctrl_table(model: ReplayModel, plans: list[Plan], settle_s: float, n_steps:
         qf = pl.q.reshape(len(pl.t), -1)
         for j in range(qf.shape[1]):
             want[w, :, j] = np.interp(tt, pl.t, qf[:, j])
-    step = np.asarray(model.robot.qd_max, np.float64).reshape(-1) * model.dt
-    out = np.empty_like(want)
-    out[:, 0] = want[:, 0]
-    for k in range(1, n_steps):  # rate-limited tracking of the interpolated plan
-        out[:, k] = out[:, k - 1] + np.clip(want[:, k] - out[:, k - 1], -step, step)
-    return out, np.abs(out - want).max(axis=(1, 2))
+    return rate_limited(want, np.asarray(model.robot.qd_max, np.float64).reshape(-1) * model.dt)
 
 
 def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log):
@@ -388,7 +386,9 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     body_pose = np.concatenate([p[k_rec], rpy[k_rec]], -1)
     body_pose[:, 5] = plan.body_pose[:, 5] + _wrap(body_pose[:, 5] - plan.body_pose[:, 5])
     body_err = float(np.linalg.norm(p[k_rec] - plan.body_pose[:, :3], axis=-1).max())
-    diverged = (not finite) or float(np.sum(touch, 1).max()) > DIVERGED_LOAD * weight or body_err > DIVERGED_DISTANCE
+    speed = np.linalg.norm(np.diff(p, axis=0), axis=-1) / h if len(p) > 1 else np.zeros(1)  # between records
+    diverged = ((not finite) or float(np.sum(touch, 1).max()) > DIVERGED_LOAD * weight
+                or float(speed.max()) > DIVERGED_SPEED)
     return {
         "diverged": np.bool_(diverged),
         "t": plan.t, "body_pose": body_pose, "body_pose_plan": plan.body_pose,

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..physics.replay import OUTCOMES, SLIP_LIMIT, UPSETS, ReplayModel, plan_from_run, replay
 from ..physics.replay import outcome as _outcome
+from ..model.servo import LAG_LIMIT
 
 __all__ = ["pick_sets", "validate_sweep", "CONFUSION_KEYS"]
 
@@ -93,7 +94,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     gidx = np.array([r["gait"] for r in rows])
     margins = {k: np.array([float(r["static"][k]) for r in rows])
                for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "nesm_min", "speed",
-                         "joint_speed_ratio", "mu_required_max", "torque_ratio_max")}
+                         "joint_speed_ratio", "mu_required_max", "torque_ratio_max", "joint_lag_max")}
     within = np.array([bool(r["static"]["within_limits"]) for r in rows])
     # why a set is statically infeasible (a set may fail several criteria); the replay's servos
     # have no speed limit, so a set infeasible for joint speed alone says nothing about stability
@@ -110,6 +111,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         "settle_s": settle_s,
         "contact_models": _contact_models([r for r, dv in zip(rows, diverged) if not dv],
                                           (slip > slip_limit)[~diverged], float(robot.friction)),
+        "servo_lag": _lag_models(margins["joint_lag_max"], np.array([float(d["target_lag_max"]) for d in dyn])),
         "current": None if current is None else {"speed": current[0], "direction_rad": current[1]},
         "sweep": str(sweep_dir), "sweep_file": cfg.file,
         "timing": {"plan_s": t_plan, "replay_s": t_replay, "simulated_s": sim_s,
@@ -122,6 +124,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         **margins,
         "slip_max": slip, "tipped": tipped, "upset": upset, "outcome": outcome, "diverged": diverged,
         **{f"run_{k}_max": np.array([r[f"run_{k}_max"] for r in rows]) for k in _RUN_CONTACT},
+        "target_lag_max": np.array([float(d["target_lag_max"]) for d in dyn]),
         "body_error_max": np.array([float(d["body_error_max"]) for d in dyn]),
         "attitude_error_max": np.array([float(d["attitude_error_max"]) for d in dyn]),
         "roll_pitch_max": np.array([float(d["roll_pitch_max"]) for d in dyn]),
@@ -194,6 +197,16 @@ def _contact_models(rows: list, slid, friction: float) -> dict:
     return out
 
 
+def _lag_models(static, replayed) -> dict:
+    """The sweep kernel's servo lag (``joint_lag_max``: two periodic cycles at the plan's
+    samples) against the replay's (``target_lag_max``: its targets at every physics step over the
+    planned run from standstill): the share of sets where both say alike whether it exceeds
+    ``LAG_LIMIT``, and the largest difference, rad."""
+    return {"agreement": float(((static > LAG_LIMIT) == (replayed > LAG_LIMIT)).mean()),
+            "max_abs_difference_rad": float(np.max(np.abs(static - replayed), initial=0.0)),
+            "limit_rad": LAG_LIMIT}
+
+
 def _confusion_summary(cfg, feas, upset, tipped, slipped, gidx, margins: dict, within, margin_fail) -> dict:
     """The static verdict against the physics: the confusion (all sets and per gait), the
     agreement, why the infeasible sets are infeasible, and the largest margins that still upset."""
@@ -204,7 +217,10 @@ def _confusion_summary(cfg, feas, upset, tipped, slipped, gidx, margins: dict, w
                 "infeasible_stable": int((sel & ~feas & ~upset).sum()),
                 "infeasible_upset": int((sel & ~feas & upset).sum())}
 
-    speed_fail = margins["joint_speed_ratio"] > 1.0
+    # the speed limit as the verdict judges it: the servo targets' lag (contact), or the planned
+    # joint speeds (the paper's margins)
+    speed_fail = (margins["joint_lag_max"] > LAG_LIMIT) if cfg.verdict == "contact" else \
+        (margins["joint_speed_ratio"] > 1.0)
     wrong_feasible = feas & upset
     return {
         "confusion": confusion(np.ones(len(feas), bool)),

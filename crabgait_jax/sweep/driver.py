@@ -325,20 +325,25 @@ def _finish(cfg, out: Path, store, summary: dict, prov: dict, workers, log):
     feas_count, best = {}, {}
     small = cfg.total <= NPZ_MAX_SETS
     best_keys = ("feasible", "speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min",
-                 "joint_speed_max", "nesm_fluid_min", "mu_required_max", "torque_ratio_max", "reachable",
-                 "within_limits", "joint_speed_ratio")
+                 "joint_speed_max", "nesm_fluid_min", "mu_required_max", "torque_ratio_max", "joint_lag_max",
+                 "reachable", "within_limits", "joint_speed_ratio")
     friction = load_dynamics(cfg.robot).friction
-    rejected = {}
+    rejected, accepted = {}, {}
     for gi, g in enumerate(cfg.gaits):
         m = store.read_gait(gi, None if small else best_keys)  # bounded memory for big sweeps
         feas_count[g] = int(np.sum(m["feasible"]))
         # the sets the paper's margins pass and the contact checks do not (verdict = "contact")
-        rejected[g] = int(np.sum(margins_feasible(m) & ~np.asarray(m["feasible"], bool)))
+        paper = margins_feasible(m)
+        rejected[g] = int(np.sum(paper & ~np.asarray(m["feasible"], bool)))
+        # and the sets it passes that the paper's do not: a planned joint speed beyond its limit
+        # for a moment, the servo target within 5° of the plan all the same
+        accepted[g] = int(np.sum(~paper & np.asarray(m["feasible"], bool)))
         best[g] = _best_of(cfg, gi, m)
         if small:
             per_gait[g] = m
     summary["feasible_count"], summary["best_feasible"] = feas_count, best
-    summary["verdict"] = {"kind": cfg.verdict, "friction": friction, "rejected_by_contact": rejected}
+    summary["verdict"] = {"kind": cfg.verdict, "friction": friction, "rejected_by_contact": rejected,
+                          "accepted_by_contact": accepted}
     arrays = None
     if small:
         sets = sets_for(cfg, 0, cfg.per_gait)

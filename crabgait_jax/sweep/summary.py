@@ -3,6 +3,7 @@ the maps it draws (heatmaps, Pareto front)."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from ..engine.kernel import METRIC_INFO
 from ..engine.params import axis_label
+from ..model.servo import LAG_LIMIT
 
 if TYPE_CHECKING:
     from .config import SweepConfig
@@ -33,18 +35,18 @@ def _best_of(cfg: SweepConfig, gi: int, m: dict) -> dict | None:
 
 # what the best table reports of each gait's best set
 _BEST_METRICS = ("speed", "ssm_min", "ssm_fluid_min", "nesm_min", "force_angle_min", "joint_speed_max",
-                 "nesm_fluid_min", "mu_required_max", "torque_ratio_max")
+                 "nesm_fluid_min", "mu_required_max", "torque_ratio_max", "joint_lag_max")
 # the contact verdict's maps: lower is better, the least over the other axes among the reachable
-# sets, the contour at the limit (the robot's friction; 1 for the torques)
-_CONTACT_MAPS = ("mu_required_max", "torque_ratio_max")
+# sets, the contour at the limit (the robot's friction; 1 for the torques; 5° for the lag)
+_CONTACT_MAPS = ("mu_required_max", "torque_ratio_max", "joint_lag_max")
 
 
 def margins_feasible(m: dict) -> np.ndarray:
-    """The paper's verdict of metrics ``m`` (``verdict = "margins"``): reachable, within the joint
-    and speed limits, ``ssm_min`` and ``ssm_fluid_min`` above 0."""
-    return (np.asarray(m["reachable"], bool) & np.asarray(m["within_limits"], bool)
-            & (np.asarray(m["joint_speed_ratio"]) <= 1.0) & (np.asarray(m["ssm_min"]) > 0)
-            & (np.asarray(m["ssm_fluid_min"]) > 0))
+    """The paper's verdict of stored metrics ``m`` (``verdict = "margins"``: reachable, within the
+    joint and speed limits, ``ssm_min`` and ``ssm_fluid_min`` above 0), in NumPy."""
+    from ..engine.pipeline import feasible
+
+    return np.asarray(feasible({k: np.asarray(v) for k, v in m.items()}, "margins", None, xp=np))
 
 
 _FRONT_IN_MAPS = 4.5  # the Pareto front's drawing in heatmaps (measured on the default sweep)
@@ -53,8 +55,9 @@ _FRONT_IN_MAPS = 4.5  # the Pareto front's drawing in heatmaps (measured on the 
 def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict | None = None,
                 friction: float | None = None):
     """Heatmaps of every margin over each pair of grid axes per gait (the best over the other
-    axes, infeasible cells grey), of the friction the feet need and the torque ratio (the least
-    over the other axes, unreachable cells grey, the contour at ``friction`` and at 1) and the
+    axes, infeasible cells grey), of the friction the feet need, the torque ratio and the servo
+    lag (the least over the other axes, unreachable cells grey, the contour at ``friction``, at 1
+    and at 5°) and the
     Pareto fronts, read from the results store one gait at
     a time (``metrics``: ``{gait: {metric: (M,)}}`` already read from it, as the sweep has them
     for results.npz). ``workers``: a :class:`crabgait_jax.viz.plot_worker.PlotWorkers` to draw them
@@ -102,7 +105,7 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
                         f"{g}: {mname}" + (" (best over other axes)" if other else "") + ", infeasible grey",
                         cmap="RdYlGn")
                 reach = np.asarray(m["reachable"], bool).reshape(shape)
-                for mname, level in zip(_CONTACT_MAPS, (friction, 1.0)):
+                for mname, level in zip(_CONTACT_MAPS, (friction, 1.0, LAG_LIMIT)):
                     if mname not in m:
                         continue
                     v = np.where(reach, np.asarray(m[mname], np.float64).reshape(shape), np.inf)
@@ -131,7 +134,7 @@ def write_plots(cfg: SweepConfig, store, out: Path, workers=None, metrics: dict 
 
 def format_best_table(summary: dict) -> str:
     rows = ["gait  feasible  best speed [m/s]  ssm_min [m]  ssm_fluid_min [m]  nesm_min [m]  "
-            "nesm_fluid_min [m]  mu_required  torque_ratio  parameters"]
+            "nesm_fluid_min [m]  mu_required  torque_ratio  lag [deg]  parameters"]
     for g, b in summary["best_feasible"].items():
         n = summary["feasible_count"][g]
         if b is None:
@@ -143,5 +146,6 @@ def format_best_table(summary: dict) -> str:
                     f"{b['ssm_fluid_min']:>17.3f}  {b['nesm_min']:>12.3f}  "
                     f"{b.get('nesm_fluid_min', float('nan')):>18.3f}  "
                     f"{b.get('mu_required_max', float('nan')):>11.3f}  {b.get('torque_ratio_max', float('nan')):>12.3f}  "
+                    f"{math.degrees(b.get('joint_lag_max', float('nan'))):>9.2f}  "
                     f"{extras}")
     return "\n".join(rows)

@@ -37,6 +37,7 @@ def test_numpy_reference_agrees_with_jax_pipeline(robot):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_bench_quick_smoke(tmp_path):
     p = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "bench", "--quick", "--out", str(tmp_path)],
                        capture_output=True, text=True)
@@ -86,7 +87,7 @@ def test_bench_quick_smoke(tmp_path):
     v = res["ik"]["verdicts"]
     assert v["reachable_targets"]["solved_within_limits"] == 1.0 and v["reachable_targets"]["false_reachable"] == 0
     assert v["far_targets"]["flagged_reachable"] == 0.0
-    for row in ("FK (robot-samples/s)", "IK verdicts", "pipeline (robot-samples/s)", "replay, 1 world(s)",
+    for row in ("FK (robot-samples/s)", "IK verdicts", "pipeline, margins only as the references (robot-samples/s)", "replay, 1 world(s)",
                 "float32 atan2"):
         assert row in p.stdout, row
 

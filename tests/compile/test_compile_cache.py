@@ -26,6 +26,7 @@ def _entries(d):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_cached_executable_gives_the_bits_of_a_fresh_compile(tmp_path):
     cache = tmp_path / "cache"
     env = _env(CRABGAIT_CACHE_DIR=str(cache))

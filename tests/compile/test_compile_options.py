@@ -96,6 +96,7 @@ print(counts)
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_the_optimisers_kernel_under_its_options_is_the_per_set_model_across_the_domain(monkeypatch):
     """The optimiser's kernel compiled as shipped (``FEW_CALLS``: the suite's flags cleared) gives
     the per-set pipeline's metrics (float64, to 1e-12 relative; every verdict the same) at 256

@@ -73,6 +73,7 @@ print("both devices")
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_optimiser_and_its_best_run_commit_to_the_default_device(tmp_path):
     """With two CPU devices and ``jax.default_device(devices[1])``, every input the optimiser,
     its kernel calls and its best run's stored programs (compiled in a thread) commit goes to

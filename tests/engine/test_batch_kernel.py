@@ -268,11 +268,12 @@ def test_pad_index_repeats_the_last_item(start, size, n):
 
 
 def test_contact_verdict_and_the_margins_alone(robot):
-    """``feasible`` under ``verdict="contact"`` (the default) is the paper's verdict (reachable,
-    within the limits, both margins positive) and the contact checks: the friction the
-    stiffness-weighted forces need within ``[contact].friction``, the torques within
-    ``[servo].torque_limits``; ``verdict="margins"`` is the paper's alone, every other metric the
-    same. The sample is varied enough that each check decides some sets."""
+    """``feasible`` under ``verdict="contact"`` (the default) is reachable, within the joint
+    limits, both margins positive and the contact checks: the servo targets within 5° of the plan
+    (in place of the paper's joint speed limit), the friction the stiffness-weighted forces need
+    within ``[contact].friction``, the torques within ``[servo].torque_limits``;
+    ``verdict="margins"`` is the paper's (the planned joint speeds within their limits), every
+    other metric the same. The sample is varied enough that each check decides some sets."""
     from crabgait_jax.engine.params import to_model
     from crabgait_jax.engine.pipeline import cycle_metrics_batch
 
@@ -281,13 +282,18 @@ def test_contact_verdict_and_the_margins_alone(robot):
     gp, cur = to_model(flat, jnp.float64)
     run = lambda v: jax.jit(lambda p, c: cycle_metrics_batch(robot, s, p, c, 2, verdict=v))(gp, cur)  # noqa: E731
     a, b = run("contact"), run("margins")
-    paper = (np.asarray(a["reachable"]) & np.asarray(a["within_limits"]) & (np.asarray(a["joint_speed_ratio"]) <= 1)
-             & (np.asarray(a["ssm_min"]) > 0) & (np.asarray(a["ssm_fluid_min"]) > 0))
+    base = (np.asarray(a["reachable"]) & np.asarray(a["within_limits"])
+            & (np.asarray(a["ssm_min"]) > 0) & (np.asarray(a["ssm_fluid_min"]) > 0))
+    fast = np.asarray(a["joint_speed_ratio"]) <= 1
+    follows = np.asarray(a["joint_lag_max"]) <= np.radians(5.0)
     holds = np.asarray(a["mu_required_max"]) <= float(robot.friction)
     strong = np.asarray(a["torque_ratio_max"]) <= 1.0
-    np.testing.assert_array_equal(np.asarray(b["feasible"]), paper)
-    np.testing.assert_array_equal(np.asarray(a["feasible"]), paper & holds & strong)
-    assert (paper & ~holds).any() and (paper & holds).any()
+    np.testing.assert_array_equal(np.asarray(b["feasible"]), base & fast)
+    np.testing.assert_array_equal(np.asarray(a["feasible"]), base & follows & holds & strong)
+    assert (base & ~holds).any() and (base & holds).any()
+    # the lag and the planned speeds decide differently (at 2 samples a phase the plan linear
+    # between them moves in steps that lag where its central-difference speed does not)
+    assert (base & ~follows).any() and (base & follows).any() and (base & (fast != follows)).any()
     for k in a:
         if k != "feasible":
             np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)

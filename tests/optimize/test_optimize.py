@@ -178,7 +178,8 @@ def test_check_grads_on_objective():
     check_grads(jax.jit(f), (jnp.array([0.3, -0.4]),), order=1, modes=("fwd",), atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("kernel", [pytest.param("per_gait", marks=pytest.mark.slow), pytest.param("shared", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("kernel", [pytest.param("per_gait", marks=[pytest.mark.slow, pytest.mark.heavy]),
+                                    pytest.param("shared", marks=[pytest.mark.slow, pytest.mark.heavy])])
 def test_batch_metrics_and_central_differences_match_the_per_set_model(kernel):
     """The optimiser's step evaluates the batch kernel — the per-gait program (``kernel =
     "auto"`` for one gait) or the shared one (the schedule as data) — at the starts and their
@@ -330,27 +331,36 @@ def test_without_matplotlib_the_results_are_written_and_the_plot_is_skipped(tmp_
 
 
 def test_contact_verdict_constraints():
-    """Under ``verdict = "contact"`` the problem reads the friction and torque ratios: their smooth
-    maxima are penalties (0 within the robot's friction and the torque limits, growing past them)
-    and their hard maxima part of the verdict; ``verdict = "margins"`` reads neither."""
+    """Under ``verdict = "contact"`` the problem reads the friction and torque ratios and the servo
+    targets' lag: their smooth maxima are penalties (0 within the robot's friction, the torque
+    limits and 5° of lag, growing past them; the lag's in place of the joint speed ratio's) and
+    their hard maxima part of the verdict; ``verdict = "margins"`` reads none of them."""
     cfg = parse_optimize_config({**copy.deepcopy(RAW), "verdict": "contact"}, "smoke.toml")
     prob = Problem(cfg, load_robot("cr200"), get_schedule("3c"))
     assert {"mu_required_max", "torque_ratio_max", "mu_required_soft", "torque_ratio_soft"} <= set(prob.metric_names)
     plain = Problem(parse_optimize_config(copy.deepcopy(RAW), "smoke.toml"), load_robot("cr200"), get_schedule("3c"))
-    assert not {"mu_required_max", "torque_ratio_max"} & set(plain.metric_names)
+    assert {"joint_lag_max", "joint_lag_soft"} <= set(prob.metric_names)
+    assert not {"mu_required_max", "torque_ratio_max", "joint_lag_max"} & set(plain.metric_names)
+    lag = np.radians(5.0)
     m = {"speed": np.array([0.1, 0.1]), "ssm_soft": np.array([0.2, 0.2]), "ssm_min": np.array([0.2, 0.2]),
-         "joint_speed_ratio_soft": np.array([0.5, 0.5]), "limit_violation_soft": np.zeros(2),
+         "joint_speed_ratio_soft": np.array([1.5, 1.5]), "limit_violation_soft": np.zeros(2),
          "ik_residual_soft": np.zeros(2), "mu_required_soft": np.array([0.3, 0.9]),
-         "torque_ratio_soft": np.array([0.5, 1.3])}
+         "torque_ratio_soft": np.array([0.5, 1.3]), "joint_lag_soft": np.array([0.5 * lag, 1.2 * lag])}
     _, viol = prob.terms(m, xp=np)
     _, viol0 = plain.terms(m, xp=np)
     assert viol.shape[0] == viol0.shape[0] + 2
+    np.testing.assert_allclose(viol0[0], (1.5 - 1.0) / 0.1, rtol=1e-6)  # the paper's speed limit
+    np.testing.assert_allclose(viol[0], [0.0, 0.2 / 0.1], rtol=1e-6)  # the lag in its place
     extra = viol[3:5]  # after the joint-speed, limit and IK penalties
     np.testing.assert_allclose(extra[:, 0], 0.0)
     np.testing.assert_allclose(extra[:, 1], [(0.9 - 0.6) / 0.06, (1.3 - 1.0) / 0.1], rtol=1e-6)
-    hard = {"reachable": True, "within_limits": True, "joint_speed_ratio": 0.5, "ik_residual_max": 0.0,
-            "ssm_min": 0.2, "ssm_fluid_min": 0.2, "speed": 0.1, "torque_ratio_max": 0.5}
+    hard = {"reachable": True, "within_limits": True, "joint_speed_ratio": 1.5, "ik_residual_max": 0.0,
+            "ssm_min": 0.2, "ssm_fluid_min": 0.2, "speed": 0.1, "torque_ratio_max": 0.5,
+            "joint_lag_max": 0.5 * lag}
     assert prob.verdict({**hard, "mu_required_max": 0.5})["feasible"]
     v = prob.verdict({**hard, "mu_required_max": float("inf")})
     assert not v["feasible"] and v["slack"]["friction"] < 0 and np.isfinite(v["violation"])
-    assert plain.verdict({**hard, "mu_required_max": float("inf")})["feasible"]
+    v = prob.verdict({**hard, "mu_required_max": 0.5, "joint_lag_max": 1.2 * lag})
+    assert not v["feasible"] and v["slack"]["joint_lag_rad"] == pytest.approx(-0.2 * lag)
+    assert not plain.verdict({**hard, "mu_required_max": float("inf")})["feasible"]  # 1.5 x the speed limit
+    assert plain.verdict({**hard, "joint_speed_ratio": 0.5, "mu_required_max": float("inf")})["feasible"]

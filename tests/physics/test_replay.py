@@ -193,6 +193,7 @@ def test_worlds_in_one_batch_match_worlds_alone(model, walk_3c, robot):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_mjx_and_mujoco_c_agree(robot, model):
     """The same one-cycle 3c run in a 0.5 m/s current: body path within 1 cm, foot forces close."""
     gp = gait_params(stride=[0.3, 0.0], period=2.0, lift=0.2, body_height=0.6)
@@ -280,9 +281,13 @@ def test_validate_cli(tmp_path, capsys):
     assert set(v["confusion"]) == {"feasible_stable", "feasible_upset", "infeasible_stable",
                                    "infeasible_upset"}
     assert sum(v["per_gait"]["3c"][k] for k in v["confusion"]) == 4
+    # the kernel's servo lag (two periodic cycles at the plan's samples) and the replay's (every
+    # physics step of the run from standstill) alike: within a fraction of a degree
+    assert 0.0 <= v["servo_lag"]["max_abs_difference_rad"] < math.radians(0.5), v["servo_lag"]
     with np.load(out / "validation.npz") as z:
         assert z["slip_max"].shape == (4,) and z["tipped"].shape == (4,)
         np.testing.assert_array_equal(z["static_feasible"], z["stored_feasible"])
+        assert z["target_lag_max"].shape == (4,) and z["joint_lag_max"].shape == (4,)
         assert "ssm_fluid_min" in z.files and "nesm_fluid_min" in z.files
     assert (out / "calibration.png").is_file()
     capsys.readouterr()
@@ -326,8 +331,9 @@ def test_a_replay_that_is_not_physics_is_no_verdict(robot, model, walk_3c, tmp_p
     """The issue's new-user robot — servos of kp 1e8 on rotors of no armature at a 20 ms step,
     each field within its range — cannot be integrated: refused before it runs, in one line
     naming the fields (``crabgait replay`` exits 2); the shipped servos are well inside the bound.
-    A replay whose records are not finite, or whose feet carry fifty times the weight, is
-    ``diverged`` — never stable, never upset — and the outcomes follow their thresholds."""
+    A replay whose records are not finite, whose feet carry fifty times the weight or whose body
+    moves at 20 m/s is ``diverged`` — never stable, never upset — and the outcomes follow their
+    thresholds."""
     import dataclasses as dc
 
     from crabgait_jax.io.config import ConfigError, config_dir
@@ -363,6 +369,14 @@ def test_a_replay_that_is_not_physics_is_no_verdict(robot, model, walk_3c, tmp_p
     heavy[n // 2] = 1e8
     v = _verdicts(model, plan, qpos, heavy, 0.5, 5, math.radians(30))
     assert v["diverged"] and outcome(v) == "diverged"
+    # swept away at the water's speed (5 m/s, 10 m and more off the plan) is physics: slipped; a
+    # body moving at 25 m/s is not
+    for speed, diverged in ((5.0, False), (25.0, True)):
+        drift = qpos.copy()
+        drift[:, 0] += speed * model.dt * 5 * np.arange(n)
+        v = _verdicts(model, plan, drift, touch, 0.5, 5, math.radians(30))
+        assert v["diverged"] == diverged and v["body_error_max"] > 10.0, (speed, v["body_error_max"])
+        assert outcome(v) == ("diverged" if diverged else "slipped")
     base = {"diverged": False, "tipped": False, "slip_max": 0.0, "body_error_max": 0.0, "attitude_error_max": 0.0}
     assert outcome(base) == "stable" and outcome({**base, "slip_max": 0.06}) == "slipped"
     assert outcome({**base, "body_error_max": 0.3}) == "lagged" and outcome({**base, "tipped": True}) == "tipped"

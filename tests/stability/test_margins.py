@@ -210,6 +210,7 @@ def test_all_margins_equals_individual_functions(robot):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_static_support_patterns_equal_traced_contact(robot):
     """The per-pattern fast path (NumPy contact schedule) and contact-as-data give the same
     values, for supports of 3 (3c), 5 and 6 feet (5d) (float64, 1e-9); 4 feet are covered by the

@@ -45,6 +45,7 @@ def _pair(tmp_path, out, **kw):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_two_processes_match_one_and_a_killed_peer_never_hangs(tmp_path):
     (tmp_path / "t.toml").write_text(tiny_sweep())
     one = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", str(tmp_path / "t.toml"),

@@ -96,6 +96,7 @@ def _assert_each_gait_alone(cfg, r):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_mixed_calls_across_the_whole_domain_give_each_gait_its_own_bits(tmp_path):
     """Random sets over every swept range, strides past the workspace included: the shared
     program's calls hold sub-batches of two gaits of different cycle lengths and chunks that span
@@ -119,6 +120,7 @@ def test_mixed_calls_across_the_whole_domain_give_each_gait_its_own_bits(tmp_pat
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_plot_workers_draw_the_files_this_process_would(tmp_path):
     """A sweep's maps drawn by its plot worker processes (the default) are byte for byte the files
     drawn here, also when the workers died before they were used (everything is then drawn here),
@@ -181,6 +183,7 @@ def test_blitted_heatmaps_are_the_pixels_of_full_draws(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_shared_and_per_gait_programs_give_the_same_sweep(tmp_path):
     """kernel = "shared" (one compiled program for every gait, the default for small sweeps) and
     kernel = "per_gait" (a program per gait) write the same results — float32, measured bit for
@@ -271,6 +274,7 @@ def test_kill_9_and_resume_is_bit_identical(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_two_forced_host_devices_identical(tmp_path):
     raw = _cfg(gaits=["4c"], chunk_size=8)
     cfg = tmp_path / "d.toml"

@@ -11,6 +11,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 _SCALING_SCRIPT = r"""
 import json, os, resource, sys, time
@@ -154,7 +156,10 @@ def bench_replay(quick: bool, log=print) -> dict:
     (``mujoco.rollout`` threads) against MJX (``vmap`` over worlds) at 1, 16 and 256 worlds, on
     one nominal 3c plan (1.2 s: 0.2 s settling and the first second of the walk), loads every
     10 ms. Each size runs once to compile (MJX: its scan; C: the load function) and is timed on
-    the second run. ``quick``: MuJoCo C at 1 and 16 worlds only (MJX compiles for ≈ 30 s per size)."""
+    the second run; beside it, the limit of this CPU: bare ``mujoco.rollout`` of the same model,
+    worlds, start states and servo targets in one call, no water loads (``mujoco_bare_sim_s_per_s``,
+    and the replay's share of it, ``mujoco_vs_bare``). ``quick``: MuJoCo C at 1 and 16 worlds only
+    (MJX compiles for ≈ 30 s per size)."""
     import jax.numpy as jnp
 
     from ..model.dynamics import load_dynamics
@@ -185,12 +190,45 @@ def bench_replay(quick: bool, log=print) -> dict:
             row[f"{b}_wall_s"] = wall
             row[f"{b}_sim_s_per_s"] = w * (settle + plan.duration) / wall
             row[f"{b}_slip_max"] = float(out[0]["slip_max"])
+        row["mujoco_bare_sim_s_per_s"] = _bare_rollout(model, plan, w, settle)
+        row["mujoco_vs_bare"] = row["mujoco_sim_s_per_s"] / row["mujoco_bare_sim_s_per_s"]
         if "mjx_sim_s_per_s" in row:
             row["mujoco_vs_mjx"] = row["mujoco_sim_s_per_s"] / row["mjx_sim_s_per_s"]
         rows.append(row)
         log(f"  {w} worlds: " + ", ".join(f"{b} {row[f'{b}_sim_s_per_s']:.3g} sim-s/s" for b in backends))
     return {"rows": rows, "timestep_s": model.dt, "load_update_s": HOLD_STEPS * model.dt,
             "mjx": "mjx" in backends}
+
+
+def _bare_rollout(model, plan, worlds: int, settle: float) -> float:
+    """Simulated seconds × worlds per wall second of one bare ``mujoco.rollout`` call (threads
+    as the replay's) over the replay's steps: its start states and servo targets, no water loads,
+    no Python between steps (timed on the second call)."""
+    import mujoco
+    from mujoco import rollout
+
+    from ..physics.replay import _ctrl_table
+
+    m = model.mj
+    n = int(round((settle + plan.duration) / m.opt.timestep))
+    ctrl, _ = _ctrl_table(model, [plan] * worlds, settle, n)
+    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    d = mujoco.MjData(m)
+    state = np.empty((worlds, mujoco.mj_stateSize(m, spec)))
+    for w in range(worlds):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = model.initial_qpos(plan)
+        d.ctrl[:] = ctrl[w, 0]
+        mujoco.mj_forward(m, d)
+        mujoco.mj_getState(m, d, state[w], spec)
+    nthread = max(1, min(worlds, os.cpu_count() or 1))
+    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    with rollout.Rollout(nthread=nthread) as ro:
+        ro.rollout([m] * worlds, datas, state, ctrl, nstep=n)
+        t0 = time.perf_counter()
+        ro.rollout([m] * worlds, datas, state, ctrl, nstep=n)
+        wall = time.perf_counter() - t0
+    return worlds * n * m.opt.timestep / wall
 
 
 def _to_toml(d: dict, prefix: str = "") -> str:

@@ -204,6 +204,8 @@ def format_table(res: dict) -> str:
     if rp:
         for row in rp["rows"]:
             c_ = f"{row['mujoco_sim_s_per_s']:.3g} (MuJoCo C rollout)"
+            lines.append(f"| replay, {row['worlds']} world(s), against bare `mujoco.rollout` (no loads, one call) | "
+                         f"{c_} | bare {row['mujoco_bare_sim_s_per_s']:.3g} | {row['mujoco_vs_bare']:.2f} x |")
             if "mjx_sim_s_per_s" in row:
                 lines.append(f"| replay, {row['worlds']} world(s) (simulated s x worlds / wall s) | {c_} | "
                              f"MJX {row['mjx_sim_s_per_s']:.3g} | {row['mujoco_vs_mjx']:.1f} x |")

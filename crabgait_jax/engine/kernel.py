@@ -47,8 +47,9 @@ METRIC_INFO = {
                              "contact forces; inf: they cannot hold the load), cycle maximum"),
     "torque_ratio_max": ("1", "largest joint torque relative to its limit under the same contact forces, "
                               "cycle maximum"),
-    "joint_lag_max": ("rad", "largest lag of a servo target behind the plan (targets move no faster than "
-                             "the joint speed limits), over two cycles"),
+    "joint_lag_max": ("rad", "largest predicted joint tracking error over two cycles: the servo targets' lag "
+                             "behind the plan (they move no faster than the joint speed limits) and the "
+                             "servos' own lag, (kv + damping) q' / kp"),
 }
 PROGRAMS = ("auto", "shared", "per_gait")  # the ``kernel`` key of sweep and optimiser configs
 

@@ -92,9 +92,10 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
 
     ``*_min`` hard cycle minima, ``*_soft`` soft minima (temperature ``temperature``),
     ``reachable`` IK reachable at every sample, ``within_limits``, ``joint_speed_max`` rad/s,
-    ``joint_speed_ratio`` max |q̇| / limit, ``joint_lag_max`` rad the largest lag of the servo
-    targets behind the plan over two cycles (they move no faster than ``qd_max``:
-    :func:`crabgait_jax.model.servo.cycle_lag_max`), ``mu_required_max`` the largest friction coefficient
+    ``joint_speed_ratio`` max |q̇| / limit, ``joint_lag_max`` rad the largest predicted joint
+    tracking error over two cycles — the servo targets' lag behind the plan (they move no faster
+    than ``qd_max``: :func:`crabgait_jax.model.servo.cycle_lag_max`) and the servos' own lag
+    ``robot.servo_lag_time · |q̇|`` — ``mu_required_max`` the largest friction coefficient
     the standing feet need and ``torque_ratio_max`` the largest |τ| / τ_max of the 24 joints,
     both under the stiffness-weighted contact forces
     (:func:`crabgait_jax.margins.stiffness_forces_soa`; ``inf`` friction where they cannot
@@ -200,16 +201,20 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
     )
     out["mu_required_max"] = jnp.max(m["mu_required"], -1)
     out["torque_ratio_max"] = jnp.max(m["torque_ratio"], -1)
-    # the servo targets' lag behind the plan (rate-limited to qd_max), joints x legs -> (4, 6, B)
+    # the joints' predicted tracking error: the servo targets' lag behind the plan (rate-limited to
+    # qd_max) and the servos' own lag at the speed they move, joints x legs -> (4, 6, B)
     if padded:
-        k = jnp.arange(q[0].shape[-1])
-        nxt = jnp.where(k == schedule.last, 0, k + 1)
-        steps = [jnp.take(qk, nxt, axis=-1) - qk for qk in q]
+        ks = jnp.arange(q[0].shape[-1])
+        nxt = jnp.where(ks == schedule.last, 0, ks + 1)
+        ahead = lambda x: jnp.take(x, nxt, axis=-1)  # noqa: E731  the next sample of the cycle
     else:
-        steps = [jnp.roll(qk, -1, -1) - qk for qk in q]
-    steps = jnp.moveaxis(wrap_angle(jnp.stack(steps)), -1, 0)  # (K, 4, 6, B)
+        ahead = lambda x: jnp.roll(x, -1, -1)  # noqa: E731
+    steps = jnp.moveaxis(wrap_angle(jnp.stack([ahead(qk) - qk for qk in q])), -1, 0)  # (K, 4, 6, B)
+    own = [ahead(jnp.minimum(jnp.abs(v), col(robot.qd_max[:, k])) * robot.servo_lag_time[k])
+           for k, v in enumerate(qd)]
     step_max = jnp.transpose(robot.qd_max)[:, :, None] * (params.period / samples_per_phase)[None, None, :]
-    lag = cycle_lag_max(steps, step_max, schedule.valid if padded else None)
+    lag = cycle_lag_max(steps, step_max, schedule.valid if padded else None,
+                        offset=jnp.moveaxis(jnp.stack(own), -1, 0))
     out["joint_lag_max"] = jnp.max(lag, (0, 1))
     out["joint_lag_soft"] = 0.002 * _logsumexp([lag / 0.002], (0, 1))
     out["feasible"] = feasible(out, verdict, robot.friction)

@@ -61,7 +61,7 @@ _ARRAY_FIELDS = (
     "link_mass", "link_com", "link_inertia", "link_volume", "water_density", "gravity",
     "body_cd", "body_cop", "leg_cd", "leg_diameter", "current_ref_height", "current_exponent",
     "foot_angle", "ik_tolerance", "ik_damping", "ik_nominal_weight", "friction", "servo_kp",
-    "torque_limits",
+    "torque_limits", "servo_lag_time",
 )
 _META_FIELDS = ("name", "leg_names", "ik_rule", "ik_iterations", "closed_form", "source", "file",
                 "verdict_missing")
@@ -81,8 +81,10 @@ class Robot:
     ``link_com (6,4,3)`` and ``link_inertia (6,4,3)`` in each link's DH frame,
     ``link_volume (6,4)``; water and drag constants (scalars / ``(3,)``); IK settings; the
     contact verdict's ``friction ()`` (Coulomb, ``[contact].friction``), ``servo_kp (4,)`` (N m/rad,
-    ``[servo].kp``) and ``torque_limits (4,)`` (N m, ``[servo].torque_limits``), per joint —
-    read by :func:`crabgait_jax.model.dynamics.dynamics_from_dict`, the replay's one source.
+    ``[servo].kp``), ``torque_limits (4,)`` (N m, ``[servo].torque_limits``) and
+    ``servo_lag_time (4,)`` (s, ``(kv + damping) / kp`` of ``[servo]``: how far a servo tracking a
+    joint speed q̇ stays behind, per rad/s), per joint — read by
+    :func:`crabgait_jax.model.dynamics.dynamics_from_dict`, the replay's one source.
     """
 
     base_pos: jax.Array
@@ -120,6 +122,7 @@ class Robot:
     friction: jax.Array
     servo_kp: jax.Array
     torque_limits: jax.Array
+    servo_lag_time: jax.Array
     # static structure
     name: str = "robot"
     leg_names: tuple = LEG_NAMES
@@ -202,6 +205,7 @@ def robot_from_dict(raw: dict, file: str = "<robot>", source: str = "") -> Robot
         foot_angle=a(np.full(NUM_LEGS, ik["foot_angle"])), ik_tolerance=a(ik["tolerance"]),
         ik_damping=a(ik["damping"]), ik_nominal_weight=a(ik["nominal_weight"]),
         friction=a(dyn.friction), servo_kp=a(dyn.kp), torque_limits=a(dyn.torque_limits),
+        servo_lag_time=(a(dyn.kv) + a(dyn.damping)) / a(dyn.kp),
         **{k: a(v) for k, v in phys.items()},
     )
     alpha = dh[..., 3]

@@ -23,8 +23,9 @@ import numpy as np
 
 __all__ = ["LAG_LIMIT", "lag_step", "cycle_lag_max", "rate_limited"]
 
-#: rad: a servo target this far behind the plan could not follow it (the replay's ``lagged``,
-#: ``LAG_JOINT``; the contact verdict's limit on ``joint_lag_max``)
+#: rad: a joint this far off its planned angle could not follow the plan (the replay's
+#: ``lagged``, ``LAG_JOINT``, on the simulated joints); the contact verdict's limit on the
+#: targets' lag, ``joint_lag_max``
 LAG_LIMIT = math.radians(5.0)
 
 
@@ -44,30 +45,28 @@ def lag_step(e, dq, s):
     return jnp.where(closes, _shrink(dq, s) * (1.0 - t), e + rate)
 
 
-def cycle_lag_max(steps, limit, valid=None, cycles: int = 2):
+def cycle_lag_max(steps, limit, valid=None, cycles: int = 2, offset=None):
     """The largest lag of rate-limited targets over ``cycles`` periodic cycles, from a target on
     the plan at the cycle's start.
 
     ``steps (K, ...)``: the plan's change from each sample to the next (the last to the cycle's
     first); ``limit (...)`` (broadcasting): the most a target moves in one sample step
     (``qd_max · Δt``); ``valid (K,)`` bool, optional: the steps of the cycle's own samples (a
-    padded cycle's copies are skipped). Returns the largest ``|e_k|`` ``(...)``, in the steps'
-    units. Two cycles give the steady state wherever the target catches up with the plan once a
+    padded cycle's copies are skipped); ``offset (K, ...)``, optional: added to ``|e|`` after each
+    step before the maximum (the servos' own lag at the sample the step ends on). Returns the
+    largest ``|e_k| (+ offset)`` ``(...)``, in the steps' units. Two cycles give the steady state wherever the target catches up with the plan once a
     cycle (the recursion is monotone in its start: the second cycle starts behind the first);
     where it never does, the lag grows from cycle to cycle and its two-cycle value says so."""
     steps = jnp.asarray(steps)
-    xs = jnp.concatenate([steps] * cycles)
-    if valid is not None:
-        xs = (xs, jnp.concatenate([jnp.asarray(valid)] * cycles))
+    ok = jnp.ones(steps.shape[:1], bool) if valid is None else jnp.asarray(valid)
+    extra = jnp.zeros_like(steps) if offset is None else jnp.broadcast_to(offset, steps.shape)
+    xs = tuple(jnp.concatenate([v] * cycles) for v in (steps, ok, extra))
 
     def step(carry, x):
         e, top = carry
-        if valid is None:
-            e = lag_step(e, x, limit)
-        else:
-            dq, ok = x
-            e = jnp.where(ok, lag_step(e, dq, limit), e)
-        return (e, jnp.maximum(top, jnp.abs(e))), None
+        dq, live, add = x
+        e = jnp.where(live, lag_step(e, dq, limit), e)
+        return (e, jnp.where(live, jnp.maximum(top, jnp.abs(e) + add), top)), None
 
     zero = jnp.zeros(jnp.broadcast_shapes(steps.shape[1:], jnp.shape(limit)), steps.dtype)
     (_, top), _ = jax.lax.scan(step, (zero, zero), xs)

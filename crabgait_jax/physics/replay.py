@@ -28,11 +28,12 @@ Verdicts per world (each over its own run, the settling included for tipping):
   than ``DIVERGED_SPEED`` (20 m/s: four times the strongest current the loads accept; a robot
   swept away by the current drifts at most at the water's speed): never stable, never upset;
 - ``target_lag_max`` [rad]: how far the servo targets fell behind the plan (they move no faster
-  than the joints' speed limits, ``qd_max``);
+  than the joints' speed limits, ``qd_max``); ``joint_error_max`` [rad]: how far the simulated
+  joints were from the plan (the targets' lag, the servos' own lag and their deflection under load);
 - ``outcome``: ``"diverged"``, else ``"tipped"``, else ``"slipped"`` (``slip_max`` beyond
   ``SLIP_LIMIT``, 5 cm), else ``"lagged"`` (it could not follow the plan: the body beyond
-  ``LAG_DISTANCE``, 25 cm, or ``LAG_ANGLE``, 10°, off it, or a servo target ``LAG_JOINT``, 5°,
-  behind it), else ``"stable"``; *upset* is tipped, slipped or lagged.
+  ``LAG_DISTANCE``, 25 cm, or ``LAG_ANGLE``, 10°, off it, or a joint ``LAG_JOINT``, 5°, off its
+  planned angle), else ``"stable"``; *upset* is tipped, slipped or lagged.
 
 Shapes: ``K`` plan samples, ``W`` worlds, ``N`` load updates (records) per world.
 """
@@ -64,7 +65,7 @@ TIP_ANGLE = math.radians(30.0)  # rad: roll or pitch beyond this is an upset
 SLIP_LIMIT = 0.05  # m: a standing foot drifting further does not hold (validate's verdict)
 LAG_DISTANCE = 0.25  # m: the body this far off its planned path could not follow the plan
 LAG_ANGLE = math.radians(10.0)  # rad: nor its attitude this far off the planned one
-LAG_JOINT = LAG_LIMIT  # rad (5°): nor a servo target this far behind the plan (its speed limit)
+LAG_JOINT = LAG_LIMIT  # rad (5°): nor a joint this far off its planned angle
 DIVERGED_LOAD = 50.0  # the feet carrying more than this many times the robot's weight: not physics
 DIVERGED_SPEED = 4.0 * CURRENT_MAX  # m/s (20): nor the body this fast (swept away, it drifts with the water)
 OUTCOMES = ("stable", "slipped", "tipped", "lagged", "diverged")
@@ -341,11 +342,23 @@ def _mjx_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks,
     return tuple(np.concatenate([o[i] for o in outs], 1) for i in range(2))
 
 
-def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_angle):
-    """Per-world outputs from its records ``qpos (N+1, 31)``, ``touch (N+1, 6)``."""
+@jax.jit
+def _feet_in_body(robot: Robot, qpos):
+    """The feet in B ``(..., 6, 3)`` of records ``qpos (..., 31)`` (non-finite joints as 0): one
+    compiled program for every world's records (op by op, the FK of one world took ≈ 50 ms)."""
     from ..model.kinematics import foot_positions
 
+    q = qpos[..., 7:31].reshape(qpos.shape[:-1] + (NUM_LEGS, NUM_JOINTS))
+    return foot_positions(robot, jnp.where(jnp.isfinite(q), q, 0.0).astype(robot.dh_a.dtype))
+
+
+def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_angle, feet_b=None):
+    """Per-world outputs from its records ``qpos (N+1, 31)``, ``touch (N+1, 6)`` (``feet_b (N+1,
+    6, 3)``: the feet in B of the records, from :func:`_feet_in_body`; computed here if not
+    given)."""
     robot = model.robot
+    if feet_b is None:
+        feet_b = _feet_in_body(robot, jnp.asarray(qpos))
     h = model.dt * hold
     tau = np.arange(qpos.shape[0]) * h - settle_s  # record times on the plan's clock
     live = tau <= plan.duration + 1e-9
@@ -358,8 +371,7 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     R = quat_matrix(qpos[:, 3:7], np)
     rpy = matrix_rpy(R, np)
     p = qpos[:, :3]
-    q = qpos[:, 7:31].reshape(-1, NUM_LEGS, NUM_JOINTS)
-    feet_b = np.asarray(foot_positions(robot, jnp.asarray(q, robot.dh_a.dtype)), np.float64)
+    feet_b = np.asarray(feet_b, np.float64)[live]
     feet = np.einsum("nij,nkj->nki", R, feet_b) + p[:, None, :]
     half = np.asarray(robot.body_size, np.float64) / 2
     hull_low = p[:, 2] - np.abs(R[:, 2, :]) @ half
@@ -386,6 +398,11 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     body_pose = np.concatenate([p[k_rec], rpy[k_rec]], -1)
     body_pose[:, 5] = plan.body_pose[:, 5] + _wrap(body_pose[:, 5] - plan.body_pose[:, 5])
     body_err = float(np.linalg.norm(p[k_rec] - plan.body_pose[:, :3], axis=-1).max())
+    # the joints' tracking error: the simulated angles against the plan at every record of the run
+    on = tau >= 0
+    qf = plan.q.reshape(len(plan.t), -1)
+    want = np.stack([np.interp(tau[on], plan.t, qf[:, j]) for j in range(qf.shape[1])], -1)
+    joint_err = float(np.abs(qpos[on, 7:31] - want).max(initial=0.0))
     speed = np.linalg.norm(np.diff(p, axis=0), axis=-1) / h if len(p) > 1 else np.zeros(1)  # between records
     diverged = ((not finite) or float(np.sum(touch, 1).max()) > DIVERGED_LOAD * weight
                 or float(speed.max()) > DIVERGED_SPEED)
@@ -398,6 +415,7 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
         "slip_per_leg": slip,
         "body_error_max": np.float64(body_err),
         "attitude_error_max": np.float64(ang.max()),
+        "joint_error_max": np.float64(joint_err),
         "roll_pitch_max": np.float64(np.abs(rpy[:, :2]).max()),
         "hull_clearance_min": np.float64(hull_low.min()),
         "record_t": tau, "record_body_pose": np.concatenate([p, rpy], -1),
@@ -414,7 +432,7 @@ def outcome(v: dict, slip_limit: float = SLIP_LIMIT) -> str:
     if v["slip_max"] > slip_limit:
         return "slipped"
     if (v["body_error_max"] > LAG_DISTANCE or v["attitude_error_max"] > LAG_ANGLE
-            or v.get("target_lag_max", 0.0) > LAG_JOINT):
+            or v.get("joint_error_max", 0.0) > LAG_JOINT):
         return "lagged"
     return "stable"
 
@@ -446,8 +464,9 @@ def replay(model: ReplayModel, plans: list[Plan], backend: str = "auto", settle_
     loop = _mujoco_loop if backend == "mujoco" else _mjx_loop
     qpos, touch = loop(model, qpos0, ctrl, speed, direction, hold, n_chunks, log)
     out = []
+    feet_b = np.asarray(_feet_in_body(model.robot, jnp.asarray(qpos)))  # (N+1, W, 6, 3)
     for w, pl in enumerate(plans):
-        v = _verdicts(model, pl, qpos[:, w], touch[:, w], settle_s, hold, tip_angle)
+        v = _verdicts(model, pl, qpos[:, w], touch[:, w], settle_s, hold, tip_angle, feet_b[:, w])
         v["target_lag_max"] = np.float64(lag[w])
         v["outcome"] = outcome(v)
         v["backend"] = backend

@@ -111,7 +111,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         "settle_s": settle_s,
         "contact_models": _contact_models([r for r, dv in zip(rows, diverged) if not dv],
                                           (slip > slip_limit)[~diverged], float(robot.friction)),
-        "servo_lag": _lag_models(margins["joint_lag_max"], np.array([float(d["target_lag_max"]) for d in dyn])),
+        "servo_lag": _lag_models(margins["joint_lag_max"], np.array([float(d["joint_error_max"]) for d in dyn])),
         "current": None if current is None else {"speed": current[0], "direction_rad": current[1]},
         "sweep": str(sweep_dir), "sweep_file": cfg.file,
         "timing": {"plan_s": t_plan, "replay_s": t_replay, "simulated_s": sim_s,
@@ -125,6 +125,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         "slip_max": slip, "tipped": tipped, "upset": upset, "outcome": outcome, "diverged": diverged,
         **{f"run_{k}_max": np.array([r[f"run_{k}_max"] for r in rows]) for k in _RUN_CONTACT},
         "target_lag_max": np.array([float(d["target_lag_max"]) for d in dyn]),
+        "joint_error_max": np.array([float(d["joint_error_max"]) for d in dyn]),
         "body_error_max": np.array([float(d["body_error_max"]) for d in dyn]),
         "attitude_error_max": np.array([float(d["attitude_error_max"]) for d in dyn]),
         "roll_pitch_max": np.array([float(d["roll_pitch_max"]) for d in dyn]),
@@ -198,10 +199,10 @@ def _contact_models(rows: list, slid, friction: float) -> dict:
 
 
 def _lag_models(static, replayed) -> dict:
-    """The sweep kernel's servo lag (``joint_lag_max``: two periodic cycles at the plan's
-    samples) against the replay's (``target_lag_max``: its targets at every physics step over the
-    planned run from standstill): the share of sets where both say alike whether it exceeds
-    ``LAG_LIMIT``, and the largest difference, rad."""
+    """The sweep kernel's predicted joint tracking error (``joint_lag_max``: the targets' lag and
+    the servos' own, two periodic cycles at the plan's samples) against the replay's simulated
+    one (``joint_error_max``: every record of the planned run from standstill): the share of sets
+    where both say alike whether it exceeds ``LAG_LIMIT``, and the largest difference, rad."""
     return {"agreement": float(((static > LAG_LIMIT) == (replayed > LAG_LIMIT)).mean()),
             "max_abs_difference_rad": float(np.max(np.abs(static - replayed), initial=0.0)),
             "limit_rad": LAG_LIMIT}

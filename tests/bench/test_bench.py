@@ -67,6 +67,9 @@ def test_bench_quick_smoke(tmp_path):
     assert [r["worlds"] for r in rp] == [1, 16]  # --quick: MuJoCo C only
     assert all(math.isfinite(r["mujoco_sim_s_per_s"]) and r["mujoco_sim_s_per_s"] > 0 for r in rp)
     assert all(r["mujoco_slip_max"] < 0.01 for r in rp)  # the nominal walk stands
+    # the replay against bare mujoco.rollout of the same worlds (the limit): a share, under 1.2
+    assert all(0 < r["mujoco_vs_bare"] < 1.2 and r["mujoco_bare_sim_s_per_s"] > 0 for r in rp), rp
+    assert "against bare `mujoco.rollout`" in p.stdout
     assert "replay, 16 world(s)" in p.stdout
     assert (tmp_path / "scaling.png").stat().st_size > 1000
     sh = res["pipeline"]["shared"]  # the shared program: the per-gait program's values

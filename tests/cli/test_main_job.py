@@ -34,12 +34,15 @@ def test_main_job_default_sweep(tmp_path):
     # the continuous tripod is the fastest feasible gait, as the paper's conclusion expects
     best = {g: b["speed"] for g, b in s["best_feasible"].items()}
     assert max(best, key=best.get) == "3c"
-    assert len(list((out / "heatmaps").glob("*.png"))) == 42 and (out / "pareto.png").exists()
+    assert len(list((out / "heatmaps").glob("*.png"))) == 48 and (out / "pareto.png").exists()
     # the contact verdict: in the results, the summary and the table; the default current's
     # sets need far less than the friction there is (μ ≈ 0.1 of 0.6)
     assert np.all(z["mu_required_max"][z["feasible"]] <= 0.6) and np.all(z["torque_ratio_max"][z["feasible"]] <= 1)
+    assert np.all(z["joint_lag_max"][z["feasible"]] <= np.radians(5.0))
     assert s["verdict"]["kind"] == "contact" and s["verdict"]["friction"] == 0.6
-    assert "mu_required  torque_ratio" in p.stdout
+    # the servo lag admits sets whose planned joint speeds pass their limits for a moment
+    assert sum(s["verdict"]["accepted_by_contact"].values()) > 0, s["verdict"]
+    assert "mu_required  torque_ratio  lag [deg]" in p.stdout
     # running it again resumes: nothing is recomputed
     p2 = subprocess.run([sys.executable, "-m", "crabgait_jax.cli", "sweep", "default", "--out", str(out)],
                         capture_output=True, text=True, env=env)

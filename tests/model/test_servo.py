@@ -21,6 +21,9 @@ def test_lag_by_hand():
     assert float(cycle_lag_max(padded, 0.6, ok)) == pytest.approx(0.8, abs=1e-15)
     assert float(cycle_lag_max(steps, 1.0)) == 0.0
     assert float(cycle_lag_max(steps, 0.6, cycles=1)) == pytest.approx(0.8, abs=1e-15)
+    # the servos' own lag at each sample added before the maximum: |−0.6375| + 0.3 at the last
+    off = np.array([0.0, 0.0, 0.0, 0.3])
+    assert float(cycle_lag_max(steps, 0.6, offset=off)) == pytest.approx(0.9375, abs=1e-12)
     from crabgait_jax.model.servo import lag_step
 
     e = 0.0

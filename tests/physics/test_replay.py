@@ -380,3 +380,5 @@ def test_a_replay_that_is_not_physics_is_no_verdict(robot, model, walk_3c, tmp_p
     base = {"diverged": False, "tipped": False, "slip_max": 0.0, "body_error_max": 0.0, "attitude_error_max": 0.0}
     assert outcome(base) == "stable" and outcome({**base, "slip_max": 0.06}) == "slipped"
     assert outcome({**base, "body_error_max": 0.3}) == "lagged" and outcome({**base, "tipped": True}) == "tipped"
+    assert outcome({**base, "joint_error_max": math.radians(6.0)}) == "lagged"
+    assert outcome({**base, "joint_error_max": math.radians(4.0), "target_lag_max": math.radians(6.0)}) == "stable"

@@ -72,7 +72,7 @@ def test_chunk_sizes_give_identical_results(tmp_path):
         assert k in s
     assert (tmp_path / "a" / "pareto.png").stat().st_size > 1000
     heat = sorted(p.name for p in (tmp_path / "a" / "heatmaps").glob("*.png"))
-    assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 14  # 5 margins + 2 contact maps, x 2 gaits
+    assert "3c_ssm_fluid_min_stride_vs_body_height.png" in heat and len(heat) == 16  # 5 margins + 3 contact maps, x 2 gaits
     assert "3c_mu_required_max_stride_vs_body_height.png" in heat
     # the shared program fills its calls with the sub-batches of both gaits (chunk_size 7: 5d's
     # and 3c's in the same calls); each gait's sets through the program alone give the same bits

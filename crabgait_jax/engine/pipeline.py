@@ -38,8 +38,9 @@ METRIC_NAMES = (
     "nesm_fluid_min", "nesm_fluid_soft", "mu_required_max", "torque_ratio_max", "joint_lag_max",
 )
 # what ``feasible`` judges: "contact" the margins, the friction the feet need (the
-# stiffness-weighted distribution against ``[contact].friction``) and the joint torques against
-# ``[servo].torque_limits``; "margins" the paper's margins alone (for comparison)
+# stiffness-weighted distribution against ``[contact].friction``), the joint torques against
+# ``[servo].torque_limits`` and the joints' tracking error against 5°; "margins" the paper's
+# margins and joint speed limits (for comparison)
 VERDICTS = ("contact", "margins")
 
 
@@ -145,7 +146,7 @@ def verdict_checks(m: dict, verdict: str, friction, xp=jnp) -> dict:
     """What ``feasible`` requires of cycle metrics ``m`` (arrays of any shape; ``xp`` their array
     module), check by check: ``reachable``, ``within_limits``, ``ssm`` and ``ssm_fluid`` (their
     cycle minima above 0), and under ``verdict="contact"`` the actuators as the replay has them
-    — ``joint_lag`` (the servo targets within ``LAG_LIMIT`` of the plan), ``friction``
+    — ``joint_lag`` (the joints' predicted tracking error within ``LAG_LIMIT``), ``friction``
     (``mu_required_max ≤ friction``), ``torque`` (``torque_ratio_max ≤ 1``) — or under
     ``"margins"`` the paper's ``joint_speed`` (``joint_speed_ratio ≤ 1``)."""
     out = {"reachable": xp.asarray(m["reachable"], bool), "within_limits": xp.asarray(m["within_limits"], bool),
@@ -210,11 +211,11 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
     else:
         ahead = lambda x: jnp.roll(x, -1, -1)  # noqa: E731
     steps = jnp.moveaxis(wrap_angle(jnp.stack([ahead(qk) - qk for qk in q])), -1, 0)  # (K, 4, 6, B)
-    own = [ahead(jnp.minimum(jnp.abs(v), col(robot.qd_max[:, k])) * robot.servo_lag_time[k])
-           for k, v in enumerate(qd)]
+    trail = [ahead(jnp.minimum(jnp.abs(v), col(robot.qd_max[:, k])) * robot.servo_lag_time[k])
+             for k, v in enumerate(qd)]
     step_max = jnp.transpose(robot.qd_max)[:, :, None] * (params.period / samples_per_phase)[None, None, :]
     lag = cycle_lag_max(steps, step_max, schedule.valid if padded else None,
-                        offset=jnp.moveaxis(jnp.stack(own), -1, 0))
+                        offset=jnp.moveaxis(jnp.stack(trail), -1, 0))
     out["joint_lag_max"] = jnp.max(lag, (0, 1))
     out["joint_lag_soft"] = 0.002 * _logsumexp([lag / 0.002], (0, 1))
     out["feasible"] = feasible(out, verdict, robot.friction)

@@ -30,8 +30,8 @@ _SMOOTH_METRICS = ("limit_violation_soft", "joint_speed_ratio_soft", "ik_residua
 _VERDICT_METRICS = ("speed", "reachable", "within_limits", "joint_speed_max", "joint_speed_ratio",
                     "ik_residual_max", "feasible", "ssm_min", "ssm_fluid_min")
 #: and under the contact verdict (``verdict = "contact"``): the friction and torque ratios and the
-#: servo targets' lag (in place of the joint speed ratio), hard for the verdict and smooth for the
-#: penalties
+#: joints' predicted tracking error (in place of the joint speed ratio), hard for the verdict and
+#: smooth for the penalties
 _CONTACT_METRICS = ("mu_required_max", "torque_ratio_max", "joint_lag_max", "mu_required_soft",
                     "torque_ratio_soft", "joint_lag_soft")
 
@@ -146,7 +146,7 @@ class Problem:
         suf2 = "_soft" if soft else "_max"
         margin = m[f"{cfg.margin}{suf}"]
         speed = m["speed"]
-        if cfg.verdict == "contact":  # the servo targets no more than LAG_LIMIT behind the plan
+        if cfg.verdict == "contact":  # the joints' predicted tracking error within LAG_LIMIT
             speed_viol = xp.maximum(m["joint_lag_soft" if soft else "joint_lag_max"] - LAG_LIMIT, 0.0) / (0.1 * LAG_LIMIT)
         else:  # no planned joint speed beyond its limit
             speed_viol = xp.maximum(m["joint_speed_ratio_soft" if soft else "joint_speed_ratio"] - 1.0, 0.0) / 0.1
@@ -185,7 +185,7 @@ class Problem:
         cfg = self.cfg
         margin = float(m[f"{cfg.margin}_min"])
         ok = bool(m["reachable"]) and bool(m["within_limits"])
-        if cfg.verdict == "contact":  # the servo targets' lag in place of the planned joint speeds
+        if cfg.verdict == "contact":  # the joints' tracking error in place of the planned joint speeds
             slack = {"joint_lag_rad": LAG_LIMIT - float(m["joint_lag_max"])}
         else:
             slack = {"joint_speed": 1.0 - float(m["joint_speed_ratio"])}

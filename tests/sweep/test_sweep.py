@@ -145,7 +145,7 @@ def test_plot_workers_draw_the_files_this_process_would(tmp_path):
         (tmp_path / "dead" / "heatmaps").mkdir(parents=True)
         write_plots(cfg, store, tmp_path / "dead", dead)
     files = sorted(p.relative_to(tmp_path / "here") for p in (tmp_path / "here").rglob("*.png"))
-    assert len(files) == 5 + 2 + 1  # the margins, the contact verdict's two maps, the front
+    assert len(files) == 5 + 3 + 1  # the margins, the contact verdict's three maps, the front
     for f in files:
         want = (tmp_path / "here" / f).read_bytes()
         assert (tmp_path / "w" / f).read_bytes() == want and (tmp_path / "dead" / f).read_bytes() == want, f

@@ -207,20 +207,12 @@ def _bare_rollout(model, plan, worlds: int, settle: float) -> float:
     import mujoco
     from mujoco import rollout
 
-    from ..physics.replay import _ctrl_table
+    from ..physics.replay import _ctrl_table, initial_states
 
     m = model.mj
     n = int(round((settle + plan.duration) / m.opt.timestep))
     ctrl, _ = _ctrl_table(model, [plan] * worlds, settle, n)
-    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    d = mujoco.MjData(m)
-    state = np.empty((worlds, mujoco.mj_stateSize(m, spec)))
-    for w in range(worlds):
-        mujoco.mj_resetData(m, d)
-        d.qpos[:] = model.initial_qpos(plan)
-        d.ctrl[:] = ctrl[w, 0]
-        mujoco.mj_forward(m, d)
-        mujoco.mj_getState(m, d, state[w], spec)
+    state = initial_states(m, np.stack([model.initial_qpos(plan)] * worlds), ctrl[:, 0])
     nthread = max(1, min(worlds, os.cpu_count() or 1))
     datas = [mujoco.MjData(m) for _ in range(nthread)]
     with rollout.Rollout(nthread=nthread) as ro:

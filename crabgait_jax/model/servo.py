@@ -25,7 +25,7 @@ __all__ = ["LAG_LIMIT", "lag_step", "cycle_lag_max", "rate_limited"]
 
 #: rad: a joint this far off its planned angle could not follow the plan (the replay's
 #: ``lagged``, ``LAG_JOINT``, on the simulated joints); the contact verdict's limit on the
-#: targets' lag, ``joint_lag_max``
+#: predicted tracking error, ``joint_lag_max``
 LAG_LIMIT = math.radians(5.0)
 
 
@@ -54,9 +54,10 @@ def cycle_lag_max(steps, limit, valid=None, cycles: int = 2, offset=None):
     (``qd_max · Δt``); ``valid (K,)`` bool, optional: the steps of the cycle's own samples (a
     padded cycle's copies are skipped); ``offset (K, ...)``, optional: added to ``|e|`` after each
     step before the maximum (the servos' own lag at the sample the step ends on). Returns the
-    largest ``|e_k| (+ offset)`` ``(...)``, in the steps' units. Two cycles give the steady state wherever the target catches up with the plan once a
-    cycle (the recursion is monotone in its start: the second cycle starts behind the first);
-    where it never does, the lag grows from cycle to cycle and its two-cycle value says so."""
+    largest ``|e_k| (+ offset)`` ``(...)``, in the steps' units. Two cycles give the steady
+    state wherever the target catches up with the plan once a cycle (the recursion is monotone
+    in its start: the second cycle starts behind the first); where it never does, the lag grows
+    from cycle to cycle and its two-cycle value says so."""
     steps = jnp.asarray(steps)
     ok = jnp.ones(steps.shape[:1], bool) if valid is None else jnp.asarray(valid)
     extra = jnp.zeros_like(steps) if offset is None else jnp.broadcast_to(offset, steps.shape)

@@ -204,13 +204,32 @@ def _ctrl_table(model: ReplayModel, plans: list[Plan], settle_s: float, n_steps:
     moving no faster than its joint's speed limit (``qd_max``: a plan that needs more arrives
     late) — and how far each world's targets fall behind the plan, ``(W,)`` rad."""
     tau = np.arange(n_steps) * model.dt - settle_s
-    want = np.empty((len(plans), n_steps, NUM_LEGS * NUM_JOINTS))
-    for w, pl in enumerate(plans):
-        tt = np.clip(tau, 0.0, pl.duration)
-        qf = pl.q.reshape(len(pl.t), -1)
-        for j in range(qf.shape[1]):
-            want[w, :, j] = np.interp(tt, pl.t, qf[:, j])
+    want = np.stack([_plan_angles(pl, np.clip(tau, 0.0, pl.duration)) for pl in plans])
     return rate_limited(want, np.asarray(model.robot.qd_max, np.float64).reshape(-1) * model.dt)
+
+
+def _plan_angles(plan: Plan, t) -> np.ndarray:
+    """The plan's 24 joint angles interpolated linearly at times ``t (n,)`` (within its run):
+    ``(n, 24)``, legs major — what the servos are asked to follow."""
+    qf = plan.q.reshape(len(plan.t), -1)
+    return np.stack([np.interp(t, plan.t, qf[:, j]) for j in range(qf.shape[1])], -1)
+
+
+def initial_states(m, qpos0, ctrl0) -> np.ndarray:
+    """MuJoCo full-physics states ``(W, size)`` of model ``m`` at rest at ``qpos0 (W, nq)`` with
+    servo targets ``ctrl0 (W, nu)`` (after ``mj_forward``): the rollouts' start."""
+    import mujoco
+
+    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    d = mujoco.MjData(m)
+    state = np.empty((qpos0.shape[0], mujoco.mj_stateSize(m, spec)))
+    for w in range(qpos0.shape[0]):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = qpos0[w]
+        d.ctrl[:] = ctrl0[w]
+        mujoco.mj_forward(m, d)
+        mujoco.mj_getState(m, d, state[w], spec)
+    return state
 
 
 def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log):
@@ -219,19 +238,10 @@ def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chun
 
     m = model.mj
     W = qpos0.shape[0]
-    spec = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
     cspec = int(mujoco.mjtState.mjSTATE_CTRL) | int(mujoco.mjtState.mjSTATE_XFRC_APPLIED)
     nthread = max(1, min(W, os.cpu_count() or 1))
     datas = [mujoco.MjData(m) for _ in range(nthread)]
-    d = datas[0]
-    size = mujoco.mj_stateSize(m, spec)
-    state = np.empty((W, size))
-    for w in range(W):
-        mujoco.mj_resetData(m, d)
-        d.qpos[:] = qpos0[w]
-        d.ctrl[:] = ctrl[w, 0]
-        mujoco.mj_forward(m, d)
-        mujoco.mj_getState(m, d, state[w], spec)
+    state = initial_states(m, qpos0, ctrl[:, 0])
     # offsets of qpos, qvel in the state vector (fields in bit order)
     o_qpos = mujoco.mj_stateSize(m, int(mujoco.mjtState.mjSTATE_TIME))
     o_qvel = o_qpos + m.nq
@@ -400,9 +410,7 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     body_err = float(np.linalg.norm(p[k_rec] - plan.body_pose[:, :3], axis=-1).max())
     # the joints' tracking error: the simulated angles against the plan at every record of the run
     on = tau >= 0
-    qf = plan.q.reshape(len(plan.t), -1)
-    want = np.stack([np.interp(tau[on], plan.t, qf[:, j]) for j in range(qf.shape[1])], -1)
-    joint_err = float(np.abs(qpos[on, 7:31] - want).max(initial=0.0))
+    joint_err = float(np.abs(qpos[on, 7:31] - _plan_angles(plan, tau[on])).max(initial=0.0))
     speed = np.linalg.norm(np.diff(p, axis=0), axis=-1) / h if len(p) > 1 else np.zeros(1)  # between records
     diverged = ((not finite) or float(np.sum(touch, 1).max()) > DIVERGED_LOAD * weight
                 or float(speed.max()) > DIVERGED_SPEED)

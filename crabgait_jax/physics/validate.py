@@ -23,6 +23,7 @@ import numpy as np
 
 from ..physics.replay import OUTCOMES, SLIP_LIMIT, UPSETS, ReplayModel, plan_from_run, replay
 from ..physics.replay import outcome as _outcome
+from ..engine.pipeline import verdict_checks
 from ..model.servo import LAG_LIMIT
 
 __all__ = ["pick_sets", "validate_sweep", "CONFUSION_KEYS"]
@@ -96,14 +97,18 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
                for k in ("ssm_min", "ssm_fluid_min", "nesm_fluid_min", "nesm_min", "speed",
                          "joint_speed_ratio", "mu_required_max", "torque_ratio_max", "joint_lag_max")}
     within = np.array([bool(r["static"]["within_limits"]) for r in rows])
-    # why a set is statically infeasible (a set may fail several criteria); the replay's servos
-    # have no speed limit, so a set infeasible for joint speed alone says nothing about stability
-    margin_fail = (margins["ssm_min"] <= 0) | (margins["ssm_fluid_min"] <= 0)
+    # why a set is statically infeasible (a set may fail several criteria), by the checks of its
+    # verdict: a margin, or the joint speeds (the predicted tracking error under "contact", the
+    # planned speeds under "margins")
+    checks = verdict_checks({**margins, "reachable": np.ones(len(rows), bool), "within_limits": within},
+                            cfg.verdict, float(robot.friction), xp=np)
+    margin_fail = ~(checks["ssm"] & checks["ssm_fluid"])
+    speed_fail = ~checks["joint_lag" if cfg.verdict == "contact" else "joint_speed"]
     summary = {
         "n": len(rows), "requested": int(n),
         **_confusion_summary(cfg, feas[~diverged], upset[~diverged], tipped[~diverged], (slip > slip_limit)[~diverged],
                              gidx[~diverged], {k: v[~diverged] for k, v in margins.items()}, within[~diverged],
-                             margin_fail[~diverged]),
+                             margin_fail[~diverged], speed_fail[~diverged]),
         "outcomes": {k: int((outcome == k).sum()) for k in OUTCOMES},
         "diverged_not_judged": int(diverged.sum()),
         "unreachable_not_replayed": unreachable,
@@ -208,7 +213,8 @@ def _lag_models(static, replayed) -> dict:
             "limit_rad": LAG_LIMIT}
 
 
-def _confusion_summary(cfg, feas, upset, tipped, slipped, gidx, margins: dict, within, margin_fail) -> dict:
+def _confusion_summary(cfg, feas, upset, tipped, slipped, gidx, margins: dict, within, margin_fail,
+                       speed_fail) -> dict:
     """The static verdict against the physics: the confusion (all sets and per gait), the
     agreement, why the infeasible sets are infeasible, and the largest margins that still upset."""
 
@@ -218,10 +224,6 @@ def _confusion_summary(cfg, feas, upset, tipped, slipped, gidx, margins: dict, w
                 "infeasible_stable": int((sel & ~feas & ~upset).sum()),
                 "infeasible_upset": int((sel & ~feas & upset).sum())}
 
-    # the speed limit as the verdict judges it: the servo targets' lag (contact), or the planned
-    # joint speeds (the paper's margins)
-    speed_fail = (margins["joint_lag_max"] > LAG_LIMIT) if cfg.verdict == "contact" else \
-        (margins["joint_speed_ratio"] > 1.0)
     wrong_feasible = feas & upset
     return {
         "confusion": confusion(np.ones(len(feas), bool)),

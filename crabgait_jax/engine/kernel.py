@@ -52,6 +52,7 @@ METRIC_INFO = {
                              "servos' own lag, (kv + damping) q' / kp"),
 }
 PROGRAMS = ("auto", "shared", "per_gait")  # the ``kernel`` key of sweep and optimiser configs
+TERRAINS = ("flat", "plane")  # KernelSpec.terrain
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,13 +61,20 @@ class KernelSpec:
     soft minimum's temperature, the dtype, and the program — ``shared_samples`` ``None`` for the
     per-gait program (the schedule baked in), else the samples per cycle of the shared program
     (the schedule as data, every gait padded to this many) — and what ``feasible`` judges
-    (``verdict``: :data:`crabgait_jax.engine.pipeline.VERDICTS`)."""
+    (``verdict``: :data:`crabgait_jax.engine.pipeline.VERDICTS`) — and on what ground:
+    ``terrain`` ``"flat"`` (the level floor z = 0: the program knows nothing of terrain, the
+    ``slope`` inputs unread) or ``"plane"`` (each set's ``slope`` and ``slope_direction``, the
+    latter relative to its walking direction, on the fixed ``heightmap`` where one is given),
+    and the body's ``attitude`` on it (:data:`crabgait_jax.model.terrain.ATTITUDES`)."""
 
     samples_per_phase: int
     temperature: float
     dtype: str
     shared_samples: int | None = None
     verdict: str = "contact"
+    terrain: str = "flat"
+    heightmap: object = None  # a crabgait_jax.model.terrain.HeightMap (compared by content)
+    attitude: str = "level"
 
 
 _KERNELS: dict = {}
@@ -97,7 +105,7 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
     """
     import jax
 
-    from ..engine.params import to_model
+    from ..engine.params import terrain_of, to_model
     from ..compile import policy
     from ..compile.options import loop_emitters
     from ..engine.pipeline import cycle_metrics_batch
@@ -109,9 +117,13 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
     K = spec.shared_samples
     tabs = _tables(schedule, spec.samples_per_phase, spec.dtype, K) if shared else None  # this gait's tables: the shared program's data
     metrics = tuple(metrics)
+    if spec.terrain not in TERRAINS:
+        raise ValueError(f"terrain = {spec.terrain!r}: expected one of {TERRAINS}")
+    on_ground = spec.terrain != "flat"
+    ground = (spec.terrain, None if spec.heightmap is None else spec.heightmap.digest, spec.attitude)
     key = (robot.fingerprint(), None if shared else schedule, K, spec.samples_per_phase,
            spec.temperature, spec.dtype, spec.verdict, use_store, metrics,
-           repr(sorted((compiler_options or {}).items())))
+           repr(sorted((compiler_options or {}).items())), ground if on_ground else None)
     dtype = np.dtype(spec.dtype)
     fn = _KERNELS.get(key)
     if fn is None:  # one compiled program per process for the same gait (or K) and settings
@@ -119,9 +131,11 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
 
         def block(flat, tables):  # {name: (BLOCK,)} -> {metric: (BLOCK,)}
             gp, cur = to_model(flat, dtype)
+            ground = terrain_of(flat, gp.stride, spec.heightmap, dtype) if on_ground else None
             with policy.applied(ik_search_loop=search_loop):
                 m = cycle_metrics_batch(robot, schedule if tables is None else ScheduleTables(**tables), gp,
-                                        cur, spec.samples_per_phase, spec.temperature, verdict=spec.verdict)
+                                        cur, spec.samples_per_phase, spec.temperature, verdict=spec.verdict,
+                                        terrain=ground, attitude=spec.attitude)
             return {k: m[k] for k in metrics}
 
         def kernel(flat, tables=None):  # {name: (CALL_SETS,)}; the shared program's tables as a
@@ -141,6 +155,8 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
                 "dtype": spec.dtype, "verdict": spec.verdict, "call_sets": CALL_SETS, "block": BLOCK,
                 "metrics": metrics,
                 "ik_search_loop": search_loop}
+        if on_ground:
+            desc["ground"] = list(ground)
         if shared:
             example += (jax.tree.map(lambda v: jax.ShapeDtypeStruct((CALL_BLOCKS,) + v.shape, v.dtype), tabs),)
             desc.update(kind="sweep_kernel_shared", samples=K, tables="per_sub_batch")

@@ -17,8 +17,9 @@ import numpy as np
 from ..io.config import Ctx
 from ..model.loads import Current
 from ..gait.trajectory import GaitParams
+from ..model.terrain import SLOPE_MAX
 
-__all__ = ["ParamSpec", "PARAMS", "canonical_name", "to_model", "defaults", "check_value",
+__all__ = ["ParamSpec", "PARAMS", "TERRAIN_PARAMS", "terrain_of", "canonical_name", "to_model", "defaults", "check_value",
            "read_values", "known_names", "resolve_name", "from_model", "config_unit", "axis_label",
            "long_name"]
 
@@ -31,6 +32,7 @@ class ParamSpec(NamedTuple):
     angle: bool = False
     strict_lo: bool = False  # lower bound exclusive
     doc: str = ""
+    strict_hi: bool = False  # upper bound exclusive
 
 
 CURRENT_MAX = 5.0  # m/s: the load model's range of current speeds
@@ -57,7 +59,14 @@ PARAMS: dict[str, ParamSpec] = {
     "current_speed": ParamSpec("m/s", 0.0, 0.0, CURRENT_MAX, doc="current speed at the reference height"),
     "current_direction": ParamSpec("rad", 0.0, None, None, True,
                                    doc="where the water flows to, from +x of G, counter-clockwise"),
+    # the ground: a plane through G's origin (crabgait_jax.model.terrain); 0 is today's level floor
+    "slope": ParamSpec("rad", 0.0, 0.0, SLOPE_MAX, True, strict_hi=True,
+                       doc="ground slope, the plane's steepest angle (below 60 deg)"),
+    "slope_direction": ParamSpec("rad", 0.0, None, None, True,
+                                 doc="where the ground rises to, counter-clockwise from the walking direction "
+                                     "(sweeps, optimiser) or from +x of G (runs)"),
 }
+TERRAIN_PARAMS = ("slope", "slope_direction")  # not the gait's: the kernel's ground (to_model leaves them)
 
 
 def canonical_name(name: str) -> tuple[str, float] | None:
@@ -113,8 +122,9 @@ def check_value(ctx: Ctx, name: str, value) -> float:
     x = ctx.number(value)
     if spec.lo is not None and (x <= spec.lo if spec.strict_lo else x < spec.lo):
         ctx.fail(value, f"{name} must be {'>' if spec.strict_lo else '>='} {spec.lo} {spec.unit}")
-    if spec.hi is not None and x > spec.hi:
-        ctx.fail(value, f"{name} must be <= {spec.hi} {spec.unit}")
+    if spec.hi is not None and (x >= spec.hi if spec.strict_hi else x > spec.hi):
+        bound = f"{spec.hi:.6g} {spec.unit}" + (f" ({math.degrees(spec.hi):.6g} deg)" if spec.angle else "")
+        ctx.fail(value, f"{name} must be {'<' if spec.strict_hi else '<='} {bound}")
     return x
 
 
@@ -155,6 +165,23 @@ def to_model(flat: dict, dtype=None) -> tuple[GaitParams, Current]:
     gp = GaitParams(stride=stride, turn=v["turn"], period=v["period"], lift=v["lift"],
                     body_height=v["body_height"], posture=posture, centre=centre)
     return gp, Current(v["current_speed"], v["current_direction"])
+
+
+def terrain_of(flat: dict, stride, heightmap=None, dtype=None):
+    """The kernel's ground from flat values (``slope``, ``slope_direction`` relative to the
+    walking direction, the direction of ``stride (..., 2)`` in the heading frame — the heading
+    where it is zero — of a cycle that starts at heading 0): a
+    :class:`crabgait_jax.model.terrain.Terrain` with its direction in G, on the fixed
+    ``heightmap`` (a :class:`crabgait_jax.model.terrain.HeightMap`) where one is given."""
+    from ..model.terrain import Terrain
+
+    dt = dtype or jnp.result_type(float)
+    slope = jnp.asarray(flat.get("slope", 0.0), dt)
+    rel = jnp.asarray(flat.get("slope_direction", 0.0), dt)
+    walking = jnp.arctan2(stride[..., 1], stride[..., 0])
+    heights, cell, origin = (None, 1.0, (0.0, 0.0)) if heightmap is None else \
+        (jnp.asarray(heightmap.heights, dt), heightmap.cell, heightmap.origin)
+    return Terrain(jnp.broadcast_to(slope, walking.shape), rel + walking, heights, cell, origin)
 
 
 def from_model(gp: GaitParams, cur: Current) -> dict[str, np.ndarray]:

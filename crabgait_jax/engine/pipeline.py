@@ -24,11 +24,12 @@ from ..stability.margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_
 from ..model.robot import Robot
 from ..model.servo import LAG_LIMIT, cycle_lag_max
 from ..model.spatial import wrap_angle
+from ..model.terrain import ATTITUDES, at_sets, ground_frame, support_gradient, surface, unit_normal
 from ..gait.trajectory import (GaitParams, ScheduleTables, cycle_kinematics_soa, cycle_tables, mean_speed,
                                padded_periodic_rate, periodic_rate, schedule_tables, solve_trajectory_ik)
 
 __all__ = ["sample_margins", "cycle_metrics", "cycle_metrics_batch", "feasible", "verdict_checks", "METRIC_NAMES",
-           "MARGIN_NAMES"]
+           "MARGIN_NAMES", "ground_normals"]
 
 MARGIN_NAMES = ("ssm", "ssm_fluid", "nesm", "force_angle", "longitudinal", "nesm_fluid")
 METRIC_NAMES = (
@@ -45,7 +46,7 @@ VERDICTS = ("contact", "margins")
 
 
 def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction,
-                   friction: bool = False):
+                   friction: bool = False, terrain=None):
     """Per-sample margins for ``q (..., 6, 4)``, ``body_pose (..., 6)``, ``feet_ground (..., 6, 3)``,
     ``contact (..., 6)`` (a NumPy ``(K, 6)`` schedule takes the static fast path), motion
     ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
@@ -55,22 +56,49 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     stiffness-weighted contact forces, as the sweep kernel judges them — and ``mu_optimal (...)``,
     the least friction any balancing distribution needs
     (:func:`crabgait_jax.margins.required_friction`; ``inf`` for both where it tips).
+    ``terrain`` (a :class:`crabgait_jax.model.terrain.Terrain` of scalars; ``None``: the level
+    floor z = 0): the feet in contact on the ground under them, the friction cones about each
+    foot's ground normal.
     """
     loads = net_load(robot, q, body_pose, cur)
-    feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
+    legs = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731  (..., 6) -> (6, ...)
+    if terrain is None:
+        feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
+    else:
+        h, gx, gy = surface(terrain, feet_ground[..., 0], feet_ground[..., 1])
+        feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(h), feet_ground)
     out = dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
-    if friction:  # the feet in contact on z = 0: the level path
+    if friction and terrain is None:  # the feet in contact on z = 0: the level path
         out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment, level=True)
+    elif friction:
+        out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment,
+                                                 normals=jnp.stack(unit_normal(gx, gy), -1))
+    if friction:
         q_legs = jnp.moveaxis(jnp.asarray(q), (-2, -1), (0, 1))  # (6, 4, ...)
         off = joint_thetas(robot, jnp.zeros((6, 4), q_legs.dtype))
         theta = q_legs + off.reshape(off.shape + (1,) * (q_legs.ndim - 2))
         origins, _, J = leg_chain_jacobian_soa(robot, [theta[:, k] for k in range(4)])
         R, p = body_frame(body_pose)
         last = lambda v: [v[..., i] for i in range(3)]  # noqa: E731
-        out.update(_contact_ratios(robot, origins[4], J, jnp.moveaxis(jnp.asarray(contact), -1, 0),
+        fg = [legs(feet_g[..., i]) for i in range(3)]
+        ground = None if terrain is None else ground_normals(terrain, fg[0], fg[1])
+        out.update(_contact_ratios(robot, origins[4], J, legs(jnp.asarray(contact)),
                                    [last(R[..., i, :]) for i in range(3)], last(p), last(loads.force),
-                                   last(loads.moment), [jnp.moveaxis(feet_g[..., i], -1, 0) for i in range(2)]))
+                                   last(loads.moment), fg, ground))
     return out
+
+
+def ground_normals(terrain, fx, fy):
+    """The ground normals in G under feet ``fx, fy (6, *batch)`` (``terrain``'s slope and
+    direction broadcasting against them): the normal of the plane the feet stand on
+    (:func:`crabgait_jax.model.terrain.support_gradient`), ``[x, y, z]`` of ``(*batch)``, and
+    each foot's own, ``[x, y, z]`` of ``(6, *batch)`` — ``None`` on a plane, where they are the
+    plane's."""
+    n_support = unit_normal(*support_gradient(terrain, fx, fy, axis=0))
+    if not terrain.has_map:
+        return n_support, None
+    _, gx, gy = surface(terrain, fx, fy)
+    return n_support, unit_normal(gx, gy)
 
 
 def motion_direction(params: GaitParams, body_yaw):
@@ -84,10 +112,11 @@ def motion_direction(params: GaitParams, body_yaw):
 
 
 @partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "temperature", "ik", "static_support",
-                                   "verdict"))
+                                   "verdict", "attitude"))
 def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
                   samples_per_phase: int = 16, temperature: float = SOFT_MIN_TEMPERATURE,
-                  ik: str = "auto", static_support: bool = True, verdict: str = "contact") -> dict:
+                  ik: str = "auto", static_support: bool = True, verdict: str = "contact", terrain=None,
+                  attitude: str = "level") -> dict:
     """Scalar verdicts of one steady-state cycle (one parameter set; ``vmap`` for batches, or
     :func:`cycle_metrics_batch`): :func:`cycle_metrics_batch` on a batch of one.
 
@@ -109,12 +138,17 @@ def cycle_metrics(robot: Robot, schedule: Schedule, params: GaitParams, cur: Cur
     ``"numerical"`` (see :func:`crabgait_jax.ik.solve_ik`). ``static_support``: evaluate the
     margins per support pattern of the schedule (fewer operations, larger program) or with the
     contact flags as data (:class:`ScheduleTables`: the same values; a smaller program, which
-    compiles faster under forward-mode differentiation).
+    compiles faster under forward-mode differentiation). ``terrain`` (a
+    :class:`crabgait_jax.model.terrain.Terrain` of scalars, its direction in G; ``None``: the level
+    floor) and ``attitude``: as :func:`cycle_metrics_batch` takes them.
     """
     one = lambda t: jax.tree.map(lambda v: jnp.asarray(v)[None], t)  # noqa: E731
     tabs = schedule if static_support else schedule_tables(schedule, samples_per_phase,
                                                            dtype=params.period.dtype)
-    out = cycle_metrics_batch(robot, tabs, one(params), one(cur), samples_per_phase, temperature, ik, verdict)
+    if terrain is not None:
+        terrain = at_sets(terrain, (1,))
+    out = cycle_metrics_batch(robot, tabs, one(params), one(cur), samples_per_phase, temperature, ik, verdict,
+                              terrain, attitude)
     return {k: v[0] for k, v in out.items()}
 
 
@@ -243,7 +277,7 @@ def _cycle_verdicts_soa(robot: Robot, schedule, params: GaitParams, m: dict, q, 
 def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cur: Current,
                         samples_per_phase: int = 16,
                         temperature: float = SOFT_MIN_TEMPERATURE, ik: str = "auto",
-                        verdict: str = "contact") -> dict:
+                        verdict: str = "contact", terrain=None, attitude: str = "level") -> dict:
     """:func:`cycle_metrics` of a batch of parameter sets (every leaf of ``params`` and ``cur``
     with one leading batch axis ``B``) → a dict of ``(B,)`` arrays: the same metrics, computed
     batch-minor (what the sweep kernel runs).
@@ -261,6 +295,14 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
     fusion policy's barriers on (:mod:`crabgait_jax.compile.policy`: the values each stage shares
     are kept in memory, not recomputed per consumer), inside whatever else the caller's policy
     sets (the IK search's loop form: :func:`crabgait_jax.engine.kernel.make_kernel`).
+
+    ``terrain``: the ground (a :class:`crabgait_jax.model.terrain.Terrain` with slope and
+    direction ``(B,)``, the direction in G; ``None``: the level floor z = 0, today's program) —
+    the feet stand on it, the body height and the swing lift are measured from it
+    (:func:`crabgait_jax.trajectory.cycle_kinematics_soa`, with ``attitude`` ``"level"`` or
+    ``"follow"``), and the contact forces, the friction they need and the joint torques are
+    taken about its normals (:func:`ground_normals`; the sliding limit in the plane the feet
+    stand on). The margins take the 3-D feet as they are.
     """
     padded = isinstance(schedule, ScheduleTables)
     if ik == "auto":
@@ -272,11 +314,14 @@ def cycle_metrics_batch(robot: Robot, schedule: Schedule, params: GaitParams, cu
         raise ValueError(f"ik = {ik!r}: expected 'numerical', 'closed_form' or 'auto'")
     if verdict not in VERDICTS:
         raise ValueError(f"verdict = {verdict!r}: expected one of {VERDICTS}")
+    if attitude not in ATTITUDES:
+        raise ValueError(f"attitude = {attitude!r}: expected one of {ATTITUDES}")
     n = samples_per_phase
     B = params.period.shape[0]
     K = schedule.beta.shape[-1] if padded else schedule.num_phases * n
     with policy.applied(params.period, materialise=True):
-        return _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik, verdict)
+        return _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik, verdict,
+                                  terrain, attitude)
 
 
 def _numerical_ik_soa(robot: Robot, x, y, z, B: int, K: int):
@@ -291,9 +336,12 @@ def _numerical_ik_soa(robot: Robot, x, y, z, B: int, K: int):
     return [q[..., k] for k in range(4)], True
 
 
-def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik, verdict):
+def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padded, ik, verdict, terrain=None,
+                       attitude="level"):
     N = B * K
-    kin = cycle_kinematics_soa(robot, schedule, params, n)
+    if terrain is not None:
+        terrain = at_sets(terrain, (B,))
+    kin = cycle_kinematics_soa(robot, schedule, params, n, terrain=terrain, attitude=attitude)
     # IK targets: one contiguous (6, N) row per coordinate, samples (set-major) as the minor axis
     x, y, z = keep([c.reshape(6, N) for c in kin["feet_body"]])
     if ik == "closed_form":
@@ -314,7 +362,7 @@ def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padde
     sets = lambda v: [c.reshape(B, K) for c in v]  # noqa: E731
     d = motion_direction(params, kin["yaw"][:, 0])  # (B, 2)
     direction = [jnp.broadcast_to(d[:, i, None], (B, K)) for i in range(2)]
-    feet_g = jnp.stack(kin["feet_ground"], 1)  # (6, 3, B, K); z = 0 in contact by construction
+    feet_g = jnp.stack(kin["feet_ground"], 1)  # (6, 3, B, K); on the ground in contact by construction
     margins = all_margins_masked_soa if padded else all_margins_soa
     contact = schedule.contact if padded else cycle_tables(schedule, n).contact  # (K, 6)
     m = margins(feet_g, contact, sets(ld.com), sets(ld.force), sets(ld.moment), direction,
@@ -323,12 +371,14 @@ def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padde
     m.update(_contact_ratios(robot, [legs(c) for c in foot], [[legs(e) for e in row] for row in J],
                              jnp.transpose(jnp.asarray(contact))[:, None, :],  # (6, 1, K)
                              [sets(row) for row in R_rows], sets(p_rows), sets(ld.force), sets(ld.moment),
-                             [feet_g[:, i] for i in range(2)]))
+                             [feet_g[:, i] for i in range(3)],
+                             None if terrain is None else ground_normals(at_sets(terrain, (1, B, 1)),
+                                                                         feet_g[:, 0], feet_g[:, 1])))
     return _cycle_verdicts_soa(robot, schedule, params, m, [legs(qk) for qk in q], legs(reachable),
                                legs(residual), n, temperature, verdict)
 
 
-def _contact_ratios(robot: Robot, foot, J, on, R, p, F, M, feet_g) -> dict:
+def _contact_ratios(robot: Robot, foot, J, on, R, p, F, M, feet_g, ground=None) -> dict:
     """The contact verdict's ratios ``(*batch)``: ``mu_required``, the friction the standing
     feet need — the normal forces the legs' stiffness gives them
     (:func:`crabgait_jax.margins.stiffness_forces_soa`, in B about the body's origin), the
@@ -338,18 +388,31 @@ def _contact_ratios(robot: Robot, foot, J, on, R, p, F, M, feet_g) -> dict:
     friction the stiffness forces' own tangential split needs.
 
     ``foot`` ``[x, y, z]`` and the Jacobians ``J[a][k]`` in B from the leg chain, the standing
-    feet ``on`` and the feet in G ``feet_g [x, y]``, each ``(6, *batch)``; the body attitude ``R``
+    feet ``on`` and the feet in G ``feet_g [x, y, z]``, each ``(6, *batch)``; the body attitude ``R``
     (3 × 3 rows) and position ``p``, the net load's force ``F`` and moment ``M`` about G's origin
-    (in G), lists of ``(*batch)``."""
+    (in G), lists of ``(*batch)``; ``ground`` the normals of :func:`ground_normals` (``None``: the
+    level floor, normals +z)."""
     def to_b(v):  # Rᵀ v
         return [R[0][a] * v[0] + R[1][a] * v[1] + R[2][a] * v[2] for a in range(3)]
 
     m_body = [M[0] - (p[1] * F[2] - p[2] * F[1]), M[1] - (p[2] * F[0] - p[0] * F[2]),
               M[2] - (p[0] * F[1] - p[1] * F[0])]  # about the body's origin
     wrench = [-v for v in to_b(F) + to_b(m_body)]  # what the feet supply, in B
-    normal = [R[2][a] for a in range(3)]  # G's z in B
+    if ground is None:
+        normal = [R[2][a] for a in range(3)]  # G's z in B
+    elif ground[1] is None:
+        normal = to_b(ground[0])  # the plane's normal in B
+    else:  # each foot's own, in B
+        normal = [sum(R[i][a][None] * ground[1][i] for i in range(3)) for a in range(3)]
     f, used, ok = stiffness_forces_soa(foot, J, robot.servo_kp, on, wrench, normal)
     mu_k, torque, fn = contact_ratios_soa(f, used, ok, J, normal, robot.torque_limits)
-    slide = sliding_friction_soa(feet_g[0], feet_g[1], fn, [-F[0], -F[1]], -M[2])
+    if ground is None:
+        slide = sliding_friction_soa(feet_g[0], feet_g[1], fn, [-F[0], -F[1]], -M[2])
+    else:  # in the plane the feet stand on: its tangents t1, t2 and normal n
+        n = ground[0]
+        t1, t2 = ground_frame(n)
+        dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]  # noqa: E731
+        on_plane = lambda t: sum(t[i][None] * feet_g[i] for i in range(3))  # noqa: E731
+        slide = sliding_friction_soa(on_plane(t1), on_plane(t2), fn, [-dot(t1, F), -dot(t2, F)], -dot(n, M))
     mu = jnp.where(jnp.isfinite(mu_k), slide, jnp.inf)
     return {"mu_required": mu, "torque_ratio": torque, "mu_stiffness": mu_k}

@@ -33,6 +33,7 @@ from ..model.kinematics import foot_positions
 from ..gait.posture import posture_transform
 from ..model.robot import Robot
 from ..model.spatial import wrap_angle
+from ..model.terrain import ATTITUDES, at_sets, height, support_gradient, surface, tilt
 
 __all__ = [
     "GaitParams", "gait_params", "Trajectory", "CycleTables", "cycle_tables", "ScheduleTables",
@@ -230,7 +231,8 @@ def steady_state_start(robot: Robot, schedule: Schedule, params: GaitParams, n: 
 
 
 def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: int,
-                     walk_xy=None, walk_yaw=None, feet_start=None, from_steady=None):
+                     walk_xy=None, walk_yaw=None, feet_start=None, from_steady=None, terrain=None,
+                     attitude: str = "level"):
     """One cycle of feet and body, before IK (single parameter set; ``vmap`` for batches):
     :func:`cycle_kinematics_soa` on a batch of one, laid out per sample.
 
@@ -239,17 +241,22 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
     the steady state where true, so that both starts are one compiled program). Returns ``dict`` with
     ``feet_ground (K, 6, 3)``, ``feet_body (K, 6, 3)``, ``body_pose (K, 6)``, ``t (K,)`` (from 0)
     and the end state ``walk_xy``, ``walk_yaw``, ``feet`` (the feet after the cycle, ``P_last``).
+    ``terrain``, ``attitude``: the ground and the body's attitude on it (see
+    :func:`cycle_kinematics_soa`; ``terrain`` a :class:`crabgait_jax.model.terrain.Terrain` of
+    scalars).
     """
     dt = params.period.dtype
     tabs = cycle_tables(schedule, n)
     one = lambda v: None if v is None else jnp.asarray(v)[None]  # noqa: E731
     kin = cycle_kinematics_soa(robot, schedule, jax.tree.map(one, params), n, one(walk_xy),
-                               one(walk_yaw), one(feet_start), one(from_steady))
+                               one(walk_yaw), one(feet_start), one(from_steady),
+                               None if terrain is None else at_sets(terrain, (1,)), attitude)
     per_sample = lambda c: jnp.swapaxes(jnp.stack([v[:, 0] for v in c], -1), 0, 1)  # noqa: E731
     p = [v[0] for v in kin["p"]]  # (K,) each
     posture = params.posture
-    pose = jnp.stack(p + [jnp.broadcast_to(posture[0], p[0].shape), jnp.broadcast_to(posture[1], p[0].shape),
-                          kin["yaw"][0] + posture[2]], -1)
+    roll, pitch = (jnp.broadcast_to(posture[0], p[0].shape), jnp.broadcast_to(posture[1], p[0].shape)) \
+        if "roll_pitch" not in kin else (kin["roll_pitch"][0][0], kin["roll_pitch"][1][0])
+    pose = jnp.stack(p + [roll, pitch, kin["yaw"][0] + posture[2]], -1)
     # the walking frame one cycle on (body progress 1)
     ex, ey, eyaw = _walking_frame(jax.tree.map(one, params), jnp.ones((1, 1), dt), one(walk_xy), one(walk_yaw))
     return dict(feet_ground=per_sample(kin["feet_ground"]), feet_body=per_sample(kin["feet_body"]),
@@ -291,7 +298,8 @@ def _walking_frame(params: GaitParams, beta, walk_xy, walk_yaw):
 
 
 def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int,
-                         walk_xy=None, walk_yaw=None, feet_start=None, from_steady=None):
+                         walk_xy=None, walk_yaw=None, feet_start=None, from_steady=None, terrain=None,
+                         attitude: str = "level"):
     """One cycle of feet and body, before IK, for a batch of parameter sets (every leaf with one
     leading axis ``B``; ``schedule`` a static :class:`Schedule`, or :class:`ScheduleTables` as
     data), laid out legs- and coordinates-first with the samples as the minor axis: what the
@@ -300,6 +308,14 @@ def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int,
     Starts from the walking pose ``walk_xy (B, 2)``, ``walk_yaw (B,)`` (default the origin) with
     the feet at ``feet_start (B, 6, 3)`` in G (default: the steady state; where ``from_steady
     (B,)`` is true, the steady state too).
+
+    ``terrain`` (a :class:`crabgait_jax.model.terrain.Terrain` whose slope and direction are
+    ``(B,)``, or ``None``: the level floor z = 0): standing feet on the ground under them, the
+    swing lift measured from the ground under the swinging foot, the body height from the
+    ground under the walking frame's origin; ``attitude`` ``"level"`` (the paper's: the posture
+    as given) or ``"follow"`` (the body parallel to the plane of the ground under the six feet:
+    :func:`crabgait_jax.model.terrain.tilt` added to the posture's roll and pitch, per sample,
+    through the same posture transform; ``roll_pitch`` then in the result, ``(B, K)`` each).
 
     Returns ``dict`` with ``feet_body`` and ``feet_ground``: lists ``[x, y, z]`` of ``(6, B, K)``;
     ``R``: the body attitude's entries ``R[i][j] (B, K)``; ``p``: ``[x, y, z]`` of the body
@@ -315,29 +331,51 @@ def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int,
     start = _displace(beta_mid[None], stride, turn, nom)  # (B, 6, 3): feet at the cycle start
     post = _displace(jnp.ones((), dt), stride, turn, start)  # ... and after it
     start, post = _feet_start(start, post, walk_xy, walk_yaw, feet_start, from_steady)
+    if attitude not in ATTITUDES:
+        raise ValueError(f"attitude = {attitude!r}: expected one of {ATTITUDES}")
+    B = params.period.shape[0]
+    if terrain is not None:  # the feet after the cycle stand on the ground
+        post = post.at[:, :, 2].set(height(at_sets(terrain, (B, 1)), post[:, :, 0], post[:, :, 1]))
     sigma = jnp.asarray(tabs.sigma.T, dt)[:, None, :]  # (6, 1, K)
     # per set and leg (6, B), kept: XLA would otherwise recompute their cosines at every sample
     a0, da = keep(([start[:, :, i].T for i in range(2)],
                    [(post - start)[:, :, i].T for i in range(2)]))
     # eq 6, n = 1 in x, y: (6, B, K)
     fg = [a0[i][:, :, None] + sigma * da[i][:, :, None] for i in range(2)]
-    fg.append(params.lift[None, :, None] * jnp.asarray(tabs.lift.T, dt)[:, None, :])  # n = 2 in z
+    lift = params.lift[None, :, None] * jnp.asarray(tabs.lift.T, dt)[:, None, :]  # n = 2 in z
+    ground = None if terrain is None else surface(at_sets(terrain, (1, B, 1)), fg[0], fg[1])[0]
+    fg.append(lift if ground is None else ground + lift)  # (6, B, K)
     beta = jnp.asarray(tabs.beta, dt)[None]  # (1, K)
     wx, wy, wyaw = _walking_frame(params, beta, walk_xy, walk_yaw)
     c, s = keep(list(sin_cos(wyaw)[::-1]))
-    # (B, 3, 3), (B, 3): constant over the cycle
-    Rp, pp = keep(posture_transform(params.posture, params.centre))
-    col = lambda v: v[:, None]  # noqa: E731  (B,) -> (B, 1)
+    extra = {}
+    follow = attitude == "follow" and terrain is not None
+    if follow:  # the tilt of the feet's ground, per sample
+        gx, gy = support_gradient(at_sets(terrain, (1, B, 1)), fg[0], fg[1], axis=0)
+        roll_t, pitch_t = tilt(gx, gy, wyaw + params.posture[:, 2, None])
+        posture = jnp.broadcast_to(params.posture[:, None, :], wyaw.shape + (6,))
+        posture = posture.at[..., 0].add(roll_t).at[..., 1].add(pitch_t)
+        Rp, pp = keep(posture_transform(posture, params.centre[:, None, :]))  # (B, K, 3, 3), (B, K, 3)
+        extra["roll_pitch"] = (posture[..., 0], posture[..., 1])
+        col = lambda v: v  # noqa: E731  already (B, K)
+        Rp, pp = jnp.moveaxis(Rp, 1, -1), jnp.moveaxis(pp, 1, -1)  # (B, 3, 3, K), (B, 3, K)
+    else:
+        # (B, 3, 3), (B, 3): constant over the cycle
+        Rp, pp = keep(posture_transform(params.posture, params.centre))
+        col = lambda v: v[:, None]  # noqa: E731  (B,) -> (B, 1)
     R = [[c * col(Rp[:, 0, j]) - s * col(Rp[:, 1, j]) for j in range(3)],
          [s * col(Rp[:, 0, j]) + c * col(Rp[:, 1, j]) for j in range(3)],
          [jnp.broadcast_to(col(Rp[:, 2, j]), wyaw.shape) for j in range(3)]]  # Rz(ψw) · R_posture
-    p = [wx + c * col(pp[:, 0]) - s * col(pp[:, 1]), wy + s * col(pp[:, 0]) + c * col(pp[:, 1]),
-         jnp.broadcast_to(col(params.body_height + pp[:, 2]), wyaw.shape)]
+    pz = jnp.broadcast_to(params.body_height[:, None] + pp[:, 2] if follow else col(params.body_height + pp[:, 2]),
+                          wyaw.shape)
+    if terrain is not None:  # the body height above the ground under the walking frame's origin
+        pz = pz + height(at_sets(terrain, (B, 1)), wx, wy)
+    p = [wx + c * col(pp[:, 0]) - s * col(pp[:, 1]), wy + s * col(pp[:, 0]) + c * col(pp[:, 1]), pz]
     R, p = keep([R, p])
     d = [fg[i] - p[i][None] for i in range(3)]
     fb = [d[0] * R[0][i][None] + d[1] * R[1][i][None] + d[2] * R[2][i][None]
           for i in range(3)]  # Rᵀ (f − p)
-    return dict(feet_body=fb, feet_ground=fg, R=R, p=p, yaw=wyaw, feet=post)
+    return dict(feet_body=fb, feet_ground=fg, R=R, p=p, yaw=wyaw, feet=post, **extra)
 
 
 def solve_trajectory_ik(robot: Robot, feet_body, method: str = "auto", q_init=None):

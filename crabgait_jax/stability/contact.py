@@ -357,7 +357,7 @@ def stiffness_forces_soa(r, J, kp, contact, wrench, normal, passes: int = 3):
     (d foot_a / d q_k), each ``(6, *batch)``; ``kp (4,)`` the joint stiffnesses; ``contact (6,
     *batch)`` the standing feet; ``wrench`` 6 ``(*batch)`` arrays, the force and the moment about
     the reference point the feet must supply together (minus the loads'); ``normal [x, y, z]``
-    the ground normal, ``(*batch)`` each. The body settles by the twist ``δ`` that solves
+    the ground normal, ``(*batch)`` each (one for every foot) or ``(6, *batch)`` (each foot's own). The body settles by the twist ``δ`` that solves
     ``(Σ_i G_iᵀ K_i G_i) δ = wrench`` (``G_i δ = δ_p + δ_θ × r_i``, ``K_i`` the foot's stiffness), and
     foot ``i`` pushes back with ``K_i G_i δ``; a foot that would pull (``f · n ≤ 0``) is unloaded
     and the rest solved again, ``passes`` solves in all.
@@ -378,7 +378,7 @@ def stiffness_forces_soa(r, J, kp, contact, wrench, normal, passes: int = 3):
     c = jnp.asarray(contact, bool)
     scale = jnp.sqrt(sum(w * w for w in wrench)) + jnp.finfo(dt).tiny
     b = [w / scale for w in wrench]
-    n = [v[None] for v in normal]  # against the legs' axis
+    n = [v if jnp.ndim(v) == r[0].ndim else v[None] for v in normal]  # against the legs' axis
 
     def solve(used):  # the forces on the feet ``used``, the feet of those that push, the residual
         on = used.astype(dt)
@@ -504,10 +504,12 @@ def _foot_twists(X, Y, c, w, on):
 def contact_ratios_soa(f, used, balanced, J, normal, torque_limits):
     """``(mu, torque, fn)`` of stiffness forces (:func:`stiffness_forces_soa`, in the frame of
     ``J``): ``mu (*batch)`` the largest ``|f_t| / f_n`` over the feet they stand on (``inf`` where
-    they do not balance the load or a foot pulls), ``torque (*batch)`` the largest
+    they do not balance the load or a foot pulls; ``normal`` as :func:`stiffness_forces_soa`
+    takes it), ``torque (*batch)`` the largest
     ``|τ_k| / τ_max,k`` over the 24 joints, ``τ = −Jᵀ f`` (the contact forces' share; a leg in the
     air carries none), and the normal forces ``fn (6, *batch)`` (0 off the feet they stand on)."""
-    fn = f[0] * normal[0][None] + f[1] * normal[1][None] + f[2] * normal[2][None]
+    n = [v if jnp.ndim(v) == f[0].ndim else v[None] for v in normal]  # one per foot, or one for all
+    fn = f[0] * n[0] + f[1] * n[1] + f[2] * n[2]
     t2 = jnp.maximum(f[0] * f[0] + f[1] * f[1] + f[2] * f[2] - fn * fn, 0.0)
     ok = fn > 0.0
     tang = jnp.where(t2 > 0.0, jnp.sqrt(jnp.where(t2 > 0.0, t2, 1.0)), 0.0)  # (a NaN-free gradient at 0)

@@ -9,7 +9,8 @@ import json
 from pathlib import Path
 import numpy as np
 from ..io.config import MISSING, ConfigError, Ctx, read_toml, resolve_config
-from ..engine.params import check_value, read_values, resolve_name
+from ..engine.ground import FLAT, Ground, read_heightmap, read_terrain
+from ..engine.params import TERRAIN_PARAMS, check_value, read_values, resolve_name
 from ..engine.kernel import PROGRAMS, KernelSpec
 from ..engine.pipeline import VERDICTS
 
@@ -47,6 +48,7 @@ class SweepConfig:
     file: str = ""
     kernel: str = "auto"
     verdict: str = "contact"
+    ground: Ground = FLAT  # the height map and the body's attitude (the slope is a flat parameter)
 
     @property
     def per_gait(self) -> int:
@@ -65,6 +67,9 @@ class SweepConfig:
              "seed": self.seed, "dtype": self.dtype, "temperature": self.temperature,
              "axes": [dataclasses.asdict(a) for a in self.axes], "kernel": self.kernel,
              "verdict": self.verdict}
+        if self.ground != FLAT:  # (a level floor's config hashes as before terrain existed)
+            d["terrain"] = {"attitude": self.ground.attitude,
+                            "heightmap": None if self.ground.heightmap is None else self.ground.heightmap.describe()}
         return json.loads(json.dumps(d))
 
     @classmethod
@@ -77,7 +82,8 @@ class SweepConfig:
                    dict(d["fixed"]), axes, d["sampling"], d["num_samples"], d["seed"], d["dtype"],
                    d["temperature"], {}, file,
                    d.get("kernel", "per_gait"),  # written before the key existed: per-gait programs
-                   d.get("verdict", "margins"))  # before it existed: the margins alone
+                   d.get("verdict", "margins"),  # before it existed: the margins alone
+                   _ground_back(d.get("terrain"), file))
 
     @property
     def program(self) -> str:
@@ -89,14 +95,22 @@ class SweepConfig:
             return self.kernel
         return "shared" if self.per_gait <= SHARED_MAX_SETS else "per_gait"
 
+    @property
+    def on_terrain(self) -> bool:
+        """Whether the sweep walks on anything but the level floor: a slope fixed or swept, or a
+        height map."""
+        return (self.ground.heightmap is not None or self.fixed.get("slope", 0.0) != 0.0
+                or any(a.canonical in TERRAIN_PARAMS for a in self.axes))
+
     def kernel_spec(self) -> KernelSpec:
         """What the sweep's kernels are compiled for (:func:`crabgait_jax.engine.kernel.make_kernel`)."""
         return KernelSpec(self.samples_per_phase, self.temperature, self.dtype,
-                          shared_samples(self) if self.program == "shared" else None, self.verdict)
+                          shared_samples(self) if self.program == "shared" else None, self.verdict,
+                          "plane" if self.on_terrain else "flat", self.ground.heightmap, self.ground.attitude)
 
 
 _TOP = ("robot", "gaits", "motion", "samples_per_phase", "chunk_size", "fixed", "axes",
-        "sampling", "num_samples", "seed", "dtype", "temperature", "gaits_file", "kernel", "verdict")
+        "sampling", "num_samples", "seed", "dtype", "temperature", "gaits_file", "kernel", "verdict", "terrain")
 
 
 KERNELS = PROGRAMS
@@ -104,10 +118,25 @@ KERNELS = PROGRAMS
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
     p = resolve_config(path, "sweeps")
-    return parse_sweep_config(read_toml(p), p.name)
+    return parse_sweep_config(read_toml(p), p.name, p.parent)
 
 
-def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
+def _ground_back(d, file: str) -> Ground:
+    """A sweep's :class:`Ground` from its canonical form (``sweep.json``): the height map read
+    again from its file and checked against the digest it was run with."""
+    if not d:
+        return FLAT
+    hm = d.get("heightmap")
+    if hm is None:
+        return Ground(attitude=d.get("attitude", "level"))
+    got = read_heightmap(Ctx(file).sub("terrain"), hm["file"], hm["cell"], hm["origin"])
+    if got.digest != hm["sha256_16"]:
+        raise ConfigError(f"{file}: terrain.heightmap = {hm['file']!r}: the file has changed since the sweep "
+                          f"ran (digest {got.digest}, the sweep's {hm['sha256_16']})")
+    return Ground(heightmap=got, attitude=d.get("attitude", "level"))
+
+
+def parse_sweep_config(raw: dict, file: str = "<sweep>", base: Path | None = None) -> SweepConfig:
     from ..gait.gaits import MOTIONS, get_schedule
 
     c = Ctx(file)
@@ -140,6 +169,17 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
             c.sub("num_samples").fail(MISSING, "missing: random sampling needs num_samples")
         num_samples = c.sub("num_samples").integer(raw["num_samples"], lo=1)
     fixed = read_values(c.sub("fixed"), raw.get("fixed", {}))
+    ground = FLAT
+    if "terrain" in raw:  # its slope is the flat parameters' (relative to the walking direction)
+        tc = c.sub("terrain")
+        g = read_terrain(tc, raw["terrain"], base)
+        for name, key in (("slope", g.slope), ("slope_direction", g.direction)):
+            given = [k for k in raw["terrain"] if k in (name, f"{name}_deg")]
+            if given:
+                if name in fixed:
+                    tc.sub(given[0]).fail(raw["terrain"][given[0]], f"{name} is given twice (in [fixed] too)")
+                fixed[name] = key
+        ground = Ground(heightmap=g.heightmap, attitude=g.attitude)
     axes = []
     ac = c.sub("axes")
     araw = ac.table(raw.get("axes", {}), optional=list(raw.get("axes", {})))
@@ -151,7 +191,7 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>") -> SweepConfig:
     if sampling == "random" and not axes:
         ac.fail(MISSING, "random sampling needs at least one axis")
     return SweepConfig(robot, tuple(gl), motion, spp, chunk, fixed, tuple(axes), sampling,
-                       num_samples, seed, dtype, temperature, raw, file, kernel, verdict)
+                       num_samples, seed, dtype, temperature, raw, file, kernel, verdict, ground)
 
 
 def _axis(sc: Ctx, name: str, spec, sampling: str, seen: set) -> Axis:

@@ -1,0 +1,135 @@
+"""The ground a run or a sweep walks on, as configs and flags give it: the ``[terrain]`` table
+(``slope_deg``, ``slope_direction_deg``, ``heightmap = "FILE.npy"``, ``cell``, ``origin``,
+``attitude``) and ``--slope DEG,DIR_DEG``; validated here, one line naming field and value.
+
+The model of the ground is :mod:`crabgait_jax.model.terrain`; this module only reads it."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..io.config import ConfigError, Ctx
+from ..model.terrain import ATTITUDES, HeightMap, Terrain
+from .params import check_value, resolve_name
+
+__all__ = ["Ground", "FLAT", "read_terrain", "parse_slope_flag", "read_heightmap", "TERRAIN_KEYS"]
+
+TERRAIN_KEYS = ("slope", "slope_deg", "slope_direction", "slope_direction_deg", "heightmap", "cell", "origin",
+                "attitude")
+MAP_MAX = 4096  # cells per side: a map larger than this is not a seabed patch a cycle walks on
+
+
+@dataclasses.dataclass(frozen=True)
+class Ground:
+    """The ground: a plane (``slope``, ``direction`` rad; the direction in G for runs, relative
+    to the walking direction for sweeps), an optional fixed :class:`HeightMap`, and the body's
+    ``attitude`` on it (``"level"`` or ``"follow"``)."""
+
+    slope: float = 0.0
+    direction: float = 0.0
+    heightmap: HeightMap | None = None
+    attitude: str = "level"
+
+    @property
+    def flat(self) -> bool:
+        """Today's level floor at z = 0 (the programs that know nothing of terrain)."""
+        return self.slope == 0.0 and self.heightmap is None
+
+    def terrain(self, dtype=None, xp=None) -> Terrain | None:
+        """The :class:`Terrain` (scalars; ``None`` when flat)."""
+        if self.flat:
+            return None
+        import jax.numpy as jnp
+
+        from ..model.terrain import terrain
+
+        hm = self.heightmap
+        return terrain(self.slope, self.direction, None if hm is None else hm.heights,
+                       1.0 if hm is None else hm.cell, (0.0, 0.0) if hm is None else hm.origin,
+                       dtype=dtype, xp=xp or jnp)
+
+    def describe(self) -> dict:
+        """What a result records of the ground."""
+        d = {"slope_deg": math.degrees(self.slope), "slope_direction_deg": math.degrees(self.direction),
+             "attitude": self.attitude}
+        if self.heightmap is not None:
+            d["heightmap"] = self.heightmap.describe()
+        return d
+
+
+FLAT = Ground()
+
+
+def read_heightmap(ctx: Ctx, file, cell, origin, base: Path | None = None) -> HeightMap:
+    """A height map ``.npy`` file (2-D, finite, at least 2 × 2 cells, no pickles) with its cell
+    size (> 0) and origin (the position of ``heights[0, 0]``; default: the map centred on G's
+    origin), validated at ``ctx``."""
+    fc = ctx.sub("heightmap")
+    name = fc.string(file)
+    path = Path(name)
+    if not path.is_absolute() and base is not None and not path.exists():
+        path = base / path
+    if not path.is_file():
+        fc.fail(file, "no such file (a .npy array of heights in m, rows along y)")
+    try:
+        H = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        fc.fail(file, f"not a readable .npy array ({str(e).splitlines()[0] if str(e) else type(e).__name__})")
+    if H.ndim != 2 or min(H.shape) < 2 or max(H.shape) > MAP_MAX:
+        fc.fail(file, f"heights of shape {H.shape}: expected a 2-D array (ny, nx) of 2 to {MAP_MAX} cells a side")
+    if H.dtype.kind not in "fiu":
+        fc.fail(file, f"heights of dtype {H.dtype}: expected numbers")
+    bad = np.argwhere(~np.isfinite(H))
+    if bad.size:
+        j, i = bad[0]
+        fc.fail(file, f"heights[{j}, {i}] = {H[j, i]}: every height must be finite ({len(bad)} are not)")
+    cell = ctx.sub("cell").number(cell, positive=True)
+    ny, nx = H.shape
+    if origin is None:
+        origin = (-(nx - 1) * cell / 2, -(ny - 1) * cell / 2)
+    else:
+        origin = tuple(ctx.sub("origin").vector(origin, 2))
+    return HeightMap(np.asarray(H, np.float64), float(cell), (float(origin[0]), float(origin[1])), str(path))
+
+
+def read_terrain(ctx: Ctx, table, base: Path | None = None) -> Ground:
+    """A ``[terrain]`` table at ``ctx`` → :class:`Ground` (``base``: the folder a relative
+    height map path is also looked for in)."""
+    tbl = ctx.table(table, optional=TERRAIN_KEYS)
+    vals = {}
+    for k in ("slope", "slope_deg", "slope_direction", "slope_direction_deg"):
+        if k in tbl:
+            c = ctx.sub(k)
+            name, factor = resolve_name(c, k, tbl[k], vals)
+            vals[name] = check_value(c, name, c.number(tbl[k]) * factor)
+    hm = None
+    if "heightmap" in tbl:
+        if "cell" not in tbl:
+            ctx.sub("cell").fail("(missing)", "a height map needs its cell size in m")
+        hm = read_heightmap(ctx, tbl["heightmap"], tbl["cell"], tbl.get("origin"), base)
+    elif "cell" in tbl or "origin" in tbl:
+        k = "cell" if "cell" in tbl else "origin"
+        ctx.sub(k).fail(tbl[k], "given without a heightmap")
+    attitude = ctx.sub("attitude").string(tbl.get("attitude", "level"), ATTITUDES)
+    return Ground(vals.get("slope", 0.0), vals.get("slope_direction", 0.0), hm, attitude)
+
+
+def parse_slope_flag(text: str, attitude: str = "level") -> Ground:
+    """``--slope DEG,DIR_DEG`` (the direction in G; ``DEG`` alone: rising toward +x) → :class:`Ground`."""
+    parts = [p.strip() for p in str(text).split(",")]
+    if len(parts) not in (1, 2):
+        raise ConfigError(f"--slope {text}: expected DEG or DEG,DIR_DEG (e.g. 12,90)")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise ConfigError(f"--slope {text}: expected numbers, DEG or DEG,DIR_DEG (e.g. 12,90)") from None
+    c = Ctx("--slope")
+    slope = check_value(c.sub("slope"), "slope", c.number(vals[0]) * math.pi / 180) if math.isfinite(vals[0]) \
+        else c.fail(text, "the slope must be finite")
+    if len(vals) > 1 and not math.isfinite(vals[1]):
+        c.fail(text, "the direction must be finite")
+    return Ground(slope, math.radians(vals[1]) if len(vals) > 1 else 0.0, None, attitude)

@@ -36,7 +36,7 @@ def cmd_replay(args) -> int:
     from ..model.dynamics import load_dynamics
     from ..viz.plots import replay_plot
     from ..io.provenance import provenance, to_json
-    from ..physics.replay import ReplayModel, plan_from_run, replay
+    from ..physics.replay import ReplayModel, heightmap_of, plan_from_run, replay
     from ..model.robot import load_robot
     from ..engine.run import unreachable_report
 
@@ -49,7 +49,10 @@ def cmd_replay(args) -> int:
                           "to replay")
     out = _out_dir(args.out)
     plan = plan_from_run(arrays, cur)
-    model = ReplayModel(robot, load_dynamics(robot_name))
+    if plan.ground is not None and backend == "mjx":
+        raise ConfigError(f"{args.run}: walks on terrain ({meta['config']['terrain']}); the MJX replay runs on the "
+                          "level floor only: use --backend mujoco")
+    model = ReplayModel(robot, load_dynamics(robot_name), heightmap_of(plan.ground))
     t0 = time.perf_counter()
     rep = replay(model, [plan], backend, settle_s=args.settle)[0]
     wall = time.perf_counter() - t0
@@ -62,6 +65,7 @@ def cmd_replay(args) -> int:
                          "roll_pitch_max", "hull_clearance_min")}
     summary = {**scalars, "outcome": rep["outcome"], "backend": backend, "run": str(args.run), "robot": robot_name,
                "current": {"speed": plan.current_speed, "direction_rad": plan.current_direction},
+               "terrain": (meta.get("config") or {}).get("terrain"),
                "settle_s": args.settle, "duration_s": plan.duration, "wall_s": wall,
                "contact_force_mean_sum_N": float(np.mean(np.sum(rep["contact_force"], 1))),
                **provenance({"run_meta": meta.get("config"), "argv": sys.argv[1:]})}

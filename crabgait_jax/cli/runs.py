@@ -66,17 +66,23 @@ def _run_from_flags(args):
 def _run_from_config(path, args):
     from ..io.config import MISSING, Ctx, read_toml
     from ..gait.gaits import MOTIONS, get_schedule
-    from ..engine.params import read_values, to_model
+    from ..engine.ground import FLAT, read_terrain
+    from ..engine.params import TERRAIN_PARAMS, read_values, to_model
     from ..engine.run import Segment
 
     raw = read_toml(path)
     ctx = Ctx(Path(path).name)
     ctx.table(raw, required=("segments",), optional=("robot", "samples_per_phase", "dt", "defaults",
-                                                     "current", "gaits"))
+                                                     "current", "gaits", "terrain"))
     values = {}
 
     def read(c: Ctx, tbl, allowed_extra=()):
-        return read_values(c, tbl, skip=allowed_extra, stride_vector=True)
+        v = read_values(c, tbl, skip=allowed_extra, stride_vector=True)
+        for k in tbl:
+            if k.removesuffix("_deg") in TERRAIN_PARAMS:
+                c.sub(k).fail(tbl[k], "the ground is the run's, not a segment's: set it in [terrain] (slope_deg, "
+                                      "slope_direction_deg in G) or with --slope")
+        return v
 
     if "defaults" in raw:
         values.update(read(ctx.sub("defaults"), raw["defaults"]))
@@ -113,7 +119,8 @@ def _run_from_config(path, args):
         dt = ctx.sub("dt").number(dt, positive=True)
     robot = raw.get("robot", args.robot)
     _, cur0 = to_model(values)
-    return segs, float(segs[0].params.period), spp, dt, robot, cur0, raw
+    ground = read_terrain(ctx.sub("terrain"), raw["terrain"], Path(path).parent) if "terrain" in raw else FLAT
+    return segs, float(segs[0].params.period), spp, dt, robot, cur0, raw, ground
 
 
 def cmd_simulate(args) -> int:
@@ -130,11 +137,15 @@ def cmd_simulate(args) -> int:
     cur = None
     spp = None
     dt = args.dt
+    from ..engine.ground import FLAT, parse_slope_flag
+
+    ground = FLAT
     if args.config:
-        segs, period, spp, dt_cfg, robot_name, cur, cfg_raw = _run_from_config(args.config, args)
+        segs, period, spp, dt_cfg, robot_name, cur, cfg_raw, ground = _run_from_config(args.config, args)
         dt = dt if dt is not None else dt_cfg
     else:
         segs, period = _run_from_flags(args)
+    ground = _ground_flags(args, ground, parse_slope_flag)
     if args.current is not None:
         sp, dr = _current_flag(args.current)
         cur = Current(jnp.asarray(sp), jnp.asarray(dr))
@@ -148,8 +159,10 @@ def cmd_simulate(args) -> int:
             spp = max(1, int(round(period / dt)))
     robot = load_robot(robot_name)
     t0 = time.perf_counter()
-    res = simulate_run(robot, segs, spp, cur, gaits_path=args.gaits)
+    res = simulate_run(robot, segs, spp, cur, gaits_path=args.gaits, terrain=ground.terrain(),
+                       attitude=ground.attitude)
     wall = time.perf_counter() - t0
+    _check_on_map(ground, res.arrays)
     bad = unreachable_report(robot, res, limit=0)
     for line in bad:
         print(f"crabgait simulate: {line}", file=sys.stderr)
@@ -163,7 +176,8 @@ def cmd_simulate(args) -> int:
                             "params": {k: np.asarray(v).tolist() for k, v in vars(s.params).items()}}
                            for s in segs],
               "current": None if cur is None else {"speed": float(cur.speed),
-                                                    "direction_rad": float(cur.direction)}}
+                                                    "direction_rad": float(cur.direction)},
+              "terrain": None if ground.flat else ground.describe()}
     a = res.arrays
     save_run_npz(out, robot, res, config)
     print(f"wrote {out}: {len(a['t'])} samples over {a['t'][-1]:.2f} s ({wall:.2f} s wall); "
@@ -173,6 +187,36 @@ def cmd_simulate(args) -> int:
           f"max required friction {np.max(a['mu_required']):.3f} (of {float(robot.friction):.2f}; the least "
           f"any distribution needs {np.max(a['mu_optimal']):.3f}), max torque ratio {np.max(a['torque_ratio']):.3f}")
     return 0
+
+
+def _ground_flags(args, ground, parse_slope_flag):
+    """The run's ground: the config's ``[terrain]``, its plane replaced by ``--slope`` and its
+    attitude by ``--attitude`` where given."""
+    import dataclasses
+
+    if getattr(args, "slope", None) is not None:
+        g = parse_slope_flag(args.slope)
+        ground = dataclasses.replace(ground, slope=g.slope, direction=g.direction)
+    if getattr(args, "attitude", None) is not None:
+        ground = dataclasses.replace(ground, attitude=args.attitude)
+    return ground
+
+
+def _check_on_map(ground, arrays):
+    """Refuse a run whose feet leave its height map (one line naming leg, time and position)."""
+    from ..model.terrain import outside_map
+
+    hm = ground.heightmap
+    if hm is None:
+        return
+    f = arrays["feet_ground"]
+    out = outside_map(hm, f[..., 0], f[..., 1])
+    if out.any():
+        k, leg = np.argwhere(out)[0]
+        x0, x1, y0, y1 = hm.extent()
+        raise ConfigError(f"terrain.heightmap = {hm.source!r}: leg {leg + 1}'s foot is planned at "
+                          f"({f[k, leg, 0]:.3f}, {f[k, leg, 1]:.3f}) m at t = {arrays['t'][k]:.3f} s, outside the map "
+                          f"(x {x0:g} to {x1:g} m, y {y0:g} to {y1:g} m; {int(out.sum())} foot samples outside)")
 
 
 def cmd_plot(args) -> int:
@@ -219,6 +263,11 @@ def register(sub):
     m.add_argument("--centre", default="0,0,0", metavar="X,Y,Z", help="rotation centre R in B [m]")
     m.add_argument("--current", default=None, metavar="SPEED,DIR_DEG",
                    help="current speed [m/s] and direction it flows to [deg from +x, CCW]")
+    m.add_argument("--slope", default=None, metavar="DEG,DIR_DEG",
+                   help="walk on a plane through G's origin rising at DEG toward DIR_DEG (from +x of G, CCW); "
+                        "replaces the config's [terrain] plane")
+    m.add_argument("--attitude", default=None, choices=["level", "follow"],
+                   help="the body on terrain: level (default, the paper's) or parallel to the feet's ground")
     m.add_argument("--dt", type=float, default=None, help="sample interval [s] (default T/16)")
     m.add_argument("--out", default="run.npz", help="run file to write (default run.npz)")
     m.add_argument("--allow-unreachable", action="store_true",

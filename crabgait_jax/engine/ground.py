@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io.config import ConfigError, Ctx
-from ..model.terrain import ATTITUDES, HeightMap, Terrain
+from ..model.terrain import ATTITUDES, SLOPE_MAX, HeightMap, Terrain
 from .params import check_value, resolve_name
 
 __all__ = ["Ground", "FLAT", "read_terrain", "parse_slope_flag", "read_heightmap", "TERRAIN_KEYS"]
@@ -127,9 +127,9 @@ def parse_slope_flag(text: str, attitude: str = "level") -> Ground:
         vals = [float(p) for p in parts]
     except ValueError:
         raise ConfigError(f"--slope {text}: expected numbers, DEG or DEG,DIR_DEG (e.g. 12,90)") from None
-    c = Ctx("--slope")
-    slope = check_value(c.sub("slope"), "slope", c.number(vals[0]) * math.pi / 180) if math.isfinite(vals[0]) \
-        else c.fail(text, "the slope must be finite")
-    if len(vals) > 1 and not math.isfinite(vals[1]):
-        c.fail(text, "the direction must be finite")
-    return Ground(slope, math.radians(vals[1]) if len(vals) > 1 else 0.0, None, attitude)
+    if not all(math.isfinite(v) for v in vals):
+        raise ConfigError(f"--slope {text}: expected finite numbers")
+    if not 0.0 <= vals[0] < math.degrees(SLOPE_MAX):
+        raise ConfigError(f"--slope {text}: the slope {vals[0]:g} deg must be at least 0 and below "
+                          f"{math.degrees(SLOPE_MAX):g} deg")
+    return Ground(math.radians(vals[0]), math.radians(vals[1]) if len(vals) > 1 else 0.0, None, attitude)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -25,6 +26,7 @@ from ..model.loads import Current
 from ..engine.pipeline import motion_direction, sample_margins
 from ..gait.posture import body_pose_vector, cosine_blend, feet_in_body
 from ..model.robot import Robot
+from ..model.terrain import height, support_gradient, tilt
 from ..gait.trajectory import (GaitParams, cycle_kinematics, cycle_tables, nominal_footprint,
                          solve_trajectory_ik)
 
@@ -63,10 +65,11 @@ class RunResult:
         return self.arrays[k]
 
 
-def _walk_cycle(robot, schedule: Schedule, params, n, walk_xy, walk_yaw, feet, steady):
+def _walk_cycle(robot, schedule: Schedule, params, n, walk_xy, walk_yaw, feet, steady, terrain=None,
+                attitude="level"):
     # ``steady`` (a bool as data): from the steady-state footprint, not ``feet`` — the run's
     # first cycle and the others are then one program (each compiles in ≈ 2 s)
-    return cycle_kinematics(robot, schedule, params, n, walk_xy, walk_yaw, feet, steady)
+    return cycle_kinematics(robot, schedule, params, n, walk_xy, walk_yaw, feet, steady, terrain, attitude)
 
 
 def _posture_phase(n, period, walk_xy, walk_yaw, h0, h1, p0, p1, c0, c1, feet):
@@ -84,12 +87,13 @@ def _posture_phase(n, period, walk_xy, walk_yaw, h0, h1, p0, p1, c0, c1, feet):
 
 
 # called once or a few times per run on one run's samples: compiled for a quick compile
-_walk_cycle = stored_jit(_walk_cycle, static_argnames=("schedule", "n"), compiler_options=ONE_CALL)
+_walk_cycle = stored_jit(_walk_cycle, static_argnames=("schedule", "n", "attitude"), compiler_options=ONE_CALL)
 _posture_phase = stored_jit(_posture_phase, static_argnames=("n",), compiler_options=ONE_CALL)
 
 
 def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int = 16,
-                 cur: Current | None = None, ik: str = "auto", gaits_path=None) -> RunResult:
+                 cur: Current | None = None, ik: str = "auto", gaits_path=None, terrain=None,
+                 attitude: str = "level") -> RunResult:
     """Simulate a run. Returns :class:`RunResult` with arrays ``t (K,)``, ``gait (K,)`` (index into
     ``gait_names``, −1 for posture phases), ``segment (K,)``, ``phase (K,)`` (−1 posture),
     ``contact (K, 6)``, ``feet_body``/``feet_ground (K, 6, 3)``, ``body_pose (K, 6)``,
@@ -99,13 +103,19 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     ``torque_ratio (K,)`` (the largest |τ| / τ_max) under the stiffness-weighted contact forces,
     and ``mu_optimal (K,)``, the least friction any balancing distribution needs (``inf``: it
     tips; :func:`crabgait_jax.engine.pipeline.sample_margins`).
+
+    ``terrain`` (a :class:`crabgait_jax.model.terrain.Terrain` of scalars, its direction in G;
+    ``None``: the level floor z = 0) and ``attitude`` (``"level"`` or ``"follow"``): the ground
+    the run walks on (:func:`crabgait_jax.trajectory.cycle_kinematics_soa`); posture phases hold
+    the body height above the ground under the walking frame and, with ``"follow"``, the tilt of
+    the ground under the feet.
     """
     if not segments:
         raise ValueError("a run needs at least one segment")
     names = gait_names(gaits_path)
     dtype = segments[0].params.period.dtype
     cur = cur or Current(np.zeros((), dtype), np.zeros((), dtype))
-    b = _RunBuilder(robot, segments[0], samples_per_phase, gaits_path)
+    b = _RunBuilder(robot, segments[0], samples_per_phase, gaits_path, terrain, attitude)
     for si, seg in enumerate(segments):
         prm = seg.params
         if seg.kind == "posture":
@@ -121,7 +131,7 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     arr["reachable"] = np.asarray(res.reachable)
     arr["ik_residual"] = np.asarray(res.residual)
     m = _margins(robot, arr["q"], arr["body_pose"], arr["feet_ground"], arr["contact"], cur,
-                 np.concatenate(b.dirs))
+                 np.concatenate(b.dirs), b.terrain)
     arr.update({k: np.asarray(v) for k, v in m.items()})
     return RunResult(arr, names, segments)
 
@@ -132,22 +142,42 @@ class _RunBuilder:
     arithmetic between the stored programs (an eager jnp operation compiles a small program of
     its own in every process, ≈ 15 ms each)."""
 
-    def __init__(self, robot: Robot, first: Segment, n: int, gaits_path):
+    def __init__(self, robot: Robot, first: Segment, n: int, gaits_path, terrain=None, attitude="level"):
         self.robot, self.n, self.gaits_path = robot, n, gaits_path
         self.dtype = first.params.period.dtype
+        self.terrain, self.attitude = terrain, attitude
+        # the host's copy, for the posture phases' NumPy arithmetic
+        self.ground = None if terrain is None else jax.tree.map(np.asarray, terrain)
         zeros = lambda *shape: np.zeros(shape, self.dtype)  # noqa: E731
         p0 = first.params
         self.state = dict(xy=zeros(2), yaw=zeros(), h=p0.body_height,
                           posture=p0.posture if first.kind == "walk" else zeros(6), centre=p0.centre)
         if first.kind == "walk":
             kin0 = _walk_cycle(robot, get_schedule(first.gait, first.motion, gaits_path), p0, n,
-                               self.state["xy"], self.state["yaw"], zeros(6, 3), np.True_)
+                               self.state["xy"], self.state["yaw"], zeros(6, 3), np.True_, terrain, attitude)
             feet0 = np.array(kin0["feet_ground"])[0]
-            feet0[:, 2] = 0.0
-            self.state["feet"] = feet0
         else:
-            self.state["feet"] = nominal_footprint(robot).astype(self.dtype)
+            feet0 = np.array(nominal_footprint(robot).astype(self.dtype))
+        feet0[:, 2] = 0.0 if self.ground is None else height(self.ground, feet0[:, 0], feet0[:, 1], np)
+        self.state["feet"] = feet0
         self.chunks, self.dirs, self.t0 = [], [], 0.0
+
+    def _on_ground(self, xy, yaw, posture0, posture1):
+        """The ground under a posture phase at walking pose ``xy``, ``yaw`` with the feet at the
+        state's: its height under the walking frame (0 on the level floor) and the postures
+        ``posture0``, ``posture1`` with the tilt of the feet's ground added (``"follow"``)."""
+        if self.ground is None:
+            return 0.0, posture0, posture1
+        g = self.ground
+        xy = np.asarray(xy, np.float64)
+        h = height(g, xy[0], xy[1], np)
+        if self.attitude != "follow":
+            return h, posture0, posture1
+        feet = np.asarray(self.state["feet"], np.float64)
+        gx, gy = support_gradient(g, feet[:, 0], feet[:, 1], axis=0, xp=np)
+        roll, pitch = tilt(gx, gy, float(yaw) + float(np.asarray(posture1)[2]), np)
+        add = np.array([roll, pitch, 0, 0, 0, 0])
+        return h, np.asarray(posture0) + add, np.asarray(posture1) + add
 
     def emit(self, kin, gait_idx, seg_idx, phase, contact, direction):
         k = kin["t"].shape[0]
@@ -161,8 +191,9 @@ class _RunBuilder:
     def posture_to(self, seg_idx, prm):
         """A one-period posture phase from the state's posture, height and centre to ``prm``'s."""
         st, n = self.state, self.n
-        kin = _posture_phase(n, prm.period, st["xy"], st["yaw"], st["h"], prm.body_height,
-                             st["posture"], prm.posture, st["centre"], prm.centre, st["feet"])
+        g, p0, p1 = self._on_ground(st["xy"], st["yaw"], st["posture"], prm.posture)
+        kin = _posture_phase(n, prm.period, st["xy"], st["yaw"], st["h"] + g, prm.body_height + g,
+                             p0.astype(self.dtype), p1.astype(self.dtype), st["centre"], prm.centre, st["feet"])
         heading = np.array([np.cos(float(st["yaw"])), np.sin(float(st["yaw"]))])
         self.emit(kin, -1, seg_idx, np.full(n, -1), np.ones((n, 6), bool), heading)
         self.t0 += float(prm.period)
@@ -180,7 +211,8 @@ class _RunBuilder:
         sched = get_schedule(seg.gait, seg.motion, self.gaits_path)
         tabs = cycle_tables(sched, n)
         for _ in range(seg.cycles):
-            kin = _walk_cycle(self.robot, sched, prm, n, st["xy"], st["yaw"], st["feet"], np.False_)
+            kin = _walk_cycle(self.robot, sched, prm, n, st["xy"], st["yaw"], st["feet"], np.False_, self.terrain,
+                              self.attitude)
             direction = np.asarray(_direction(prm, np.asarray(kin["body_pose"])[:, 5]
                                               - np.asarray(prm.posture)[2]))
             self.emit(kin, gait_idx, seg_idx, tabs.phase.copy(), tabs.contact.copy(), direction)
@@ -190,18 +222,19 @@ class _RunBuilder:
     def end(self, seg_idx):
         """The final sample: every foot down, the state reached."""
         st = self.state
-        end = _posture_phase(1, np.ones((), self.dtype), st["xy"], st["yaw"], st["h"], st["h"],
-                             st["posture"], st["posture"], st["centre"], st["centre"], st["feet"])
+        g, p0, p1 = self._on_ground(st["xy"], st["yaw"], st["posture"], st["posture"])
+        end = _posture_phase(1, np.ones((), self.dtype), st["xy"], st["yaw"], st["h"] + g, st["h"] + g,
+                             p0.astype(self.dtype), p1.astype(self.dtype), st["centre"], st["centre"], st["feet"])
         self.emit(end, self.chunks[-1]["gait"][-1], seg_idx, np.full(1, self.chunks[-1]["phase"][-1]),
                   np.ones((1, 6), bool), self.dirs[-1][-1])
 
 
 # one compiled program each instead of dozens of op-by-op dispatches (each compiled on its first
 # use in every process: ≈ 2 s of a run's wall time)
-def _margins(robot, q, pose, feet, contact, cur, direction):
+def _margins(robot, q, pose, feet, contact, cur, direction, terrain=None):
     K = q.shape[0]
     c = Current(jnp.broadcast_to(cur.speed, (K,)), jnp.broadcast_to(cur.direction, (K,)))
-    return sample_margins(robot, q, pose, feet, contact, c, direction, friction=True)
+    return sample_margins(robot, q, pose, feet, contact, c, direction, friction=True, terrain=terrain)
 
 
 _direction = stored_jit(motion_direction, compiler_options=ONE_CALL)

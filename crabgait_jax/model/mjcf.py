@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from ..model.dynamics import Dynamics
 
-__all__ = ["to_mjcf", "mjx_model", "mjx_forward_kinematics", "joint_names", "site_names"]
+__all__ = ["to_mjcf", "mjx_model", "mjx_forward_kinematics", "joint_names", "site_names", "set_floor_heights"]
 
 _MIN_MASS = 1e-6
 
@@ -45,7 +45,11 @@ def _rx(a):
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
 
 
-def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None) -> str:
+HFIELD_BASE = 0.5  # m: the height field's solid depth below its lowest point
+
+
+def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None, heightmap=None, floor_normal=None,
+            floor_heights=None) -> str:
     """The robot as an MJCF XML string (loads with ``mujoco.MjModel.from_xml_string``).
 
     Without ``dynamics``: the kinematic model (root body fixed at the origin, visual geoms).
@@ -57,6 +61,13 @@ def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None) -> str:
     a touch sensor ``touch_{i}`` per foot (its normal force), the ``implicitfast`` integrator at
     ``[servo].timestep``, and no MuJoCo fluid model (buoyancy and drag are applied by
     :mod:`crabgait_jax.model.hydro` as external forces).
+
+    ``heightmap`` (a :class:`crabgait_jax.model.terrain.HeightMap`; with ``dynamics`` only): the
+    floor is the height field ``seabed`` over the map's extent (geom ``floor``, type ``hfield``,
+    one elevation sample per map cell, rows along y) of ``floor_heights`` (default the map's) —
+    its lowest point and span are the XML's (MuJoCo fixes the world's geoms when it compiles),
+    its elevations set on the compiled model (:func:`set_floor_heights`). ``floor_normal`` (3 numbers, with ``dynamics`` and no
+    map): the plane ``floor`` turned about G's origin to this normal (its ``zaxis``).
     """
     r = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), robot)
     bx, by, bz = r.body_size / 2
@@ -73,8 +84,15 @@ def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None) -> str:
                   f'cone="elliptic" impratio="{dyn.impratio!r}" density="0" viscosity="0"/>')
         # floor: contype 1 / conaffinity 2; feet and hull: contype 2 / conaffinity 1, so they touch
         # the floor and never each other
-        floor = (f'    <geom name="floor" type="plane" pos="0 0 0" size="50 50 0.1" '
-                 f'rgba="0.3 0.35 0.4 1" contype="1" conaffinity="2" condim="3" {fr}/>')
+        if heightmap is None:
+            turn = "" if floor_normal is None else f' zaxis="{_f(floor_normal)}"'
+            floor = (f'    <geom name="floor" type="plane" pos="0 0 0"{turn} size="50 50 0.1" '
+                     f'rgba="0.3 0.35 0.4 1" contype="1" conaffinity="2" condim="3" {fr}/>')
+        else:
+            x0, x1, y0, y1 = heightmap.extent()
+            lo, _ = _levels(heightmap.heights if floor_heights is None else floor_heights)
+            floor = (f'    <geom name="floor" type="hfield" hfield="seabed" pos="{_f([(x0 + x1) / 2, (y0 + y1) / 2, lo])}" '
+                     f'rgba="0.3 0.35 0.4 1" contype="1" conaffinity="2" condim="3" {fr}/>')
         root = '      <freejoint name="root"/>'
         hull_contact = f' contype="2" conaffinity="1" condim="3" {fr}'
     out = [
@@ -83,6 +101,8 @@ def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None) -> str:
         option,
         '  <visual><global offwidth="1280" offheight="960"/></visual>',
         "  <default><geom contype=\"0\" conaffinity=\"0\" rgba=\"0.85 0.45 0.15 1\"/></default>",
+        *(_hfield_asset(heightmap, heightmap.heights if floor_heights is None else floor_heights)
+          if dyn is not None and heightmap is not None else []),
         "  <worldbody>",
         '    <light pos="0 0 4" dir="0 0 -1"/>',
         floor,
@@ -99,6 +119,32 @@ def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None) -> str:
         out += _servos_and_sensors_xml(r, dyn)
     out += ["</mujoco>", ""]
     return "\n".join(out)
+
+
+def _levels(heights):
+    """The lowest height and the span of a height field (at least 1 µm), m."""
+    lo = float(np.min(heights))
+    return lo, max(float(np.max(heights)) - lo, 1e-6)
+
+
+def _hfield_asset(hm, heights) -> list:
+    x0, x1, y0, y1 = hm.extent()
+    ny, nx = hm.heights.shape
+    _, span = _levels(heights)
+    return ["  <asset>",
+            f'    <hfield name="seabed" nrow="{ny}" ncol="{nx}" size="{_f([(x1 - x0) / 2, (y1 - y0) / 2, span, HFIELD_BASE])}"/>',
+            "  </asset>"]
+
+
+def set_floor_heights(m, heights) -> None:
+    """Set the height field of a model compiled from :func:`to_mjcf` with these
+    ``floor_heights`` to ``heights (ny, nx)`` m in G (rows along y): MuJoCo's elevations are the
+    geom's z plus ``hfield_size z · data``, data in [0, 1]."""
+    lo, span = _levels(heights)
+    g = m.geom("floor").id
+    if abs(m.geom_pos[g, 2] - lo) > 1e-9 or abs(m.hfield_size[0, 2] - span) > 1e-9:
+        raise ValueError("set_floor_heights: the model was compiled for other heights (to_mjcf's floor_heights)")
+    m.hfield_data[:] = ((np.asarray(heights, np.float64) - lo) / span).reshape(-1)
 
 
 def _leg_xml(r, i: int, dyn, rad: float, hull_contact: str) -> list:

@@ -56,8 +56,9 @@ from ..model.robot import NUM_JOINTS, NUM_LEGS, Robot
 from ..model.servo import LAG_LIMIT, rate_limited
 from ..engine.params import CURRENT_MAX
 from ..model.spatial import matrix_rpy, quat_matrix, rpy_quat
+from ..model.terrain import height, plane_gradient, unit_normal
 
-__all__ = ["Plan", "plan_from_run", "ReplayModel", "replay", "BACKENDS", "auto_backend",
+__all__ = ["Plan", "plan_from_run", "ground_of", "heightmap_of", "ReplayModel", "replay", "BACKENDS", "auto_backend",
            "TIP_ANGLE", "SLIP_LIMIT", "OUTCOMES", "UPSETS", "outcome"]
 
 BACKENDS = ("auto", "mujoco", "mjx")
@@ -86,24 +87,57 @@ class Plan:
     feet_ground: np.ndarray
     current_speed: float = 0.0
     current_direction: float = 0.0
+    ground: object = None  # a crabgait_jax.model.terrain.Terrain of NumPy scalars (its direction in G); None: flat
 
     @property
     def duration(self) -> float:
         return float(self.t[-1])
 
 
-def plan_from_run(arrays: dict, current: tuple | None = None) -> Plan:
+def plan_from_run(arrays: dict, current: tuple | None = None, ground=None) -> Plan:
     """A :class:`Plan` from a run's arrays (:func:`crabgait_jax.engine.run.load_run_npz` or
     ``RunResult.arrays``). ``current`` = (speed m/s, direction rad) overrides the run's own
-    (from its ``meta``; still water if it has none)."""
+    (from its ``meta``; still water if it has none); ``ground`` (a
+    :class:`crabgait_jax.model.terrain.Terrain`, direction in G) the run's own ground (from its
+    ``meta``: its ``terrain``; the level floor if it has none)."""
+    config = ((arrays.get("meta") or {}).get("config") or {}) if isinstance(arrays.get("meta"), dict) else {}
     if current is None:
-        cur = ((arrays.get("meta") or {}).get("config") or {}).get("current") \
-            if isinstance(arrays.get("meta"), dict) else None
+        cur = config.get("current")
         current = (cur["speed"], cur["direction_rad"]) if cur else (0.0, 0.0)
+    if ground is None and config.get("terrain"):
+        ground = ground_of(config["terrain"])
+    elif ground is not None:
+        ground = jax.tree.map(lambda v: np.asarray(v, np.float64), ground)
     t = np.asarray(arrays["t"], np.float64)
     return Plan(t - t[0], np.asarray(arrays["q"], np.float64),
                 np.asarray(arrays["body_pose"], np.float64), np.asarray(arrays["contact"], bool),
-                np.asarray(arrays["feet_ground"], np.float64), float(current[0]), float(current[1]))
+                np.asarray(arrays["feet_ground"], np.float64), float(current[0]), float(current[1]), ground)
+
+
+def heightmap_of(ground):
+    """The :class:`crabgait_jax.model.terrain.HeightMap` of a plan's ground (``None`` without one):
+    what its :class:`ReplayModel` is built on."""
+    from ..model.terrain import HeightMap
+
+    if ground is None or ground.heights is None:
+        return None
+    return HeightMap(np.asarray(ground.heights, np.float64), ground.cell, ground.origin)
+
+
+def ground_of(desc: dict):
+    """The :class:`crabgait_jax.model.terrain.Terrain` (NumPy) a run's ``meta`` records
+    (:meth:`crabgait_jax.engine.ground.Ground.describe`; its height map read again from its file)."""
+    from ..engine.ground import read_heightmap
+    from ..io.config import Ctx
+    from ..model.terrain import terrain
+
+    hm = desc.get("heightmap")
+    H = None
+    if hm is not None:
+        got = read_heightmap(Ctx("run meta").sub("terrain"), hm["file"], hm["cell"], hm["origin"])
+        H, cell, origin = got.heights, got.cell, got.origin
+    return terrain(math.radians(desc.get("slope_deg", 0.0)), math.radians(desc.get("slope_direction_deg", 0.0)), H,
+                   cell if H is not None else 1.0, origin if H is not None else (0.0, 0.0), xp=np)
 
 
 SERVO_STEP_MAX = 0.5  # the largest servo_step ratio the replay takes (1: the edge of stability)
@@ -140,14 +174,18 @@ class ReplayModel:
     """The dynamic model of a robot, built once: ``mj`` (``mujoco.MjModel``), the body ids the
     25 load wrenches go to, and the jitted load function (joints at qpos 7..30, checked)."""
 
-    def __init__(self, robot: Robot, dyn: Dynamics):
+    def __init__(self, robot: Robot, dyn: Dynamics, heightmap=None):
         import mujoco
 
-        from ..model.mjcf import joint_names, to_mjcf
+        from ..model.mjcf import joint_names, set_floor_heights, to_mjcf
 
         self.robot = robot.astype(jnp.float64) if jax.config.jax_enable_x64 else robot
         self.dyn = dyn
-        self.mj = mujoco.MjModel.from_xml_string(to_mjcf(robot, dyn))
+        self.heightmap = heightmap  # a crabgait_jax.model.terrain.HeightMap: the floor is its height field
+        self.mj = mujoco.MjModel.from_xml_string(to_mjcf(robot, dyn, heightmap))
+        if heightmap is not None:
+            set_floor_heights(self.mj, heightmap.heights)
+        self._worlds = {}
         m = self.mj
         names = ["body"] + [f"leg{i}_link{k}" for i in range(1, NUM_LEGS + 1)
                             for k in range(1, NUM_JOINTS + 1)]
@@ -184,6 +222,37 @@ class ReplayModel:
         wr = body_wrenches(robot.astype(dt), R, p, q, v, w, qd, Current(speed, direction))
         out = jnp.zeros((qpos.shape[0], self.nbody, 6), dt)
         return out.at[:, self.body_ids, :3].set(wr.force).at[:, self.body_ids, 3:].set(wr.torque)
+
+    def world_model(self, ground):
+        """The MuJoCo model of one world on ``ground`` (a :class:`crabgait_jax.model.terrain.Terrain`,
+        direction in G; ``None``: the level floor): the floor plane turned about G's origin onto the
+        ground's plane, or the height field set to the plane plus the map (kept per ground)."""
+        import mujoco
+
+        from ..model.mjcf import set_floor_heights, to_mjcf
+
+        if (ground is not None and ground.heights is not None) != (self.heightmap is not None):
+            raise ValueError("a height map's ground replays on the ReplayModel built with that map "
+                             "(ReplayModel(robot, dyn, heightmap)), a plane's on one without")
+        if ground is None:
+            return self.mj
+        key = (float(ground.slope), float(ground.direction))
+        if key not in self._worlds:
+            gx, gy = plane_gradient(ground, np)
+            heights = None
+            if self.heightmap is not None:
+                hm = self.heightmap
+                ny, nx = hm.heights.shape
+                X = hm.origin[0] + np.arange(nx) * hm.cell
+                Y = hm.origin[1] + np.arange(ny) * hm.cell
+                heights = hm.heights + gx * X[None, :] + gy * Y[:, None]
+            # compiled anew (MuJoCo fixes the world body's geoms at compile time)
+            m = mujoco.MjModel.from_xml_string(to_mjcf(self.robot, self.dyn, self.heightmap,
+                                                       None if self.heightmap else unit_normal(gx, gy, np), heights))
+            if heights is not None:
+                set_floor_heights(m, heights)
+            self._worlds[key] = m
+        return self._worlds[key]
 
     def initial_qpos(self, plan: Plan) -> np.ndarray:
         """The planned start: body pose and joint angles of the first sample, ``(31,)``."""
@@ -232,7 +301,7 @@ def initial_states(m, qpos0, ctrl0) -> np.ndarray:
     return state
 
 
-def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log):
+def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log, grounds):
     import mujoco
     from mujoco import rollout
 
@@ -250,7 +319,7 @@ def _mujoco_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chun
     recs_touch = np.zeros((n_chunks + 1, W, NUM_LEGS))
     recs_qpos[0] = state[:, o_qpos:o_qpos + m.nq]
     ctl = np.empty((W, hold, m.nu + 6 * m.nbody))
-    models = [m] * W
+    models = [model.world_model(g) for g in grounds]
     # MuJoCo's warnings (an unstable step: "Nan, Inf or huge value in QACC", after which it resets
     # the world) are not printed but counted: a reset shows as the world's clock going back
     warned = []
@@ -328,13 +397,15 @@ def _mjx_program(model: ReplayModel):
 MJX_CPU_WORLDS = 16  # worlds per MJX call on CPU (see _mjx_loop)
 
 
-def _mjx_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log):
+def _mjx_loop(model: ReplayModel, qpos0, ctrl, speed, direction, hold, n_chunks, log, grounds):
     """All worlds through one compiled MJX program. On a GPU in one call; on CPU in groups of
     :data:`MJX_CPU_WORLDS` (the last padded by repeating a world, so every call has one shape):
     XLA CPU (jaxlib 0.10.2) stalled — every thread idle, the result never ready — running this
     program on 64 and on 256 worlds at once (measured twice each; 1, 16 and 32 worlds run), and
     per world-step a group of 16 costs what a group of 32 does (≈ 0.2 ms, measured)."""
     W, nu = qpos0.shape[0], model.mj.nu
+    if any(g is not None for g in grounds):
+        raise ValueError("the MJX replay runs on the level floor only; replay terrain with backend='mujoco'")
     run = _mjx_program(model)
     group = W if jax.default_backend() != "cpu" else min(W, MJX_CPU_WORLDS)
     outs = []
@@ -384,8 +455,18 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     feet_b = np.asarray(feet_b, np.float64)[live]
     feet = np.einsum("nij,nkj->nki", R, feet_b) + p[:, None, :]
     half = np.asarray(robot.body_size, np.float64) / 2
-    hull_low = p[:, 2] - np.abs(R[:, 2, :]) @ half
-    tipped_t = (np.abs(rpy[:, 0]) > tip_angle) | (np.abs(rpy[:, 1]) > tip_angle) | (hull_low < HULL_CONTACT)
+    ground = plan.ground
+    if ground is None:
+        hull_low = p[:, 2] - np.abs(R[:, 2, :]) @ half
+        tipped_t = (np.abs(rpy[:, 0]) > tip_angle) | (np.abs(rpy[:, 1]) > tip_angle) | (hull_low < HULL_CONTACT)
+    else:  # the hull's corners above the ground under them; tipped: tilted from gravity beyond the plan's tilt
+        signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, -1).T * half  # (8, 3)
+        corners = np.einsum("nij,cj->nci", R, signs) + p[:, None, :]
+        hull_low = np.min(corners[..., 2] - height(ground, corners[..., 0], corners[..., 1], np), -1)
+        planned = quat_matrix(rpy_quat(plan.body_pose[:, 3:]), np)
+        tilt_plan = float(np.arccos(np.clip(planned[:, 2, 2], -1.0, 1.0)).max())
+        tilt_sim = np.arccos(np.clip(R[:, 2, 2], -1.0, 1.0))
+        tipped_t = (tilt_sim > tilt_plan + tip_angle) | (hull_low < HULL_CONTACT)
     # the plan's samples: nearest record
     k_rec = np.clip(np.rint((plan.t + settle_s) / h).astype(int), 0, len(tau) - 1)
     # slip: per leg, over every interval the plan has it standing (on the record clock)
@@ -393,12 +474,13 @@ def _verdicts(model: ReplayModel, plan: Plan, qpos, touch, settle_s, hold, tip_a
     k_of = np.clip(np.searchsorted(plan.t, tau, side="right") - 1, 0, len(plan.t) - 1)
     stand = plan.contact[k_of] & run[:, None]
     slip = np.zeros(NUM_LEGS)
+    dims = 2 if ground is None else 3
     for leg in range(NUM_LEGS):
         s = stand[:, leg]
         starts = np.flatnonzero(s & ~np.r_[False, s[:-1]])
         ends = np.flatnonzero(s & ~np.r_[s[1:], False])
-        for a, b in zip(starts, ends):
-            d = np.linalg.norm(feet[a:b + 1, leg, :2] - feet[a, leg, :2], axis=-1)
+        for a, b in zip(starts, ends):  # horizontal drift on the level floor, along the ground on terrain
+            d = np.linalg.norm(feet[a:b + 1, leg, :dims] - feet[a, leg, :dims], axis=-1)
             slip[leg] = max(slip[leg], float(d.max()))
     # errors at the plan's samples
     Rp = quat_matrix(rpy_quat(plan.body_pose[:, 3:]), np)
@@ -470,7 +552,7 @@ def replay(model: ReplayModel, plans: list[Plan], backend: str = "auto", settle_
     speed = np.array([p.current_speed for p in plans])
     direction = np.array([p.current_direction for p in plans])
     loop = _mujoco_loop if backend == "mujoco" else _mjx_loop
-    qpos, touch = loop(model, qpos0, ctrl, speed, direction, hold, n_chunks, log)
+    qpos, touch = loop(model, qpos0, ctrl, speed, direction, hold, n_chunks, log, [p.ground for p in plans])
     out = []
     feet_b = np.asarray(_feet_in_body(model.robot, jnp.asarray(qpos)))  # (N+1, W, 6, 3)
     for w, pl in enumerate(plans):

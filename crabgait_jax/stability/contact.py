@@ -42,6 +42,7 @@ __all__ = ["required_friction", "friction_from_wrench", "stiffness_distribution"
 _STEPS = np.array([1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.0])  # backtracking, 0 = stay
 _FALSI = 28  # regula falsi steps on the friction coefficient (a bisection after each that does not halve)
 _PATH = (1.0, 1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7)  # the barrier's weights, one stage each
+_FORCE_CAP = 100.0  # the largest force on one foot, in units of the net load (see _required_core)
 
 
 def _path(dtype):
@@ -214,10 +215,20 @@ def _required_core(feet, contact, force, moment, normals):
     def below(x, s):  # x with its s just under what the cones allow
         return x.at[18].set(s - 0.1)
 
+    # Where the normals differ, internal squeezing forces between the feet can raise every normal
+    # force (and every cone's margin) without bound, and a barrier path would run off along them:
+    # every foot's force is kept within _FORCE_CAP times the (normalised) load, a bound no
+    # distribution of a robot's loads on its own feet reaches, and s within the load
+    def capped(x, u, v):  # the cones (u, v) and |f_i| < cap, v padded to 3 components
+        f = x[:18].reshape(6, 3)
+        v = jnp.concatenate([v, jnp.zeros((v.shape[0], 3 - v.shape[1]), dt)], 1)
+        return jnp.concatenate([u, jnp.full(6, _FORCE_CAP, dt)]), jnp.concatenate([v, f])
+
     # a distribution with every normal force positive, if one exists: max s : f_n,i ≥ s
-    cones_n = lambda x: (jnp.where(contact, parts(x)[0] - x[18], 1.0), jnp.zeros((6, 1), dt))  # noqa: E731
-    x = _barrier_path(below(x0, jnp.min(jnp.where(contact, parts(x0)[0], jnp.inf))), P, lambda x: -x[18],
-                      cones_n, _PATH[:5], 8)
+    cones_n = lambda x: capped(x, jnp.concatenate([jnp.where(contact, parts(x)[0] - x[18], 1.0),  # noqa: E731
+                                                   (1.0 - x[18])[None]]), jnp.zeros((7, 1), dt))
+    x = _barrier_path(below(x0, jnp.minimum(jnp.min(jnp.where(contact, parts(x0)[0], jnp.inf)), 1.0)), P,
+                      lambda x: -x[18], cones_n, _PATH[:5], 8)
     fn, ft = parts(x)
     stands = balances & (jnp.min(jnp.where(contact, fn, jnp.inf)) > 1e-6) & (jnp.sum(contact) >= 3)
     tang = jnp.sqrt(jnp.sum(ft * ft, -1))
@@ -225,9 +236,10 @@ def _required_core(feet, contact, force, moment, normals):
 
     def s_of(mu, x):  # max s : μ f_n,i − |f_t,i| ≥ s, from the distribution x
         fn, ft = parts(x)
-        start = jnp.min(jnp.where(contact, mu * fn - jnp.sqrt(jnp.sum(ft * ft, -1)), jnp.inf))
-        cones = lambda x: (jnp.where(contact, mu * parts(x)[0] - x[18], 1.0),  # noqa: E731
-                           jnp.where(contact[:, None], parts(x)[1], 0.0))
+        start = jnp.minimum(jnp.min(jnp.where(contact, mu * fn - jnp.sqrt(jnp.sum(ft * ft, -1)), jnp.inf)), 1.0)
+        cones = lambda x: capped(x, jnp.concatenate([jnp.where(contact, mu * parts(x)[0] - x[18], 1.0),  # noqa: E731
+                                                     (1.0 - x[18])[None]]),
+                                 jnp.concatenate([jnp.where(contact[:, None], parts(x)[1], 0.0), jnp.zeros((1, 2), dt)]))
         x = _barrier_path(below(x, start), P, lambda x: -x[18], cones, _path(dt), 6)
         return x[18], x
 

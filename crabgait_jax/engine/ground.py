@@ -105,7 +105,7 @@ def read_terrain(ctx: Ctx, table, base: Path | None = None) -> Ground:
         if k in tbl:
             c = ctx.sub(k)
             name, factor = resolve_name(c, k, tbl[k], vals)
-            vals[name] = check_value(c, name, c.number(tbl[k]) * factor)
+            vals[name] = check_value(c, name, c.number(tbl[k]) * factor, tbl[k])
     hm = None
     if "heightmap" in tbl:
         if "cell" not in tbl:

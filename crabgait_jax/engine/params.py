@@ -116,15 +116,17 @@ def resolve_name(ctx, key: str, value, seen=(), kind: str = "parameter", twice: 
     return cn
 
 
-def check_value(ctx: Ctx, name: str, value) -> float:
-    """Validate one value of parameter ``name`` (canonical, SI) at ``ctx``; returns it as float."""
+def check_value(ctx: Ctx, name: str, value, shown=None) -> float:
+    """Validate one value of parameter ``name`` (canonical, SI) at ``ctx``; returns it as float.
+    ``shown``: the value as the config wrote it (a ``_deg`` alias's degrees), named in the error."""
     spec = PARAMS[name]
     x = ctx.number(value)
+    shown = value if shown is None else shown
     if spec.lo is not None and (x <= spec.lo if spec.strict_lo else x < spec.lo):
-        ctx.fail(value, f"{name} must be {'>' if spec.strict_lo else '>='} {spec.lo} {spec.unit}")
+        ctx.fail(shown, f"{name} must be {'>' if spec.strict_lo else '>='} {spec.lo} {spec.unit}")
     if spec.hi is not None and (x >= spec.hi if spec.strict_hi else x > spec.hi):
-        bound = f"{spec.hi:.6g} {spec.unit}" + (f" ({math.degrees(spec.hi):.6g} deg)" if spec.angle else "")
-        ctx.fail(value, f"{name} must be {'<' if spec.strict_hi else '<='} {bound}")
+        bound = f"{spec.hi:.6g} {spec.unit} ({math.degrees(spec.hi):.6g} deg)" if spec.angle else f"{spec.hi} {spec.unit}"
+        ctx.fail(shown, f"{name} must be {'<' if spec.strict_hi else '<='} {bound}")
     return x
 
 
@@ -144,7 +146,7 @@ def read_values(ctx: Ctx, table, skip=(), stride_vector: bool = False) -> dict[s
             out["stride_direction"] = math.atan2(xy[1], xy[0])
             continue
         name, factor = resolve_name(c, k, v, out)
-        out[name] = check_value(c, name, c.number(v) * factor)
+        out[name] = check_value(c, name, c.number(v) * factor, v)
     return out
 
 

@@ -394,16 +394,19 @@ def solve_trajectory_ik(robot: Robot, feet_body, method: str = "auto", q_init=No
     return res
 
 
-@partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "ik"))
+@partial(jax.jit, static_argnames=("schedule", "samples_per_phase", "ik", "attitude"))
 def gait_trajectory(robot: Robot, schedule: Schedule, params: GaitParams,
-                    samples_per_phase: int = 16, ik: str = "auto") -> Trajectory:
+                    samples_per_phase: int = 16, ik: str = "auto", terrain=None,
+                    attitude: str = "level") -> Trajectory:
     """One steady-state cycle of a gait for one parameter set (``jax.vmap`` it over ``params``).
 
-    ``schedule`` (static) is the gait × motion; ``params`` a :class:`GaitParams` of scalars.
+    ``schedule`` (static) is the gait × motion; ``params`` a :class:`GaitParams` of scalars;
+    ``terrain`` (a :class:`crabgait_jax.model.terrain.Terrain` of scalars, direction in G) and
+    ``attitude``: the ground (:func:`cycle_kinematics_soa`).
     Returns a :class:`Trajectory` with K = ``len(S) · samples_per_phase`` samples.
     """
     tabs = cycle_tables(schedule, samples_per_phase)
-    kin = cycle_kinematics(robot, schedule, params, samples_per_phase)
+    kin = cycle_kinematics(robot, schedule, params, samples_per_phase, terrain=terrain, attitude=attitude)
     res = solve_trajectory_ik(robot, kin["feet_body"], ik)
     return Trajectory(t=kin["t"], phase=jnp.asarray(tabs.phase), contact=jnp.asarray(tabs.contact),
                       feet_ground=kin["feet_ground"], feet_body=kin["feet_body"],

@@ -77,7 +77,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     robot = load_robot(cfg.robot)
     rows = _plan_picks(cfg, robot, picks, current, cycles, log)
     t_plan = time.perf_counter() - t0
-    model = ReplayModel(robot, load_dynamics(cfg.robot))
+    model = ReplayModel(robot, load_dynamics(cfg.robot), cfg.ground.heightmap)
     dyn = []
     t1 = time.perf_counter()
     for lo in range(0, len(rows), batch):
@@ -145,7 +145,7 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
 def _plan_picks(cfg, robot, picks: list, current, cycles: int, log) -> list:
     """Each picked set's values, static metrics (the sweep's kernel, under ``current`` where given)
     and replay plan (two cycles from standstill, planned in the sweep's precision)."""
-    from ..engine.params import to_model
+    from ..engine.params import terrain_of, to_model
     from ..engine.run import Segment, simulate_run
     from ..sweep import evaluate_sets, set_values
 
@@ -164,10 +164,12 @@ def _plan_picks(cfg, robot, picks: list, current, cycles: int, log) -> list:
         for j, (g, i, stored) in enumerate(mine):
             one = {k: np.asarray(v[j], cfg.dtype) for k, v in full.items()}
             gp, cur = to_model(one, np.dtype(cfg.dtype))
+            # the sweep's ground: its slope direction relative to the set's walking direction
+            ground = terrain_of(one, gp.stride, cfg.ground.heightmap, np.dtype(cfg.dtype)) if cfg.on_terrain else None
             res = simulate_run(robot_plan, [Segment("walk", gp, cfg.gaits[gi], cfg.motion, cycles)],
-                               cfg.samples_per_phase, cur)
+                               cfg.samples_per_phase, cur, terrain=ground, attitude=cfg.ground.attitude)
             plan = plan_from_run(res.arrays, (float(full["current_speed"][j]),
-                                              float(full["current_direction"][j])))
+                                              float(full["current_direction"][j])), ground)
             rows.append(dict(gait=gi, index=i, stored_feasible=stored,
                              **{f"run_{k}_max": float(np.max(res.arrays[k])) for k in _RUN_CONTACT},
                              values={k: float(v[j]) for k, v in full.items()},

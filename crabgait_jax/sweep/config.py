@@ -208,7 +208,7 @@ def _axis(sc: Ctx, name: str, spec, sampling: str, seen: set) -> Axis:
         if not vals:
             sc.sub("values").fail(spec["values"], "empty list of values")
         for i, v in enumerate(vals):
-            check_value(sc.sub("values").sub(i + 1), canon, v * factor)
+            check_value(sc.sub("values").sub(i + 1), canon, v * factor, v)
         return Axis(name, canon, factor, tuple(vals))
     if sampling == "random":
         sc.table(spec, required=("start", "stop"))
@@ -216,8 +216,8 @@ def _axis(sc: Ctx, name: str, spec, sampling: str, seen: set) -> Axis:
         hi = sc.sub("stop").number(spec["stop"])
         if not hi > lo:
             sc.fail(spec, "empty range: stop must be above start")
-        check_value(sc.sub("start"), canon, lo * factor)
-        check_value(sc.sub("stop"), canon, hi * factor)
+        check_value(sc.sub("start"), canon, lo * factor, lo)
+        check_value(sc.sub("stop"), canon, hi * factor, hi)
         return Axis(name, canon, factor, None, lo, hi)
     sc.table(spec, required=("start", "stop", "num"))
     lo = sc.sub("start").number(spec["start"])
@@ -232,8 +232,8 @@ def _axis(sc: Ctx, name: str, spec, sampling: str, seen: set) -> Axis:
                       "values with values = [...])")
     if num == 1 and hi < lo:
         sc.fail(spec, "stop below start")
-    check_value(sc.sub("start"), canon, lo * factor)
-    check_value(sc.sub("stop"), canon, hi * factor)
+    check_value(sc.sub("start"), canon, lo * factor, lo)
+    check_value(sc.sub("stop"), canon, hi * factor, hi)
     return Axis(name, canon, factor, tuple(np.linspace(lo, hi, num).tolist()))
 
 

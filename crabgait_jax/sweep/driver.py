@@ -103,6 +103,28 @@ def set_values(cfg: SweepConfig, index: np.ndarray) -> dict:
     return _flat_values(cfg, sets, index.size)
 
 
+def check_on_map(cfg: SweepConfig, robot) -> None:
+    """Refuse a sweep on a height map whose cycles could plan a foot off it: every foot of a
+    cycle that starts at G's origin lies within the nominal footprint's radius plus twice the
+    longest stride of the origin (it starts at most one stride from its nominal place and moves
+    one stride; turns keep the radius), so that disc must lie inside the map."""
+    from ..gait.trajectory import nominal_footprint
+
+    hm = cfg.ground.heightmap
+    if hm is None:
+        return
+    strides = [a.values if a.values is not None else (a.low, a.high) for a in cfg.axes if a.canonical == "stride"]
+    factor = [a.factor for a in cfg.axes if a.canonical == "stride"]
+    longest = max(abs(v) * factor[0] for v in strides[0]) if strides else abs(cfg.fixed.get("stride", 0.3))
+    nom = np.asarray(nominal_footprint(robot), np.float64)
+    radius = float(np.max(np.hypot(nom[:, 0], nom[:, 1]))) + 2.0 * longest
+    x0, x1, y0, y1 = hm.extent()
+    if -radius < x0 or radius > x1 or -radius < y0 or radius > y1:
+        raise ConfigError(f"{cfg.file}: terrain.heightmap = {hm.source!r} covers x {x0:g} to {x1:g} m, y {y0:g} to "
+                          f"{y1:g} m: the sweep's feet reach {radius:.3f} m from G's origin (the nominal footprint "
+                          f"and twice the longest stride, {longest:g} m); feet would be planned outside the map")
+
+
 def evaluate_sets(cfg: SweepConfig, gait_index: int, full: dict) -> dict:
     """The sweep kernel's metrics ``{metric: (n,)}`` of parameter sets ``full`` (SI, as from
     :func:`set_values`, any values): the same compiled program and padding rule as the sweep,
@@ -201,6 +223,7 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
     out = Path(out_dir)
     robot = load_robot(cfg.robot).astype(cfg.dtype)
     require_verdict_fields(robot, cfg.verdict)
+    check_on_map(cfg, robot)
     schedules = _schedules(cfg)
     h = config_hash(cfg, robot.fingerprint(), schedules)
     nproc, pid = jax.process_count(), jax.process_index()

@@ -382,3 +382,62 @@ def test_a_replay_that_is_not_physics_is_no_verdict(robot, model, walk_3c, tmp_p
     assert outcome({**base, "body_error_max": 0.3}) == "lagged" and outcome({**base, "tipped": True}) == "tipped"
     assert outcome({**base, "joint_error_max": math.radians(6.0)}) == "lagged"
     assert outcome({**base, "joint_error_max": math.radians(4.0), "target_lag_max": math.radians(6.0)}) == "stable"
+
+
+# -- terrain ----------------------------------------------------------------------------------
+
+def _surface_by_ray(m, x, y):
+    d = mujoco.MjData(m)
+    d.qpos[2] = 30.0  # the robot above the rays' start, out of their way
+    d.qpos[3] = 1.0
+    mujoco.mj_forward(m, d)
+    geomid = np.zeros(1, np.int32)
+    out = []
+    for a, b in zip(np.ravel(x), np.ravel(y)):
+        dist = mujoco.mj_ray(m, d, np.array([a, b, 20.0]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geomid)
+        assert geomid[0] == m.geom("floor").id
+        out.append(20.0 - dist)
+    return np.array(out)
+
+
+def test_replay_floor_is_the_planned_ground(robot):
+    """The replay's floor where the plan's ground is: the plane turned onto a 20° slope rising to
+    120°, and the height field of a map plus a 5° plane — MuJoCo's own ray casts against the
+    terrain model's heights (at the map's nodes, where MuJoCo's triangles and the bilinear cells
+    agree: to 1e-9 m; on the plane anywhere)."""
+    from crabgait_jax.model.terrain import HeightMap, height, terrain
+
+    dyn = load_dynamics("cr200")
+    plane = terrain(math.radians(20.0), math.radians(120.0), xp=np)
+    m = ReplayModel(robot, dyn).world_model(plane)
+    x, y = np.random.default_rng(0).uniform(-3, 3, (2, 12))
+    np.testing.assert_allclose(_surface_by_ray(m, x, y), height(plane, x, y, np), atol=1e-9)
+    H = np.random.default_rng(1).uniform(-0.1, 0.25, (9, 11))
+    hm = HeightMap(H, 0.4, (-2.0, -1.6))
+    ground = terrain(math.radians(5.0), 0.7, H, 0.4, (-2.0, -1.6), xp=np)
+    mm = ReplayModel(robot, dyn, hm).world_model(ground)
+    j, i = np.meshgrid(np.arange(1, 8), np.arange(1, 10), indexing="ij")
+    xs, ys = -2.0 + 0.4 * i + 1e-7, -1.6 + 0.4 * j + 1e-7
+    np.testing.assert_allclose(_surface_by_ray(mm, xs, ys), height(ground, xs, ys, np).ravel(), atol=1e-5)
+    with pytest.raises(ValueError, match="height map"):
+        ReplayModel(robot, dyn).world_model(ground)
+
+
+@pytest.mark.heavy
+def test_replays_on_slopes_hold_where_the_friction_does(robot, model):
+    """3c across a slope with the body parallel to the ground: at 20° (needs μ = tan 20° = 0.36
+    of 0.6) it walks, at 35° (0.70) its feet slide; both are planned on and replayed on the same
+    tilted floor."""
+    from crabgait_jax.model.terrain import terrain
+
+    plans = []
+    for deg in (20.0, 35.0):
+        ground = terrain(math.radians(deg), math.pi / 2, xp=np)
+        gp = gait_params(stride=[0.3, 0.0], period=2.0, lift=0.2, body_height=0.6)
+        res = simulate_run(robot, [Segment("walk", gp, "3c", "straight", 2)], 8, terrain=ground, attitude="follow")
+        assert res.arrays["reachable"].all()
+        assert np.max(res.arrays["mu_required"]) == pytest.approx(math.tan(math.radians(deg)), rel=1e-4)
+        plans.append(plan_from_run(res.arrays, (0.0, 0.0), ground))
+    low, steep = replay(model, plans, "mujoco")
+    assert low["outcome"] == "stable", low["outcome"]
+    assert steep["outcome"] == "slipped", steep["outcome"]

@@ -31,21 +31,37 @@ def _solve(path, feet, contact, F, M):
     return np.asarray(path(*(pad(np.asarray(v)) for v in (feet, contact, F, M))))[:n]
 
 
-def _lp_required_friction(feet, contact, F, M, hi=1e3):
+@jax.jit
+def _general_normals(feet, contact, F, M, normals):
+    return friction_from_wrench(feet, contact, F, M, normals=normals)
+
+
+def _basis(n):
+    """``(n̂, t1, t2)``: an orthonormal frame about the normal ``n`` (NumPy, the test's own)."""
+    n = n / np.linalg.norm(n)
+    t1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    t1 /= np.linalg.norm(t1)
+    return n, t1, np.cross(n, t1)
+
+
+def _lp_required_friction(feet, contact, F, M, hi=1e3, normals=None):
     """Bisection on μ of the feasibility of ``Σ λ_ik g_ik = w``, ``λ ≥ 0``, with the generators of
-    ``SIDES``-sided pyramids circumscribing the cones about +z: a lower bound on the true μ, within
-    7.5e-5 of it. ``inf`` where the normal forces alone (tangential forces free) cannot stand."""
+    ``SIDES``-sided pyramids circumscribing the cones about each foot's normal (default +z): a
+    lower bound on the true μ, within 7.5e-5 of it. ``inf`` where the normal forces alone
+    (tangential forces free) cannot stand."""
     from scipy.optimize import linprog
 
     idx = np.flatnonzero(contact)
     w = -np.concatenate([F, M])
     ang = 2 * np.pi * np.arange(SIDES) / SIDES
     grow = 1.0 / np.cos(np.pi / SIDES)
+    frames = [_basis(np.array([0.0, 0.0, 1.0]) if normals is None else normals[i]) for i in range(6)]
 
     def feasible(mu):
         cols = []
         for i in idx:
-            g = np.stack([np.cos(ang) * mu * grow, np.sin(ang) * mu * grow, np.ones(SIDES)], 1)
+            n, t1, t2 = frames[i]
+            g = (np.cos(ang)[:, None] * t1 + np.sin(ang)[:, None] * t2) * mu * grow + n
             cols.append(np.concatenate([g.T, np.cross(feet[i], g).T], 0))
         A = np.concatenate(cols, 1)
         return linprog(np.zeros(A.shape[1]), A_eq=A, b_eq=w, bounds=(0, None), method="highs").status == 0
@@ -53,7 +69,8 @@ def _lp_required_friction(feet, contact, F, M, hi=1e3):
     def stands():  # f_n ≥ 0, f_t free
         cols = []
         for i in idx:
-            for e, lo in ((np.eye(3)[0], None), (np.eye(3)[1], None), (np.eye(3)[2], 0)):
+            n, t1, t2 = frames[i]
+            for e, lo in ((t1, None), (t2, None), (n, 0)):
                 cols.append((np.concatenate([e, np.cross(feet[i], e)]), lo))
         A = np.stack([c for c, _ in cols], 1)
         return linprog(np.zeros(A.shape[1]), A_eq=A, b_eq=w, bounds=[(lo, None) for _, lo in cols],
@@ -102,6 +119,42 @@ def test_required_friction_equals_linear_programme(heights):
     upper = ref[fin] / np.cos(np.pi / SIDES)
     assert np.all(got[fin] >= ref[fin] * (1 - 1e-4)) and np.all(got[fin] <= upper * (1 + 1e-4)), \
         np.c_[got[fin], ref[fin]]
+
+
+def test_required_friction_about_tilted_normals_equals_linear_programme():
+    """Each foot's own ground normal (up to 25° off +z, random directions: uneven ground) on the
+    random supports: within the pyramids' bounds (1e-4 relative) wherever the friction needed is
+    one a seabed offers (μ ≤ 2), inf where the programme tips; and every foot on one tilted plane
+    in still water needs tan(tilt)."""
+    feet, contact, F, M = _random_supports(BATCH, 2, 0.15)
+    rng = np.random.default_rng(4)
+    tilt = np.radians(rng.uniform(0.0, 25.0, (BATCH, 6)))
+    az = rng.uniform(-np.pi, np.pi, (BATCH, 6))
+    normals = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
+    n = len(feet)
+    got = np.asarray(_general_normals(*(jnp.asarray(v) for v in (feet, contact, F, M, normals))))[:n]
+    ref = np.array([_lp_required_friction(*c[:4], normals=c[4]) for c in zip(feet, contact, F, M, normals)])
+    # between tilted normals the feet can squeeze: under these random loads some supports hold only
+    # by forces many times the load (μ of 8 to hundreds); the package caps each foot's force at 100
+    # loads, which binds there (measured: 4 % high at μ = 7.8, inf at 370), so those are left out
+    seabed = ref <= 2.0
+    assert np.array_equal(np.isinf(got[seabed | np.isinf(ref)]), np.isinf(ref[seabed | np.isinf(ref)]))
+    assert seabed.sum() >= 5
+    upper = ref[seabed] / np.cos(np.pi / SIDES)
+    assert np.all(got[seabed] >= ref[seabed] * (1 - 1e-4)) and np.all(got[seabed] <= upper * (1 + 1e-4)), \
+        np.c_[got[seabed], ref[seabed]]
+    # a plane of slope 20° rising to +y, the weight alone: tan 20° (any support that stands)
+    th = np.radians(20.0)
+    plane = np.broadcast_to([0.0, -np.sin(th), np.cos(th)], (BATCH, 6, 3))
+    on = feet.copy()
+    on[..., 2] = np.tan(th) * on[..., 1]
+    W = np.broadcast_to([0.0, 0.0, -1500.0], (BATCH, 3))
+    com = np.c_[on[..., :2].mean(1) * 0.3, np.full(BATCH, 0.6)]
+    mu = np.asarray(_general_normals(*(jnp.asarray(v) for v in (on, np.ones((BATCH, 6), bool), W,
+                                                                 np.cross(com, W), plane))))
+    stands = np.isfinite(mu)  # (a few random footprints leave the weight's line outside them: inf)
+    assert stands.sum() >= BATCH - 4
+    np.testing.assert_allclose(mu[stands], np.tan(th), rtol=1e-4)
 
 
 def test_level_path_equals_general_path():

@@ -573,3 +573,42 @@ def test_uneven_feet_in_line_keep_the_chord_axis():
     assert float(all_margins(_f(feet), c, _f(com), g, _f([1.0, 0.0]))["nesm"]) == pytest.approx(chord, abs=1e-12)
     slots = _margins_by_form(_f(feet), c, _f(com), g, _f([1.0, 0.0]), True)
     assert float(slots["nesm"]) == pytest.approx(neighbours, abs=1e-12)
+
+
+@pytest.mark.parametrize("uneven", [0.0, 0.1])
+def test_margins_on_tilted_and_uneven_ground_agree_with_numpy_reference(uneven):
+    """Feet on planes up to 40° in any direction (and up to 10 cm off them: uneven ground), random
+    contact sets, loads and points: the per-sample margins and the sweep kernel's masked form
+    (six per-foot slots) against the independent NumPy implementation (every pair, both ways)."""
+    from crabgait_jax.bench import numpy_ref as ref
+    from crabgait_jax.margins import _ORDER, all_margins, all_margins_masked_soa
+
+    rng = np.random.default_rng(7)
+    n = 300
+    ang = np.sort(rng.uniform(0, 2 * np.pi, (n, 6)), -1)
+    rad = rng.uniform(0.6, 1.4, (n, 6))
+    feet = np.stack([rad * np.cos(ang), rad * np.sin(ang), np.zeros((n, 6))], -1)
+    slope, d = np.radians(rng.uniform(0, 40, (n, 1))), rng.uniform(-np.pi, np.pi, (n, 1))
+    feet[..., 2] = np.tan(slope) * (feet[..., 0] * np.cos(d) + feet[..., 1] * np.sin(d)) \
+        + rng.uniform(-uneven, uneven, (n, 6))
+    contact = rng.random((n, 6)) < 0.7
+    contact[:, :3] = True
+    com = np.concatenate([rng.uniform(-0.8, 0.8, (n, 2)), rng.uniform(0.4, 0.9, (n, 1))], -1)
+    F = np.concatenate([rng.uniform(-300, 300, (n, 2)), -rng.uniform(500, 2000, (n, 1))], -1)
+    dm = rng.uniform(-50, 50, (n, 3))
+    M = np.cross(com, F) + dm
+    s0, sf, ne, fa = ref.margins(feet, contact, com, F, M)[:4]
+    couple = 0.5 * np.stack([np.stack([0 * dm[:, 0], dm[:, 2], -dm[:, 1]], -1),
+                             np.stack([-dm[:, 2], 0 * dm[:, 0], dm[:, 0]], -1),
+                             np.stack([dm[:, 1], -dm[:, 0], 0 * dm[:, 0]], -1)], -2)
+    tensor = com[:, :, None] * F[:, None, :] + couple
+    loads = Loads(_f(F), _f(M), _f(com), _f(F), _f(F), _f(F), _f(tensor))
+    direction = np.broadcast_to([1.0, 0.0], (n, 2))
+    per_sample = all_margins(_f(feet), jnp.asarray(contact), _f(com), loads, _f(direction))
+    soa = all_margins_masked_soa(_f(np.moveaxis(feet, 0, -1)), jnp.asarray(contact), _f(com.T), _f(F.T), _f(M.T),
+                                 _f(direction.T), [[_f(tensor[:, r, c]) for c in range(3)] for r in range(3)])
+    for name, want, tol in (("ssm", s0, 1e-9), ("ssm_fluid", sf, 1e-9), ("nesm", ne, 1e-9), ("force_angle", fa, 1e-7)):
+        np.testing.assert_allclose(per_sample[name], want, atol=tol, err_msg=name)
+        np.testing.assert_allclose(np.asarray(soa[name]), want, atol=tol, err_msg=f"{name} (kernel form)")
+    assert np.mean(s0 > 0) > 0.3 and np.mean(s0 < 0) > 0.05
+    assert set(_ORDER) >= {"ssm", "nesm"}

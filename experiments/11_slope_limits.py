@@ -42,7 +42,7 @@ args = ap.parse_args()
 out = out_dir(__file__, x64=True)
 GAITS = ["5d", "5c", "4d", "4c", "3d", "3c"]
 replay_gaits = GAITS if args.replay_gaits == "all" else args.replay_gaits.split(",")
-SLOPES = np.arange(0.0, 50.0, 0.5)  # deg
+SLOPES = np.arange(0.0, 45.5, 0.5)  # deg
 HEADINGS = np.arange(0.0, 360.0, 15.0)  # deg: where the ground rises, from the walking direction
 NAMED = {"uphill": 0.0, "across": 90.0, "downhill": 180.0}
 # current conditions: (speed m/s, flowing "down" or "up" the slope)

@@ -246,9 +246,11 @@ def bench_pipeline(robot, schedule, n_sets, spp, repeats, loop_sets):
     t_loop = _median_time(lambda: _per_sample_loop(robot, schedule, spp, x, k_loop), 3)
     shared = _bench_shared(robot, schedule, spp, blocks, repeats, out)
     plain = _bench_without_contact(robot, schedule, spp, blocks, repeats, out)
+    slope = _bench_terrain(robot, schedule, spp, blocks, repeats)
     return {"crabgait_per_s": n_sets * K / t_cg, "numpy_per_s": n_sets * K / t_np, "shared": shared,
             "without_contact_per_s": n_sets * K / plain.pop("seconds"), "without_contact": plain,
             "shared_per_s": n_sets * K / shared.pop("seconds"),
+            "terrain_per_s": n_sets * K / slope.pop("seconds"), "terrain": slope,
             "loop_per_s": k_loop * K / t_loop, "parameter_sets": n_sets, "samples_per_set": K,
             "gait": schedule.gait, "loop_parameter_sets_timed": k_loop,
             "loop_extrapolation": f"timed {k_loop} sets x {K} samples; rate per robot-sample",
@@ -302,6 +304,29 @@ def _bench_without_contact(robot, schedule, spp, blocks, repeats, out) -> dict:
         fin = np.isfinite(a) & np.isfinite(b)
         diff = max(diff, float(np.max(np.abs(a[fin] - b[fin]) / np.maximum(np.abs(b[fin]), 1.0), initial=0.0)))
     return {"seconds": t, "compile_s": compile_s, "other_metrics_max_rel_difference": diff}
+
+
+def _bench_terrain(robot, schedule, spp, blocks, repeats) -> dict:
+    """The same sets through the per-gait kernel on a slope — each set's own ``slope`` (0 to 30°)
+    and ``slope_direction`` (any), the body following the ground: what a sweep over the slope
+    axes runs — its compile time and the time of the sets (``seconds``)."""
+    import jax
+
+    from ..engine.kernel import KernelSpec, make_kernel
+
+    rng = np.random.default_rng(11)
+    on = [{**b, "slope": jax.device_put(rng.uniform(0.0, 0.52, b["slope"].shape).astype(np.float32), jax.devices()[0]),
+           "slope_direction": jax.device_put(rng.uniform(-np.pi, np.pi, b["slope"].shape).astype(np.float32),
+                                             jax.devices()[0])} for b in blocks]
+    spec = KernelSpec(spp, 0.01, "float32", terrain="plane", attitude="follow")
+    t0 = time.perf_counter()
+    kern = make_kernel(robot, schedule, spec, use_store=False).lower(on[0]).compile()
+    compile_s = time.perf_counter() - t0
+    t = _median_time(lambda: jax.block_until_ready([kern(blk) for blk in on]), repeats)
+    res = [kern(blk) for blk in on]
+    feasible = float(np.mean(np.concatenate([np.asarray(r["feasible"]) for r in res])))
+    return {"seconds": t, "compile_s": compile_s, "slopes_deg": [0.0, 30.0], "attitude": "follow",
+            "feasible_share": feasible}
 
 
 def _bench_shared(robot, schedule, spp, blocks, repeats, per_gait_out) -> dict:

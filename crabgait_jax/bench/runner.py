@@ -113,6 +113,7 @@ def _ratios(res: dict) -> dict:
         "pipeline_vs_numpy": res["pipeline"]["without_contact_per_s"] / res["pipeline"]["numpy_per_s"],
         "pipeline_vs_loop": res["pipeline"]["without_contact_per_s"] / res["pipeline"]["loop_per_s"],
         "contact_checks_vs_without": res["pipeline"]["crabgait_per_s"] / res["pipeline"]["without_contact_per_s"],
+        "slope_vs_flat": res["pipeline"]["terrain_per_s"] / res["pipeline"]["crabgait_per_s"],
         "two_vs_one_device": res["devices"]["one_device_s"] / max(res["devices"]["two_devices_s"], 1e-9),
         "two_vs_one_device_one_core_each": (res["devices"]["per_core"] or {}).get("speedup", float("nan")),
         "atan2_jnp_vs_fast": res["transcendentals"]["jnp_arctan2_ns"] / res["transcendentals"]["fast_atan2_ns"],
@@ -172,6 +173,9 @@ def format_table(res: dict) -> str:
         f"{pl['crabgait_per_s']:.3g} | {pl['shared_per_s'] / pl['crabgait_per_s']:.2f} x |",
         f"| pipeline with the contact verdict (friction, torques) | {pl['crabgait_per_s']:.3g} | without "
         f"{pl['without_contact_per_s']:.3g} | {r['contact_checks_vs_without']:.2f} x |",
+        f"| pipeline on a slope (each set's slope 0-30 deg and direction, body following the ground; compile "
+        f"{pl['terrain']['compile_s']:.1f} s) | {pl['terrain_per_s']:.3g} | level floor {pl['crabgait_per_s']:.3g} | "
+        f"{r['slope_vs_flat']:.2f} x |",
         f"| pipeline, CPU time / wall time (one device) | {pl['cpu_per_wall']:.2f} | | |",
         f"| pipeline, XLA cost per robot-sample | {c['flops']:.0f} flops, {c['transcendentals']:.0f} "
         f"transcendentals, {c['bytes_accessed'] / 1e3:.1f} kB accessed | | |",

@@ -70,6 +70,12 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     out = dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
     if friction and terrain is None:  # the feet in contact on z = 0: the level path
         out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment, level=True)
+    elif friction and not terrain.has_map:  # on a plane through G's origin: the level path in its frame
+        n = unit_normal(*support_gradient(terrain, legs(feet_g[..., 0]), legs(feet_g[..., 1]), axis=0))
+        t1, t2 = ground_frame(n)
+        frame = lambda v, lead: jnp.stack([sum(b[i][lead] * v[..., i] for i in range(3)) for b in (t1, t2, n)], -1)  # noqa: E731
+        out["mu_optimal"] = friction_from_wrench(frame(feet_g, (Ellipsis, None)), contact, frame(loads.force, ...),
+                                                 frame(loads.moment, ...), level=True)
     elif friction:
         out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment,
                                                  normals=jnp.stack(unit_normal(gx, gy), -1))

@@ -121,7 +121,7 @@ def test_the_table_prints_every_row_with_its_ratio():
                             "far_targets": {"flagged_reachable": 0.0}}},
         "pipeline": {"crabgait_per_s": 1.2e6, "numpy_per_s": 6e3, "loop_per_s": 600.0, "gait": "4c",
                      "shared": {"samples_padded_to": 128, "compile_s": 9.0}, "shared_per_s": 2e5,
-                     "without_contact_per_s": 2e6,
+                     "without_contact_per_s": 2e6, "terrain_per_s": 9e5, "terrain": {"compile_s": 12.0},
                      "cpu_per_wall": 1.8, "xla_cost_per_sample": {"flops": 2.7e4, "transcendentals": 199,
                                                                   "bytes_accessed": 26700}},
         "compile": {"samples_per_phase": 16}, "compile_s": 7.9,
@@ -140,5 +140,7 @@ def test_the_table_prints_every_row_with_its_ratio():
     assert "| 2 vs 1 forced host devices | 3.20 s | 4.00 s | 1.25 x |" in lines
     assert ("| pipeline with the contact verdict (friction, torques) | 1.2e+06 | without 2e+06 | 0.60 x |"
             in lines)
+    assert ("| pipeline on a slope (each set's slope 0-30 deg and direction, body following the ground; compile "
+            "12.0 s) | 9e+05 | level floor 1.2e+06 | 0.75 x |") in lines
     assert any(ln.startswith("| float32 atan2 (ns/element) | 0.90") and ln.endswith("14.4 x |") for ln in lines)
     assert any("sweep N = 1000" in ln for ln in lines) and all(ln.count("|") == 5 for ln in lines)

@@ -52,6 +52,13 @@ class OptimizeConfig:
     fd_step: float = 1e-3
     kernel: str = "auto"
     verdict: str = "contact"
+    attitude: str = "level"  # the body on a slope ([terrain].attitude)
+
+    @property
+    def on_terrain(self) -> bool:
+        """A slope fixed or tuned: the kernel's plane program (the slope direction relative to the
+        walking direction)."""
+        return self.fixed.get("slope", 0.0) != 0.0 or any(k in self.bounds for k in ("slope", "slope_direction"))
 
     def canonical(self) -> dict:
         return json_safe(dataclasses.asdict(self) | {"raw": None})
@@ -82,7 +89,7 @@ def load_optimize_config(path) -> OptimizeConfig:
 _TOP = ("robot", "gait", "gaits", "motion", "objective", "margin", "margin_floor", "required_speed",
         "weights", "speed_scale", "bounds", "fixed", "starts", "steps", "optimizer", "seed",
         "samples_per_phase", "dtype", "temperature", "penalty", "penalty_growth", "gradient", "fd_step",
-        "kernel", "verdict")
+        "kernel", "verdict", "terrain")
 
 
 GRADIENTS = ("central_difference", "forward")
@@ -134,6 +141,22 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
     for k, v in raw.get("fixed", {}).items():
         if canonical_name(k)[0] in bounds:
             c.sub("fixed").sub(k).fail(v, f"{canonical_name(k)[0]} is both fixed and tuned")
+    attitude = "level"
+    if "terrain" in raw:  # its slope is a fixed parameter, relative to the walking direction
+        from ..engine.ground import read_terrain
+
+        tc = c.sub("terrain")
+        g = read_terrain(tc, raw["terrain"])
+        if g.heightmap is not None:
+            tc.sub("heightmap").fail(raw["terrain"]["heightmap"], "the optimiser walks on planes; a height map is "
+                                                                 "for sweeps and runs")
+        for name, val in (("slope", g.slope), ("slope_direction", g.direction)):
+            given = [k for k in raw["terrain"] if k in (name, f"{name}_deg")]
+            if given:
+                if name in fixed or name in bounds:
+                    tc.sub(given[0]).fail(raw["terrain"][given[0]], f"{name} is given twice ([fixed] or [bounds] too)")
+                fixed[name] = val
+        attitude = g.attitude
     starts = c.sub("starts").integer(raw.get("starts", 64), lo=1, hi=100000)
     steps = c.sub("steps").integer(raw.get("steps", 300), lo=1, hi=100000)
     oraw = raw.get("optimizer", {})
@@ -166,4 +189,4 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
         samples_per_phase=c.sub("samples_per_phase").integer(raw.get("samples_per_phase", 8), lo=1, hi=1024),
         dtype=dtype,
         temperature=c.sub("temperature").number(raw.get("temperature", 0.002), positive=True),
-        raw=raw, file=file, gradient=gradient, fd_step=fd_step, kernel=kernel, verdict=verdict)
+        raw=raw, file=file, gradient=gradient, fd_step=fd_step, kernel=kernel, verdict=verdict, attitude=attitude)

@@ -294,9 +294,15 @@ def best_run(cfg: OptimizeConfig, gait: str, params_si: dict):
     from ..model.robot import load_robot
     from ..engine.run import Segment, simulate_run
 
+    from ..engine.params import terrain_of
+
     gp, cur = _to_model(np.dtype(cfg.dtype).name)(dict(params_si))
+    ground = None
+    if cfg.on_terrain:  # the slope direction relative to the walking direction, as the kernel's
+        ground = terrain_of({k: np.asarray(v) for k, v in params_si.items()}, np.asarray(gp.stride),
+                            dtype=np.dtype(cfg.dtype))
     return simulate_run(load_robot(cfg.robot), [Segment("walk", gp, gait, cfg.motion, 1)],
-                        cfg.samples_per_phase, cur)
+                        cfg.samples_per_phase, cur, terrain=ground, attitude=cfg.attitude)
 
 
 @functools.lru_cache(maxsize=None)

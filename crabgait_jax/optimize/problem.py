@@ -13,7 +13,7 @@ from ..model.batching import pad_index
 from ..compile.devices import default_device
 from ..compile.options import FEW_CALLS
 from ..compile.options import preset_jit as _jit
-from ..engine.params import to_model
+from ..engine.params import terrain_of, to_model
 from ..model.servo import LAG_LIMIT
 
 if TYPE_CHECKING:
@@ -97,7 +97,8 @@ class Problem:
             c = self.cfg
             shared = c.program == "shared" and self.robot.closed_form
             spec = KernelSpec(c.samples_per_phase, c.temperature, c.dtype,
-                              self.schedule.num_phases * c.samples_per_phase if shared else None, c.verdict)
+                              self.schedule.num_phases * c.samples_per_phase if shared else None, c.verdict,
+                              "plane" if c.on_terrain else "flat", None, c.attitude)
             self._kernel = make_kernel(self.robot, self.schedule, spec, metrics=self.metric_names,
                                        compiler_options=FEW_CALLS)
         return self._kernel
@@ -133,9 +134,11 @@ class Problem:
 
         flat = {**self.cfg.fixed, **self.params(z)}
         gp, cur = to_model(flat, self.dtype)
+        ground = terrain_of(flat, gp.stride, dtype=self.dtype) if self.cfg.on_terrain else None
         # contact flags as data: under jacfwd the per-pattern program compiles ~1.6 x slower
         m = cycle_metrics(self.robot, self.schedule, gp, cur, self.cfg.samples_per_phase,
-                          self.cfg.temperature, static_support=False, verdict=self.cfg.verdict)
+                          self.cfg.temperature, static_support=False, verdict=self.cfg.verdict, terrain=ground,
+                          attitude=self.cfg.attitude)
         return {k: m[k] for k in self.metric_names}
 
     def terms(self, m: dict, soft: bool = True, xp=jnp) -> tuple:

@@ -35,6 +35,14 @@ Verdicts per world (each over its own run, the settling included for tipping):
   ``LAG_DISTANCE``, 25 cm, or ``LAG_ANGLE``, 10°, off it, or a joint ``LAG_JOINT``, 5°, off its
   planned angle), else ``"stable"``; *upset* is tipped, slipped or lagged.
 
+On terrain (a plan's ``ground``, :class:`crabgait_jax.model.terrain.Terrain`): the floor is the
+plane turned onto the ground's (one compiled model per ground) or the height field of the plane
+plus the map (:class:`ReplayModel` built with the map); ``slip_max`` is the drift along the ground
+(3-D), the hull's clearance is its lowest corner above the ground under it, and ``tipped`` is a
+tilt from gravity beyond the plan's largest tilt plus ``tip_angle``. MuJoCo's height field is two
+planar triangles per cell where the plan's heights are bilinear: they agree at the map's nodes
+(tested), within the cell's twist between them. MJX replays the level floor only.
+
 Shapes: ``K`` plan samples, ``W`` worlds, ``N`` load updates (records) per world.
 """
 

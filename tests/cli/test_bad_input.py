@@ -243,3 +243,36 @@ def test_sweep_current_beyond_the_load_model_refused():
 
     with pytest.raises(ConfigError, match=r"current_speed must be <= 5.0 m/s"):
         parse_sweep_config({"gaits": ["3c"], "fixed": {"current_speed": 12.0}})
+
+
+def test_bad_ground_is_one_line(capsys, tmp_path):
+    """The ground: a slope at or beyond 60° (flag and config), a height map with NaN or of the
+    wrong shape, a cell size of 0, a sweep whose feet would leave its map, a slope per segment."""
+    out = str(tmp_path / "r.npz")
+    rc, _, err = _main(capsys, "simulate", "--gait", "3c", "--slope", "65,0", "--out", out)
+    assert rc == 2 and "--slope 65,0: the slope 65 deg must be at least 0 and below 60 deg" in _one_line(err)
+    H = np.zeros((5, 6))
+    H[1, 2] = np.nan
+    np.save(tmp_path / "nan.npy", H)
+    np.save(tmp_path / "small.npy", np.zeros((5, 6)))
+    run = tmp_path / "run.toml"
+    cases = [('[terrain]\nheightmap = "nan.npy"\ncell = 0.5\n', "terrain.heightmap = 'nan.npy': heights[1, 2] = nan"),
+             ('[terrain]\nheightmap = "small.npy"\ncell = 0\n', "terrain.cell = 0: expected a positive number"),
+             ('[terrain]\nslope_deg = 75\n', "terrain.slope_deg = 75: slope must be < 1.0472 rad (60 deg)")]
+    for text, needle in cases:
+        run.write_text(text + '[[segments]]\ngait = "3c"\n')
+        rc, _, err = _main(capsys, "simulate", "--config", str(run), "--out", out)
+        assert rc == 2 and needle in _one_line(err), err
+    run.write_text('[[segments]]\ngait = "3c"\nslope_deg = 10\n')
+    rc, _, err = _main(capsys, "simulate", "--config", str(run), "--out", out)
+    assert rc == 2 and "segments[1].slope_deg = 10: the ground is the run's" in _one_line(err)
+    assert not os.path.exists(out)
+    from crabgait_jax.io.config import ConfigError
+    from crabgait_jax.sweep import parse_sweep_config
+    from crabgait_jax.sweep.driver import check_on_map
+
+    cfg = parse_sweep_config({"gaits": ["3c"], "terrain": {"heightmap": "small.npy", "cell": 0.2},
+                              "axes": {"stride": {"values": [0.2, 0.4]}}}, "sweep.toml", tmp_path)
+    with pytest.raises(ConfigError, match=r"sweep.toml: terrain.heightmap = .*small.npy' covers x -0.5 to 0.5 m, y "
+                                          r"-0.4 to 0.4 m: the sweep's feet reach 2.386 m .* outside the map"):
+        check_on_map(cfg, __import__("crabgait_jax").load_robot("cr200"))

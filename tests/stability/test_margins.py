@@ -234,6 +234,21 @@ def test_static_support_patterns_equal_traced_contact(robot):
                                            err_msg=f"{g} {k}")
 
 
+def _random_loads(rng, n):
+    """Random points and loads of ``n`` samples: ``com (n, 3)``, a force ``F`` at it and a couple
+    beside it — the moment ``M`` about G's origin and the :class:`Loads` whose tensor Σ p ⊗ F has
+    ``M`` as its antisymmetric part."""
+    com = np.concatenate([rng.uniform(-1.0, 1.0, (n, 2)), rng.uniform(0.4, 0.9, (n, 1))], -1)
+    F = np.concatenate([rng.uniform(-300, 300, (n, 2)), -rng.uniform(500, 2000, (n, 1))], -1)
+    dm = rng.uniform(-50, 50, (n, 3))
+    M = np.cross(com, F) + dm
+    couple = 0.5 * np.stack([np.stack([0 * dm[:, 0], dm[:, 2], -dm[:, 1]], -1),
+                             np.stack([-dm[:, 2], 0 * dm[:, 0], dm[:, 0]], -1),
+                             np.stack([dm[:, 1], -dm[:, 0], 0 * dm[:, 0]], -1)], -2)
+    tensor = com[:, :, None] * F[:, None, :] + couple
+    return com, F, M, tensor, Loads(_f(F), _f(M), _f(com), _f(F), _f(F), _f(F), _f(tensor))
+
+
 def test_margins_agree_with_numpy_reference_on_random_supports():
     """Random feet and random contact sets (2 to 6 feet, collinear pairs included) against the
     independent NumPy implementation, which keeps both orientations of every foot pair."""
@@ -246,17 +261,8 @@ def test_margins_agree_with_numpy_reference_on_random_supports():
     feet[..., 2] = rng.uniform(-0.05, 0.05, (n, 6))
     contact = rng.random((n, 6)) < 0.6
     contact[:, :2] = True  # at least two feet
-    com = np.concatenate([rng.uniform(-1.0, 1.0, (n, 2)), rng.uniform(0.4, 0.9, (n, 1))], -1)
-    F = np.concatenate([rng.uniform(-300, 300, (n, 2)), -rng.uniform(500, 2000, (n, 1))], -1)
-    dm = rng.uniform(-50, 50, (n, 3))
-    M = np.cross(com, F) + dm
+    com, F, M, _, loads = _random_loads(rng, n)
     s0, sf, ne, fa = ref.margins(feet, contact, com, F, M)[:4]
-    # a tensor Σ p ⊗ F whose antisymmetric part is M (a couple dm beside the force at the COM)
-    couple = 0.5 * np.stack([np.stack([0 * dm[:, 0], dm[:, 2], -dm[:, 1]], -1),
-                             np.stack([-dm[:, 2], 0 * dm[:, 0], dm[:, 0]], -1),
-                             np.stack([dm[:, 1], -dm[:, 0], 0 * dm[:, 0]], -1)], -2)
-    tensor = com[:, :, None] * F[:, None, :] + couple
-    loads = Loads(_f(F), _f(M), _f(com), _f(F), _f(F), _f(F), _f(tensor))
     d = jnp.broadcast_to(_f([1.0, 0.0]), (n, 2))
     m = all_margins(_f(feet), jnp.asarray(contact), _f(com), loads, d)
     np.testing.assert_allclose(m["ssm"], s0, atol=1e-9)
@@ -593,16 +599,8 @@ def test_margins_on_tilted_and_uneven_ground_agree_with_numpy_reference(uneven):
         + rng.uniform(-uneven, uneven, (n, 6))
     contact = rng.random((n, 6)) < 0.7
     contact[:, :3] = True
-    com = np.concatenate([rng.uniform(-0.8, 0.8, (n, 2)), rng.uniform(0.4, 0.9, (n, 1))], -1)
-    F = np.concatenate([rng.uniform(-300, 300, (n, 2)), -rng.uniform(500, 2000, (n, 1))], -1)
-    dm = rng.uniform(-50, 50, (n, 3))
-    M = np.cross(com, F) + dm
+    com, F, M, tensor, loads = _random_loads(rng, n)
     s0, sf, ne, fa = ref.margins(feet, contact, com, F, M)[:4]
-    couple = 0.5 * np.stack([np.stack([0 * dm[:, 0], dm[:, 2], -dm[:, 1]], -1),
-                             np.stack([-dm[:, 2], 0 * dm[:, 0], dm[:, 0]], -1),
-                             np.stack([dm[:, 1], -dm[:, 0], 0 * dm[:, 0]], -1)], -2)
-    tensor = com[:, :, None] * F[:, None, :] + couple
-    loads = Loads(_f(F), _f(M), _f(com), _f(F), _f(F), _f(F), _f(tensor))
     direction = np.broadcast_to([1.0, 0.0], (n, 2))
     per_sample = all_margins(_f(feet), jnp.asarray(contact), _f(com), loads, _f(direction))
     soa = all_margins_masked_soa(_f(np.moveaxis(feet, 0, -1)), jnp.asarray(contact), _f(com.T), _f(F.T), _f(M.T),

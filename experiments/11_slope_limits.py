@@ -19,6 +19,7 @@ Prints the limits per gait, heading and current; writes ``slope_limits.json`` an
 """
 
 import argparse
+import json
 import math
 import time
 
@@ -38,6 +39,7 @@ from crabgait_jax.sweep.config import parse_sweep_config
 ap = argparse.ArgumentParser()
 ap.add_argument("--replay-gaits", default="3c,4c,5c", help="gaits replayed (comma-separated, or all)")
 ap.add_argument("--cycles", type=int, default=2, help="cycles per replay")
+ap.add_argument("--plot-only", action="store_true", help="redraw slope_limits.png from slope_limits.json")
 args = ap.parse_args()
 out = out_dir(__file__, x64=True)
 GAITS = ["5d", "5c", "4d", "4c", "3d", "3c"]
@@ -79,6 +81,52 @@ def limit(ok_by_slope, slopes):
         return float("nan")
     return float(slopes[bad[0] - 1] if bad.size else slopes[-1])
 
+
+def plot(static, replayed, agreement, path):
+    """The static limit against heading per gait, one panel per current; the replays' as markers."""
+    fig, grid = plt.subplots(2, 3, figsize=(13.5, 8), sharey=True)
+    axes = [grid[0, 0], grid[0, 1], grid[0, 2], grid[1, 1], grid[1, 2]]
+    colors = dict(zip(GAITS, plt.cm.viridis(np.linspace(0, 0.9, len(GAITS)))))
+    for ax, (speed, kind) in zip(axes, CURRENTS):
+        for g in GAITS:
+            ax.plot(HEADINGS, static[("follow", g, speed, kind)], color=colors[g], label=g)
+            ax.plot(HEADINGS, static[("level", g, speed, kind)], color=colors[g], ls=":", lw=1)
+            for name, hd in NAMED.items():
+                rp = replayed.get((g, speed, kind, name))
+                if rp is not None and rp["limit_deg"] is not None and not np.isnan(rp["limit_deg"]):
+                    ax.plot([hd], [rp["limit_deg"]], "o", color=colors[g], mfc="none", ms=7)
+        ax.set_title("still water" if speed == 0 else f"{speed:.1f} m/s flowing {kind} the slope")
+        ax.set_xlabel("ground rises toward, from the walking direction [deg]\n(0 uphill, 90 across, 180 downhill)",
+                      fontsize=8)
+        ax.set_xticks(range(0, 361, 90))
+        ax.tick_params(labelleft=True)
+        ax.grid(alpha=0.3)
+    for ax in (axes[0], axes[3]):
+        ax.set_ylabel("steepest walkable slope [deg]")
+    key = grid[1, 0]
+    for g in GAITS:
+        key.plot([], [], color=colors[g], label=f"{g}: body parallel to the ground")
+    key.plot([], [], color="grey", ls=":", label="the same, body level (the paper's)")
+    key.plot([], [], "o", color="grey", mfc="none", label="replayed limit (MuJoCo, 2.5° ladder)")
+    key.legend(loc="center", fontsize=9, frameon=False)
+    key.axis("off")
+    key.text(0.5, 0.02, f"static vs replay, rung by rung: {100 * agreement['agreement']:.0f} % agree;\n"
+             f"{agreement['static_feasible_upset']} of {agreement['static_feasible']} feasible rungs upset",
+             ha="center", transform=key.transAxes, fontsize=9)
+    fig.suptitle("CR200: the steepest slope each gait walks (static contact verdict, body parallel to the ground)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+if args.plot_only:  # the figures back from the report
+    rep = json.loads((out / "slope_limits.json").read_text())
+    static = {tuple(k.split("/")[:2]) + (float(k.split("/")[2]), k.split("/")[3]): v
+              for k, v in rep["static_limit_deg"].items()}
+    replayed = {(g, float(s_), k, n): v for key_, v in rep["replay"].items() for g, s_, k, n in [key_.split("/")]}
+    plot(static, replayed, rep["agreement"], out / "slope_limits.png")
+    print(f"wrote {out / 'slope_limits.png'}")
+    raise SystemExit(0)
 
 static = {}
 why = {}
@@ -158,7 +206,22 @@ for key, lst in rungs.items():
         replayed[key] = {"limit_deg": lst[bad[0] - 1][0], "note": f"{lst[bad[0]][0]:g} deg: {lst[bad[0]][1]}"}
     replayed[key]["rungs"] = lst
 
-report = {"slopes_deg": SLOPES.tolist(), "headings_deg": HEADINGS.tolist(), "currents": CURRENTS,
+# the static verdict against the replays, rung by rung: feasible (at or below the static limit)
+# against stable
+agree = feasible = feasible_upset = 0
+for (g, speed, kind, name), rp in replayed.items():
+    lim = static[("follow", g, speed, kind)][int(np.flatnonzero(HEADINGS == NAMED[name])[0])]
+    for s, o in rp["rungs"]:
+        ok = bool(not np.isnan(lim) and s <= lim)
+        agree += ok == (o == "stable")
+        feasible += ok
+        feasible_upset += ok and o != "stable"
+n_rungs = sum(len(rp["rungs"]) for rp in replayed.values())
+agreement = {"rungs": n_rungs, "agreement": agree / max(n_rungs, 1), "static_feasible": feasible,
+             "static_feasible_upset": feasible_upset,
+             "outcomes": {o: sum(1 for rp in replayed.values() for _, x in rp["rungs"] if x == o)
+                          for o in ("stable", "slipped", "tipped", "lagged", "diverged", "unreachable")}}
+report = {"agreement": agreement, "slopes_deg": SLOPES.tolist(), "headings_deg": HEADINGS.tolist(), "currents": CURRENTS,
           "static_limit_deg": {f"{a}/{g}/{s}/{k}": v for (a, g, s, k), v in static.items()},
           "static_limited_by": {f"{g}/{s}/{k}/{n}": v for (g, s, k, n), v in why.items()},
           "replay": {f"{g}/{s}/{k}/{n}": v for (g, s, k, n), v in replayed.items()},
@@ -182,25 +245,8 @@ for g in GAITS:
         cur = "still" if speed == 0 else f"{speed:.1f} {kind}"
         print(f"{g:4s} {cur:>12s} " + " ".join(f"{c:>22s}" for c in cells))
 print("s: static limit with the body following the ground (deg), lvl: with a level body, r: replayed")
+print(f"static verdict against the replays, rung by rung: {100 * agreement['agreement']:.0f} % of {n_rungs} agree; "
+      f"{feasible_upset} of {feasible} statically feasible rungs upset; outcomes {agreement['outcomes']}")
 
-# the plot: slope limit against heading, one panel per current
-fig, axes = plt.subplots(1, len(CURRENTS), figsize=(4.2 * len(CURRENTS), 4.2), sharey=True)
-colors = dict(zip(GAITS, plt.cm.viridis(np.linspace(0, 0.9, len(GAITS)))))
-for ax, (speed, kind) in zip(axes, CURRENTS):
-    for g in GAITS:
-        ax.plot(HEADINGS, static[("follow", g, speed, kind)], color=colors[g], label=g)
-        ax.plot(HEADINGS, static[("level", g, speed, kind)], color=colors[g], ls=":", lw=1)
-        for name, hd in NAMED.items():
-            rp = replayed.get((g, speed, kind, name))
-            if rp is not None and rp["limit_deg"] is not None and not np.isnan(rp["limit_deg"]):
-                ax.plot([hd], [rp["limit_deg"]], "o", color=colors[g], mfc="none", ms=7)
-    ax.set_title("still water" if speed == 0 else f"{speed:.1f} m/s flowing {kind} the slope")
-    ax.set_xlabel("where the ground rises, from the walking direction [deg]\n(0 uphill, 90 across, 180 downhill)")
-    ax.set_xticks(range(0, 361, 90))
-    ax.grid(alpha=0.3)
-axes[0].set_ylabel("steepest walkable slope [deg]")
-axes[0].legend(title="gait (dotted: level body;\no: replayed limit)", fontsize=8)
-fig.suptitle("CR200: the steepest slope each gait walks (static contact verdict, body parallel to the ground)")
-fig.tight_layout()
-fig.savefig(out / "slope_limits.png", dpi=110)
+plot(static, replayed, agreement, out / "slope_limits.png")
 print(f"wrote {out / 'slope_limits.json'}, slope_limits.png ({time.perf_counter() - t0:.0f} s)")

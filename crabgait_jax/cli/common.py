@@ -220,3 +220,20 @@ def _common() -> argparse.ArgumentParser:
     c.add_argument("--no-cache", dest="sub_no_cache", action="store_true",
                    help="do not use the persistent compilation cache (also CRABGAIT_CACHE_DIR=off)")
     return c
+
+
+def config_with_slope(path, kind: str, slope_text, parse):
+    """A sweep or optimiser config (``kind``: ``"sweeps"``, ``"optimize"``) read with ``parse(raw,
+    name, folder)``, its ``[terrain]`` plane replaced by ``--slope DEG,DIR_DEG`` where given (the
+    direction from the walking direction, as those configs' ``slope_direction``)."""
+    from ..engine.ground import parse_slope_flag
+    from ..io.config import read_toml, resolve_config
+
+    p = resolve_config(path, kind)
+    raw = read_toml(p)
+    if slope_text is not None:
+        g = parse_slope_flag(slope_text)
+        keep = {k: v for k, v in (raw.get("terrain") or {}).items()
+                if k.removesuffix("_deg") not in ("slope", "slope_direction")}
+        raw["terrain"] = {**keep, "slope": g.slope, "slope_direction": g.direction}
+    return parse(raw, p.name, p.parent)

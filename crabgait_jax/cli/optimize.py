@@ -12,10 +12,11 @@ from .common import _common, _out_dir, _setup_jax
 
 def cmd_optimize(args) -> int:
     from ..viz.plot_worker import PlotWorkers
-    from ..optimize import load_optimize_config
+    from ..optimize.config import parse_optimize_config
     from ..sweep import default_plot_workers
+    from .common import config_with_slope
 
-    cfg = load_optimize_config(args.config)
+    cfg = config_with_slope(args.config, "optimize", args.slope, lambda raw, name, _: parse_optimize_config(raw, name))
     out = _out_dir(args.out)
     # the convergence plot is drawn by a worker process started now: its matplotlib import runs
     # beside JAX's start-up, its drawing beside the writing of the other files (≈ 1-2 s of a warm
@@ -86,4 +87,7 @@ def register(sub):
     o.add_argument("config", help="optimisation TOML, or a shipped name (speed, smoke)")
     o.add_argument("--out", required=True, help="results folder: best.json, history.npz, plots")
     o.add_argument("--quiet", action="store_true", help="no per-step progress lines")
+    o.add_argument("--slope", default=None, metavar="DEG,DIR_DEG",
+                   help="tune on a plane rising at DEG toward DIR_DEG from the walking direction "
+                        "(replaces the config's [terrain] plane)")
     o.set_defaults(func=cmd_optimize)

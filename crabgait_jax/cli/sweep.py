@@ -6,13 +6,14 @@ import os
 import sys
 from pathlib import Path
 from ..io.config import ConfigError
-from .common import _STATE, _common, _host_devices, _out_dir, _setup_jax
+from .common import _STATE, _common, _host_devices, _out_dir, _setup_jax, config_with_slope
 
 
 def cmd_sweep(args) -> int:
-    from ..sweep import format_best_table, load_sweep_config, run_sweep
+    from ..sweep import format_best_table, run_sweep
+    from ..sweep.config import parse_sweep_config
 
-    cfg = load_sweep_config(args.config)
+    cfg = config_with_slope(args.config, "sweeps", args.slope, parse_sweep_config)
     _out_dir(args.out)
     cpu_devices = _host_devices(args.host_devices, cfg.chunk_size)
     from ..viz.plot_worker import PlotWorkers
@@ -82,6 +83,9 @@ def register(sub):
     w.add_argument("--out", required=True, help="results folder (resumes what is there)")
     w.add_argument("--overwrite", action="store_true", help="replace a sweep of another config in --out")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.add_argument("--slope", default=None, metavar="DEG,DIR_DEG",
+                   help="every set on a plane rising at DEG toward DIR_DEG from its walking direction "
+                        "(replaces the config's [terrain] plane)")
     w.add_argument("--host-devices", default="1", metavar="N|auto",
                    help="on CPU, split the machine into N JAX devices, each running its shard "
                         "(auto: one per core, at most chunk_size / 512; ignored when XLA_FLAGS "

@@ -276,3 +276,24 @@ def test_bad_ground_is_one_line(capsys, tmp_path):
     with pytest.raises(ConfigError, match=r"sweep.toml: terrain.heightmap = .*small.npy' covers x -0.5 to 0.5 m, y "
                                           r"-0.4 to 0.4 m: the sweep's feet reach 2.386 m .* outside the map"):
         check_on_map(cfg, __import__("crabgait_jax").load_robot("cr200"))
+
+
+def test_slope_flag_of_sweeps_and_the_optimiser(tmp_path):
+    """``--slope DEG,DIR_DEG`` of ``sweep`` and ``optimize``: the plane as the configs' fixed slope
+    (the plane program), the config's own plane replaced; a slope also in ``[fixed]`` refused."""
+    import math
+
+    from crabgait_jax.cli.common import config_with_slope
+    from crabgait_jax.io.config import ConfigError
+    from crabgait_jax.optimize.config import parse_optimize_config
+    from crabgait_jax.sweep.config import parse_sweep_config
+
+    c = config_with_slope("smoke", "sweeps", "12,90", parse_sweep_config)
+    assert c.fixed["slope"] == pytest.approx(math.radians(12)) and c.kernel_spec().terrain == "plane"
+    assert config_with_slope("smoke", "sweeps", None, parse_sweep_config).kernel_spec().terrain == "flat"
+    o = config_with_slope("smoke", "optimize", "8", lambda r, n, _: parse_optimize_config(r, n))
+    assert o.on_terrain and o.fixed["slope_direction"] == 0.0
+    f = tmp_path / "s.toml"
+    f.write_text('gaits = ["3c"]\n[terrain]\nslope_deg = 5\n[fixed]\nslope_deg = 3\n')
+    with pytest.raises(ConfigError, match=r"s.toml: terrain.slope = .*slope is given twice"):
+        config_with_slope(str(f), "sweeps", "10,0", parse_sweep_config)

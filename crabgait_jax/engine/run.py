@@ -165,19 +165,25 @@ class _RunBuilder:
     def _on_ground(self, xy, yaw, posture0, posture1):
         """The ground under a posture phase at walking pose ``xy``, ``yaw`` with the feet at the
         state's: its height under the walking frame (0 on the level floor) and the postures
-        ``posture0``, ``posture1`` with the tilt of the feet's ground added (``"follow"``)."""
+        ``posture0``, ``posture1`` with the tilt of the feet's ground added (``"follow"``); the
+        values as given on the level floor (no eager device operation: each compiles a program)."""
         if self.ground is None:
-            return 0.0, posture0, posture1
+            return None, posture0, posture1
         g = self.ground
         xy = np.asarray(xy, np.float64)
-        h = height(g, xy[0], xy[1], np)
+        h = height(g, xy[0], xy[1], np).astype(self.dtype)
         if self.attitude != "follow":
             return h, posture0, posture1
         feet = np.asarray(self.state["feet"], np.float64)
         gx, gy = support_gradient(g, feet[:, 0], feet[:, 1], axis=0, xp=np)
         roll, pitch = tilt(gx, gy, float(yaw) + float(np.asarray(posture1)[2]), np)
         add = np.array([roll, pitch, 0, 0, 0, 0])
-        return h, np.asarray(posture0) + add, np.asarray(posture1) + add
+        return h, (np.asarray(posture0) + add).astype(self.dtype), (np.asarray(posture1) + add).astype(self.dtype)
+
+    @staticmethod
+    def _above(h, g):
+        """A body height ``h`` above the ground's height ``g`` (``None``: the level floor, ``h``)."""
+        return h if g is None else np.asarray(h) + g
 
     def emit(self, kin, gait_idx, seg_idx, phase, contact, direction):
         k = kin["t"].shape[0]
@@ -192,8 +198,8 @@ class _RunBuilder:
         """A one-period posture phase from the state's posture, height and centre to ``prm``'s."""
         st, n = self.state, self.n
         g, p0, p1 = self._on_ground(st["xy"], st["yaw"], st["posture"], prm.posture)
-        kin = _posture_phase(n, prm.period, st["xy"], st["yaw"], st["h"] + g, prm.body_height + g,
-                             p0.astype(self.dtype), p1.astype(self.dtype), st["centre"], prm.centre, st["feet"])
+        kin = _posture_phase(n, prm.period, st["xy"], st["yaw"], self._above(st["h"], g),
+                             self._above(prm.body_height, g), p0, p1, st["centre"], prm.centre, st["feet"])
         heading = np.array([np.cos(float(st["yaw"])), np.sin(float(st["yaw"]))])
         self.emit(kin, -1, seg_idx, np.full(n, -1), np.ones((n, 6), bool), heading)
         self.t0 += float(prm.period)
@@ -223,8 +229,9 @@ class _RunBuilder:
         """The final sample: every foot down, the state reached."""
         st = self.state
         g, p0, p1 = self._on_ground(st["xy"], st["yaw"], st["posture"], st["posture"])
-        end = _posture_phase(1, np.ones((), self.dtype), st["xy"], st["yaw"], st["h"] + g, st["h"] + g,
-                             p0.astype(self.dtype), p1.astype(self.dtype), st["centre"], st["centre"], st["feet"])
+        h = self._above(st["h"], g)
+        end = _posture_phase(1, np.ones((), self.dtype), st["xy"], st["yaw"], h, h, p0, p1, st["centre"],
+                             st["centre"], st["feet"])
         self.emit(end, self.chunks[-1]["gait"][-1], seg_idx, np.full(1, self.chunks[-1]["phase"][-1]),
                   np.ones((1, 6), bool), self.dirs[-1][-1])
 

@@ -56,16 +56,17 @@ def test_plane_program_on_level_ground_is_the_flat_program(metrics):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=k)
 
 
-def test_samples_on_a_slope_need_tan_theta_and_match_the_kernel(robot):
-    """Every sample of a planned cycle on a 20° slope (the per-sample path: the trajectory, the
-    IK and ``sample_margins`` on the ground) needs μ ≥ tan 20°, and the cycle's maxima and
-    minima are the batch kernel's."""
+def test_samples_on_a_slope_need_tan_theta_and_match_the_kernel(robot, metrics):
+    """Every sample of a planned cycle on a 20° slope rising downhill (the per-sample path: the
+    trajectory, the IK and ``sample_margins`` on the ground) needs μ ≥ tan 20°, and the cycle's
+    maxima and minima are the batch kernel's for that set."""
     from crabgait_jax.engine.params import PARAMS, terrain_of, to_model
-    from crabgait_jax.engine.pipeline import cycle_metrics, motion_direction, sample_margins
+    from crabgait_jax.engine.pipeline import motion_direction, sample_margins
     from crabgait_jax.trajectory import gait_trajectory
 
+    j = 4  # the fixture's set of 20°, rising toward 180°
     flat = {k: np.asarray(s.default) for k, s in PARAMS.items()}
-    flat.update(slope=np.asarray(math.radians(20.0)), slope_direction=np.asarray(math.radians(60.0)))
+    flat.update(slope=np.asarray(SLOPES[j]), slope_direction=np.asarray(DIRS[j]))
     gp, cur = to_model(flat, jnp.float64)
     ground = terrain_of(flat, gp.stride, dtype=jnp.float64)
     s = get_schedule("3c")
@@ -81,11 +82,12 @@ def test_samples_on_a_slope_need_tan_theta_and_match_the_kernel(robot):
     tr, m = per_sample(gp, cur, ground)
     feet = np.asarray(tr.feet_ground)
     on = np.asarray(tr.contact)
-    h = np.tan(math.radians(20.0)) * (feet[..., 0] * np.cos(math.radians(60.0)) + feet[..., 1] * np.sin(math.radians(60.0)))
+    h = np.tan(SLOPES[j]) * (feet[..., 0] * np.cos(DIRS[j]) + feet[..., 1] * np.sin(DIRS[j]))
     np.testing.assert_allclose(feet[..., 2][on], h[on], atol=1e-12)  # the standing feet on the ground
     assert np.all(np.asarray(m["mu_required"]) >= math.tan(math.radians(20.0)) - 1e-9)
     assert np.all(np.asarray(m["mu_optimal"]) >= math.tan(math.radians(20.0)) * (1 - 1e-4))
-    k = cycle_metrics(robot, s, gp, cur, 4, terrain=ground, attitude="follow")
-    assert float(k["mu_required_max"]) == pytest.approx(float(np.max(m["mu_required"])), rel=1e-9)
-    assert float(k["torque_ratio_max"]) == pytest.approx(float(np.max(m["torque_ratio"])), rel=1e-9)
-    assert float(k["ssm_min"]) == pytest.approx(float(np.min(m["ssm"])), abs=1e-12)
+    k = {name: float(np.asarray(v)[j]) for name, v in metrics[0].items()}
+    assert k["mu_required_max"] == pytest.approx(float(np.max(m["mu_required"])), rel=1e-9)
+    assert k["torque_ratio_max"] == pytest.approx(float(np.max(m["torque_ratio"])), rel=1e-9)
+    assert k["ssm_min"] == pytest.approx(float(np.min(m["ssm"])), abs=1e-12)
+    assert k["nesm_fluid_min"] == pytest.approx(float(np.min(m["nesm_fluid"])), abs=1e-12)

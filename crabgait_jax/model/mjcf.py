@@ -64,7 +64,7 @@ def to_mjcf(robot: Robot, dynamics: "Dynamics | None" = None, heightmap=None, fl
 
     ``heightmap`` (a :class:`crabgait_jax.model.terrain.HeightMap`; with ``dynamics`` only): the
     floor is the height field ``seabed`` over the map's extent (geom ``floor``, type ``hfield``,
-    one elevation sample per map cell, rows along y) of ``floor_heights`` (default the map's) —
+    rows along y) of ``floor_heights`` (any grid over the map's extent; default the map's own) —
     its lowest point and span are the XML's (MuJoCo fixes the world's geoms when it compiles),
     its elevations set on the compiled model (:func:`set_floor_heights`). ``floor_normal`` (3 numbers, with ``dynamics`` and no
     map): the plane ``floor`` turned about G's origin to this normal (its ``zaxis``).
@@ -129,7 +129,7 @@ def _levels(heights):
 
 def _hfield_asset(hm, heights) -> list:
     x0, x1, y0, y1 = hm.extent()
-    ny, nx = hm.heights.shape
+    ny, nx = np.shape(heights)
     _, span = _levels(heights)
     return ["  <asset>",
             f'    <hfield name="seabed" nrow="{ny}" ncol="{nx}" size="{_f([(x1 - x0) / 2, (y1 - y0) / 2, span, HFIELD_BASE])}"/>',

@@ -37,11 +37,12 @@ Verdicts per world (each over its own run, the settling included for tipping):
 
 On terrain (a plan's ``ground``, :class:`crabgait_jax.model.terrain.Terrain`): the floor is the
 plane turned onto the ground's (one compiled model per ground) or the height field of the plane
-plus the map (:class:`ReplayModel` built with the map); ``slip_max`` is the drift along the ground
-(3-D), the hull's clearance is its lowest corner above the ground under it, and ``tipped`` is a
-tilt from gravity beyond the plan's largest tilt plus ``tip_angle``. MuJoCo's height field is two
-planar triangles per cell where the plan's heights are bilinear: they agree at the map's nodes
-(tested), within the cell's twist between them. MJX replays the level floor only.
+plus the map, sampled four times per cell and axis (:class:`ReplayModel` built with the map;
+MuJoCo's cells are two planar triangles where the plan's are bilinear: on the refined grid they
+agree within 7 mm on a random 0.4 m-cell map of 0.35 m relief, tested); ``slip_max`` is the drift
+along the ground (3-D), the hull's clearance is its lowest corner above the ground under it, and
+``tipped`` is a tilt from gravity beyond the plan's largest tilt plus ``tip_angle``. MJX replays
+the level floor only.
 
 Shapes: ``K`` plan samples, ``W`` worlds, ``N`` load updates (records) per world.
 """
@@ -122,6 +123,25 @@ def plan_from_run(arrays: dict, current: tuple | None = None, ground=None) -> Pl
                 np.asarray(arrays["feet_ground"], np.float64), float(current[0]), float(current[1]), ground)
 
 
+HFIELD_REFINE = 4  # height-field samples per map cell and axis (see _floor_grid)
+
+
+def _floor_grid(hm, gx, gy) -> np.ndarray:
+    """The replay's height field of map ``hm`` plus the plane of gradient ``gx, gy``: the plan's
+    bilinear ground sampled ``HFIELD_REFINE`` times per cell and axis. MuJoCo's height field is two
+    planar triangles per cell; on the map's own grid they differ from the bilinear cells by up to a
+    quarter of a cell's twist (measured 10 cm on a random 0.4 m-cell map of 0.35 m relief), on the
+    refined grid by a sixteenth of that."""
+    from ..model.terrain import terrain
+
+    ny, nx = hm.heights.shape
+    fx = hm.origin[0] + np.arange((nx - 1) * HFIELD_REFINE + 1) * (hm.cell / HFIELD_REFINE)
+    fy = hm.origin[1] + np.arange((ny - 1) * HFIELD_REFINE + 1) * (hm.cell / HFIELD_REFINE)
+    X, Y = np.meshgrid(fx, fy)
+    t = terrain(0.0, 0.0, hm.heights, hm.cell, hm.origin, xp=np)
+    return height(t, X, Y, np) + gx * X + gy * Y
+
+
 def heightmap_of(ground):
     """The :class:`crabgait_jax.model.terrain.HeightMap` of a plan's ground (``None`` without one):
     what its :class:`ReplayModel` is built on."""
@@ -190,9 +210,10 @@ class ReplayModel:
         self.robot = robot.astype(jnp.float64) if jax.config.jax_enable_x64 else robot
         self.dyn = dyn
         self.heightmap = heightmap  # a crabgait_jax.model.terrain.HeightMap: the floor is its height field
-        self.mj = mujoco.MjModel.from_xml_string(to_mjcf(robot, dyn, heightmap))
+        floor = None if heightmap is None else _floor_grid(heightmap, 0.0, 0.0)
+        self.mj = mujoco.MjModel.from_xml_string(to_mjcf(robot, dyn, heightmap, None, floor))
         if heightmap is not None:
-            set_floor_heights(self.mj, heightmap.heights)
+            set_floor_heights(self.mj, floor)
         self._worlds = {}
         m = self.mj
         names = ["body"] + [f"leg{i}_link{k}" for i in range(1, NUM_LEGS + 1)
@@ -247,13 +268,7 @@ class ReplayModel:
         key = (float(ground.slope), float(ground.direction))
         if key not in self._worlds:
             gx, gy = plane_gradient(ground, np)
-            heights = None
-            if self.heightmap is not None:
-                hm = self.heightmap
-                ny, nx = hm.heights.shape
-                X = hm.origin[0] + np.arange(nx) * hm.cell
-                Y = hm.origin[1] + np.arange(ny) * hm.cell
-                heights = hm.heights + gx * X[None, :] + gy * Y[:, None]
+            heights = None if self.heightmap is None else _floor_grid(self.heightmap, gx, gy)
             # compiled anew (MuJoCo fixes the world body's geoms at compile time)
             m = mujoco.MjModel.from_xml_string(to_mjcf(self.robot, self.dyn, self.heightmap,
                                                        None if self.heightmap else unit_normal(gx, gy, np), heights))

@@ -402,9 +402,10 @@ def _surface_by_ray(m, x, y):
 
 def test_replay_floor_is_the_planned_ground(robot):
     """The replay's floor where the plan's ground is: the plane turned onto a 20° slope rising to
-    120°, and the height field of a map plus a 5° plane — MuJoCo's own ray casts against the
-    terrain model's heights (at the map's nodes, where MuJoCo's triangles and the bilinear cells
-    agree: to 1e-9 m; on the plane anywhere)."""
+    120° (MuJoCo's own ray casts against the terrain model's heights: 1e-9 m anywhere), and the
+    height field of a rough map (0.35 m relief in 0.4 m cells) plus a 5° plane: at the map's
+    nodes to 1e-5 m, anywhere within 1 cm (MuJoCo's triangles against the plan's bilinear cells,
+    on a grid four times finer than the map's)."""
     from crabgait_jax.model.terrain import HeightMap, height, terrain
 
     dyn = load_dynamics("cr200")
@@ -419,6 +420,8 @@ def test_replay_floor_is_the_planned_ground(robot):
     j, i = np.meshgrid(np.arange(1, 8), np.arange(1, 10), indexing="ij")
     xs, ys = -2.0 + 0.4 * i + 1e-7, -1.6 + 0.4 * j + 1e-7
     np.testing.assert_allclose(_surface_by_ray(mm, xs, ys), height(ground, xs, ys, np).ravel(), atol=1e-5)
+    xr, yr = np.random.default_rng(2).uniform([-1.9, -1.5], [1.9, 1.5], (200, 2)).T
+    np.testing.assert_allclose(_surface_by_ray(mm, xr, yr), height(ground, xr, yr, np), atol=0.01)
     with pytest.raises(ValueError, match="height map"):
         ReplayModel(robot, dyn).world_model(ground)
 

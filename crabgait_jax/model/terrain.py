@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["Terrain", "terrain", "at_sets", "surface", "height", "plane_gradient", "support_gradient",
-           "fit_gradient", "unit_normal", "tilt", "ground_frame", "map_extent", "SLOPE_MAX", "ATTITUDES",
+           "fit_gradient", "unit_normal", "tilt", "ground_frame", "SLOPE_MAX", "ATTITUDES",
            "HeightMap", "outside_map"]
 
 SLOPE_MAX = math.radians(60.0)  # rad, exclusive: steeper ground is no ground a walking robot stands on
@@ -157,14 +157,6 @@ def ground_frame(n, xp=jnp):
     t1 = [n[2] * r, 0.0 * n[1], -n[0] * r]
     t2 = [n[1] * t1[2] - n[2] * t1[1], n[2] * t1[0] - n[0] * t1[2], n[0] * t1[1] - n[1] * t1[0]]
     return t1, t2
-
-
-def map_extent(t: Terrain):
-    """``(x_min, x_max, y_min, y_max)`` of the height map, m; ``None`` without one."""
-    if not t.has_map:
-        return None
-    ny, nx = np.shape(t.heights)
-    return (t.origin[0], t.origin[0] + (nx - 1) * t.cell, t.origin[1], t.origin[1] + (ny - 1) * t.cell)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

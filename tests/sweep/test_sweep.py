@@ -433,8 +433,10 @@ def test_damaged_or_foreign_chunks_are_recomputed_never_used(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_old_results_never_pass_for_a_new_config(tmp_path):
-    """With sweep.json deleted and the stride range changed, nothing old is reused."""
+    """With sweep.json deleted and the stride range changed, nothing old is reused (four sweeps:
+    in the heavy runs; CI keeps the resume test, which refuses another config's store)."""
     out = tmp_path / "s"
     run_sweep(parse_sweep_config(_cfg(chunk_size=7)), out, progress=False)
     (out / "sweep.json").unlink()

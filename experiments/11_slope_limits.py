@@ -14,8 +14,9 @@ rung is stable (none slipped, tipped, lagged or diverged).
 Prints the limits per gait, heading and current; writes ``slope_limits.json`` and
 ``slope_limits.png`` (the static limit against heading per gait, the replays' as markers).
 
-    python experiments/11_slope_limits.py                    # every gait, the replays of 3c, 4c and 5c
-    python experiments/11_slope_limits.py --replay-gaits all
+    python experiments/11_slope_limits.py                          # every gait, static and replayed (≈ 17 min)
+    python experiments/11_slope_limits.py --replay-gaits 3c,4c,5c  # fewer replays
+    python experiments/11_slope_limits.py --plot-only              # redraw the figure from the json
 """
 
 import argparse
@@ -37,7 +38,7 @@ from crabgait_jax.sweep import evaluate_sets
 from crabgait_jax.sweep.config import parse_sweep_config
 
 ap = argparse.ArgumentParser()
-ap.add_argument("--replay-gaits", default="3c,4c,5c", help="gaits replayed (comma-separated, or all)")
+ap.add_argument("--replay-gaits", default="all", help="gaits replayed (comma-separated, or all)")
 ap.add_argument("--cycles", type=int, default=2, help="cycles per replay")
 ap.add_argument("--plot-only", action="store_true", help="redraw slope_limits.png from slope_limits.json")
 args = ap.parse_args()

@@ -16,7 +16,8 @@ from ..io.config import ConfigError, Ctx
 from ..model.terrain import ATTITUDES, SLOPE_MAX, HeightMap, Terrain
 from .params import check_value, resolve_name
 
-__all__ = ["Ground", "FLAT", "read_terrain", "parse_slope_flag", "read_heightmap", "TERRAIN_KEYS"]
+__all__ = ["Ground", "FLAT", "read_terrain", "terrain_into_fixed", "parse_slope_flag", "read_heightmap",
+           "TERRAIN_KEYS"]
 
 TERRAIN_KEYS = ("slope", "slope_deg", "slope_direction", "slope_direction_deg", "heightmap", "cell", "origin",
                 "attitude")
@@ -116,6 +117,22 @@ def read_terrain(ctx: Ctx, table, base: Path | None = None) -> Ground:
         ctx.sub(k).fail(tbl[k], "given without a heightmap")
     attitude = ctx.sub("attitude").string(tbl.get("attitude", "level"), ATTITUDES)
     return Ground(vals.get("slope", 0.0), vals.get("slope_direction", 0.0), hm, attitude)
+
+
+def terrain_into_fixed(ctx: Ctx, table, fixed: dict, taken=(), base: Path | None = None) -> Ground:
+    """A sweep's or the optimiser's ``[terrain]`` at ``ctx``: its slope and direction (relative to
+    the walking direction) put into the config's ``fixed`` parameter values (refused where
+    ``fixed`` or ``taken``, the tuned names, already hold them); returns the rest, the height map
+    and the attitude, as a :class:`Ground` of slope 0."""
+    g = read_terrain(ctx, table, base)
+    for name, value in (("slope", g.slope), ("slope_direction", g.direction)):
+        given = [k for k in table if k in (name, f"{name}_deg")]
+        if given:
+            if name in fixed or name in taken:
+                ctx.sub(given[0]).fail(table[given[0]], f"{name} is given twice ([fixed]"
+                                                        f"{' or [bounds]' if taken else ''} too)")
+            fixed[name] = value
+    return Ground(heightmap=g.heightmap, attitude=g.attitude)
 
 
 def parse_slope_flag(text: str, attitude: str = "level") -> Ground:

@@ -143,19 +143,12 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
             c.sub("fixed").sub(k).fail(v, f"{canonical_name(k)[0]} is both fixed and tuned")
     attitude = "level"
     if "terrain" in raw:  # its slope is a fixed parameter, relative to the walking direction
-        from ..engine.ground import read_terrain
+        from ..engine.ground import terrain_into_fixed
 
-        tc = c.sub("terrain")
-        g = read_terrain(tc, raw["terrain"])
+        g = terrain_into_fixed(c.sub("terrain"), raw["terrain"], fixed, bounds)
         if g.heightmap is not None:
-            tc.sub("heightmap").fail(raw["terrain"]["heightmap"], "the optimiser walks on planes; a height map is "
-                                                                 "for sweeps and runs")
-        for name, val in (("slope", g.slope), ("slope_direction", g.direction)):
-            given = [k for k in raw["terrain"] if k in (name, f"{name}_deg")]
-            if given:
-                if name in fixed or name in bounds:
-                    tc.sub(given[0]).fail(raw["terrain"][given[0]], f"{name} is given twice ([fixed] or [bounds] too)")
-                fixed[name] = val
+            c.sub("terrain").sub("heightmap").fail(raw["terrain"]["heightmap"], "the optimiser walks on planes; a "
+                                                                               "height map is for sweeps and runs")
         attitude = g.attitude
     starts = c.sub("starts").integer(raw.get("starts", 64), lo=1, hi=100000)
     steps = c.sub("steps").integer(raw.get("steps", 300), lo=1, hi=100000)

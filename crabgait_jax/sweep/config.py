@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 import numpy as np
 from ..io.config import MISSING, ConfigError, Ctx, read_toml, resolve_config
-from ..engine.ground import FLAT, Ground, read_heightmap, read_terrain
+from ..engine.ground import FLAT, Ground, read_heightmap, terrain_into_fixed
 from ..engine.params import TERRAIN_PARAMS, check_value, read_values, resolve_name
 from ..engine.kernel import PROGRAMS, KernelSpec
 from ..engine.pipeline import VERDICTS
@@ -169,17 +169,8 @@ def parse_sweep_config(raw: dict, file: str = "<sweep>", base: Path | None = Non
             c.sub("num_samples").fail(MISSING, "missing: random sampling needs num_samples")
         num_samples = c.sub("num_samples").integer(raw["num_samples"], lo=1)
     fixed = read_values(c.sub("fixed"), raw.get("fixed", {}))
-    ground = FLAT
-    if "terrain" in raw:  # its slope is the flat parameters' (relative to the walking direction)
-        tc = c.sub("terrain")
-        g = read_terrain(tc, raw["terrain"], base)
-        for name, key in (("slope", g.slope), ("slope_direction", g.direction)):
-            given = [k for k in raw["terrain"] if k in (name, f"{name}_deg")]
-            if given:
-                if name in fixed:
-                    tc.sub(given[0]).fail(raw["terrain"][given[0]], f"{name} is given twice (in [fixed] too)")
-                fixed[name] = key
-        ground = Ground(heightmap=g.heightmap, attitude=g.attitude)
+    # its slope is the flat parameters' (relative to the walking direction)
+    ground = terrain_into_fixed(c.sub("terrain"), raw["terrain"], fixed, base=base) if "terrain" in raw else FLAT
     axes = []
     ac = c.sub("axes")
     araw = ac.table(raw.get("axes", {}), optional=list(raw.get("axes", {})))

@@ -65,32 +65,33 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     if terrain is None:
         feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
     else:
-        h, gx, gy = surface(terrain, feet_ground[..., 0], feet_ground[..., 1])
+        h = surface(terrain, feet_ground[..., 0], feet_ground[..., 1])[0]
         feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(h), feet_ground)
     out = dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
-    if friction and terrain is None:  # the feet in contact on z = 0: the level path
+    if not friction:
+        return out
+    fg = [legs(feet_g[..., i]) for i in range(3)]
+    ground = None if terrain is None else ground_normals(terrain, fg[0], fg[1])
+    if ground is None:  # the feet in contact on z = 0: the level path
         out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment, level=True)
-    elif friction and not terrain.has_map:  # on a plane through G's origin: the level path in its frame
-        n = unit_normal(*support_gradient(terrain, legs(feet_g[..., 0]), legs(feet_g[..., 1]), axis=0))
-        t1, t2 = ground_frame(n)
-        frame = lambda v, lead: jnp.stack([sum(b[i][lead] * v[..., i] for i in range(3)) for b in (t1, t2, n)], -1)  # noqa: E731
+    elif ground[1] is None:  # on a plane through G's origin: the level path in its frame
+        t1, t2 = ground_frame(ground[0])
+        frame = lambda v, lead: jnp.stack([sum(b[i][lead] * v[..., i] for i in range(3))  # noqa: E731
+                                           for b in (t1, t2, ground[0])], -1)
         out["mu_optimal"] = friction_from_wrench(frame(feet_g, (Ellipsis, None)), contact, frame(loads.force, ...),
                                                  frame(loads.moment, ...), level=True)
-    elif friction:
-        out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment,
-                                                 normals=jnp.stack(unit_normal(gx, gy), -1))
-    if friction:
-        q_legs = jnp.moveaxis(jnp.asarray(q), (-2, -1), (0, 1))  # (6, 4, ...)
-        off = joint_thetas(robot, jnp.zeros((6, 4), q_legs.dtype))
-        theta = q_legs + off.reshape(off.shape + (1,) * (q_legs.ndim - 2))
-        origins, _, J = leg_chain_jacobian_soa(robot, [theta[:, k] for k in range(4)])
-        R, p = body_frame(body_pose)
-        last = lambda v: [v[..., i] for i in range(3)]  # noqa: E731
-        fg = [legs(feet_g[..., i]) for i in range(3)]
-        ground = None if terrain is None else ground_normals(terrain, fg[0], fg[1])
-        out.update(_contact_ratios(robot, origins[4], J, legs(jnp.asarray(contact)),
-                                   [last(R[..., i, :]) for i in range(3)], last(p), last(loads.force),
-                                   last(loads.moment), fg, ground))
+    else:  # each foot's own normal
+        normals = jnp.stack([jnp.moveaxis(c, 0, -1) for c in ground[1]], -1)
+        out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment, normals=normals)
+    q_legs = jnp.moveaxis(jnp.asarray(q), (-2, -1), (0, 1))  # (6, 4, ...)
+    off = joint_thetas(robot, jnp.zeros((6, 4), q_legs.dtype))
+    theta = q_legs + off.reshape(off.shape + (1,) * (q_legs.ndim - 2))
+    origins, _, J = leg_chain_jacobian_soa(robot, [theta[:, k] for k in range(4)])
+    R, p = body_frame(body_pose)
+    last = lambda v: [v[..., i] for i in range(3)]  # noqa: E731
+    out.update(_contact_ratios(robot, origins[4], J, legs(jnp.asarray(contact)),
+                               [last(R[..., i, :]) for i in range(3)], last(p), last(loads.force),
+                               last(loads.moment), fg, ground))
     return out
 
 

@@ -392,7 +392,12 @@ def _contact_ratios(robot: Robot, foot, J, on, R, p, F, M, feet_g, ground=None) 
     tangential ones at the sliding limit (:func:`crabgait_jax.margins.sliding_friction_soa`, in
     G's ground plane; ``inf`` where the forces cannot balance the load or a foot pulls) — and
     ``torque_ratio``, the largest |τ| / τ_max under the stiffness forces; ``mu_stiffness``, the
-    friction the stiffness forces' own tangential split needs.
+    friction the stiffness forces' own tangential split needs. On a height map (each foot its own
+    normal) the sliding limit is taken in the feet's plane and widened by the largest tilt of a
+    standing foot's ground from that plane, ``tan(atan μ + δ)``: the split's forces, each within
+    ``atan μ`` of the plane's normal, are within ``atan μ + δ`` of their own foot's (measured on a
+    map of 8 cm bumps: 0.170 where the least any distribution needs is 0.103; without the widening
+    0.053, below it).
 
     ``foot`` ``[x, y, z]`` and the Jacobians ``J[a][k]`` in B from the leg chain, the standing
     feet ``on`` and the feet in G ``feet_g [x, y, z]``, each ``(6, *batch)``; the body attitude ``R``
@@ -421,5 +426,10 @@ def _contact_ratios(robot: Robot, foot, J, on, R, p, F, M, feet_g, ground=None) 
         dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]  # noqa: E731
         on_plane = lambda t: sum(t[i][None] * feet_g[i] for i in range(3))  # noqa: E731
         slide = sliding_friction_soa(on_plane(t1), on_plane(t2), fn, [-dot(t1, F), -dot(t2, F)], -dot(n, M))
+        if ground[1] is not None:  # each foot's cone turned by its ground's tilt δ from the plane's:
+            # a force within atan(μ) of the plane's normal is within atan(μ) + δ of the foot's
+            cos_d = jnp.clip(sum(ground[1][i] * n[i][None] for i in range(3)), -1.0, 1.0)
+            tilt = jnp.max(jnp.where(on, jnp.arccos(cos_d), 0.0), 0)
+            slide = jnp.tan(jnp.minimum(jnp.arctan(slide) + tilt, 0.5 * jnp.pi - 1e-6))
     mu = jnp.where(jnp.isfinite(mu_k), slide, jnp.inf)
     return {"mu_required": mu, "torque_ratio": torque, "mu_stiffness": mu_k}

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from crabgait_jax.gaits import get_schedule
+from crabgait_jax.loads import current
 
 SLOPES = np.radians([0.0, 0.0, 10.0, 10.0, 20.0, 25.0, 25.0, 30.0])
 DIRS = np.radians([0.0, 120.0, 0.0, 90.0, 180.0, 45.0, 270.0, 200.0])
@@ -91,3 +92,31 @@ def test_samples_on_a_slope_need_tan_theta_and_match_the_kernel(robot, metrics):
     assert k["torque_ratio_max"] == pytest.approx(float(np.max(m["torque_ratio"])), rel=1e-9)
     assert k["ssm_min"] == pytest.approx(float(np.min(m["ssm"])), abs=1e-12)
     assert k["nesm_fluid_min"] == pytest.approx(float(np.min(m["nesm_fluid"])), abs=1e-12)
+
+
+@pytest.mark.heavy
+def test_on_a_height_map_the_verdict_never_reads_below_the_least_friction(robot, tmp_path):
+    """On a map of 8 cm bumps (each foot its own normal) the verdict's friction — the sliding limit
+    in the feet's plane, widened by the largest tilt of a foot's ground from it — is at every
+    sample at least the least friction any distribution needs (``required_friction`` about each
+    foot's normal)."""
+    from crabgait_jax.engine.run import Segment, simulate_run
+    from crabgait_jax.model.terrain import terrain
+    from crabgait_jax.trajectory import gait_params
+
+    x, y = np.arange(41) * 0.1 - 2.0, np.arange(31) * 0.1 - 1.5
+    X, Y = np.meshgrid(x, y)
+    H = 0.08 * np.sin(2.0 * X) * np.cos(1.5 * Y) + 0.05 * X
+    ground = terrain(0.0, 0.0, H, 0.1, (-2.0, -1.5), dtype=jnp.float64)
+    gp = gait_params(stride=[0.3, 0.0], period=2.0, lift=0.2, body_height=0.6)
+    a = simulate_run(robot, [Segment("walk", gp, "3c", "straight", 2)], 8, terrain=ground, attitude="follow").arrays
+    fin = np.isfinite(a["mu_optimal"])
+    assert fin.mean() > 0.9 and np.max(a["mu_optimal"][fin]) > 0.05
+    assert np.all(a["mu_required"][fin] >= a["mu_optimal"][fin] * (1 - 1e-4))
+    # the sweep kernel on the same map: its cycle is the run's first (the steady state at G's origin)
+    from crabgait_jax.engine.pipeline import cycle_metrics
+
+    m = cycle_metrics(robot, get_schedule("3c"), gp, current(0.0, 0.0), 8, terrain=ground, attitude="follow")
+    K = get_schedule("3c").num_phases * 8
+    assert float(m["mu_required_max"]) == pytest.approx(float(np.max(a["mu_required"][:K])), rel=1e-6)
+    assert float(m["ssm_min"]) == pytest.approx(float(np.min(a["ssm"][:K])), abs=1e-9)

@@ -154,18 +154,16 @@ def heightmap_of(ground):
 
 def ground_of(desc: dict):
     """The :class:`crabgait_jax.model.terrain.Terrain` (NumPy) a run's ``meta`` records
-    (:meth:`crabgait_jax.engine.ground.Ground.describe`; its height map read again from its file)."""
-    from ..engine.ground import read_heightmap
+    (:meth:`crabgait_jax.engine.ground.Ground.describe`; its height map read again from its file;
+    ``None`` for the level floor)."""
+    from ..engine.ground import Ground, read_heightmap
     from ..io.config import Ctx
-    from ..model.terrain import terrain
 
     hm = desc.get("heightmap")
-    H = None
     if hm is not None:
-        got = read_heightmap(Ctx("run meta").sub("terrain"), hm["file"], hm["cell"], hm["origin"])
-        H, cell, origin = got.heights, got.cell, got.origin
-    return terrain(math.radians(desc.get("slope_deg", 0.0)), math.radians(desc.get("slope_direction_deg", 0.0)), H,
-                   cell if H is not None else 1.0, origin if H is not None else (0.0, 0.0), xp=np)
+        hm = read_heightmap(Ctx("run meta").sub("terrain"), hm["file"], hm["cell"], hm["origin"])
+    return Ground(math.radians(desc.get("slope_deg", 0.0)), math.radians(desc.get("slope_direction_deg", 0.0)),
+                  hm).terrain(np.float64, np)
 
 
 SERVO_STEP_MAX = 0.5  # the largest servo_step ratio the replay takes (1: the edge of stability)

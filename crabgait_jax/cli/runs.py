@@ -185,7 +185,9 @@ def cmd_simulate(args) -> int:
           f"min nesm {np.min(a['nesm']):.3f} m, min nesm_fluid {np.min(a['nesm_fluid']):.3f} m, "
           f"min force angle {np.degrees(np.min(a['force_angle'])):.1f} deg, "
           f"max required friction {np.max(a['mu_required']):.3f} (of {float(robot.friction):.2f}; the least "
-          f"any distribution needs {np.max(a['mu_optimal']):.3f}), max torque ratio {np.max(a['torque_ratio']):.3f}")
+          f"any distribution needs {np.max(a['mu_optimal']):.3f}), max torque ratio {np.max(a['torque_ratio']):.3f}; "
+          f"friction and torque limits met together by some distribution at "
+          f"{int(np.sum(a['friction_torque_ok']))} of {len(a['t'])} samples")
     return 0
 
 

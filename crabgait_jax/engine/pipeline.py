@@ -18,7 +18,8 @@ from ..gait.gaits import Schedule
 from ..model.ik import closed_form_soa, ik_verdict, within_joint_limits
 from ..model.kinematics import joint_thetas, leg_chain_jacobian_soa
 from ..model.loads import Current, body_frame, loads_soa, net_load
-from ..stability.contact import contact_ratios_soa, friction_from_wrench, sliding_friction_soa, stiffness_forces_soa
+from ..stability.contact import (contact_ratios_soa, friction_from_wrench, friction_torque_from_wrench,
+                                 sliding_friction_soa, stiffness_forces_soa)
 from ..stability.margins import (SOFT_MIN_TEMPERATURE, all_margins, all_margins_masked_soa, all_margins_soa, hard_min,
                       soft_min)
 from ..model.robot import Robot
@@ -53,20 +54,17 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     (``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid``) and
     ``com_ground (..., 3)``; with ``friction``, also ``mu_required (...)`` and ``torque_ratio
     (...)`` — the friction the standing feet need and the largest |τ| / τ_max under the
-    stiffness-weighted contact forces, as the sweep kernel judges them — and ``mu_optimal (...)``,
-    the least friction any balancing distribution needs
-    (:func:`crabgait_jax.margins.required_friction`; ``inf`` for both where it tips).
+    stiffness-weighted contact forces, as the sweep kernel judges them — ``mu_stiffness (...)``,
+    the friction the stiffness forces' own tangential split needs, and ``mu_optimal (...)``, the
+    least friction any balancing distribution needs
+    (:func:`crabgait_jax.margins.required_friction`; ``inf`` for all where it tips).
     ``terrain`` (a :class:`crabgait_jax.model.terrain.Terrain` of scalars; ``None``: the level
     floor z = 0): the feet in contact on the ground under them, the friction cones about each
     foot's ground normal.
     """
     loads = net_load(robot, q, body_pose, cur)
     legs = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731  (..., 6) -> (6, ...)
-    if terrain is None:
-        feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
-    else:
-        h = surface(terrain, feet_ground[..., 0], feet_ground[..., 1])[0]
-        feet_g = jnp.where(contact[..., None], feet_ground.at[..., 2].set(h), feet_ground)
+    feet_g = _standing_on_ground(feet_ground, contact, terrain)
     out = dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
     if not friction:
         return out
@@ -81,18 +79,59 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
         out["mu_optimal"] = friction_from_wrench(frame(feet_g, (Ellipsis, None)), contact, frame(loads.force, ...),
                                                  frame(loads.moment, ...), level=True)
     else:  # each foot's own normal
-        normals = jnp.stack([jnp.moveaxis(c, 0, -1) for c in ground[1]], -1)
-        out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment, normals=normals)
-    q_legs = jnp.moveaxis(jnp.asarray(q), (-2, -1), (0, 1))  # (6, 4, ...)
-    off = joint_thetas(robot, jnp.zeros((6, 4), q_legs.dtype))
-    theta = q_legs + off.reshape(off.shape + (1,) * (q_legs.ndim - 2))
-    origins, _, J = leg_chain_jacobian_soa(robot, [theta[:, k] for k in range(4)])
+        out["mu_optimal"] = friction_from_wrench(feet_g, contact, loads.force, loads.moment,
+                                                 normals=_per_foot(ground[1]))
+    origins, J = _leg_jacobians(robot, q)
     R, p = body_frame(body_pose)
     last = lambda v: [v[..., i] for i in range(3)]  # noqa: E731
     out.update(_contact_ratios(robot, origins[4], J, legs(jnp.asarray(contact)),
                                [last(R[..., i, :]) for i in range(3)], last(p), last(loads.force),
                                last(loads.moment), fg, ground))
     return out
+
+
+def sample_friction_torque(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, terrain=None):
+    """Whether some distribution of contact forces balancing the loads holds every standing foot
+    within ``[contact].friction`` and every joint within ``[servo].torque_limits`` together
+    (:func:`crabgait_jax.margins.friction_torque_feasible`; the torques the contact forces'
+    share): ``(...)`` bool, for samples as :func:`sample_margins` takes them. What a
+    force-controlled robot could reach where the stiffness forces fail."""
+    loads = net_load(robot, q, body_pose, cur)
+    feet_g = _standing_on_ground(feet_ground, contact, terrain)
+    normals = None
+    if terrain is not None:
+        fx, fy = (jnp.moveaxis(feet_g[..., i], -1, 0) for i in range(2))
+        n_support, n_feet = ground_normals(terrain, fx, fy)
+        normals = _per_foot(n_feet if n_feet is not None else [jnp.broadcast_to(c, fx.shape) for c in n_support])
+    _, J = _leg_jacobians(robot, q)
+    jac = jnp.stack([jnp.stack([jnp.moveaxis(J[a][k], 0, -1) for k in range(4)], -1) for a in range(3)], -2)
+    R, _ = body_frame(body_pose)
+    return friction_torque_from_wrench(feet_g, contact, loads.force, loads.moment, jac, robot.torque_limits,
+                                       robot.friction, normals, R) >= 0.0
+
+
+def _standing_on_ground(feet_ground, contact, terrain):
+    """The feet ``(..., 6, 3)`` with those in ``contact`` on the ground under them (z = 0 without
+    ``terrain``)."""
+    if terrain is None:
+        return jnp.where(contact[..., None], feet_ground.at[..., 2].set(0.0), feet_ground)
+    h = surface(terrain, feet_ground[..., 0], feet_ground[..., 1])[0]
+    return jnp.where(contact[..., None], feet_ground.at[..., 2].set(h), feet_ground)
+
+
+def _per_foot(v):
+    """``[x, y, z]`` of ``(6, *batch)`` → ``(*batch, 6, 3)``."""
+    return jnp.stack([jnp.moveaxis(c, 0, -1) for c in v], -1)
+
+
+def _leg_jacobians(robot: Robot, q):
+    """The leg chain at joint angles ``q (..., 6, 4)``: the joints' origins (``origins[4]`` the
+    feet, in B) and the Jacobians ``J[a][k]`` (d foot_a / d q_k, in B), each ``(6, ...)``."""
+    q_legs = jnp.moveaxis(jnp.asarray(q), (-2, -1), (0, 1))  # (6, 4, ...)
+    off = joint_thetas(robot, jnp.zeros((6, 4), q_legs.dtype))
+    theta = q_legs + off.reshape(off.shape + (1,) * (q_legs.ndim - 2))
+    origins, _, J = leg_chain_jacobian_soa(robot, [theta[:, k] for k in range(4)])
+    return origins, J
 
 
 def ground_normals(terrain, fx, fy):

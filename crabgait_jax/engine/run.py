@@ -23,7 +23,7 @@ from ..gait.gaits import Schedule, get_schedule, gait_names
 from ..compile.options import ONE_CALL
 from ..compile.kernel_store import stored_jit
 from ..model.loads import Current
-from ..engine.pipeline import motion_direction, sample_margins
+from ..engine.pipeline import motion_direction, sample_friction_torque, sample_margins
 from ..gait.posture import body_pose_vector, cosine_blend, feet_in_body
 from ..model.robot import Robot
 from ..model.terrain import height, support_gradient, tilt
@@ -37,7 +37,7 @@ NPZ_FIELDS = ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_gro
               "reachable", "ik_residual", "com_ground", "ssm", "ssm_fluid", "nesm", "force_angle",
               "longitudinal", "nesm_fluid")
 # written by this version, not required of a run .npz (earlier runs do not have them)
-OPTIONAL_FIELDS = ("mu_required", "torque_ratio", "mu_optimal", "mu_stiffness")
+OPTIONAL_FIELDS = ("mu_required", "torque_ratio", "mu_optimal", "mu_stiffness", "friction_torque_ok")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,8 +101,10 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     ``ssm``, ``ssm_fluid``, ``nesm``, ``force_angle``, ``longitudinal``, ``nesm_fluid (K,)``, and
     the contact verdict's ``mu_required (K,)`` (the friction the standing feet need) and
     ``torque_ratio (K,)`` (the largest |τ| / τ_max) under the stiffness-weighted contact forces,
-    and ``mu_optimal (K,)``, the least friction any balancing distribution needs (``inf``: it
-    tips; :func:`crabgait_jax.engine.pipeline.sample_margins`).
+    ``mu_optimal (K,)``, the least friction any balancing distribution needs (``inf``: it
+    tips; :func:`crabgait_jax.engine.pipeline.sample_margins`), and ``friction_torque_ok (K,)``,
+    whether some balancing distribution holds within the friction and the torque limits together
+    (:func:`crabgait_jax.engine.pipeline.sample_friction_torque`).
 
     ``terrain`` (a :class:`crabgait_jax.model.terrain.Terrain` of scalars, its direction in G;
     ``None``: the level floor z = 0) and ``attitude`` (``"level"`` or ``"follow"``): the ground
@@ -115,6 +117,9 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     names = gait_names(gaits_path)
     dtype = segments[0].params.period.dtype
     cur = cur or Current(np.zeros((), dtype), np.zeros((), dtype))
+    # strongly typed in the run's dtype: a weak-typed scalar (``jnp.asarray(1.0)``) would send the
+    # programs below to a plain ``jax.jit`` at full optimisation (34 s to compile the margins, 10 s here)
+    cur = Current(np.asarray(cur.speed, dtype), np.asarray(cur.direction, dtype))
     b = _RunBuilder(robot, segments[0], samples_per_phase, gaits_path, terrain, attitude)
     for si, seg in enumerate(segments):
         prm = seg.params
@@ -126,13 +131,15 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
         b.walk(si, seg, names.index(seg.gait))
     b.end(len(segments) - 1)
     arr = {k: np.concatenate([c[k] for c in b.chunks]) for k in b.chunks[0]}
-    res = _trajectory_ik(robot, arr["feet_body"], ik)
+    res = _in_calls(lambda fb, q0: _trajectory_ik(robot, fb, ik, q0), [arr["feet_body"]],
+                    carry=(robot.q_nominal.astype(dtype), lambda r: r.q[-1]))
     arr["q"] = np.asarray(res.q)
     arr["reachable"] = np.asarray(res.reachable)
     arr["ik_residual"] = np.asarray(res.residual)
-    m = _margins(robot, arr["q"], arr["body_pose"], arr["feet_ground"], arr["contact"], cur,
-                 np.concatenate(b.dirs), b.terrain)
+    m = _in_calls(lambda q, pose, feet, on, d: _margins(robot, q, pose, feet, on, cur, d, b.terrain),
+                  [arr["q"], arr["body_pose"], arr["feet_ground"], arr["contact"], np.concatenate(b.dirs)])
     arr.update({k: np.asarray(v) for k, v in m.items()})
+    arr["friction_torque_ok"] = _friction_torque_ok(robot, arr, cur, b.terrain)
     return RunResult(arr, names, segments)
 
 
@@ -236,6 +243,30 @@ class _RunBuilder:
                   np.ones((1, 6), bool), self.dirs[-1][-1])
 
 
+RUN_CALL = 128  # samples per call of a run's per-sample programs (the IK, the margins)
+
+
+def _in_calls(fn, arrays, size: int = RUN_CALL, carry=None):
+    """``fn(*arrays)`` for arrays of ``K`` samples along their first axis, in calls of ``size``
+    (the last padded with copies of the last sample, its padding dropped): one compiled program for
+    runs of any length, memory bounded by ``size``. ``carry = (first, next_of)``: ``fn`` also takes
+    a state, ``first`` for the first call and ``next_of(out)`` of the previous call's output cut
+    to its real samples (the IK's warm start) for each next. Returns ``fn``'s output pytree,
+    ``K`` along each leaf's first axis, as NumPy."""
+    from ..model.batching import pad_index
+
+    K = len(arrays[0])
+    outs, state = [], None if carry is None else carry[0]
+    for lo in range(0, K, size):
+        idx = pad_index(lo, size, K)
+        out = fn(*(a[idx] for a in arrays), *(() if carry is None else (state,)))
+        out = jax.tree.map(lambda v: np.asarray(v)[:min(size, K - lo)], out)
+        if carry is not None:
+            state = carry[1](out)
+        outs.append(out)
+    return jax.tree.map(lambda *v: np.concatenate(v), *outs)
+
+
 # one compiled program each instead of dozens of op-by-op dispatches (each compiled on its first
 # use in every process: ≈ 2 s of a run's wall time)
 def _margins(robot, q, pose, feet, contact, cur, direction, terrain=None):
@@ -244,6 +275,27 @@ def _margins(robot, q, pose, feet, contact, cur, direction, terrain=None):
     return sample_margins(robot, q, pose, feet, contact, c, direction, friction=True, terrain=terrain)
 
 
+def _friction_torque_ok(robot, arr, cur, terrain):
+    """``friction_torque_ok (K,)`` of a run's samples: True where the stiffness forces meet both
+    limits themselves (``mu_stiffness ≤ μ``, ``torque_ratio ≤ 1``), else whether some other
+    distribution does (:func:`crabgait_jax.engine.pipeline.sample_friction_torque`, on those
+    samples only)."""
+    ok = (arr["mu_stiffness"] <= float(robot.friction)) & (arr["torque_ratio"] <= 1.0)
+    rest = np.flatnonzero(~ok)
+    if rest.size:
+        keys = ("q", "body_pose", "feet_ground", "contact")
+        ok[rest] = _in_calls(lambda q, pose, feet, on: _together(robot, q, pose, feet, on, cur, terrain),
+                             [arr[k][rest] for k in keys])
+    return ok
+
+
+def _together(robot, q, pose, feet, contact, cur, terrain=None):
+    K = q.shape[0]
+    c = Current(jnp.broadcast_to(cur.speed, (K,)), jnp.broadcast_to(cur.direction, (K,)))
+    return sample_friction_torque(robot, q, pose, feet, contact, c, terrain)
+
+
+_together = stored_jit(_together, compiler_options=ONE_CALL)
 _direction = stored_jit(motion_direction, compiler_options=ONE_CALL)
 _trajectory_ik = stored_jit(solve_trajectory_ik, static_argnames=("method",), compiler_options=ONE_CALL)
 _margins = stored_jit(_margins, compiler_options=ONE_CALL)

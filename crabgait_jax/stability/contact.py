@@ -36,7 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["required_friction", "friction_from_wrench", "stiffness_distribution", "stiffness_forces_soa",
+__all__ = ["required_friction", "friction_from_wrench", "friction_torque_margin", "friction_torque_feasible",
+           "friction_torque_from_wrench", "stiffness_distribution", "stiffness_forces_soa",
            "sliding_friction_soa", "contact_ratios_soa", "friction_ratio", "joint_torques", "net_wrench"]
 
 _STEPS = np.array([1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.0])  # backtracking, 0 = stay
@@ -194,11 +195,13 @@ def _flat_core(feet, contact, force, moment):
     return jnp.where(stands & (jnp.sum(contact) >= 3), mu, jnp.inf)
 
 
-def _required_core(feet, contact, force, moment, normals):
-    """:func:`required_friction` of one support state, any heights and normals: the least ``μ``
-    whose cone programme ``max s : μ f_n,i − |f_t,i| ≥ s`` (over balancing ``f``) has ``s ≥ 0``,
-    by regula falsi (Illinois) on that ``s(μ)`` — continuous and increasing — between 0 and the
-    ratio of a distribution that stands, each ``s(μ)`` by a barrier path."""
+def _support_programme(feet, contact, force, moment, normals):
+    """What the cone programmes of one support state share: the balance (the loads normalised
+    by their net force), the variables ``x = (f (18), s)`` as ``x0 + P y``, each foot's normal
+    and tangential parts ``parts(x) → (f_n (6,), f_t (6, 2))``, the force caps ``capped(x, u,
+    v)``, a distribution ``x`` with every standing foot's normal force as large as it can be,
+    and whether it stands (balances on ≥ 3 feet, every normal force positive). Returns
+    ``(P, parts, capped, x, stands, scale)``."""
     dt = feet.dtype
     scale = jnp.linalg.norm(force) + 1e-30
     A, w, _ = _balance(feet, contact, force / scale, moment / scale)
@@ -212,9 +215,6 @@ def _required_core(feet, contact, force, moment, normals):
         f = x[:18].reshape(6, 3)
         return jnp.sum(f * nrm, -1), jnp.stack([jnp.sum(f * t1, -1), jnp.sum(f * t2, -1)], -1)
 
-    def below(x, s):  # x with its s just under what the cones allow
-        return x.at[18].set(s - 0.1)
-
     # Where the normals differ, internal squeezing forces between the feet can raise every normal
     # force (and every cone's margin) without bound, and a barrier path would run off along them:
     # every foot's force is kept within _FORCE_CAP times the (normalised) load, a bound no
@@ -227,10 +227,26 @@ def _required_core(feet, contact, force, moment, normals):
     # a distribution with every normal force positive, if one exists: max s : f_n,i ≥ s
     cones_n = lambda x: capped(x, jnp.concatenate([jnp.where(contact, parts(x)[0] - x[18], 1.0),  # noqa: E731
                                                    (1.0 - x[18])[None]]), jnp.zeros((7, 1), dt))
-    x = _barrier_path(below(x0, jnp.minimum(jnp.min(jnp.where(contact, parts(x0)[0], jnp.inf)), 1.0)), P,
-                      lambda x: -x[18], cones_n, _PATH[:5], 8)
-    fn, ft = parts(x)
+    start = jnp.minimum(jnp.min(jnp.where(contact, parts(x0)[0], jnp.inf)), 1.0)
+    x = _barrier_path(_below(x0, start), P, lambda x: -x[18], cones_n, _PATH[:5], 8)
+    fn, _ = parts(x)
     stands = balances & (jnp.min(jnp.where(contact, fn, jnp.inf)) > 1e-6) & (jnp.sum(contact) >= 3)
+    return P, parts, capped, x, stands, scale
+
+
+def _below(x, s):
+    """``x`` with its ``s`` (its last entry) just under ``s``: strictly inside the cones."""
+    return x.at[-1].set(s - 0.1)
+
+
+def _required_core(feet, contact, force, moment, normals):
+    """:func:`required_friction` of one support state, any heights and normals: the least ``μ``
+    whose cone programme ``max s : μ f_n,i − |f_t,i| ≥ s`` (over balancing ``f``) has ``s ≥ 0``,
+    by regula falsi (Illinois) on that ``s(μ)`` — continuous and increasing — between 0 and the
+    ratio of a distribution that stands, each ``s(μ)`` by a barrier path."""
+    dt = feet.dtype
+    P, parts, capped, x, stands, _ = _support_programme(feet, contact, force, moment, normals)
+    fn, ft = parts(x)
     tang = jnp.sqrt(jnp.sum(ft * ft, -1))
     hi = jnp.max(jnp.where(contact, tang / jnp.where(fn > 0, fn, 1.0), 0.0)) * (1.0 + 1e-9) + 1e-12
 
@@ -240,7 +256,7 @@ def _required_core(feet, contact, force, moment, normals):
         cones = lambda x: capped(x, jnp.concatenate([jnp.where(contact, mu * parts(x)[0] - x[18], 1.0),  # noqa: E731
                                                      (1.0 - x[18])[None]]),
                                  jnp.concatenate([jnp.where(contact[:, None], parts(x)[1], 0.0), jnp.zeros((1, 2), dt)]))
-        x = _barrier_path(below(x, start), P, lambda x: -x[18], cones, _path(dt), 6)
+        x = _barrier_path(_below(x, start), P, lambda x: -x[18], cones, _path(dt), 6)
         return x[18], x
 
     # regula falsi on s(μ) = 0 in [lo, hi]: s(0) ≤ 0 (no friction holds nothing sideways) ≤ s(hi)
@@ -301,6 +317,80 @@ def required_friction(feet, contact, forces, points, normals=None, level: bool =
     """
     F, M = net_wrench(jnp.asarray(forces), jnp.asarray(points))
     return friction_from_wrench(feet, contact, F, M, normals, level)
+
+
+def _together_core(feet, contact, force, moment, normals, T, mu):
+    """:func:`friction_torque_margin` of one support state: ``max s`` over balancing ``f`` with
+    ``μ f_n,i − |f_t,i| ≥ s`` at every standing foot (forces in units of the net load) and
+    ``1 − |τ_k| / τ_max,k ≥ s`` at every joint, ``τ_k / τ_max,k = Σ_a f_a T[i, a, k]`` (``T (6,
+    3, 4)``, per unit of the net load) — one barrier path from the distribution that stands;
+    ``−inf`` where none stands."""
+    dt = feet.dtype
+    P, parts, capped, x, stands, scale = _support_programme(feet, contact, force, moment, normals)
+    Ts = T * scale
+
+    def margins(x):  # the friction cones (u (6,), v (6, 2)) and the joints' |τ| / τ_max (24,)
+        fn, ft = parts(x)
+        tau = jnp.einsum("ia,iak->ik", x[:18].reshape(6, 3), Ts).reshape(24)
+        return jnp.where(contact, mu * fn, 1.0), jnp.where(contact[:, None], ft, 0.0), tau
+
+    def cones(x):
+        u_f, v_f, tau = margins(x)
+        s = x[18]
+        u = jnp.concatenate([jnp.where(contact, u_f - s, 1.0), jnp.full(24, 1.0, dt) - s, (1.0 - s)[None]])
+        v = jnp.concatenate([jnp.pad(v_f, ((0, 0), (0, 1))), jnp.pad(tau[:, None], ((0, 0), (0, 2))),
+                             jnp.zeros((1, 3), dt)])
+        return capped(x, u, v)
+
+    u_f, v_f, tau = margins(x)
+    start = jnp.minimum(jnp.minimum(jnp.min(jnp.where(contact, u_f - jnp.sqrt(jnp.sum(v_f * v_f, -1)), jnp.inf)),
+                                    1.0 - jnp.max(jnp.abs(tau))), 1.0)
+    x = _barrier_path(_below(x, start), P, lambda x: -x[18], cones, _path(dt), 8)
+    return jnp.where(stands, x[18], -jnp.inf)
+
+
+def friction_torque_from_wrench(feet, contact, force, moment, jacobians, torque_limits, mu, normals=None,
+                                body_rotation=None):
+    """:func:`friction_torque_margin` of the net load ``force (..., 3)`` and ``moment (..., 3)``
+    (about G's origin): ``(...)``."""
+    feet = jnp.asarray(feet)
+    out_dtype = feet.dtype
+    dt = jnp.float64 if jax.config.jax_enable_x64 else feet.dtype
+    feet, force, moment, J = (jnp.asarray(v, dt) for v in (feet, force, moment, jacobians))
+    if body_rotation is not None:
+        J = jnp.einsum("...ab,...ibk->...iak", jnp.asarray(body_rotation, dt), J)  # R J: G's axes
+    T = J / jnp.broadcast_to(jnp.asarray(torque_limits, dt)[..., None, None, :], J.shape)
+    normals = (jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], dt), feet.shape) if normals is None
+               else jnp.asarray(normals, dt))
+    f = jnp.vectorize(_together_core, signature="(6,3),(6),(3),(3),(6,3),(6,3,4),()->()")
+    return f(feet, jnp.asarray(contact, bool), force, moment, normals, T, jnp.asarray(mu, dt)).astype(out_dtype)
+
+
+def friction_torque_margin(feet, contact, forces, points, jacobians, torque_limits, mu, normals=None,
+                           body_rotation=None):
+    """How well some balancing distribution meets friction and torque limits together: ``(...)``.
+
+    ``max s`` over the distributions that balance the loads (as :func:`required_friction`: ``feet
+    (..., 6, 3)`` in G, ``contact (..., 6)``, ``forces``, ``points (..., L, 3)``, ``normals (..., 6,
+    3)`` default +z) with every standing foot's force in its cone, ``μ f_n − |f_t| ≥ s`` (forces
+    in units of the net load's force), and every joint within its limit, ``1 − |τ_k| / τ_max,k ≥
+    s`` (``τ = −J_iᵀ Rᵀ f_i``: ``jacobians (..., 6, 3, 4)`` in B, ``body_rotation (..., 3, 3)`` B
+    to G, default identity; ``torque_limits (4,)`` or ``(..., 4)``, N m; ``mu`` the Coulomb
+    coefficient, ``()`` or ``(...)``). ``≥ 0``: a distribution exists that holds on every foot
+    within every torque limit (:func:`friction_torque_feasible`); ``−inf`` where none stands (it
+    tips). One barrier path (to within 1e-5 of the optimum in float64; computed in float64 where
+    JAX has it). The torques are the contact forces' share, as the contact verdict's."""
+    F, M = net_wrench(jnp.asarray(forces), jnp.asarray(points))
+    return friction_torque_from_wrench(feet, contact, F, M, jacobians, torque_limits, mu, normals, body_rotation)
+
+
+def friction_torque_feasible(feet, contact, forces, points, jacobians, torque_limits, mu, normals=None,
+                             body_rotation=None):
+    """Whether some distribution balancing the loads holds every standing foot within friction
+    ``mu`` and every joint within ``torque_limits`` together: ``(...)`` bool,
+    :func:`friction_torque_margin` ``≥ 0`` (the arguments as there)."""
+    return friction_torque_margin(feet, contact, forces, points, jacobians, torque_limits, mu, normals,
+                                  body_rotation) >= 0.0
 
 
 def _ridge(dt) -> tuple:

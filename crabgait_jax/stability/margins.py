@@ -13,7 +13,8 @@
 - :func:`force_angle` — the force-angle measure (Papadopoulos & Rey 1996): the smallest signed
   angle between the net force (with the moment term) and the tip-over axis normals, radians.
 - :func:`required_friction` — the least Coulomb coefficient the standing feet need to hold the
-  same loads (``inf`` where it tips), with :func:`stiffness_distribution`, :func:`friction_ratio`,
+  same loads (``inf`` where it tips), :func:`friction_torque_feasible` (whether some distribution
+  holds within friction and the joints' torque limits together), with :func:`stiffness_distribution`, :func:`friction_ratio`,
   :func:`joint_torques` and the contact verdict's batch forms (:func:`stiffness_forces_soa`,
   :func:`sliding_friction_soa`, :func:`contact_ratios_soa`): :mod:`crabgait_jax.stability.contact`,
   re-exported here.
@@ -44,14 +45,16 @@ import numpy as np
 from ..model.fastmath import arccos
 from ..compile.policy import keep
 from ..model.loads import Loads
-from .contact import (contact_ratios_soa, friction_from_wrench, friction_ratio, joint_torques, required_friction,
-                      sliding_friction_soa, stiffness_distribution, stiffness_forces_soa)
+from .contact import (contact_ratios_soa, friction_from_wrench, friction_ratio, friction_torque_feasible,
+                      friction_torque_from_wrench, friction_torque_margin, joint_torques, required_friction, sliding_friction_soa,
+                      stiffness_distribution, stiffness_forces_soa)
 
 __all__ = [
     "ssm", "longitudinal_margin", "ssm_fluid", "nesm", "energy_margin", "force_angle", "ground_point",
     "all_margins", "all_margins_soa", "all_margins_masked_soa", "hard_min", "soft_min", "NO_SUPPORT",
     "SOFT_MIN_TEMPERATURE", "required_friction", "friction_from_wrench", "stiffness_distribution",
     "friction_ratio", "joint_torques", "sliding_friction_soa", "stiffness_forces_soa", "contact_ratios_soa",
+    "friction_torque_margin", "friction_torque_feasible", "friction_torque_from_wrench",
 ]
 
 NO_SUPPORT = -1.0e3

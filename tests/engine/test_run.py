@@ -93,6 +93,33 @@ def test_mixed_gait_pitched_into_current(robot):
     assert _slip(a) < 1e-9 and bool(np.all(a["reachable"]))
 
 
+def test_friction_and_torque_together_in_a_run(robot):
+    """A run's ``friction_torque_ok``: True wherever the stiffness forces meet both limits, never
+    where the least friction any distribution needs (``required_friction``, another algorithm)
+    exceeds the robot's, never beyond the torque limits' reach: lower limits flag a subset, and
+    at 30 % of CR200's they bind where the friction alone would hold."""
+    import dataclasses
+
+    from crabgait_jax.loads import current
+
+    p = gait_params(stride=(0.6, 0.0))
+    mu = float(robot.friction)
+    weak = dataclasses.replace(robot, torque_limits=robot.torque_limits * 0.3)
+    runs = {}
+    for name, rb, speed in (("ok", robot, 1.0), ("slides", robot, 1.4), ("weak", weak, 1.0)):
+        runs[name] = simulate_run(rb, [Segment("walk", p, "3c")], N, cur=current(speed, math.pi)).arrays
+    for name in ("ok", "slides"):
+        a = runs[name]
+        ok = a["friction_torque_ok"]
+        assert ok.dtype == bool and ok.shape == a["t"].shape
+        assert np.all(a["mu_optimal"][ok] <= mu * (1 + 1e-4)), name
+        assert not np.any(ok[a["mu_optimal"] > mu * (1 + 1e-3)]), name
+        assert np.all(ok[(a["mu_stiffness"] <= mu) & (a["torque_ratio"] <= 1.0)]), name
+    assert runs["ok"]["friction_torque_ok"].all() and not runs["slides"]["friction_torque_ok"].all()
+    weak_ok = runs["weak"]["friction_torque_ok"]
+    assert not np.any(weak_ok & ~runs["ok"]["friction_torque_ok"]) and not weak_ok.all()
+
+
 def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "crabgait_jax.cli", *args], capture_output=True,
                           text=True, cwd=cwd)

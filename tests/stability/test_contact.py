@@ -189,6 +189,74 @@ def test_hand_derived_supports():
     assert float(mu) == pytest.approx(H / W, rel=1e-5)
 
 
+def _as_loads(F, M):
+    """Forces ``(n, 3, 3)`` at points ``(n, 3, 3)`` whose net force is ``F (n, 3)`` and net moment
+    about the origin ``M (n, 3)``: ``F`` through ``p = F × M / |F|²`` and a couple of unit forces
+    for the moment along ``F``."""
+    f_hat = F / np.linalg.norm(F, axis=-1, keepdims=True)
+    p = np.cross(F, M) / np.sum(F * F, -1, keepdims=True)
+    m_par = np.sum(M * f_hat, -1, keepdims=True) * f_hat
+    a = np.cross(f_hat, np.where(np.abs(f_hat[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+    a /= np.linalg.norm(a, axis=-1, keepdims=True)
+    b = np.cross(a, m_par)  # b × a = m_par (a ⊥ m_par, |a| = 1)
+    return np.stack([F, a, -a], 1), np.stack([p, b, np.zeros_like(p)], 1)
+
+
+def _lp_friction_torque(feet, contact, F, M, T, mu, grow):
+    """Whether ``Σ λ_ik g_ik`` balances the loads with ``λ ≥ 0`` (the generators of ``SIDES``-sided
+    pyramids about +z, half-width ``μ · grow``: ``grow = 1/cos(π/SIDES)`` circumscribes the cones, a
+    relaxation; 1 inscribes them, a restriction) and every joint ``|Σ_a f_ia T[i, a, k]| ≤ 1``."""
+    from scipy.optimize import linprog
+
+    idx = np.flatnonzero(contact)
+    ang = 2 * np.pi * np.arange(SIDES) / SIDES
+    g = np.c_[np.cos(ang) * mu * grow, np.sin(ang) * mu * grow, np.ones(SIDES)]  # (SIDES, 3)
+    A_eq = np.concatenate([np.concatenate([g.T, np.cross(feet[i], g).T], 0) for i in idx], 1)
+    A_ub = np.zeros((2 * 4 * len(idx), A_eq.shape[1]))
+    for n, i in enumerate(idx):
+        tau = g @ T[i]  # (SIDES, 4): the joints' τ / τ_max per unit of each generator
+        A_ub[8 * n:8 * n + 4, n * SIDES:(n + 1) * SIDES] = tau.T
+        A_ub[8 * n + 4:8 * n + 8, n * SIDES:(n + 1) * SIDES] = -tau.T
+    r = linprog(np.zeros(A_eq.shape[1]), A_ub=A_ub, b_ub=np.ones(len(A_ub)), A_eq=A_eq,
+                b_eq=-np.concatenate([F, M]), bounds=(0, None), method="highs")
+    return r.status == 0
+
+
+def test_friction_and_torque_together_against_linear_programmes():
+    """Whether a distribution meets friction and torque limits together, on random supports of 3-6
+    feet (uneven), random loads, Jacobians and torque limits: feasible wherever the inscribed
+    pyramids' LP is (a restriction), infeasible wherever the circumscribed one is not (a
+    relaxation); both verdicts occur, and torque limits that bind turn feasible supports
+    infeasible. With limits far above every torque it is ``required_friction ≤ μ``."""
+    from crabgait_jax.margins import friction_torque_feasible, friction_torque_margin
+
+    feet, contact, F, M = _random_supports(BATCH, 5, 0.1)
+    rng = np.random.default_rng(6)
+    J = rng.normal(0.0, 0.5, (BATCH, 6, 3, 4))  # m: d foot / d q
+    W = -F[:, 2]
+    limits = np.c_[W] * rng.uniform(0.05, 0.5, (BATCH, 4))  # N m: some bind, some do not
+    mu = rng.uniform(0.3, 1.0, BATCH)
+    forces, points = _as_loads(F, M)
+    margin = jax.jit(friction_torque_margin)
+
+    got = np.asarray(margin(feet, contact, forces, points, J, limits, mu))
+    T = J / limits[:, None, None, :]
+    inner = np.array([_lp_friction_torque(feet[k], contact[k], F[k], M[k], T[k], mu[k], 1.0) for k in range(BATCH)])
+    outer = np.array([_lp_friction_torque(feet[k], contact[k], F[k], M[k], T[k], mu[k], 1 / np.cos(np.pi / SIDES))
+                      for k in range(BATCH)])
+    assert np.all(got[inner] >= 0.0), got[inner]
+    assert np.all(got[~outer] < 0.0), got[~outer]
+    assert inner.sum() >= 3 and (~outer).sum() >= 3, (inner, outer)
+    # far above every torque: the friction alone decides
+    free = np.asarray(margin(feet, contact, forces, points, J, limits * 1e4, mu))
+    need = _solve(_general, feet, contact, F, M)
+    clear = np.abs(need - mu) > 1e-3 * mu
+    assert np.array_equal((free >= 0.0)[clear], (need <= mu)[clear])
+    assert np.sum((free >= 0) & ~(got >= 0)) >= 2  # the torque limits bind somewhere
+    ok = friction_torque_feasible(feet[:3], contact[:3], forces[:3], points[:3], J[:3], limits[:3], mu[:3])
+    assert np.array_equal(np.asarray(ok), got[:3] >= 0.0)
+
+
 def test_stiffness_distribution_balances_and_follows_statics(robot):
     """The stiffness-weighted forces balance the load (1e-9 relative); on three feet on level
     ground the normal forces are statics' lever rule whatever the stiffness; equal legs under a

@@ -26,6 +26,8 @@ def _random_flat(n, seed):
     return flat
 
 
+@pytest.mark.slow
+@pytest.mark.heavy
 @pytest.mark.parametrize("gait", ["3c"])  # continuous; discontinuous gaits: the trajectory tests
 def test_pipeline_numerical_ik_equals_closed_form(robot, gait):
     """The pipeline with the numerical IK (Levenberg-Marquardt warm-started along each cycle)
@@ -185,6 +187,7 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
         assert not np.any(diff & ~near), (k, np.nonzero(diff & ~near))
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_shared_program_equals_per_gait_program(robot):
     """One program for every gait (the schedule as data, every cycle padded cyclically to the

@@ -276,6 +276,7 @@ def test_cli_compiles_only_its_own_programs(tmp_path):
     assert len(names) <= len(_OPTIMIZE_PROGRAMS) + 1, names  # each once (two lambdas)
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_cli_outputs(tmp_path):
     cfg = tmp_path / "o.toml"

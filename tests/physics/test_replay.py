@@ -255,8 +255,9 @@ def test_unknown_backend_is_one_line(tmp_path, capsys):
     assert len(err) == 1 and "bullet" in err[0]
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
-def test_validate_cli(tmp_path, capsys):
+def test_validate_cli(tmp_path):
     """A tiny finished sweep: the stratified pick, the static verdict equal to the sweep's own,
     the confusion counts summing to n, the files of the contract; bad folders are one line.
     (The CLI in a fresh process, as users run it: it sets JAX's precision for its process.)"""
@@ -290,8 +291,11 @@ def test_validate_cli(tmp_path, capsys):
         assert z["target_lag_max"].shape == (4,) and z["joint_lag_max"].shape == (4,)
         assert "ssm_fluid_min" in z.files and "nesm_fluid_min" in z.files
     assert (out / "calibration.png").is_file()
-    capsys.readouterr()
-    assert main(["validate", str(tmp_path), "--sample", "4", "--out", str(out)]) == 2
+
+
+def test_validate_refuses_a_folder_that_is_no_sweep(tmp_path, capsys):
+    """``crabgait validate`` of a folder without a finished sweep: one line, exit 2."""
+    assert main(["validate", str(tmp_path), "--sample", "4", "--out", str(tmp_path / "val")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not a sweep folder" in err[0]
 

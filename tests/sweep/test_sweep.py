@@ -53,6 +53,7 @@ def _same(a, b):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_chunk_sizes_give_identical_results(tmp_path):
     a = run_sweep(parse_sweep_config(_cfg(chunk_size=7)), tmp_path / "a", progress=False)

@@ -229,8 +229,11 @@ def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):
     assert full["computed_chunks"] == 4
     with pytest.raises(ConfigError, match="another config"):
         run_sweep(parse_sweep_config(_cfg(samples_per_phase=5)), tmp_path / "s", progress=False)
-    again = run_sweep(parse_sweep_config(_cfg(samples_per_phase=5)), tmp_path / "s", overwrite=True,
-                      progress=False)
+    # another config of the same program (a fixed value): refused, then recomputed with overwrite
+    other = parse_sweep_config(_cfg(fixed={"period": 2.0, "lift": 0.15, "current_speed": 0.3}))
+    with pytest.raises(ConfigError, match="another config"):
+        run_sweep(other, tmp_path / "s", progress=False)
+    again = run_sweep(other, tmp_path / "s", overwrite=True, progress=False)
     assert again["computed_chunks"] == again["chunks"]
 
 

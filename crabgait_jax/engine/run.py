@@ -270,9 +270,13 @@ def _in_calls(fn, arrays, size: int = RUN_CALL, carry=None):
 # one compiled program each instead of dozens of op-by-op dispatches (each compiled on its first
 # use in every process: ≈ 2 s of a run's wall time)
 def _margins(robot, q, pose, feet, contact, cur, direction, terrain=None):
-    K = q.shape[0]
-    c = Current(jnp.broadcast_to(cur.speed, (K,)), jnp.broadcast_to(cur.direction, (K,)))
-    return sample_margins(robot, q, pose, feet, contact, c, direction, friction=True, terrain=terrain)
+    return sample_margins(robot, q, pose, feet, contact, _per_sample(cur, q.shape[0]), direction, friction=True,
+                          terrain=terrain)
+
+
+def _per_sample(cur, K):
+    """The run's current ``cur`` (scalars) as ``(K,)`` arrays."""
+    return Current(jnp.broadcast_to(cur.speed, (K,)), jnp.broadcast_to(cur.direction, (K,)))
 
 
 def _friction_torque_ok(robot, arr, cur, terrain):
@@ -290,9 +294,7 @@ def _friction_torque_ok(robot, arr, cur, terrain):
 
 
 def _together(robot, q, pose, feet, contact, cur, terrain=None):
-    K = q.shape[0]
-    c = Current(jnp.broadcast_to(cur.speed, (K,)), jnp.broadcast_to(cur.direction, (K,)))
-    return sample_friction_torque(robot, q, pose, feet, contact, c, terrain)
+    return sample_friction_torque(robot, q, pose, feet, contact, _per_sample(cur, q.shape[0]), terrain)
 
 
 _together = stored_jit(_together, compiler_options=ONE_CALL)

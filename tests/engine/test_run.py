@@ -93,6 +93,31 @@ def test_mixed_gait_pitched_into_current(robot):
     assert _slip(a) < 1e-9 and bool(np.all(a["reachable"]))
 
 
+def test_per_sample_calls_pad_cut_and_carry():
+    """``_in_calls``: any number of samples in fixed-size calls gives the one-call result — the
+    padding dropped, the state carried from each call's last real sample (a running sum whose
+    start is the previous call's end), pytrees kept; a length under one call, exactly one call,
+    and several with a ragged end."""
+    import jax.numpy as jnp
+
+    from crabgait_jax.engine.run import _in_calls
+
+    rng = np.random.default_rng(3)
+    for K in (1, 5, 8, 21):
+        x = rng.normal(size=(K, 2))
+        calls = []
+
+        def fn(v, s0):
+            calls.append(v.shape[0])
+            c = jnp.cumsum(v, 0) + jnp.asarray(s0)[None]
+            return {"sum": c, "twice": (2 * v,)}
+
+        out = _in_calls(fn, [x], size=8, carry=(np.zeros(2), lambda o: o["sum"][-1]))
+        np.testing.assert_allclose(out["sum"], np.cumsum(x, 0), rtol=1e-12)
+        np.testing.assert_array_equal(out["twice"][0], 2 * x)
+        assert set(calls) == {8} and len(calls) == -(-K // 8)
+
+
 def test_friction_and_torque_together_in_a_run(robot):
     """A run's ``friction_torque_ok``: True wherever the stiffness forces meet both limits, never
     where the least friction any distribution needs (``required_friction``, another algorithm)

@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 # (no JAX here: the leg names are imported where they are drawn, so that the plot workers of a
 # sweep, which import this module, start without JAX)
 
-__all__ = ["gait_diagram", "joint_traces", "stick_figure", "animate_run", "margin_traces",
+__all__ = ["gait_diagram", "joint_traces", "stick_figure", "animate_run", "margin_traces", "contact_traces",
            "plot_run", "heatmap", "heatmaps", "pareto", "world_frames", "replay_plot",
            "calibration_plot"]
 
@@ -130,6 +130,38 @@ def margin_traces(ax, t, arrays):
     ax.grid(alpha=0.3)
 
 
+def contact_traces(axes, t, arrays, friction, title="Contact verdict"):
+    """The contact verdict of a run over time on two axes: the friction the standing feet need
+    (the verdict's, and the least any distribution needs) against ``friction`` (μ), and the largest
+    joint torque ratio against 1; samples where no distribution meets both limits together
+    (``friction_torque_ok`` False) shaded. ``inf`` (the feet cannot hold it) drawn at the top."""
+    top, bottom = axes
+    finite = lambda v: np.where(np.isfinite(v), v, np.nan)  # noqa: E731
+    mus = [finite(np.asarray(arrays[k], float)) for k in ("mu_required", "mu_optimal") if k in arrays]
+    ceiling = max([1.5 * float(friction)] + [1.1 * float(np.nanmax(m)) for m in mus if np.any(np.isfinite(m))])
+    for k, label, style in (("mu_required", "verdict (stiffness normals, sliding limit)", dict(lw=3, alpha=0.6)),
+                            ("mu_optimal", "least any distribution needs", dict(lw=1.5, ls=":"))):
+        if k in arrays:
+            v = np.asarray(arrays[k], float)
+            top.plot(t, np.where(np.isfinite(v), v, ceiling), label=label, **style)
+    top.axhline(float(friction), color="k", lw=0.8, ls="--", label=f"friction {float(friction):.2f}")
+    top.set_ylim(0.0, ceiling * 1.05)
+    top.set_ylabel("friction needed")
+    top.set_title(title)
+    bottom.plot(t, np.asarray(arrays["torque_ratio"], float), color=_COLORS[2], label="largest |τ| / τ_max")
+    bottom.axhline(1.0, color="k", lw=0.8, ls="--")
+    bottom.set_ylabel("torque ratio")
+    bottom.set_xlabel("t [s]")
+    spans = _segments_of(~np.asarray(arrays["friction_torque_ok"], bool)) if "friction_torque_ok" in arrays else []
+    for n, (a, b) in enumerate(spans):
+        for ax in axes:
+            ax.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", zorder=0,
+                       label="no distribution meets both" if (n == 0 and ax is top) else None)
+    for ax in axes:
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+
+
 def animate_run(robot, arrays, path, fps=8, max_frames=60):
     """An animated GIF of the run: top and side views side by side."""
     from matplotlib.animation import FuncAnimation, PillowWriter
@@ -187,6 +219,14 @@ def plot_run(robot, arrays, gait_names, out_dir, animate=True) -> list[Path]:
         margin_traces(ax, t, arrays)
         fig.tight_layout()
         paths.append(out / "margins.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+
+    if "mu_required" in arrays and "torque_ratio" in arrays:
+        fig, axes = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True)
+        contact_traces(axes, t, arrays, robot.friction)
+        fig.tight_layout()
+        paths.append(out / "contact.png")
         fig.savefig(paths[-1], dpi=120)
         plt.close(fig)
 

@@ -235,7 +235,7 @@ def test_plot_cli(tmp_path):
     assert _cli("simulate", "--gait", "3c", "--dt", "0.5", "--out", str(out)).returncode == 0
     p = _cli("plot", str(out), "--out", str(tmp_path / "plots"))
     assert p.returncode == 0, p.stderr
-    for name in ("gait_diagram.png", "joint2.png", "stick_figures.png", "margins.png", "run.gif"):
+    for name in ("gait_diagram.png", "joint2.png", "stick_figures.png", "margins.png", "contact.png", "run.gif"):
         f = tmp_path / "plots" / name
         assert f.exists() and f.stat().st_size > 1000, name
 

@@ -202,18 +202,22 @@ def _as_loads(F, M):
     return np.stack([F, a, -a], 1), np.stack([p, b, np.zeros_like(p)], 1)
 
 
-def _lp_friction_torque(feet, contact, F, M, T, mu, grow):
+def _lp_friction_torque(feet, contact, F, M, T, mu, grow, normals):
     """Whether ``Σ λ_ik g_ik`` balances the loads with ``λ ≥ 0`` (the generators of ``SIDES``-sided
-    pyramids about +z, half-width ``μ · grow``: ``grow = 1/cos(π/SIDES)`` circumscribes the cones, a
-    relaxation; 1 inscribes them, a restriction) and every joint ``|Σ_a f_ia T[i, a, k]| ≤ 1``."""
+    pyramids about each foot's normal, half-width ``μ · grow``: ``grow = 1/cos(π/SIDES)``
+    circumscribes the cones, a relaxation; 1 inscribes them, a restriction) and every joint
+    ``|Σ_a f_ia T[i, a, k]| ≤ 1``."""
     from scipy.optimize import linprog
 
     idx = np.flatnonzero(contact)
     ang = 2 * np.pi * np.arange(SIDES) / SIDES
-    g = np.c_[np.cos(ang) * mu * grow, np.sin(ang) * mu * grow, np.ones(SIDES)]  # (SIDES, 3)
-    A_eq = np.concatenate([np.concatenate([g.T, np.cross(feet[i], g).T], 0) for i in idx], 1)
+    gens = []
+    for i in idx:
+        n, t1, t2 = _basis(normals[i])
+        gens.append((np.cos(ang)[:, None] * t1 + np.sin(ang)[:, None] * t2) * mu * grow + n)  # (SIDES, 3)
+    A_eq = np.concatenate([np.concatenate([g.T, np.cross(feet[i], g).T], 0) for i, g in zip(idx, gens)], 1)
     A_ub = np.zeros((2 * 4 * len(idx), A_eq.shape[1]))
-    for n, i in enumerate(idx):
+    for n, (i, g) in enumerate(zip(idx, gens)):
         tau = g @ T[i]  # (SIDES, 4): the joints' τ / τ_max per unit of each generator
         A_ub[8 * n:8 * n + 4, n * SIDES:(n + 1) * SIDES] = tau.T
         A_ub[8 * n + 4:8 * n + 8, n * SIDES:(n + 1) * SIDES] = -tau.T
@@ -224,36 +228,45 @@ def _lp_friction_torque(feet, contact, F, M, T, mu, grow):
 
 def test_friction_and_torque_together_against_linear_programmes():
     """Whether a distribution meets friction and torque limits together, on random supports of 3-6
-    feet (uneven), random loads, Jacobians and torque limits: feasible wherever the inscribed
-    pyramids' LP is (a restriction), infeasible wherever the circumscribed one is not (a
+    feet (uneven; every other support with each foot's ground normal up to 25° off +z), random
+    loads, Jacobians (in B, at a random body attitude) and torque limits: feasible wherever the
+    inscribed pyramids' LP is (a restriction), infeasible wherever the circumscribed one is not (a
     relaxation); both verdicts occur, and torque limits that bind turn feasible supports
     infeasible. With limits far above every torque it is ``required_friction ≤ μ``."""
     from crabgait_jax.margins import friction_torque_feasible, friction_torque_margin
+    from crabgait_jax.model.spatial import rpy_matrix
 
     feet, contact, F, M = _random_supports(BATCH, 5, 0.1)
     rng = np.random.default_rng(6)
-    J = rng.normal(0.0, 0.5, (BATCH, 6, 3, 4))  # m: d foot / d q
+    J_g = rng.normal(0.0, 0.5, (BATCH, 6, 3, 4))  # m: d foot / d q, in G
+    R = np.asarray(rpy_matrix(rng.uniform(-1.0, 1.0, BATCH), rng.uniform(-1.0, 1.0, BATCH),
+                              rng.uniform(-np.pi, np.pi, BATCH)))  # B to G: any heading, roll and pitch to 57°
+    J = np.einsum("nba,nibk->niak", R, J_g)  # the same Jacobians in B: Rᵀ J
+    tilt = np.radians(rng.uniform(0.0, 25.0, (BATCH, 6))) * (np.arange(BATCH) % 2)[:, None]
+    az = rng.uniform(-np.pi, np.pi, (BATCH, 6))
+    normals = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
     W = -F[:, 2]
-    limits = np.c_[W] * rng.uniform(0.05, 0.5, (BATCH, 4))  # N m: some bind, some do not
+    limits = np.c_[W] * rng.uniform(0.1, 0.8, (BATCH, 4))  # N m: some bind, some do not
     mu = rng.uniform(0.3, 1.0, BATCH)
     forces, points = _as_loads(F, M)
     margin = jax.jit(friction_torque_margin)
 
-    got = np.asarray(margin(feet, contact, forces, points, J, limits, mu))
-    T = J / limits[:, None, None, :]
-    inner = np.array([_lp_friction_torque(feet[k], contact[k], F[k], M[k], T[k], mu[k], 1.0) for k in range(BATCH)])
-    outer = np.array([_lp_friction_torque(feet[k], contact[k], F[k], M[k], T[k], mu[k], 1 / np.cos(np.pi / SIDES))
-                      for k in range(BATCH)])
+    got = np.asarray(margin(feet, contact, forces, points, J, limits, mu, normals, R))
+    T = J_g / limits[:, None, None, :]
+    inner, outer = (np.array([_lp_friction_torque(feet[k], contact[k], F[k], M[k], T[k], mu[k], grow, normals[k])
+                              for k in range(BATCH)]) for grow in (1.0, 1 / np.cos(np.pi / SIDES)))
     assert np.all(got[inner] >= 0.0), got[inner]
     assert np.all(got[~outer] < 0.0), got[~outer]
     assert inner.sum() >= 3 and (~outer).sum() >= 3, (inner, outer)
+    assert inner[1::2].sum() >= 1 and (~outer[1::2]).sum() >= 1  # both on tilted normals too
     # far above every torque: the friction alone decides
-    free = np.asarray(margin(feet, contact, forces, points, J, limits * 1e4, mu))
-    need = _solve(_general, feet, contact, F, M)
+    free = np.asarray(margin(feet, contact, forces, points, J, limits * 1e4, mu, normals, R))
+    need = np.asarray(_general_normals(*(jnp.asarray(v) for v in (feet, contact, F, M, normals))))
     clear = np.abs(need - mu) > 1e-3 * mu
     assert np.array_equal((free >= 0.0)[clear], (need <= mu)[clear])
     assert np.sum((free >= 0) & ~(got >= 0)) >= 2  # the torque limits bind somewhere
-    ok = friction_torque_feasible(feet[:3], contact[:3], forces[:3], points[:3], J[:3], limits[:3], mu[:3])
+    ok = friction_torque_feasible(feet[:3], contact[:3], forces[:3], points[:3], J[:3], limits[:3], mu[:3],
+                                  normals[:3], R[:3])
     assert np.array_equal(np.asarray(ok), got[:3] >= 0.0)
 
 

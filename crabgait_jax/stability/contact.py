@@ -288,20 +288,29 @@ def friction_from_wrench(feet, contact, force, moment, normals=None, level: bool
     (about G's origin): ``(...)``. ``normals (..., 6, 3)`` the ground normal under each foot
     (default +z); ``level``: the standing feet lie on one level plane and the normals are +z (the
     one-programme path; see the module docstring)."""
-    feet = jnp.asarray(feet)
-    out_dtype = feet.dtype
-    dt = jnp.float64 if jax.config.jax_enable_x64 else feet.dtype
-    feet, force, moment = (jnp.asarray(v, dt) for v in (feet, force, moment))
+    if level and normals is not None:
+        raise ValueError("level=True takes no normals: the level path assumes +z under every foot")
+    out_dtype, dt, normals, (feet, force, moment) = _solver_inputs(feet, normals, feet, force, moment)
     contact = jnp.asarray(contact, bool)
     if level:
-        if normals is not None:
-            raise ValueError("level=True takes no normals: the level path assumes +z under every foot")
         f = jnp.vectorize(_flat_core, signature="(6,3),(6),(3),(3)->()")
         return f(feet, contact, force, moment).astype(out_dtype)
-    normals = (jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], dt), feet.shape) if normals is None
-               else jnp.asarray(normals, dt))
     f = jnp.vectorize(_required_core, signature="(6,3),(6),(3),(3),(6,3)->()")
     return f(feet, contact, force, moment, normals).astype(out_dtype)
+
+
+def _solver_inputs(feet, normals, *arrays):
+    """The cone programmes' inputs: ``(out_dtype, dt, normals, arrays)`` — the result's dtype
+    (``feet``'s), the dtype they compute in (float64 where JAX has it: in float32 the barrier's
+    last stages drown in rounding), each foot's normal ``(..., 6, 3)`` (default +z) and
+    ``arrays`` in ``dt``."""
+    out_dtype = jnp.asarray(feet).dtype
+    dt = jnp.float64 if jax.config.jax_enable_x64 else out_dtype
+    arrays = tuple(jnp.asarray(v, dt) for v in arrays)
+    shape = jnp.shape(feet)
+    normals = (jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], dt), shape) if normals is None
+               else jnp.asarray(normals, dt))
+    return out_dtype, dt, normals, arrays
 
 
 def required_friction(feet, contact, forces, points, normals=None, level: bool = False):
@@ -353,15 +362,10 @@ def friction_torque_from_wrench(feet, contact, force, moment, jacobians, torque_
                                 body_rotation=None):
     """:func:`friction_torque_margin` of the net load ``force (..., 3)`` and ``moment (..., 3)``
     (about G's origin): ``(...)``."""
-    feet = jnp.asarray(feet)
-    out_dtype = feet.dtype
-    dt = jnp.float64 if jax.config.jax_enable_x64 else feet.dtype
-    feet, force, moment, J = (jnp.asarray(v, dt) for v in (feet, force, moment, jacobians))
+    out_dtype, dt, normals, (feet, force, moment, J) = _solver_inputs(feet, normals, feet, force, moment, jacobians)
     if body_rotation is not None:
         J = jnp.einsum("...ab,...ibk->...iak", jnp.asarray(body_rotation, dt), J)  # R J: G's axes
     T = J / jnp.broadcast_to(jnp.asarray(torque_limits, dt)[..., None, None, :], J.shape)
-    normals = (jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], dt), feet.shape) if normals is None
-               else jnp.asarray(normals, dt))
     f = jnp.vectorize(_together_core, signature="(6,3),(6),(3),(3),(6,3),(6,3,4),()->()")
     return f(feet, jnp.asarray(contact, bool), force, moment, normals, T, jnp.asarray(mu, dt)).astype(out_dtype)
 

@@ -47,7 +47,7 @@ VERDICTS = ("contact", "margins")
 
 
 def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, direction,
-                   friction: bool = False, terrain=None):
+                   friction: bool = False, terrain=None, body_velocity=None):
     """Per-sample margins for ``q (..., 6, 4)``, ``body_pose (..., 6)``, ``feet_ground (..., 6, 3)``,
     ``contact (..., 6)`` (a NumPy ``(K, 6)`` schedule takes the static fast path), motion
     ``direction (..., 2)`` in G. Returns a dict of ``(...)`` arrays
@@ -60,7 +60,11 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     (:func:`crabgait_jax.margins.required_friction`; ``inf`` for all where it tips).
     ``terrain`` (a :class:`crabgait_jax.model.terrain.Terrain` of scalars; ``None``: the level
     floor z = 0): the feet in contact on the ground under them, the friction cones about each
-    foot's ground normal.
+    foot's ground normal. ``body_velocity (..., 2)``: the body's horizontal velocity in G (as
+    the kernel takes it along its cycle: :func:`crabgait_jax.trajectory.cycle_kinematics_soa`);
+    the contact verdict's loads then take the drag on the water's velocity relative to the body
+    (:func:`crabgait_jax.loads.net_load`), the margins' the robot at rest in the current; ``None``:
+    both at rest.
     """
     loads = net_load(robot, q, body_pose, cur)
     legs = lambda x: jnp.moveaxis(x, -1, 0)  # noqa: E731  (..., 6) -> (6, ...)
@@ -68,6 +72,8 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     out = dict(com_ground=loads.com, **all_margins(feet_g, contact, loads.com, loads, direction))
     if not friction:
         return out
+    if body_velocity is not None:
+        loads = net_load(robot, q, body_pose, cur, body_velocity)
     fg = [legs(feet_g[..., i]) for i in range(3)]
     ground = None if terrain is None else ground_normals(terrain, fg[0], fg[1])
     if ground is None:  # the feet in contact on z = 0: the level path
@@ -90,13 +96,14 @@ def sample_margins(robot: Robot, q, body_pose, feet_ground, contact, cur: Curren
     return out
 
 
-def sample_friction_torque(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, terrain=None):
+def sample_friction_torque(robot: Robot, q, body_pose, feet_ground, contact, cur: Current, terrain=None,
+                           body_velocity=None):
     """Whether some distribution of contact forces balancing the loads holds every standing foot
     within ``[contact].friction`` and every joint within ``[servo].torque_limits`` together
     (:func:`crabgait_jax.margins.friction_torque_feasible`; the torques the contact forces'
-    share): ``(...)`` bool, for samples as :func:`sample_margins` takes them. What a
-    force-controlled robot could reach where the stiffness forces fail."""
-    loads = net_load(robot, q, body_pose, cur)
+    share): ``(...)`` bool, for samples as :func:`sample_margins` takes them (the loads of its
+    contact verdict). What a force-controlled robot could reach where the stiffness forces fail."""
+    loads = net_load(robot, q, body_pose, cur, body_velocity)
     feet_g = _standing_on_ground(feet_ground, contact, terrain)
     normals = None
     if terrain is not None:
@@ -405,6 +412,9 @@ def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padde
     p_rows = [c.reshape(N) for c in kin["p"]]
     speed, flow = keep([jnp.repeat(cur.speed, K), jnp.repeat(cur.direction, K)])
     ld = loads_soa(robot, origins, coms, R_rows, p_rows, speed, flow)
+    # the contact verdict's loads: the drag on the water's velocity relative to the walking body
+    # (the margins keep the paper's robot at rest in the current)
+    walking = loads_soa(robot, origins, coms, R_rows, p_rows, speed, flow, [v.reshape(N) for v in kin["velocity"]])
     sets = lambda v: [c.reshape(B, K) for c in v]  # noqa: E731
     d = motion_direction(params, kin["yaw"][:, 0])  # (B, 2)
     direction = [jnp.broadcast_to(d[:, i, None], (B, K)) for i in range(2)]
@@ -416,7 +426,8 @@ def _cycle_metrics_soa(robot, schedule, params, cur, n, temperature, B, K, padde
     legs = lambda v: v.reshape(6, B, K)  # noqa: E731  (6, N) -> (6, B, K): no data movement
     m.update(_contact_ratios(robot, [legs(c) for c in foot], [[legs(e) for e in row] for row in J],
                              jnp.transpose(jnp.asarray(contact))[:, None, :],  # (6, 1, K)
-                             [sets(row) for row in R_rows], sets(p_rows), sets(ld.force), sets(ld.moment),
+                             [sets(row) for row in R_rows], sets(p_rows), sets(walking.force),
+                             sets(walking.moment),
                              [feet_g[:, i] for i in range(3)],
                              None if terrain is None else ground_normals(at_sets(terrain, (1, B, 1)),
                                                                          feet_g[:, 0], feet_g[:, 1])))

@@ -37,7 +37,7 @@ NPZ_FIELDS = ("t", "gait", "segment", "phase", "contact", "feet_body", "feet_gro
               "reachable", "ik_residual", "com_ground", "ssm", "ssm_fluid", "nesm", "force_angle",
               "longitudinal", "nesm_fluid")
 # written by this version, not required of a run .npz (earlier runs do not have them)
-OPTIONAL_FIELDS = ("mu_required", "torque_ratio", "mu_optimal", "mu_stiffness", "friction_torque_ok")
+OPTIONAL_FIELDS = ("mu_required", "torque_ratio", "mu_optimal", "mu_stiffness", "friction_torque_ok", "body_velocity")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,8 +136,10 @@ def simulate_run(robot: Robot, segments: list[Segment], samples_per_phase: int =
     arr["q"] = np.asarray(res.q)
     arr["reachable"] = np.asarray(res.reachable)
     arr["ik_residual"] = np.asarray(res.residual)
-    m = _in_calls(lambda q, pose, feet, on, d: _margins(robot, q, pose, feet, on, cur, d, b.terrain),
-                  [arr["q"], arr["body_pose"], arr["feet_ground"], arr["contact"], np.concatenate(b.dirs)])
+    arr["body_velocity"] = body_velocity(arr["t"], arr["body_pose"])
+    m = _in_calls(lambda q, pose, feet, on, d, v: _margins(robot, q, pose, feet, on, cur, d, v, b.terrain),
+                  [arr["q"], arr["body_pose"], arr["feet_ground"], arr["contact"], np.concatenate(b.dirs),
+                   arr["body_velocity"]])
     arr.update({k: np.asarray(v) for k, v in m.items()})
     arr["friction_torque_ok"] = _friction_torque_ok(robot, arr, cur, b.terrain)
     return RunResult(arr, names, segments)
@@ -269,9 +271,19 @@ def _in_calls(fn, arrays, size: int = RUN_CALL, carry=None):
 
 # one compiled program each instead of dozens of op-by-op dispatches (each compiled on its first
 # use in every process: ≈ 2 s of a run's wall time)
-def _margins(robot, q, pose, feet, contact, cur, direction, terrain=None):
+def _margins(robot, q, pose, feet, contact, cur, direction, velocity, terrain=None):
     return sample_margins(robot, q, pose, feet, contact, _per_sample(cur, q.shape[0]), direction, friction=True,
-                          terrain=terrain)
+                          terrain=terrain, body_velocity=velocity)
+
+
+def body_velocity(t, body_pose):
+    """The body's horizontal velocity ``(K, 2)`` in G at a run's samples ``t (K,)``, ``body_pose
+    (K, 6)``: central differences of its position (one-sided at the run's ends; zero for a run
+    of one sample), as the kernel takes them along its cycle."""
+    t, xy = np.asarray(t, np.float64), np.asarray(body_pose)[:, :2]
+    if len(t) < 2:
+        return np.zeros_like(xy)
+    return np.gradient(xy.astype(np.float64), t, axis=0).astype(xy.dtype)
 
 
 def _per_sample(cur, K):
@@ -287,14 +299,14 @@ def _friction_torque_ok(robot, arr, cur, terrain):
     ok = (arr["mu_stiffness"] <= float(robot.friction)) & (arr["torque_ratio"] <= 1.0)
     rest = np.flatnonzero(~ok)
     if rest.size:
-        keys = ("q", "body_pose", "feet_ground", "contact")
-        ok[rest] = _in_calls(lambda q, pose, feet, on: _together(robot, q, pose, feet, on, cur, terrain),
+        keys = ("q", "body_pose", "feet_ground", "contact", "body_velocity")
+        ok[rest] = _in_calls(lambda q, pose, feet, on, v: _together(robot, q, pose, feet, on, cur, v, terrain),
                              [arr[k][rest] for k in keys])
     return ok
 
 
-def _together(robot, q, pose, feet, contact, cur, terrain=None):
-    return sample_friction_torque(robot, q, pose, feet, contact, _per_sample(cur, q.shape[0]), terrain)
+def _together(robot, q, pose, feet, contact, cur, velocity, terrain=None):
+    return sample_friction_torque(robot, q, pose, feet, contact, _per_sample(cur, q.shape[0]), terrain, velocity)
 
 
 _together = stored_jit(_together, compiler_options=ONE_CALL)

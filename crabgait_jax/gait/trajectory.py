@@ -239,7 +239,8 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
     Starts from the walking pose (``walk_xy (2,)``, ``walk_yaw ()``, default the origin) with the
     feet at ``feet_start (6, 3)`` in G (default: the steady state; ``from_steady``, a traced bool:
     the steady state where true, so that both starts are one compiled program). Returns ``dict`` with
-    ``feet_ground (K, 6, 3)``, ``feet_body (K, 6, 3)``, ``body_pose (K, 6)``, ``t (K,)`` (from 0)
+    ``feet_ground (K, 6, 3)``, ``feet_body (K, 6, 3)``, ``body_pose (K, 6)``, ``body_velocity (K, 2)``
+    (the body's horizontal velocity in G along a steady cycle), ``t (K,)`` (from 0)
     and the end state ``walk_xy``, ``walk_yaw``, ``feet`` (the feet after the cycle, ``P_last``).
     ``terrain``, ``attitude``: the ground and the body's attitude on it (see
     :func:`cycle_kinematics_soa`; ``terrain`` a :class:`crabgait_jax.model.terrain.Terrain` of
@@ -260,7 +261,8 @@ def cycle_kinematics(robot: Robot, schedule: Schedule, params: GaitParams, n: in
     # the walking frame one cycle on (body progress 1)
     ex, ey, eyaw = _walking_frame(jax.tree.map(one, params), jnp.ones((1, 1), dt), one(walk_xy), one(walk_yaw))
     return dict(feet_ground=per_sample(kin["feet_ground"]), feet_body=per_sample(kin["feet_body"]),
-                body_pose=pose, t=jnp.asarray(tabs.u + tabs.phase, dt) * params.period,
+                body_pose=pose, body_velocity=jnp.stack([v[0] for v in kin["velocity"]], -1),
+                t=jnp.asarray(tabs.u + tabs.phase, dt) * params.period,
                 walk_xy=jnp.stack([ex[0, 0], ey[0, 0]]), walk_yaw=eyaw[0, 0], feet=kin["feet"][0])
 
 
@@ -319,7 +321,8 @@ def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int,
 
     Returns ``dict`` with ``feet_body`` and ``feet_ground``: lists ``[x, y, z]`` of ``(6, B, K)``;
     ``R``: the body attitude's entries ``R[i][j] (B, K)``; ``p``: ``[x, y, z]`` of the body
-    position ``(B, K)`` in G; ``yaw (B, K)``: the walking frame's heading; ``feet (B, 6, 3)``: the
+    position ``(B, K)`` in G; ``velocity``: ``[vx, vy]`` of its horizontal velocity ``(B, K)`` in
+    G (:func:`_body_velocity`); ``yaw (B, K)``: the walking frame's heading; ``feet (B, 6, 3)``: the
     feet after the cycle. The attitude entries pass :func:`crabgait_jax.compile.policy.keep`.
     """
     dt = params.period.dtype
@@ -372,10 +375,45 @@ def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int,
         pz = pz + height(at_sets(terrain, (B, 1)), wx, wy)
     p = [wx + c * col(pp[:, 0]) - s * col(pp[:, 1]), wy + s * col(pp[:, 0]) + c * col(pp[:, 1]), pz]
     R, p = keep([R, p])
+    pp_xy = [pp[:, i] if follow else pp[:, i, None] for i in range(2)]  # (B, K) or (B, 1)
+    extra["velocity"] = _body_velocity(params, tabs, n, walk_xy, walk_yaw, pp_xy, follow)
     d = [fg[i] - p[i][None] for i in range(3)]
     fb = [d[0] * R[0][i][None] + d[1] * R[1][i][None] + d[2] * R[2][i][None]
           for i in range(3)]  # Rᵀ (f − p)
     return dict(feet_body=fb, feet_ground=fg, R=R, p=p, yaw=wyaw, feet=post, **extra)
+
+
+def _body_velocity(params: GaitParams, tabs, n: int, walk_xy, walk_yaw, pp_xy, follow: bool):
+    """The body's horizontal velocity ``[vx, vy]`` of ``(B, K)`` in G along a steady cycle: the
+    central differences of its position, ``(p_{k+1} − p_{k−1}) / 2Δt``, as of a run's samples
+    (:func:`crabgait_jax.engine.run.simulate_run`), the first sample's predecessor the last one
+    of the cycle before (body progress − 1) and the last one's successor the first of the next
+    (+ 1). ``tabs`` :class:`CycleTables` or :class:`ScheduleTables` (the padding's samples get
+    their copies' velocities); ``pp_xy`` the posture's offset of the body in the walking frame,
+    ``(B, 1)`` or, with ``follow``, per sample ``(B, K)``."""
+    beta = tabs.beta
+    if isinstance(tabs, ScheduleTables):
+        k_gait = tabs.last + 1
+        j = jnp.arange(beta.shape[-1]) % k_gait  # each sample's own (the padding's: its copy's)
+        xp = jnp
+    else:
+        k_gait = beta.shape[-1]
+        j = np.arange(k_gait)
+        xp = np
+    nxt, prv = (j + 1) % k_gait, (j - 1) % k_gait
+    dt = params.period.dtype
+    beta_next = xp.asarray(xp.take(beta, nxt) + (j == k_gait - 1), dt)[None]  # (1, K)
+    beta_prev = xp.asarray(xp.take(beta, prv) - (j == 0), dt)[None]
+
+    def xy(b, idx):  # the body's position at body progress b (1, K), the posture of samples idx
+        wx, wy, wyaw = _walking_frame(params, b, walk_xy, walk_yaw)
+        s, c = sin_cos(wyaw)
+        px, py = (jnp.take(v, idx, axis=-1) for v in pp_xy) if follow else pp_xy
+        return wx + c * px - s * py, wy + s * px + c * py
+
+    ahead, back = xy(beta_next, nxt), xy(beta_prev, prv)
+    h = 2.0 * params.period[:, None] / n
+    return [(a - b) / h for a, b in zip(ahead, back)]
 
 
 def solve_trajectory_ik(robot: Robot, feet_body, method: str = "auto", q_init=None):

@@ -109,25 +109,29 @@ def _drag(rho, cd, area, v):
 
 
 @plain
-def net_load(robot: Robot, q, body_pose, cur: Current) -> Loads:
+def net_load(robot: Robot, q, body_pose, cur: Current, body_velocity=None) -> Loads:
     """Gravity + buoyancy + drag on the robot at joint angles ``q (..., 6, 4)`` and pose ``(..., 6)``:
     :class:`Loads` of ``(..., 3)`` fields (``tensor (..., 3, 3)``).
 
-    ``cur`` leaves broadcast against the batch dims of ``body_pose``. The batch is flattened to
-    the samples axis of :func:`loads_soa` (one model for a sample and for the sweep's kernel).
+    ``cur`` leaves broadcast against the batch dims of ``body_pose``. ``body_velocity (..., 2)``
+    (optional): the body's horizontal velocity in G, the drag then taken on the water's velocity
+    relative to it (:func:`loads_soa`). The batch is flattened to the samples axis of
+    :func:`loads_soa` (one model for a sample and for the sweep's kernel).
     """
     q, body_pose = jnp.asarray(q), jnp.asarray(body_pose)
     dt = q.dtype
+    shapes = () if body_velocity is None else (jnp.shape(body_velocity)[:-1],)
     batch = jnp.broadcast_shapes(q.shape[:-2], body_pose.shape[:-1], jnp.shape(cur.speed),
-                                 jnp.shape(cur.direction))
+                                 jnp.shape(cur.direction), *shapes)
     n = math.prod(batch)
     qf = jnp.broadcast_to(q, batch + (6, 4)).reshape(n, 6, 4)
     pose = jnp.broadcast_to(body_pose, batch + (6,)).reshape(n, 6).astype(dt)
     flat = lambda v: jnp.broadcast_to(jnp.asarray(v, dt), batch).reshape(n)  # noqa: E731
     origins, coms = leg_points_soa(robot, qf)
     R, p = body_frame(pose)
+    vel = None if body_velocity is None else [flat(body_velocity[..., i]) for i in range(2)]
     ld = loads_soa(robot, origins, coms, [[R[:, i, j] for j in range(3)] for i in range(3)],
-                   [p[:, i] for i in range(3)], flat(cur.speed), flat(cur.direction))
+                   [p[:, i] for i in range(3)], flat(cur.speed), flat(cur.direction), vel)
     vec = lambda v: jnp.stack(v, -1).reshape(batch + (3,))  # noqa: E731
     tensor = jnp.stack([jnp.stack(row, -1) for row in ld.tensor], -2).reshape(batch + (3, 3))
     return Loads(vec(ld.force), vec(ld.moment), vec(ld.com), vec(ld.gravity), vec(ld.buoyancy),
@@ -142,13 +146,15 @@ def _legsum(x):
     return out
 
 
-def _leg_drag_soa(robot: Robot, origins, R, p, speed, d, zero):
+def _leg_drag_soa(robot: Robot, origins, R, p, speed, d, zero, v_body=None):
     """The links' drag summed over the legs, in B: force, moment about B's origin and
     ``Σ m ⊗ f`` (3 × 3), lists of ``(*batch)`` arrays, for the flow direction ``d`` in B.
 
     Cylinders in cross-flow at the link mid-points: segment s, mid-point m, flow speed
     v(z_G(m)): v⊥ = v (d − (d·s) s / |s|²), |v⊥| = v √(|s|² − (d·s)²) / |s|, so
-    f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²)."""
+    f = ½ ρ C_d D |s| |v⊥| v⊥ = ½ ρ C_d D v² √(|s|² − (d·s)²) (d − (d·s) s / |s|²).
+    ``v_body`` (``[x, y, z]`` in B, optional): the body's velocity; the flow is then
+    u = v d − v_body and f = ½ ρ C_d D √(|s|² |u|² − (u·s)²) (u − (u·s) s / |s|²)."""
     def cross(u, v):
         return [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
 
@@ -161,6 +167,7 @@ def _leg_drag_soa(robot: Robot, origins, R, p, speed, d, zero):
     # per-sample values meet the per-leg (6, *batch) arrays with an explicit leg axis
     R2, p2, sp = [R[2][j][None] for j in range(3)], p[2][None], jnp.asarray(speed)[None]
     dx, dy, dz = (c[None] for c in d)
+    vb = None if v_body is None else [c[None] for c in v_body]
     for k in range(4):
         s_ = [origins[k + 1][i] - origins[k][i] for i in range(3)]
         m_ = [0.5 * (origins[k + 1][i] + origins[k][i]) for i in range(3)]
@@ -172,8 +179,16 @@ def _leg_drag_soa(robot: Robot, origins, R, p, speed, d, zero):
         v_leg = _profile_speed(robot, sp, z_g)
         # only the drag factor (log, exp, sqrt) is kept; the force terms are cheaper recomputed in
         # the sums that use them than stored
-        c_leg = keep(c0 * v_leg * v_leg * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24))
-        f_ = [c_leg * (dx - kk * s_[0]), c_leg * (dy - kk * s_[1]), c_leg * (dz - kk * s_[2])]
+        if v_body is None:
+            c_leg = keep(c0 * v_leg * v_leg * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24))
+            f_ = [c_leg * (dx - kk * s_[0]), c_leg * (dy - kk * s_[1]), c_leg * (dz - kk * s_[2])]
+        else:
+            u = [v_leg * dx - vb[0], v_leg * dy - vb[1], v_leg * dz - vb[2]]
+            us = u[0] * s_[0] + u[1] * s_[1] + u[2] * s_[2]
+            uu = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+            c_leg = keep(c0 * jnp.sqrt(jnp.maximum(ss * uu - us * us, 0.0) + 1e-24))
+            ku = us * (1.0 / ss)
+            f_ = [c_leg * (u[i] - ku * s_[i]) for i in range(3)]
         mf = cross(m_, f_)
         f_b = [f_b[i] + _legsum(f_[i]) for i in range(3)]
         m_b = [m_b[i] + _legsum(mf[i]) for i in range(3)]
@@ -181,7 +196,7 @@ def _leg_drag_soa(robot: Robot, origins, R, p, speed, d, zero):
     return keep((f_b, m_b, x_b))
 
 
-def loads_soa(robot: Robot, origins, coms, R, p, speed, direction) -> Loads:
+def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, velocity=None) -> Loads:
     """The load model in structure-of-arrays form, evaluated in the body frame B.
 
     ``origins`` (5) and ``coms`` (4): lists of ``[x, y, z]`` of ``(6, *batch)`` arrays in B, as from
@@ -189,6 +204,13 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction) -> Loads:
     and ``p`` its position as a list of 3, of ``(*batch)`` arrays; ``speed``, ``direction``
     ``(*batch)``. Returns :class:`Loads` whose fields are lists of 3 ``(*batch)`` arrays (in G;
     ``tensor`` a 3 × 3 nested list).
+
+    ``velocity`` (optional) ``[vx, vy]`` of ``(*batch)``: the body's horizontal velocity in G.
+    The drag then acts on the water's velocity relative to the translating body at every point,
+    ``u = v(z) (cos ψ, sin ψ, 0) − v_body`` (the hull's projected area along ``û``, each link's
+    cross-flow part of ``u``): :mod:`crabgait_jax.model.hydro`'s replay model for a body that
+    translates, summed (tested to 1e-9); the body's rotation and the legs' motion relative to
+    it are left out.
 
     The mass- and volume-weighted sums of the link COMs are moved to G once, only the heights of
     the link mid-points are taken in G (for the profile), and the leg drag is summed in B and
@@ -225,13 +247,22 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction) -> Loads:
     # the flow direction in B: d = Rᵀ (cos ψ, sin ψ, 0)
     cd, sd = keep(sin_cos(direction)[::-1])
     dx, dy, dz = keep([R[0][i] * cd + R[1][i] * sd for i in range(3)])
-    # hull drag ½ ρ C_d A |v| v: projected box area along the flow, at the centre of pressure
+    # hull drag ½ ρ C_d A |u| u: projected box area along the flow, at the centre of pressure
     v_hull = _profile_speed(robot, speed, cop[2])
-    area = _hull_area(robot, dx, dy, dz)
-    c_hull = 0.5 * rho * robot.body_cd * area * jnp.sqrt(v_hull * v_hull + 1e-24) * v_hull
-    f_body = [c_hull * cd, c_hull * sd, zero]
+    if velocity is None:  # u = v_hull (cos ψ, sin ψ, 0)
+        area = _hull_area(robot, dx, dy, dz)
+        c_hull = 0.5 * rho * robot.body_cd * area * jnp.sqrt(v_hull * v_hull + 1e-24) * v_hull
+        f_body = [c_hull * cd, c_hull * sd, zero]
+        v_body = None
+    else:  # u = v_hull (cos ψ, sin ψ, 0) − v_body, the area along û
+        ux, uy = v_hull * cd - velocity[0], v_hull * sd - velocity[1]
+        u_norm = jnp.sqrt(ux * ux + uy * uy + 1e-24)
+        area = _hull_area(robot, *[(R[0][i] * ux + R[1][i] * uy) / u_norm for i in range(3)])
+        c_hull = 0.5 * rho * robot.body_cd * area * u_norm
+        f_body = [c_hull * ux, c_hull * uy, zero]
+        v_body = keep([R[0][i] * velocity[0] + R[1][i] * velocity[1] for i in range(3)])  # in B
     # leg drag: cylinders in cross-flow at the link mid-points, summed in B and rotated once
-    f_b, m_b, x_b = _leg_drag_soa(robot, origins, R, p, speed, (dx, dy, dz), zero)
+    f_b, m_b, x_b = _leg_drag_soa(robot, origins, R, p, speed, (dx, dy, dz), zero, v_body)
     f_leg = rot(f_b)
     m_leg = [a + b for a, b in zip(rot(m_b), cross(p, f_leg))]  # about G's origin
     force = [f_grav[i] + f_buoy[i] + f_body[i] + f_leg[i] for i in range(3)]

@@ -145,7 +145,8 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
     """A float32 sweep gives the float64 verdicts: on a varied random sample (postures, turns,
     currents, crouched bodies where the complete IK's limit search runs) the margins agree to
     2e-6 m (measured: ≈ 3e-7 m), the contact verdict's friction ratio to 1e-3 relative
-    (measured 9e-5) and its torque ratio to 1e-3 up to 1.2 times the limits, and reachability, limits and feasibility are the same set for set, except where
+    (measured 9e-5) and its torque ratio to 1e-3 wherever the stiffness forces hold the load, and
+    reachability, limits and feasibility are the same set for set, except where
     float64 puts a margin within 1e-5 m of its threshold or a ratio within 1e-3 of its limit."""
     from crabgait_jax.engine.params import to_model
     from crabgait_jax.engine.pipeline import cycle_metrics_batch
@@ -172,10 +173,12 @@ def test_float32_kernel_agrees_with_float64(robot, robot32):
     fin = np.isfinite(mu_a)
     assert fin.mean() > 0.5
     np.testing.assert_allclose(mu_b[fin], mu_a[fin], rtol=1e-3)
-    # torques: 1e-3 up to 1.2 times the limits; beyond (legs near a singular pose, where
-    # τ = Jᵀ K G δ cancels) 5e-2 (measured up to 2.4e-2, at 1.3-1.9 times)
+    # torques: 1e-3 wherever the stiffness forces hold the load (measured 1.3e-6); where they
+    # cannot (friction inf: infeasible whatever the torques; a foot is unloaded at a threshold
+    # float32 crosses at other samples) 1e-1 (measured up to 4.5e-2)
     ta, tb = np.asarray(a["torque_ratio_max"])[both], np.asarray(b["torque_ratio_max"], np.float64)[both]
-    for sel, tol in ((ta <= 1.2, 1e-3), (ta > 1.2, 5e-2)):
+    assert fin.sum() > 100 and (~fin).sum() > 5
+    for sel, tol in ((fin, 1e-3), (~fin, 1e-1)):
         np.testing.assert_allclose(tb[sel], ta[sel], rtol=tol)
     near = np.zeros(256, bool)
     for k in ("ssm_min", "ssm_fluid_min"):
@@ -302,3 +305,59 @@ def test_contact_verdict_and_the_margins_alone(robot):
             np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
     with pytest.raises(ValueError, match="verdict = 'tipping'"):
         cycle_metrics_batch(robot, s, gp, cur, 2, verdict="tipping")
+
+
+def test_the_contact_verdict_takes_the_flow_past_the_walking_body(robot):
+    """The contact verdict's loads take the drag on the water's velocity relative to the walking
+    body, the margins the robot at rest in the current. 3c at 0.6 m strides, 1.0 m/s head-on,
+    float64, 4 samples per phase: the kernel's body velocity along the cycle is the central
+    difference of its positions (hand-derived from the body progress β(u) = β₀ + f (1 − cos πu) / 2
+    of each phase, one cycle back and on at the cycle's ends: its mean is the stride over the
+    cycle's time, and inside a phase it is within h² max|β‴| / 6 of the derivative); the
+    per-sample path (``sample_margins`` given that velocity) gives
+    the kernel's friction and torque maxima (1e-9); walking into the current needs more friction
+    than standing in it (its drag grows with the relative flow), walking with it less; and the
+    margins are those of the robot at rest."""
+    from crabgait_jax.engine.pipeline import cycle_metrics, motion_direction, sample_margins
+    from crabgait_jax.gait.trajectory import cycle_kinematics, cycle_tables
+    from crabgait_jax.loads import current
+    from crabgait_jax.trajectory import gait_params, gait_trajectory
+
+    s, n = get_schedule("3c"), 4
+    gp = gait_params(stride=(0.6, 0.0), period=2.0)
+    T = float(gp.period)
+    v = np.asarray(cycle_kinematics(robot, s, gp, n)["body_velocity"])
+    tabs = cycle_tables(s, n)
+    frac = np.asarray(s.body_fraction)[tabs.phase]
+    start = np.concatenate([[0.0], np.cumsum(s.body_fraction)[:-1]])[tabs.phase]
+    beta = start + frac * (1 - np.cos(np.pi * tabs.u)) / 2
+    ahead, back = np.r_[beta[1:], beta[0] + 1], np.r_[beta[-1] - 1, beta[:-1]]
+    h = T / n
+    np.testing.assert_allclose(v[:, 0], 0.6 * (ahead - back) / (2 * h), atol=1e-12)
+    np.testing.assert_allclose(v[:, 1], 0.0, atol=1e-12)
+    assert v[:, 0].mean() == pytest.approx(0.6 / (s.num_phases * T), rel=1e-9)
+    inside = tabs.u > 0  # the derivative d(β · stride)/dt, and the difference's error bound
+    exact = 0.6 * frac * 0.5 * np.pi * np.sin(np.pi * tabs.u) / T
+    bound = h ** 2 / 6 * 0.6 * frac * 0.5 * (np.pi / T) ** 3
+    assert np.all(np.abs(v[inside, 0] - exact[inside]) <= bound[inside])
+
+    @jax.jit
+    def per_sample(gp, cur, walking):
+        tr = gait_trajectory(robot, s, gp, n)
+        K = tr.t.shape[0]
+        c = jax.tree.map(lambda x: jnp.broadcast_to(x, (K,)), cur)
+        d = motion_direction(gp, tr.body_pose[:, 5])
+        vel = cycle_kinematics(robot, s, gp, n)["body_velocity"] * walking
+        return sample_margins(robot, tr.q, tr.body_pose, tr.feet_ground, tr.contact, c, d, True, body_velocity=vel)
+
+    head_on, behind = current(1.0, np.pi), current(1.0, 0.0)
+    k = cycle_metrics(robot, s, gp, head_on, n)
+    walk, rest = per_sample(gp, head_on, 1.0), per_sample(gp, head_on, 0.0)
+    assert float(k["mu_required_max"]) == pytest.approx(float(np.max(walk["mu_required"])), rel=1e-9)
+    assert float(k["torque_ratio_max"]) == pytest.approx(float(np.max(walk["torque_ratio"])), rel=1e-9)
+    assert float(k["ssm_fluid_min"]) == pytest.approx(float(np.min(rest["ssm_fluid"])), abs=1e-12)
+    assert np.all(walk["mu_required"] >= rest["mu_required"] - 1e-12)
+    assert float(np.max(walk["mu_required"])) > float(np.max(rest["mu_required"])) + 0.05
+    assert np.all(np.asarray(walk["ssm_fluid"]) == np.asarray(rest["ssm_fluid"]))
+    with_it, still = per_sample(gp, behind, 1.0), per_sample(gp, behind, 0.0)
+    assert float(np.max(with_it["mu_required"])) < float(np.max(still["mu_required"]))

@@ -131,7 +131,7 @@ def test_friction_and_torque_together_in_a_run(robot):
     mu = float(robot.friction)
     weak = dataclasses.replace(robot, torque_limits=robot.torque_limits * 0.3)
     runs = {}
-    for name, rb, speed in (("ok", robot, 1.0), ("slides", robot, 1.4), ("weak", weak, 1.0)):
+    for name, rb, speed in (("ok", robot, 0.9), ("slides", robot, 1.4), ("weak", weak, 0.9)):
         runs[name] = simulate_run(rb, [Segment("walk", p, "3c")], N, cur=current(speed, math.pi)).arrays
     for name in ("ok", "slides"):
         a = runs[name]

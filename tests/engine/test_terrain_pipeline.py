@@ -18,9 +18,18 @@ DIRS = np.radians([0.0, 120.0, 0.0, 90.0, 180.0, 45.0, 270.0, 200.0])
 
 
 @pytest.fixture(scope="module")
-def metrics(robot):
-    """3c at its defaults on each slope, still water, the body following the ground: the plane
-    program (float64, 4 samples per phase) for two frictions, and the flat program."""
+def still(robot):
+    """CR200 without drag: the walking body meets no flow in still water (the contact verdict
+    takes the water's velocity relative to the walking body), so its net load is vertical."""
+    zero = jnp.zeros((), robot.body_cd.dtype)
+    return dataclasses.replace(robot, body_cd=zero, leg_cd=zero)
+
+
+@pytest.fixture(scope="module")
+def metrics(still):
+    """3c at its defaults on each slope, still water and no drag, the body following the ground:
+    the plane program (float64, 4 samples per phase) for two frictions, and the flat program."""
+    robot = still
     from crabgait_jax.engine.params import PARAMS, terrain_of, to_model
     from crabgait_jax.engine.pipeline import cycle_metrics_batch
 
@@ -36,7 +45,7 @@ def metrics(robot):
 
 
 def test_slope_needs_tan_theta_and_the_verdict_follows(metrics):
-    """In still water the net load is vertical: the feet need μ ≥ tan θ (equal: the stiffness
+    """In still water without drag the net load is vertical: the feet need μ ≥ tan θ (equal: the stiffness
     forces' normal and the sliding limit's tangential parts carry it); with μ = 0.3 < tan 20° the
     stance feasible on flat ground and on 10° is infeasible at 20° and beyond, and with 0.6 it
     stays feasible to 30° (tan 30° = 0.577) with the body following the ground."""
@@ -57,7 +66,7 @@ def test_plane_program_on_level_ground_is_the_flat_program(metrics):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=k)
 
 
-def test_samples_on_a_slope_need_tan_theta_and_match_the_kernel(robot, metrics):
+def test_samples_on_a_slope_need_tan_theta_and_match_the_kernel(still, metrics):
     """Every sample of a planned cycle on a 20° slope rising downhill (the per-sample path: the
     trajectory, the IK and ``sample_margins`` on the ground) needs μ ≥ tan 20°, and the cycle's
     maxima and minima are the batch kernel's for that set."""
@@ -71,6 +80,7 @@ def test_samples_on_a_slope_need_tan_theta_and_match_the_kernel(robot, metrics):
     gp, cur = to_model(flat, jnp.float64)
     ground = terrain_of(flat, gp.stride, dtype=jnp.float64)
     s = get_schedule("3c")
+    robot = still
 
     @jax.jit
     def per_sample(gp, cur, ground):

@@ -111,6 +111,37 @@ def test_wrenches_at_rest_sum_to_the_static_load(robot, rpy, speed, direction, s
     assert np.abs(moment.sum(0) - np.asarray(ref.moment)).max() < 1e-8 * scale
 
 
+def _summed(robot, w):
+    """The per-body wrenches ``w`` plus gravity: force and moment about G's origin."""
+    masses = np.r_[float(robot.body_mass), np.asarray(robot.link_mass).ravel()]
+    f = np.asarray(w.force) - masses[:, None] * np.array([0, 0, float(robot.gravity)])
+    return f.sum(0), (np.cross(np.asarray(w.point), f) + np.asarray(w.torque)).sum(0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(-0.4, 0.4), min_size=3, max_size=3), st.floats(0.0, 2.0),
+       st.floats(-math.pi, math.pi), st.floats(0.0, 0.6), st.floats(-math.pi, math.pi),
+       st.integers(0, 2**31 - 1))
+def test_the_walking_load_is_the_replays_on_a_moving_body(robot, rpy, speed, direction, v, heading, seed):
+    """``net_load(..., body_velocity)``, the contact verdict's loads, against the replay's model
+    of a body moving through the water (per-body drag on the relative velocity, w = 0, q̇ = 0):
+    the same force and moment to 1e-9 of the load, under CR200's 1/7 profile and a uniform
+    current, at any attitude, joint angles, current and body velocity up to 0.6 m/s."""
+    rng = np.random.default_rng(seed)
+    q = jnp.asarray(rng.uniform(np.asarray(robot.q_min), np.asarray(robot.q_max)))
+    pose = jnp.asarray([*rng.normal(0, 0.5, 2), 0.3 + rng.uniform(0, 0.6), *rpy])
+    cur = current(speed, direction)
+    R = rpy_matrix(pose[3], pose[4], pose[5])
+    vel = np.array([v * math.cos(heading), v * math.sin(heading)])
+    for rb in (dataclasses.replace(robot, current_exponent=jnp.zeros(())), robot):
+        w = body_wrenches(rb, R, pose[:3], q, jnp.asarray([*vel, 0.0]), jnp.zeros(3), jnp.zeros((6, 4)), cur)
+        f, m = _summed(rb, w)
+        ref = net_load(rb, q, pose, cur, jnp.asarray(vel))
+        scale = 1.0 + float(jnp.max(jnp.abs(ref.force)))
+        assert np.abs(f - np.asarray(ref.force)).max() < 1e-9 * scale
+        assert np.abs(m - np.asarray(ref.moment)).max() < 2e-9 * scale
+
+
 def test_drag_is_on_the_velocity_relative_to_the_water(robot):
     """Galilean check (uniform current, no profile): a robot moving at u through still water
     meets the drag of a robot at rest in a current of −u; buoyancy does not depend on motion."""

@@ -353,19 +353,8 @@ def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int,
     c, s = keep(list(sin_cos(wyaw)[::-1]))
     extra = {}
     follow = attitude == "follow" and terrain is not None
-    if follow:  # the tilt of the feet's ground, per sample
-        gx, gy = support_gradient(at_sets(terrain, (1, B, 1)), fg[0], fg[1], axis=0)
-        roll_t, pitch_t = tilt(gx, gy, wyaw + params.posture[:, 2, None])
-        posture = jnp.broadcast_to(params.posture[:, None, :], wyaw.shape + (6,))
-        posture = posture.at[..., 0].add(roll_t).at[..., 1].add(pitch_t)
-        Rp, pp = keep(posture_transform(posture, params.centre[:, None, :]))  # (B, K, 3, 3), (B, K, 3)
-        extra["roll_pitch"] = (posture[..., 0], posture[..., 1])
-        col = lambda v: v  # noqa: E731  already (B, K)
-        Rp, pp = jnp.moveaxis(Rp, 1, -1), jnp.moveaxis(pp, 1, -1)  # (B, 3, 3, K), (B, 3, K)
-    else:
-        # (B, 3, 3), (B, 3): constant over the cycle
-        Rp, pp = keep(posture_transform(params.posture, params.centre))
-        col = lambda v: v[:, None]  # noqa: E731  (B,) -> (B, 1)
+    Rp, pp = _posture_along(params, terrain, fg, wyaw, follow, extra)
+    col = (lambda v: v) if follow else (lambda v: v[:, None])  # noqa: E731  per sample, or (B,) -> (B, 1)
     R = [[c * col(Rp[:, 0, j]) - s * col(Rp[:, 1, j]) for j in range(3)],
          [s * col(Rp[:, 0, j]) + c * col(Rp[:, 1, j]) for j in range(3)],
          [jnp.broadcast_to(col(Rp[:, 2, j]), wyaw.shape) for j in range(3)]]  # Rz(ψw) · R_posture
@@ -381,6 +370,23 @@ def cycle_kinematics_soa(robot: Robot, schedule, params: GaitParams, n: int,
     fb = [d[0] * R[0][i][None] + d[1] * R[1][i][None] + d[2] * R[2][i][None]
           for i in range(3)]  # Rᵀ (f − p)
     return dict(feet_body=fb, feet_ground=fg, R=R, p=p, yaw=wyaw, feet=post, **extra)
+
+
+def _posture_along(params: GaitParams, terrain, fg, wyaw, follow: bool, extra: dict):
+    """The posture transform's rotation ``Rp`` and offset ``pp`` along the cycle: ``(B, 3, 3)`` and
+    ``(B, 3)``, constant, or with ``follow`` per sample, ``(B, 3, 3, K)`` and ``(B, 3, K)`` — the
+    posture's roll and pitch plus the tilt of the ground under the feet ``fg`` (``[x, y]`` of
+    ``(6, B, K)``), those then in ``extra["roll_pitch"]``."""
+    if not follow:
+        return keep(posture_transform(params.posture, params.centre))
+    B = params.period.shape[0]
+    gx, gy = support_gradient(at_sets(terrain, (1, B, 1)), fg[0], fg[1], axis=0)
+    roll_t, pitch_t = tilt(gx, gy, wyaw + params.posture[:, 2, None])
+    posture = jnp.broadcast_to(params.posture[:, None, :], wyaw.shape + (6,))
+    posture = posture.at[..., 0].add(roll_t).at[..., 1].add(pitch_t)
+    Rp, pp = keep(posture_transform(posture, params.centre[:, None, :]))  # (B, K, 3, 3), (B, K, 3)
+    extra["roll_pitch"] = (posture[..., 0], posture[..., 1])
+    return jnp.moveaxis(Rp, 1, -1), jnp.moveaxis(pp, 1, -1)
 
 
 def _body_velocity(params: GaitParams, tabs, n: int, walk_xy, walk_yaw, pp_xy, follow: bool):

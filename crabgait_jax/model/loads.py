@@ -196,6 +196,23 @@ def _leg_drag_soa(robot: Robot, origins, R, p, speed, d, zero, v_body=None):
     return keep((f_b, m_b, x_b))
 
 
+def _hull_drag_soa(robot: Robot, R, v_hull, flow, d, velocity=None):
+    """The hull's drag ``½ ρ C_d A |u| u`` in G, ``[x, y, z]`` of ``(*batch)``, the box's area
+    projected along the flow: ``u = v_hull (cos ψ, sin ψ, 0)`` (``flow`` = cos ψ, sin ψ; ``d``
+    its direction in B), less the body's ``velocity [vx, vy]`` where given."""
+    cd, sd = flow
+    zero = jnp.zeros_like(v_hull)
+    if velocity is None:
+        c_hull = 0.5 * robot.water_density * robot.body_cd * _hull_area(robot, *d) \
+            * jnp.sqrt(v_hull * v_hull + 1e-24) * v_hull
+        return [c_hull * cd, c_hull * sd, zero]
+    ux, uy = v_hull * cd - velocity[0], v_hull * sd - velocity[1]
+    u_norm = jnp.sqrt(ux * ux + uy * uy + 1e-24)
+    area = _hull_area(robot, *[(R[0][i] * ux + R[1][i] * uy) / u_norm for i in range(3)])
+    c_hull = 0.5 * robot.water_density * robot.body_cd * area * u_norm
+    return [c_hull * ux, c_hull * uy, zero]
+
+
 def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, velocity=None) -> Loads:
     """The load model in structure-of-arrays form, evaluated in the body frame B.
 
@@ -247,20 +264,9 @@ def loads_soa(robot: Robot, origins, coms, R, p, speed, direction, velocity=None
     # the flow direction in B: d = Rᵀ (cos ψ, sin ψ, 0)
     cd, sd = keep(sin_cos(direction)[::-1])
     dx, dy, dz = keep([R[0][i] * cd + R[1][i] * sd for i in range(3)])
-    # hull drag ½ ρ C_d A |u| u: projected box area along the flow, at the centre of pressure
-    v_hull = _profile_speed(robot, speed, cop[2])
-    if velocity is None:  # u = v_hull (cos ψ, sin ψ, 0)
-        area = _hull_area(robot, dx, dy, dz)
-        c_hull = 0.5 * rho * robot.body_cd * area * jnp.sqrt(v_hull * v_hull + 1e-24) * v_hull
-        f_body = [c_hull * cd, c_hull * sd, zero]
-        v_body = None
-    else:  # u = v_hull (cos ψ, sin ψ, 0) − v_body, the area along û
-        ux, uy = v_hull * cd - velocity[0], v_hull * sd - velocity[1]
-        u_norm = jnp.sqrt(ux * ux + uy * uy + 1e-24)
-        area = _hull_area(robot, *[(R[0][i] * ux + R[1][i] * uy) / u_norm for i in range(3)])
-        c_hull = 0.5 * rho * robot.body_cd * area * u_norm
-        f_body = [c_hull * ux, c_hull * uy, zero]
-        v_body = keep([R[0][i] * velocity[0] + R[1][i] * velocity[1] for i in range(3)])  # in B
+    f_body = _hull_drag_soa(robot, R, _profile_speed(robot, speed, cop[2]), (cd, sd), (dx, dy, dz), velocity)
+    v_body = None if velocity is None else keep([R[0][i] * velocity[0] + R[1][i] * velocity[1]
+                                                 for i in range(3)])  # in B
     # leg drag: cylinders in cross-flow at the link mid-points, summed in B and rotated once
     f_b, m_b, x_b = _leg_drag_soa(robot, origins, R, p, speed, (dx, dy, dz), zero, v_body)
     f_leg = rot(f_b)

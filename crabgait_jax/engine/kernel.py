@@ -105,10 +105,7 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
     """
     import jax
 
-    from ..engine.params import terrain_of, to_model
-    from ..compile import policy
     from ..compile.options import loop_emitters
-    from ..engine.pipeline import cycle_metrics_batch
 
     shared = spec.shared_samples is not None
     # the IK search as a loop where the preset compiles with XLA CPU's loop emitters (the
@@ -127,26 +124,6 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
     dtype = np.dtype(spec.dtype)
     fn = _KERNELS.get(key)
     if fn is None:  # one compiled program per process for the same gait (or K) and settings
-        from ..gait.trajectory import ScheduleTables
-
-        def block(flat, tables):  # {name: (BLOCK,)} -> {metric: (BLOCK,)}
-            gp, cur = to_model(flat, dtype)
-            ground = terrain_of(flat, gp.stride, spec.heightmap, dtype) if on_ground else None
-            with policy.applied(ik_search_loop=search_loop):
-                m = cycle_metrics_batch(robot, schedule if tables is None else ScheduleTables(**tables), gp,
-                                        cur, spec.samples_per_phase, spec.temperature, verdict=spec.verdict,
-                                        terrain=ground, attitude=spec.attitude)
-            return {k: m[k] for k in metrics}
-
-        def kernel(flat, tables=None):  # {name: (CALL_SETS,)}; the shared program's tables as a
-            # dict (serializable) with a leading axis of CALL_BLOCKS: each sub-batch's own gait
-            split = {k: v.reshape(-1, BLOCK) for k, v in flat.items()}
-            if tables is None:
-                out = jax.lax.map(lambda f: block(f, None), split)
-            else:
-                out = jax.lax.map(lambda a: block(*a), (split, tables))
-            return {k: v.reshape(-1) for k, v in out.items()}
-
         from ..compile.kernel_store import exported_kernel
 
         example = ({k: jax.ShapeDtypeStruct((CALL_SETS,), dtype) for k in PARAMS},)
@@ -162,10 +139,46 @@ def make_kernel(robot, schedule, spec: KernelSpec, use_store: bool = True, metri
             desc.update(kind="sweep_kernel_shared", samples=K, tables="per_sub_batch")
         else:
             desc["schedule"] = dataclasses.asdict(schedule)
-        fn = exported_kernel(kernel, example, desc, use_store=use_store, compiler_options=compiler_options)
+        fn = exported_kernel(_program(robot, schedule, spec, metrics, search_loop), example, desc,
+                             use_store=use_store, compiler_options=compiler_options)
         if use_store:
             _KERNELS[key] = fn
     return _WithTables(fn, tabs) if shared else fn
+
+
+def _program(robot, schedule, spec: KernelSpec, metrics: tuple, search_loop: bool):
+    """The traced function of :func:`make_kernel`: ``kernel(flat, tables=None)``, inputs
+    ``{name: (CALL_SETS,)}`` (the shared program's ``tables`` a dict with a leading axis of
+    ``CALL_BLOCKS``: each sub-batch's own gait) → ``{metric: (CALL_SETS,)}``, as ``lax.map`` over
+    the sub-batches of :func:`crabgait_jax.engine.pipeline.cycle_metrics_batch`."""
+    import jax
+
+    from ..compile import policy
+    from ..engine.params import terrain_of, to_model
+    from ..engine.pipeline import cycle_metrics_batch
+    from ..gait.trajectory import ScheduleTables
+
+    dtype = np.dtype(spec.dtype)
+    on_ground = spec.terrain != "flat"
+
+    def block(flat, tables):  # {name: (BLOCK,)} -> {metric: (BLOCK,)}
+        gp, cur = to_model(flat, dtype)
+        ground = terrain_of(flat, gp.stride, spec.heightmap, dtype) if on_ground else None
+        with policy.applied(ik_search_loop=search_loop):
+            m = cycle_metrics_batch(robot, schedule if tables is None else ScheduleTables(**tables), gp,
+                                    cur, spec.samples_per_phase, spec.temperature, verdict=spec.verdict,
+                                    terrain=ground, attitude=spec.attitude)
+        return {k: m[k] for k in metrics}
+
+    def kernel(flat, tables=None):
+        split = {k: v.reshape(-1, BLOCK) for k, v in flat.items()}
+        if tables is None:
+            out = jax.lax.map(lambda f: block(f, None), split)
+        else:
+            out = jax.lax.map(lambda a: block(*a), (split, tables))
+        return {k: v.reshape(-1) for k, v in out.items()}
+
+    return kernel
 
 
 class _WithTables:

@@ -78,12 +78,8 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
     rows = _plan_picks(cfg, robot, picks, current, cycles, log)
     t_plan = time.perf_counter() - t0
     model = ReplayModel(robot, load_dynamics(cfg.robot), cfg.ground.heightmap)
-    dyn = []
     t1 = time.perf_counter()
-    for lo in range(0, len(rows), batch):
-        part = rows[lo:lo + batch]
-        dyn += replay(model, [r["plan"] for r in part], backend, settle_s=settle_s)
-        log(f"replayed {min(lo + batch, len(rows))} of {len(rows)} sets")
+    dyn = _replay_rows(model, rows, backend, batch, settle_s, log)
     t_replay = time.perf_counter() - t1
     sim_s = sum(settle_s + r["plan"].duration for r in rows)
     feas = np.array([bool(r["static"]["feasible"]) for r in rows])
@@ -129,17 +125,26 @@ def validate_sweep(sweep_dir, n: int, backend: str = "auto", current=None, cycle
         **margins,
         "slip_max": slip, "tipped": tipped, "upset": upset, "outcome": outcome, "diverged": diverged,
         **{f"run_{k}_max": np.array([r[f"run_{k}_max"] for r in rows]) for k in _RUN_CONTACT},
-        "target_lag_max": np.array([float(d["target_lag_max"]) for d in dyn]),
-        "joint_error_max": np.array([float(d["joint_error_max"]) for d in dyn]),
-        "body_error_max": np.array([float(d["body_error_max"]) for d in dyn]),
-        "attitude_error_max": np.array([float(d["attitude_error_max"]) for d in dyn]),
-        "roll_pitch_max": np.array([float(d["roll_pitch_max"]) for d in dyn]),
+        **{k: np.array([float(d[k]) for d in dyn]) for k in _REPLAY_ERRORS},
         "current_speed": np.array([r["values"]["current_speed"] for r in rows]),
         "current_direction": np.array([r["values"]["current_direction"] for r in rows]),
     }
     for a in cfg.axes:
         arrays[a.canonical] = np.array([r["values"][a.canonical] for r in rows])
     return summary, arrays
+
+
+# the replay's own figures of each set, kept in the validation arrays
+_REPLAY_ERRORS = ("target_lag_max", "joint_error_max", "body_error_max", "attitude_error_max", "roll_pitch_max")
+
+
+def _replay_rows(model, rows: list, backend: str, batch: int, settle_s: float, log) -> list:
+    """The replays of the planned ``rows`` in batches of ``batch`` worlds, logging progress."""
+    dyn = []
+    for lo in range(0, len(rows), batch):
+        dyn += replay(model, [r["plan"] for r in rows[lo:lo + batch]], backend, settle_s=settle_s)
+        log(f"replayed {min(lo + batch, len(rows))} of {len(rows)} sets")
+    return dyn
 
 
 def _plan_picks(cfg, robot, picks: list, current, cycles: int, log) -> list:

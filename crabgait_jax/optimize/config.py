@@ -95,11 +95,10 @@ _TOP = ("robot", "gait", "gaits", "motion", "objective", "margin", "margin_floor
 GRADIENTS = ("central_difference", "forward")
 
 
-def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig:
+def _gaits(c, raw: dict):
+    """``gait = "3c"`` or ``gaits = [...]`` and ``motion``, each gait checked to exist for it."""
     from ..gait.gaits import MOTIONS, get_schedule
 
-    c = Ctx(file)
-    c.table(raw, required=("bounds",), optional=_TOP)
     if ("gait" in raw) == ("gaits" in raw):
         c.sub("gaits").fail(MISSING, "give exactly one of gait = \"3c\" or gaits = [...]")
     gaits = [raw["gait"]] if "gait" in raw else raw["gaits"]
@@ -113,18 +112,13 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
             get_schedule(g, motion)
         except Exception as e:  # noqa: BLE001 - re-raised as a field error
             gc.fail(g, str(e).split(": ", 1)[-1].split(" = ", 1)[-1])
-    objective = c.sub("objective").string(raw.get("objective", "max_speed"), OBJECTIVES)
-    margin = c.sub("margin").string(raw.get("margin", "ssm_fluid"), MARGINS)
-    floor = c.sub("margin_floor").number(raw.get("margin_floor", 0.0))
-    req = c.sub("required_speed").number(raw.get("required_speed", 0.0), nonneg=True)
-    wraw = raw.get("weights", {"speed": 1.0, "margin": 1.0})
-    wc = c.sub("weights")
-    wc.table(wraw, optional=("speed", "margin"))
-    weights = (wc.sub("speed").number(wraw.get("speed", 1.0), nonneg=True),
-               wc.sub("margin").number(wraw.get("margin", 1.0), nonneg=True))
-    speed_scale = c.sub("speed_scale").number(raw.get("speed_scale", 0.1), positive=True)
-    bc = c.sub("bounds")
-    braw = bc.table(raw["bounds"], optional=list(raw["bounds"]))
+    return gaits, motion
+
+
+def _bounds(bc, raw_bounds):
+    """The ``[bounds]`` table: ``{canonical name: (lower, upper)}`` in SI units and the names as
+    the config gave them; each bound within its parameter's range, lower < upper."""
+    braw = bc.table(raw_bounds, optional=list(raw_bounds))
     if not braw:
         bc.fail(MISSING, "no parameter to tune: give at least one bounds entry")
     bounds, names = {}, {}
@@ -137,6 +131,24 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
         check_value(bc.sub(k), canon, lohi[1] * f)
         bounds[canon] = (lohi[0] * f, lohi[1] * f)
         names[canon] = k
+    return bounds, names
+
+
+def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig:
+    c = Ctx(file)
+    c.table(raw, required=("bounds",), optional=_TOP)
+    gaits, motion = _gaits(c, raw)
+    objective = c.sub("objective").string(raw.get("objective", "max_speed"), OBJECTIVES)
+    margin = c.sub("margin").string(raw.get("margin", "ssm_fluid"), MARGINS)
+    floor = c.sub("margin_floor").number(raw.get("margin_floor", 0.0))
+    req = c.sub("required_speed").number(raw.get("required_speed", 0.0), nonneg=True)
+    wraw = raw.get("weights", {"speed": 1.0, "margin": 1.0})
+    wc = c.sub("weights")
+    wc.table(wraw, optional=("speed", "margin"))
+    weights = (wc.sub("speed").number(wraw.get("speed", 1.0), nonneg=True),
+               wc.sub("margin").number(wraw.get("margin", 1.0), nonneg=True))
+    speed_scale = c.sub("speed_scale").number(raw.get("speed_scale", 0.1), positive=True)
+    bounds, names = _bounds(c.sub("bounds"), raw["bounds"])
     fixed = read_values(c.sub("fixed"), raw.get("fixed", {}))
     for k, v in raw.get("fixed", {}).items():
         if canonical_name(k)[0] in bounds:
@@ -155,9 +167,9 @@ def parse_optimize_config(raw: dict, file: str = "<optimize>") -> OptimizeConfig
     oraw = raw.get("optimizer", {})
     oc = c.sub("optimizer")
     oc.table(oraw, optional=("name", "learning_rate", "schedule"))
-    opt = oc.sub("name").string(oraw.get("name", "adam"), OPTIMIZERS)
-    lr = oc.sub("learning_rate").number(oraw.get("learning_rate", 0.05), positive=True)
-    sched = oc.sub("schedule").string(oraw.get("schedule", "cosine"), SCHEDULES)
+    opt, lr, sched = (oc.sub("name").string(oraw.get("name", "adam"), OPTIMIZERS),
+                      oc.sub("learning_rate").number(oraw.get("learning_rate", 0.05), positive=True),
+                      oc.sub("schedule").string(oraw.get("schedule", "cosine"), SCHEDULES))
     dtype = c.sub("dtype").string(raw.get("dtype", "float64"), ("float32", "float64"))
     gradient = c.sub("gradient").string(raw.get("gradient", "central_difference"), GRADIENTS)
     fd_step = c.sub("fd_step").number(raw.get("fd_step", 1e-3 if dtype == "float32" else 1e-5),

@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -111,6 +112,9 @@ def test_wrenches_at_rest_sum_to_the_static_load(robot, rpy, speed, direction, s
     assert np.abs(moment.sum(0) - np.asarray(ref.moment)).max() < 1e-8 * scale
 
 
+_wrenches, _net_load = jax.jit(body_wrenches), jax.jit(net_load)  # one compile for every example
+
+
 def _summed(robot, w):
     """The per-body wrenches ``w`` plus gravity: force and moment about G's origin."""
     masses = np.r_[float(robot.body_mass), np.asarray(robot.link_mass).ravel()]
@@ -134,9 +138,9 @@ def test_the_walking_load_is_the_replays_on_a_moving_body(robot, rpy, speed, dir
     R = rpy_matrix(pose[3], pose[4], pose[5])
     vel = np.array([v * math.cos(heading), v * math.sin(heading)])
     for rb in (dataclasses.replace(robot, current_exponent=jnp.zeros(())), robot):
-        w = body_wrenches(rb, R, pose[:3], q, jnp.asarray([*vel, 0.0]), jnp.zeros(3), jnp.zeros((6, 4)), cur)
+        w = _wrenches(rb, R, pose[:3], q, jnp.asarray([*vel, 0.0]), jnp.zeros(3), jnp.zeros((6, 4)), cur)
         f, m = _summed(rb, w)
-        ref = net_load(rb, q, pose, cur, jnp.asarray(vel))
+        ref = _net_load(rb, q, pose, cur, jnp.asarray(vel))
         scale = 1.0 + float(jnp.max(jnp.abs(ref.force)))
         assert np.abs(f - np.asarray(ref.force)).max() < 1e-9 * scale
         assert np.abs(m - np.asarray(ref.moment)).max() < 2e-9 * scale

@@ -81,7 +81,7 @@ def register(sub):
     w = sub.add_parser("sweep", parents=[_common()], help="run (or resume) a parameter sweep: margins, heatmaps, Pareto fronts")
     w.add_argument("config", help="sweep TOML, or a shipped name (default, smoke)")
     w.add_argument("--out", required=True, help="results folder (resumes what is there)")
-    w.add_argument("--overwrite", action="store_true", help="replace a sweep of another config in --out")
+    w.add_argument("--overwrite", action="store_true", help="replace a sweep of another config, or made by other code, in --out")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.add_argument("--slope", default=None, metavar="DEG,DIR_DEG",
                    help="every set on a plane rising at DEG toward DIR_DEG from its walking direction "

@@ -276,22 +276,31 @@ def _run_sweep(cfg, out_dir, overwrite, progress, log, stop_after_chunks, worker
 
 
 def _open_folder(cfg, out: Path, overwrite: bool, robot, schedules, h: str, store, prov: dict, nproc: int):
-    """Process 0's opening of the sweep folder: refuse one of another config (unless
-    ``overwrite``), clear what a killed run or an older layout left, open the store, write
+    """Process 0's opening of the sweep folder: refuse one of another config or computed by other
+    code (the package's source digest; unless ``overwrite``, which recomputes it), clear what a
+    killed run or an older layout left, open the store, write
     ``sweep.json``. Returns the shared program being readied beside the store's opening when every
     chunk is to compute (a ``Future``), else ``None``."""
     from ..io.provenance import to_json
 
+    from ..compile.kernel_store import source_digest
+
     prepared = None
     out.mkdir(parents=True, exist_ok=True)
     meta_path = out / "sweep.json"
+    source = source_digest()[:20]  # the code the results come from
     fresh = False
     if meta_path.exists():
         try:
-            old = json.loads(meta_path.read_text()).get("hash")
-        except (OSError, ValueError):
-            old = None
-        if old != h:
+            meta = json.loads(meta_path.read_text())
+            old, old_source = meta.get("hash"), meta.get("source")
+        except (OSError, ValueError, AttributeError):
+            old = old_source = None
+        if old != h or old_source != source:
+            if not overwrite and old == h:
+                raise ConfigError(f"{out}: holds this sweep computed by other code (source digest "
+                                  f"{old_source or 'not recorded'}, this one {source}); use --overwrite to "
+                                  f"recompute it, or another --out")
             if not overwrite:
                 per = dataclasses.replace(cfg, kernel="per_gait")
                 if cfg.program == "shared" and old == config_hash(per, robot.fingerprint(), schedules):
@@ -315,7 +324,8 @@ def _open_folder(cfg, out: Path, overwrite: bool, robot, schedules, h: str, stor
     store.open({"config": to_json(cfg.canonical()), "file": cfg.file, **{
         k: to_json(v) if not isinstance(v, str) else v for k, v in prov.items() if k != "config"}},
         fresh=fresh)
-    _atomic.write_text(meta_path, to_json({"hash": h, "config": cfg.canonical(), "file": cfg.file}))
+    _atomic.write_text(meta_path, to_json({"hash": h, "source": source, "config": cfg.canonical(),
+                                           "file": cfg.file}))
     return prepared
 
 

@@ -235,6 +235,18 @@ def test_resume_skips_finished_chunks_and_refuses_other_config(tmp_path):
         run_sweep(other, tmp_path / "s", progress=False)
     again = run_sweep(other, tmp_path / "s", overwrite=True, progress=False)
     assert again["computed_chunks"] == again["chunks"]
+    # the same config computed by other code (the package's source digest in sweep.json): never
+    # resumed — refused, and recomputed with overwrite
+    meta = tmp_path / "s" / "sweep.json"
+    m = json.loads(meta.read_text())
+    meta.write_text(json.dumps({**m, "source": "0" * 20}))
+    with pytest.raises(ConfigError, match="other code"):
+        run_sweep(other, tmp_path / "s", progress=False)
+    redone = run_sweep(other, tmp_path / "s", overwrite=True, progress=False)
+    assert redone["computed_chunks"] == redone["chunks"]
+    assert json.loads(meta.read_text())["source"] == m["source"]
+    resumed = run_sweep(other, tmp_path / "s", progress=False)  # the same code: resumed, nothing to compute
+    assert resumed["computed_chunks"] == 0
 
 
 def _env(tmp_path, **extra):

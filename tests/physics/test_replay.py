@@ -124,13 +124,14 @@ def _summed(robot, w):
 
 @settings(max_examples=25, deadline=None)
 @given(st.lists(st.floats(-0.4, 0.4), min_size=3, max_size=3), st.floats(0.0, 2.0),
-       st.floats(-math.pi, math.pi), st.floats(0.0, 0.6), st.floats(-math.pi, math.pi),
+       st.floats(-math.pi, math.pi), st.floats(0.0, 2.0), st.floats(-math.pi, math.pi),
        st.integers(0, 2**31 - 1))
 def test_the_walking_load_is_the_replays_on_a_moving_body(robot, rpy, speed, direction, v, heading, seed):
     """``net_load(..., body_velocity)``, the contact verdict's loads, against the replay's model
     of a body moving through the water (per-body drag on the relative velocity, w = 0, q̇ = 0):
     the same force and moment to 1e-9 of the load, under CR200's 1/7 profile and a uniform
-    current, at any attitude, joint angles, current and body velocity up to 0.6 m/s."""
+    current, at any attitude, joint angles, current and body velocity up to 2 m/s (the fastest
+    gaits' peak)."""
     rng = np.random.default_rng(seed)
     q = jnp.asarray(rng.uniform(np.asarray(robot.q_min), np.asarray(robot.q_max)))
     pose = jnp.asarray([*rng.normal(0, 0.5, 2), 0.3 + rng.uniform(0, 0.6), *rpy])

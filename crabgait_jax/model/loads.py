@@ -174,12 +174,12 @@ def _leg_drag_soa(robot: Robot, origins, R, p, speed, d, zero, v_body=None):
         z_g = R2[0] * m_[0] + R2[1] * m_[1] + R2[2] * m_[2] + p2
         # |s|² is the link's a² + d² (its DH row): a per-leg constant, so d·s / |s|² is a product
         ss = col(robot.dh_a[:, k] ** 2 + robot.dh_d[:, k] ** 2 + 1e-24)
-        ds = dx * s_[0] + dy * s_[1] + dz * s_[2]
-        kk = ds * (1.0 / ss)
         v_leg = _profile_speed(robot, sp, z_g)
         # only the drag factor (log, exp, sqrt) is kept; the force terms are cheaper recomputed in
         # the sums that use them than stored
         if v_body is None:
+            ds = dx * s_[0] + dy * s_[1] + dz * s_[2]
+            kk = ds * (1.0 / ss)
             c_leg = keep(c0 * v_leg * v_leg * jnp.sqrt(jnp.maximum(ss - ds * ds, 0.0) + 1e-24))
             f_ = [c_leg * (dx - kk * s_[0]), c_leg * (dy - kk * s_[1]), c_leg * (dz - kk * s_[2])]
         else:

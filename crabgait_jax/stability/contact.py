@@ -19,7 +19,7 @@ How :func:`required_friction` solves it: for a fixed ``μ``, whether the feet ho
 second-order cone programme (``max s : μ f_n,i − |f_t,i| ≥ s`` over the balancing distributions
 ``f = f_0 + P y``, ``P`` the projector onto those that change no net force or moment), solved by
 a log-barrier path with damped Newton steps; its optimum ``s(μ)`` is continuous and increasing,
-and regula falsi (Illinois) finds its root between 0 and the ratio of a distribution that stands
+and regula falsi (Illinois) brackets its root between 0 and the ratio of a distribution that stands
 (found first by the same path on ``max min_i f_n,i``: where that is not positive, it tips). On a
 level support (``level=True``: normals +z, the standing feet on one plane) the normal forces
 alone carry ``F_z, M_x, M_y`` and the tangential ones ``F_x, F_y, M_z``, so with ``f_t = μ h``
@@ -243,7 +243,8 @@ def _required_core(feet, contact, force, moment, normals):
     """:func:`required_friction` of one support state, any heights and normals: the least ``μ``
     whose cone programme ``max s : μ f_n,i − |f_t,i| ≥ s`` (over balancing ``f``) has ``s ≥ 0``,
     by regula falsi (Illinois) on that ``s(μ)`` — continuous and increasing — between 0 and the
-    ratio of a distribution that stands, each ``s(μ)`` by a barrier path."""
+    ratio of a distribution that stands, each ``s(μ)`` by a barrier path; the answer is the
+    secant's root in the last bracket."""
     dt = feet.dtype
     P, parts, capped, x, stands, _ = _support_programme(feet, contact, force, moment, normals)
     fn, ft = parts(x)
@@ -264,7 +265,7 @@ def _required_core(feet, contact, force, moment, normals):
     lo, s_lo = jnp.zeros((), dt), -jnp.max(jnp.where(contact, tang, 0.0)) - 1e-12
 
     def falsi(_, carry):
-        lo, hi, s_lo, s_hi, side, bisect, x = carry
+        lo, hi, s_lo, s_hi, side, bisect, x, ends = carry
         mu = jnp.clip((lo * s_hi - hi * s_lo) / (s_hi - s_lo), lo + 1e-3 * (hi - lo), hi - 1e-3 * (hi - lo))
         mu = jnp.where(bisect, 0.5 * (lo + hi), mu)
         s_mu, x_mu = s_of(mu, x)
@@ -275,12 +276,17 @@ def _required_core(feet, contact, force, moment, normals):
         new_lo, new_hi = jnp.where(up, lo, mu), jnp.where(up, mu, hi)
         # a step that did not halve the bracket is followed by a bisection
         bisect = (new_hi - new_lo) > 0.5 * (hi - lo)
+        ends = jnp.where(up, jnp.stack([ends[0], s_mu]), jnp.stack([s_mu, ends[1]]))
         return (new_lo, new_hi, s_lo, s_hi, jnp.where(up, 1, -1).astype(jnp.int32), bisect,
-                jnp.where(up, x_mu, x))
+                jnp.where(up, x_mu, x), ends)
 
-    carry = (lo, hi, s_lo, s_hi, jnp.zeros((), jnp.int32), jnp.zeros((), bool), x)
-    _, hi, *_ = jax.lax.fori_loop(0, _FALSI, falsi, carry)
-    return jnp.where(stands, hi, jnp.inf)
+    # ``ends``: s at the bracket's ends as evaluated (the Illinois halving leaves them alone)
+    carry = (lo, hi, s_lo, s_hi, jnp.zeros((), jnp.int32), jnp.zeros((), bool), x, jnp.stack([s_lo, s_hi]))
+    lo, hi, *_, (e_lo, e_hi) = jax.lax.fori_loop(0, _FALSI, falsi, carry)
+    # the root of the secant through the last bracket: where the falsi stalls on the barrier's
+    # rounding (a bracket of 3e-4 relative seen in float64), the upper end alone is that far off
+    mu = jnp.clip(hi - e_hi * (hi - lo) / jnp.maximum(e_hi - e_lo, jnp.finfo(dt).tiny), lo, hi)
+    return jnp.where(stands, mu, jnp.inf)
 
 
 def friction_from_wrench(feet, contact, force, moment, normals=None, level: bool = False):

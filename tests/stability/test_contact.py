@@ -157,9 +157,28 @@ def test_required_friction_about_tilted_normals_equals_linear_programme():
     np.testing.assert_allclose(mu[stands], np.tan(th), rtol=1e-4)
 
 
+def test_required_friction_does_not_depend_on_the_batch():
+    """Each support state's answer computed in a batch of 24 and alone (a program compiled for one)
+    agree to 1e-6 relative: the barrier's rounding differs between the two programs, and the
+    falsi's last bracket may stay 3e-4 wide in one of them (seen on these tilted supports at -O0:
+    the bracket's upper end alone was 2.7e-4 high, failing the linear programme's bound); its
+    secant root does not move."""
+    feet, contact, F, M = _random_supports(BATCH, 2, 0.15)
+    rng = np.random.default_rng(4)
+    tilt = np.radians(rng.uniform(0.0, 25.0, (BATCH, 6)))
+    az = rng.uniform(-np.pi, np.pi, (BATCH, 6))
+    normals = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
+    args = (feet, contact, F, M, normals)
+    mixed = np.asarray(_general_normals(*(jnp.asarray(v) for v in args)))[:len(feet)]
+    seabed = np.flatnonzero(mixed <= 2.0)
+    assert len(seabed) >= 5
+    alone = [np.asarray(_general_normals(*(jnp.asarray(v[i:i + 1]) for v in args)))[0] for i in seabed]
+    np.testing.assert_allclose(mixed[seabed], alone, rtol=1e-6)
+
+
 def test_level_path_equals_general_path():
     """The one-programme level path and the general path agree to 3e-4 on level supports (the
-    general one returns the feasible end of its bracket: never below)."""
+    general one, the secant's root in its last bracket, is never below by more than 1e-5)."""
     sup = _random_supports(BATCH, 2, 0.0)
     a, b = _solve(_level, *sup), _solve(_general, *sup)
     assert np.array_equal(np.isinf(a), np.isinf(b)) and np.isfinite(b).sum() >= 5

@@ -121,16 +121,23 @@ def test_required_friction_equals_linear_programme(heights):
         np.c_[got[fin], ref[fin]]
 
 
-def test_required_friction_about_tilted_normals_equals_linear_programme():
-    """Each foot's own ground normal (up to 25° off +z, random directions: uneven ground) on the
-    random supports: within the pyramids' bounds (1e-4 relative) wherever the friction needed is
-    one a seabed offers (μ ≤ 2), inf where the programme tips; and every foot on one tilted plane
-    in still water needs tan(tilt)."""
+def _tilted_supports():
+    """The random supports of 3-6 feet at uneven heights, each foot on its own ground normal (up to
+    25° off +z, random directions): ``(feet, contact, F, M, normals)``."""
     feet, contact, F, M = _random_supports(BATCH, 2, 0.15)
     rng = np.random.default_rng(4)
     tilt = np.radians(rng.uniform(0.0, 25.0, (BATCH, 6)))
     az = rng.uniform(-np.pi, np.pi, (BATCH, 6))
     normals = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
+    return feet, contact, F, M, normals
+
+
+def test_required_friction_about_tilted_normals_equals_linear_programme():
+    """Each foot's own ground normal (up to 25° off +z, random directions: uneven ground) on the
+    random supports: within the pyramids' bounds (1e-4 relative) wherever the friction needed is
+    one a seabed offers (μ ≤ 2), inf where the programme tips; and every foot on one tilted plane
+    in still water needs tan(tilt)."""
+    feet, contact, F, M, normals = _tilted_supports()
     n = len(feet)
     got = np.asarray(_general_normals(*(jnp.asarray(v) for v in (feet, contact, F, M, normals))))[:n]
     ref = np.array([_lp_required_friction(*c[:4], normals=c[4]) for c in zip(feet, contact, F, M, normals)])
@@ -163,13 +170,8 @@ def test_required_friction_does_not_depend_on_the_batch():
     falsi's last bracket may stay 3e-4 wide in one of them (seen on these tilted supports at -O0:
     the bracket's upper end alone was 2.7e-4 high, failing the linear programme's bound); its
     secant root does not move."""
-    feet, contact, F, M = _random_supports(BATCH, 2, 0.15)
-    rng = np.random.default_rng(4)
-    tilt = np.radians(rng.uniform(0.0, 25.0, (BATCH, 6)))
-    az = rng.uniform(-np.pi, np.pi, (BATCH, 6))
-    normals = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], -1)
-    args = (feet, contact, F, M, normals)
-    mixed = np.asarray(_general_normals(*(jnp.asarray(v) for v in args)))[:len(feet)]
+    args = _tilted_supports()
+    mixed = np.asarray(_general_normals(*(jnp.asarray(v) for v in args)))
     seabed = np.flatnonzero(mixed <= 2.0)
     assert len(seabed) >= 5
     alone = [np.asarray(_general_normals(*(jnp.asarray(v[i:i + 1]) for v in args)))[0] for i in seabed]

@@ -280,7 +280,8 @@ def _required_core(feet, contact, force, moment, normals):
         return (new_lo, new_hi, s_lo, s_hi, jnp.where(up, 1, -1).astype(jnp.int32), bisect,
                 jnp.where(up, x_mu, x), ends)
 
-    # ``ends``: s at the bracket's ends as evaluated (the Illinois halving leaves them alone)
+    # ``ends``: s at the bracket's ends as evaluated (the Illinois halving leaves them alone); at
+    # μ = 0 until the lower end first moves, the bound s_lo ≤ s(0) of the distribution that stands
     carry = (lo, hi, s_lo, s_hi, jnp.zeros((), jnp.int32), jnp.zeros((), bool), x, jnp.stack([s_lo, s_hi]))
     lo, hi, *_, (e_lo, e_hi) = jax.lax.fori_loop(0, _FALSI, falsi, carry)
     # the root of the secant through the last bracket: where the falsi stalls on the barrier's
